@@ -1,0 +1,41 @@
+"""diffphong: a jit-compiled, differentiable Phong/Gouraud renderer in JAX.
+
+The render path is a chain of small pure ops, `rasterize -> interpolate -> illuminate`,
+and `render` is their composition; scene objects are equinox Modules (JAX pytrees).
+"""
+
+from ._camera import Camera as Camera
+from ._errors import (
+    CameraError as CameraError,
+    DiffPhongError as DiffPhongError,
+    ImageError as ImageError,
+    LightError as LightError,
+    MaterialError as MaterialError,
+    MeshError as MeshError,
+    OptionError as OptionError,
+    SceneFileError as SceneFileError,
+)
+from ._image_io import (
+    ImageData as ImageData,
+    linear_to_srgb as linear_to_srgb,
+    read_image as read_image,
+    read_image_info as read_image_info,
+    srgb_to_linear as srgb_to_linear,
+    write_image as write_image,
+)
+from ._mesh import Mesh as Mesh, face_normals as face_normals, load_mesh as load_mesh, vertex_normals as vertex_normals
+from ._raster import Fragments as Fragments, rasterize as rasterize
+from ._scene import Material as Material, PointLights as PointLights, Scene as Scene
+from ._shading import (
+    INTERPOLATIONS as INTERPOLATIONS,
+    SHADINGS as SHADINGS,
+    SPECULARS as SPECULARS,
+    illuminate as illuminate,
+    interpolate as interpolate,
+    light_geometry as light_geometry,
+    render as render,
+    safe_pow as safe_pow,
+    shade as shade,
+)
+
+__version__ = "0.1.0"

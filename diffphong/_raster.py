@@ -1,0 +1,240 @@
+"""Visibility: which triangle covers each pixel centre, with its barycentrics and depth.
+
+The z-buffer is built by scattering, not by looping over triangles per pixel: every
+triangle's pixel-centre bounding box is cut into `K x K` windows; the windows of all
+triangles are enumerated from a prefix sum and processed in fixed-size chunks inside a
+`lax.while_loop`, so shapes are static (jit-able) and the cost grows with the number of
+windows, i.e. with covered area plus triangle count, never with pixels x triangles.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._camera import Camera
+from ._scene import Scene
+
+_NO_FACE = jnp.iinfo(jnp.int32).max
+
+
+class Fragments(eqx.Module):
+    """Per-pixel output of `rasterize`, the input of `interpolate` and `shade`.
+
+    **Attributes:**
+
+    - `face_id`: `(H, W)` int32, index of the visible face, `-1` on the background.
+    - `bary`: `(H, W, 3)` perspective-correct barycentrics of the pixel centre in that face
+      (weights of its vertices 0, 1, 2); zero on the background.
+    - `bary_screen`: `(H, W, 3)` the same in screen space (linear in pixel coordinates).
+    - `depth`: `(H, W)` distance along the camera's forward axis; `inf` on the background.
+
+    `bary`, `bary_screen` and `depth` are differentiable with respect to vertex positions
+    and camera inside each face; `face_id` (visibility) carries no gradient.
+    """
+
+    face_id: Int[Array, "H W"]
+    bary: Float[Array, "H W 3"]
+    bary_screen: Float[Array, "H W 3"]
+    depth: Float[Array, "H W"]
+
+    @property
+    def mask(self) -> Bool[Array, "H W"]:
+        """Coverage: `True` where a face is visible."""
+        return self.face_id >= 0
+
+
+def _edge_setup(x, y):
+    """Per face and edge, the canonical anchor and direction of the edge and its sign.
+
+    Each edge's function is evaluated from its lexicographically smaller endpoint, so the
+    two faces sharing an edge compute bitwise-opposite values: no pixel centre on a shared
+    edge is dropped or drawn twice.
+    """
+    xn, yn = jnp.roll(x, -1, axis=1), jnp.roll(y, -1, axis=1)
+    swap = (xn < x) | ((xn == x) & (yn < y))
+    ax, ay = jnp.where(swap, xn, x), jnp.where(swap, yn, y)
+    dx, dy = jnp.where(swap, x - xn, xn - x), jnp.where(swap, y - yn, yn - y)
+    area2 = (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
+    sigma = jnp.where(swap, -1.0, 1.0) * jnp.sign(area2)[:, None]
+    # Top-left rule on the edge as traversed with the interior on its positive side.
+    top_left = (sigma * dy > 0) | ((sigma * dy == 0) & (sigma * dx < 0))
+    return jnp.stack([ax, ay, dx, dy, sigma], axis=-1), top_left, area2
+
+
+def _face_boxes(x, y, w, camera: Camera, cull_backfaces: bool):
+    edges, top_left, area2 = _edge_setup(x, y)
+    valid = jnp.all(w > camera.near, axis=1) & (area2 != 0) & jnp.isfinite(area2)
+    if cull_backfaces:
+        valid &= area2 < 0  # counter-clockwise in y-up NDC is clockwise with rows going down
+    width, height = camera.width, camera.height
+
+    def pixel_range(lo, hi, n):
+        first = jnp.ceil(jnp.clip(lo - 0.5, -1.0, n)).astype(jnp.int32)
+        last = jnp.floor(jnp.clip(hi - 0.5, -1.0, n)).astype(jnp.int32)
+        return jnp.maximum(first, 0), jnp.minimum(last, n - 1)
+
+    j0, j1 = pixel_range(x.min(axis=1), x.max(axis=1), width)
+    i0, i1 = pixel_range(y.min(axis=1), y.max(axis=1), height)
+    return edges, top_left, valid, (i0, i1, j0, j1)
+
+
+def _window_samples(scene: Scene, window: int, chunk: int, cull_backfaces: bool):
+    """The sample generator shared by the z-buffer and the coverage count.
+
+    **Returns:** `(total, samples)`: the number of windows, and a function mapping the
+    index of a chunk's first window to `(pix, depth, face, inside)`, each
+    `(chunk * K * K,)`, with `pix = H * W` for samples outside the image or the face.
+    """
+    camera, faces = scene.camera, scene.mesh.faces
+    x, y, w = jax.tree.map(jax.lax.stop_gradient, camera.to_pixels(scene.mesh.vertices))
+    x, y, w = x[faces], y[faces], w[faces]
+    edges, top_left, valid, (i0, i1, j0, j1) = _face_boxes(x, y, w, camera, cull_backfaces)
+    k = window
+    nx = jnp.where(j1 >= j0, (j1 - j0) // k + 1, 0)
+    ny = jnp.where(i1 >= i0, (i1 - i0) // k + 1, 0)
+    count = jnp.where(valid, nx * ny, 0)
+    ends = jnp.cumsum(count)
+    num_faces = faces.shape[0]
+    num_pixels = camera.width * camera.height
+    off_i, off_j = jnp.divmod(jnp.arange(k * k, dtype=jnp.int32), k)
+    perspective = camera.projection == "perspective"
+
+    def samples(start):
+        idx = start + jnp.arange(chunk, dtype=ends.dtype)
+        t = jnp.minimum(jnp.searchsorted(ends, idx, side="right"), num_faces - 1)
+        local = idx - (ends[t] - count[t])
+        wi, wj = jnp.divmod(local, jnp.maximum(nx[t], 1))
+        pi = (i0[t] + wi * k)[:, None] + off_i[None]
+        pj = (j0[t] + wj * k)[:, None] + off_j[None]
+        live = (idx < ends[-1])[:, None] & (pi <= i1[t][:, None]) & (pj <= j1[t][:, None])
+        px, py = pj.astype(x.dtype) + 0.5, pi.astype(x.dtype) + 0.5
+        e = edges[t][:, None]  # (chunk, 1, 3, 5)
+        val = e[..., 4] * (e[..., 2] * (py[..., None] - e[..., 1]) - e[..., 3] * (px[..., None] - e[..., 0]))
+        inside = jnp.all((val > 0) | ((val == 0) & top_left[t][:, None]), axis=-1) & live
+        # The barycentric weight of vertex k is the edge function of the opposite edge.
+        lam = jnp.roll(val, -1, axis=-1)
+        lam = lam / jnp.sum(lam, axis=-1, keepdims=True)
+        wt = w[t][:, None]
+        depth = 1 / jnp.sum(lam / wt, axis=-1) if perspective else jnp.sum(lam * wt, axis=-1)
+        depth = jnp.where(inside, depth, jnp.inf).reshape(-1)
+        pix = jnp.where(inside, pi * camera.width + pj, num_pixels).reshape(-1)
+        face = jnp.broadcast_to(t[:, None], inside.shape).reshape(-1).astype(jnp.int32)
+        return pix, depth, face, inside.reshape(-1)
+
+    return ends[-1], samples
+
+
+def _visibility(scene: Scene, window: int, chunk: int, cull_backfaces: bool) -> Int[Array, "H W"]:
+    camera = scene.camera
+    total, samples = _window_samples(scene, window, chunk, cull_backfaces)
+
+    def body(state):
+        start, zbuf, fid = state
+        pix, depth, face, _ = samples(start)
+        znew = zbuf.at[pix].min(depth, mode="drop")
+        # Compare with the very values just scattered, so the winner's id is found exactly.
+        hit = depth == znew.at[pix].get(mode="fill", fill_value=-jnp.inf)
+        cand = jnp.full_like(fid, _NO_FACE).at[pix].min(jnp.where(hit, face, _NO_FACE), mode="drop")
+        fid = jnp.where(znew < zbuf, cand, jnp.minimum(fid, cand))
+        return start + chunk, znew, fid
+
+    num_pixels = camera.width * camera.height
+    zbuf = jnp.full((num_pixels,), jnp.inf, jnp.result_type(scene.mesh.vertices.dtype, camera.eye.dtype))
+    fid = jnp.full((num_pixels,), _NO_FACE, jnp.int32)
+    init = (jnp.zeros((), total.dtype), zbuf, fid)
+    _, _, fid = jax.lax.while_loop(lambda s: s[0] < total, body, init)
+    return jnp.where(fid == _NO_FACE, -1, fid).reshape(camera.height, camera.width)
+
+
+@eqx.filter_jit
+def coverage_count(
+    scene: Scene, *, window: int | None = None, cull_backfaces: bool = False
+) -> Int[Array, "H W"]:
+    """How many faces cover each pixel centre (a diagnostic for the fill rule)."""
+    window = _default_window(scene) if window is None else window
+    chunk = _chunk_size(scene, window)
+    total, samples = _window_samples(scene, window, chunk, cull_backfaces)
+    num_pixels = scene.camera.width * scene.camera.height
+
+    def body(state):
+        start, counts = state
+        pix, _, _, inside = samples(start)
+        return start + chunk, counts.at[pix].add(inside.astype(jnp.int32), mode="drop")
+
+    init = (jnp.zeros((), total.dtype), jnp.zeros((num_pixels,), jnp.int32))
+    _, counts = jax.lax.while_loop(lambda s: s[0] < total, body, init)
+    return counts.reshape(scene.camera.height, scene.camera.width)
+
+
+def _chunk_size(scene: Scene, window: int) -> int:
+    # Windows per loop iteration: enough for a typical frame in one pass, bounded in memory.
+    pixels = scene.camera.width * scene.camera.height
+    want = max(scene.mesh.faces.shape[0], pixels // window**2, 1024)
+    return int(min(1 << 16, 1 << (want - 1).bit_length()))
+
+
+def _default_window(scene: Scene) -> int:
+    # Meshes with many triangles per pixel have tiny triangles: small windows waste less.
+    pixels = scene.camera.width * scene.camera.height
+    return 2 if scene.mesh.faces.shape[0] * 8 > pixels else 4
+
+
+@eqx.filter_jit
+def rasterize(
+    scene: Scene, *, window: int | None = None, cull_backfaces: bool = False
+) -> Fragments:
+    """Find the nearest face at every pixel centre (an exact z-buffer).
+
+    Pixel `(i, j)` is sampled at `(j + 0.5, i + 0.5)`; a sample exactly on an edge belongs to
+    one face only (top-left rule), so closed meshes have no holes or double coverage.
+    Faces with a vertex in front of the camera's near plane are culled whole (not
+    clipped); zero-area faces cover nothing. Back faces are rasterised unless
+    `cull_backfaces=True`.
+
+    **Arguments:**
+
+    - `scene`: the scene; only mesh and camera are used.
+    - `window`: size `K` of the `K x K` pixel windows triangles are cut into (static;
+      default 2 for meshes with more than one face per 8 pixels, else 4).
+    - `cull_backfaces`: drop faces whose screen projection is clockwise (facing away).
+
+    **Returns:** `Fragments` with `(H, W)` face ids, barycentrics and depth.
+    """
+    if window is None:
+        window = _default_window(scene)
+    face_id = _visibility(scene, window, _chunk_size(scene, window), cull_backfaces)
+    return _fragments(scene, face_id)
+
+
+def pixel_centres(camera: Camera, dtype) -> tuple[Array, Array]:
+    """`(x, y)` pixel-centre coordinates, each `(H, W)`: `x = j + 0.5`, `y = i + 0.5`."""
+    y, x = jnp.meshgrid(
+        jnp.arange(camera.height, dtype=dtype) + 0.5, jnp.arange(camera.width, dtype=dtype) + 0.5, indexing="ij"
+    )
+    return x, y
+
+
+def _fragments(scene: Scene, face_id: Int[Array, "H W"]) -> Fragments:
+    """Differentiable barycentrics and depth of the visible face at each pixel centre."""
+    camera, mesh = scene.camera, scene.mesh
+    covered = face_id >= 0
+    tri = mesh.faces[jnp.maximum(face_id, 0)]  # (H, W, 3)
+    x, y, w = camera.to_pixels(mesh.vertices)
+    x, y, w = x[tri], y[tri], w[tri]
+    px, py = pixel_centres(camera, x.dtype)
+    xn, yn = jnp.roll(x, -1, axis=-1), jnp.roll(y, -1, axis=-1)
+    edge = (xn - x) * (py[..., None] - y) - (yn - y) * (px[..., None] - x)
+    lam = jnp.roll(edge, -1, axis=-1)
+    total = jnp.sum(lam, axis=-1, keepdims=True)
+    lam = jnp.where(covered[..., None], lam / jnp.where(covered[..., None], total, 1), 0)
+    safe_w = jnp.where(covered[..., None], w, 1)
+    if camera.projection == "perspective":
+        q = lam / safe_w
+        qsum = jnp.sum(q, axis=-1, keepdims=True)
+        bary = jnp.where(covered[..., None], q / jnp.where(covered[..., None], qsum, 1), 0)
+        depth = jnp.where(covered, 1 / jnp.where(covered, qsum[..., 0], 1), jnp.inf)
+    else:
+        bary = lam
+        depth = jnp.where(covered, jnp.sum(lam * safe_w, axis=-1), jnp.inf)
+    return Fragments(face_id=face_id, bary=bary, bary_screen=lam, depth=depth)

@@ -1,0 +1,126 @@
+"""Point lights, the Phong material, and the scene that ties a mesh, camera and lights together."""
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._camera import Camera, _as_float, _concrete
+from ._errors import DiffPhongError, LightError, MaterialError
+from ._mesh import Mesh
+
+
+def _rgb(x, name: str, error: type[DiffPhongError]) -> Float[Array, "3"]:
+    """A scalar (white) or RGB value as a `(3,)` array."""
+    x = _as_float(x)
+    if x.shape not in ((), (1,), (3,)):
+        raise error(f"{name} must be a scalar or an RGB 3-vector, got shape {x.shape}")
+    return jnp.broadcast_to(x.reshape(-1), (3,))
+
+
+class PointLights(eqx.Module):
+    """`M` point lights.
+
+    **Attributes:**
+
+    - `position`: `(M, 3)` world-space positions.
+    - `intensity`: `(M, 3)` RGB intensities `Ii` (a `(M,)` input is white light, broadcast
+      to RGB).
+    """
+
+    position: Float[Array, "M 3"]
+    intensity: Float[Array, "M 3"]
+
+    def __init__(self, position: ArrayLike, intensity: ArrayLike = 1.0):
+        position = _as_float(position)
+        if position.ndim == 1 and position.shape == (3,):
+            position = position[None]
+        if position.ndim != 2 or position.shape[1] != 3 or position.shape[0] == 0:
+            raise LightError(f"light positions must have shape (M, 3) with M >= 1, got {position.shape}")
+        m = position.shape[0]
+        intensity = _as_float(intensity)
+        if intensity.ndim == 0:
+            intensity = jnp.broadcast_to(intensity, (m, 3))
+        elif intensity.shape == (m,):
+            intensity = jnp.broadcast_to(intensity[:, None], (m, 3))
+        elif intensity.shape == (3,) and m != 3:
+            intensity = jnp.broadcast_to(intensity[None], (m, 3))
+        elif intensity.shape != (m, 3):
+            raise LightError(
+                f"light intensities must have shape ({m},) or ({m}, 3) for {m} light(s), "
+                f"got {intensity.shape}"
+            )
+        if _concrete(position, intensity):
+            if not np.all(np.isfinite(np.asarray(position))):
+                raise LightError("light positions must be finite")
+            i = np.asarray(intensity)
+            if not np.all(np.isfinite(i)) or np.any(i < 0):
+                raise LightError("light intensities must be finite and non-negative")
+        self.position, self.intensity = position, intensity
+
+    @property
+    def num_lights(self) -> int:
+        return self.position.shape[0]
+
+
+class Material(eqx.Module):
+    """The Phong material: ambient `ra`, diffuse `rd`, specular `rs` reflectances and shininess `h`.
+
+    `ra`, `rd`, `rs` are scalars (gray) or RGB 3-vectors, stored as `(3,)`; `h >= 1` is a
+    scalar. Negative, NaN or infinite values and `h < 1` raise `MaterialError` when the
+    values are known (outside `jax.jit`); inside a trace they are taken as given.
+    """
+
+    ra: Float[Array, "3"]
+    rd: Float[Array, "3"]
+    rs: Float[Array, "3"]
+    h: Float[Array, ""]
+
+    def __init__(self, ra: ArrayLike, rd: ArrayLike, rs: ArrayLike = 0.0, h: ArrayLike = 1.0):
+        self.ra = _rgb(ra, "ra", MaterialError)
+        self.rd = _rgb(rd, "rd", MaterialError)
+        self.rs = _rgb(rs, "rs", MaterialError)
+        h = _as_float(h)
+        if h.shape not in ((), (1,)):
+            raise MaterialError(f"h must be a scalar, got shape {h.shape}")
+        self.h = h.reshape(())
+        if _concrete(self.ra, self.rd, self.rs, self.h):
+            for name in ("ra", "rd", "rs"):
+                v = np.asarray(getattr(self, name))
+                if not np.all(np.isfinite(v)) or np.any(v < 0):
+                    raise MaterialError(f"{name} must be finite and >= 0, got {v.tolist()}")
+            hv = float(np.asarray(self.h))
+            if not np.isfinite(hv) or hv < 1:
+                raise MaterialError(f"h must be finite and >= 1, got {hv}")
+
+    def to_dict(self) -> dict:
+        """Plain Python values: scalars where all three channels agree, else RGB lists."""
+
+        def value(x):
+            x = np.asarray(x, dtype=np.float64)
+            return float(x[0]) if x.ndim and np.all(x == x[0]) else x.tolist()
+
+        return {"ra": value(self.ra), "rd": value(self.rd), "rs": value(self.rs), "h": float(self.h)}
+
+
+class Scene(eqx.Module):
+    """What a render needs besides the material: mesh, camera, lights and ambient intensity `Ia`.
+
+    `ambient` is a scalar (white) or RGB, stored as `(3,)`.
+    """
+
+    mesh: Mesh
+    camera: Camera
+    lights: PointLights
+    ambient: Float[Array, "3"]
+
+    def __init__(self, mesh: Mesh, camera: Camera, lights: PointLights, ambient: ArrayLike = 0.0):
+        for name, value, cls in (("mesh", mesh, Mesh), ("camera", camera, Camera), ("lights", lights, PointLights)):
+            if not isinstance(value, cls):
+                raise DiffPhongError(f"Scene {name} must be a diffphong.{cls.__name__}, got {type(value).__name__}")
+        self.mesh, self.camera, self.lights = mesh, camera, lights
+        self.ambient = _rgb(ambient, "ambient", LightError)
+        if _concrete(self.ambient):
+            a = np.asarray(self.ambient)
+            if not np.all(np.isfinite(a)) or np.any(a < 0):
+                raise LightError(f"ambient must be finite and >= 0, got {a.tolist()}")

@@ -1,0 +1,75 @@
+"""The linear part of the model: exact non-negative least squares for (ra, rd, rs) at fixed h.
+
+For fixed h the model image is `A(h) x` with the model's free linear coefficients `x`, so
+`min_x>=0 |W^1/2 (A x - b)|^2` is a non-negative least-squares problem with at most 9
+unknowns. It is solved exactly by enumerating the `2^n` sets of free variables: each set's
+unconstrained solution of the normal equations is computed (in one batched solve), and the
+feasible one with the least residual is the unique optimum (KKT). This is the inner solve
+of variable projection and of the default start.
+"""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._model import Model, specular_sum
+from ._terms import Terms
+
+
+def _columns(model: Model, terms: Terms, h) -> jax.Array:
+    """Per-channel model columns `(P, 3, 3)`: [p, channel, (ambient, diffuse, specular)]."""
+    cols = [terms.ambient, terms.diffuse]
+    cols.append(specular_sum(terms, h) if model.has_h else jnp.zeros_like(terms.ambient))
+    return jnp.stack(cols, axis=-1)
+
+
+def normal_equations(model: Model, terms: Terms, target, weight, h):
+    """`(G, g, c)`: `G = A^T W A` `(n, n)`, `g = A^T W b` `(n,)`, `c = b^T W b`."""
+    cols = _columns(model, terms, h)
+    gram9 = jnp.einsum("pc,pck,pcl->ckl", weight, cols, cols)  # block c of the 9x9 Gram
+    rhs9 = jnp.einsum("pc,pck,pc->ck", weight, cols, target)
+    # Reorder the per-channel blocks to the coefficient order (ra_rgb, rd_rgb, rs_rgb).
+    eye = jnp.eye(3, dtype=gram9.dtype)
+    gram = jnp.einsum("ckl,cd->kcld", gram9, eye).reshape(9, 9)
+    rhs = rhs9.T.reshape(9)
+    t = jnp.asarray(model.tie_matrix(np.float64), gram.dtype)
+    return t.T @ gram @ t, t.T @ rhs, jnp.sum(weight * target * target)
+
+
+def _subsets(n: int) -> np.ndarray:
+    return np.array(list(itertools.product([False, True], repeat=n)), dtype=bool)
+
+
+def nnls(gram, rhs, const):
+    """Exact NNLS from normal equations. **Returns:** `(x, rss)`."""
+    n = rhs.shape[0]
+    free = jnp.asarray(_subsets(n))  # (2^n, n)
+    scale = jnp.maximum(jnp.diagonal(gram), jnp.finfo(gram.dtype).tiny)
+    # A relative ridge of a few ulps keeps empty columns (e.g. no highlight) solvable.
+    ridge = 16 * jnp.finfo(gram.dtype).eps * scale
+    both = free[:, :, None] & free[:, None, :]
+    g = jnp.where(both, gram[None] + jnp.diag(ridge)[None], 0) + jnp.where(free, 0, 1)[:, :, None] * jnp.eye(n, dtype=gram.dtype)
+    r = jnp.where(free, rhs[None], 0)
+    x = jnp.linalg.solve(g, r[..., None])[..., 0]
+    rss = const - 2 * x @ rhs + jnp.einsum("si,ij,sj->s", x, gram, x)
+    feasible = jnp.all(x >= 0, axis=1) & jnp.all(jnp.isfinite(x), axis=1)
+    best = jnp.argmin(jnp.where(feasible, rss, jnp.inf))
+    return x[best], rss[best]
+
+
+def solve_linear(model: Model, terms: Terms, target, weight, h):
+    """The best non-negative linear coefficients `x(h)` `(n,)` and the residual sum of squares."""
+    return nnls(*normal_equations(model, terms, target, weight, h))
+
+
+def grid_start(model: Model, terms: Terms, target, weight, grid: np.ndarray):
+    """The data-driven default start: the NNLS solution at the best `h` of a log grid."""
+    if not model.has_h:
+        x, _ = solve_linear(model, terms, target, weight, jnp.asarray(1.0, target.dtype))
+        return x
+    hs = jnp.asarray(grid, target.dtype)
+    xs, rss = jax.lax.map(lambda h: solve_linear(model, terms, target, weight, h), hs)
+    best = jnp.argmin(rss)
+    return jnp.concatenate([xs[best], hs[best][None]])

@@ -1,0 +1,136 @@
+"""Material models: which parameters are free, how they map to (ra, rd, rs, h), and the image they predict.
+
+Physical parameters are a flat vector `theta = (x, h)`: `x` holds the model's free linear
+coefficients, tied to the per-channel `(ra_r, ra_g, ra_b, rd_r, ..., rs_b)` by a 0/1 matrix
+`T` of shape `(9, n)`; `h` is present unless the model is diffuse.
+
+The solvers work in unconstrained coordinates `y`: `x = softplus(y_x)` and
+`h = 1 + softplus(y_h)`, which keeps `ra, rd, rs >= 0` and `h >= 1` and is smooth; the
+inverse `softplus^-1(z) = z + log(-expm1(-z))` is exact and finite for large `z` (h = 1000).
+"""
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import diffphong as dp
+from diffphong._errors import check_option
+
+from ._terms import Terms
+
+MODELS = ("gray", "rgb", "diffuse", "rgb-white-specular")
+_CHANNELS = ("r", "g", "b")
+
+
+@dataclass(frozen=True)
+class Model:
+    """A material model: its name, parameter names and the tie matrix `T` (9, n)."""
+
+    name: str
+    linear_names: tuple[str, ...]
+    tie: tuple[tuple[int, ...], ...]  # for each of the 9 per-channel coefficients, its free index or -1
+    has_h: bool
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.linear_names + (("h",) if self.has_h else ())
+
+    @property
+    def num_linear(self) -> int:
+        return len(self.linear_names)
+
+    @property
+    def num_params(self) -> int:
+        return len(self.names)
+
+    def tie_matrix(self, dtype) -> np.ndarray:
+        t = np.zeros((9, self.num_linear), dtype)
+        for row, col in enumerate(self.tie):
+            if col >= 0:
+                t[row, col] = 1
+        return t
+
+    def coefficients(self, x: jax.Array) -> jax.Array:
+        """Free linear coefficients `(n,)` -> per-channel `(3, 3)`: rows ra, rd, rs; columns RGB."""
+        return (jnp.asarray(self.tie_matrix(np.float64), x.dtype) @ x).reshape(3, 3)
+
+    def material(self, theta: np.ndarray) -> dp.Material:
+        theta = np.asarray(theta, np.float64)
+        c = np.asarray(self.coefficients(jnp.asarray(theta[: self.num_linear])))
+        h = theta[-1] if self.has_h else 1.0
+        return dp.Material(ra=_squeeze(c[0]), rd=_squeeze(c[1]), rs=_squeeze(c[2]), h=max(float(h), 1.0))
+
+    def theta_from_material(self, material: dp.Material) -> np.ndarray:
+        """The physical vector of a material (channels averaged where the model ties them)."""
+        c = np.concatenate([np.asarray(material.ra), np.asarray(material.rd), np.asarray(material.rs)]).astype(np.float64)
+        t = self.tie_matrix(np.float64)
+        x = (t.T @ c) / np.maximum(t.sum(axis=0), 1)
+        return np.concatenate([x, [float(material.h)]]) if self.has_h else x
+
+
+def _squeeze(c: np.ndarray):
+    return float(c[0]) if np.all(c == c[0]) else c
+
+
+def _channel_tie(ra: str, rd: str, rs: str) -> tuple[tuple[str, ...], tuple[int, ...]]:
+    names: list[str] = []
+    tie = []
+    for kind, mode in (("ra", ra), ("rd", rd), ("rs", rs)):
+        if mode == "gray":
+            names.append(kind)
+            tie += [len(names) - 1] * 3
+        elif mode == "rgb":
+            for c in _CHANNELS:
+                names.append(f"{kind}_{c}")
+                tie.append(len(names) - 1)
+        else:
+            tie += [-1] * 3
+    return tuple(names), tuple(tie)
+
+
+def get_model(name: str) -> Model:
+    check_option("model", name, MODELS)
+    modes = {
+        "gray": ("gray", "gray", "gray"),
+        "rgb": ("rgb", "rgb", "rgb"),
+        "diffuse": ("gray", "gray", "none"),
+        "rgb-white-specular": ("rgb", "rgb", "gray"),
+    }[name]
+    names, tie = _channel_tie(*modes)
+    return Model(name=name, linear_names=names, tie=tie, has_h=modes[2] != "none")
+
+
+def specular_sum(terms: Terms, h) -> jax.Array:
+    """`S(h)`: `(P, 3)`."""
+    return jnp.einsum("pjc,pj->pc", terms.coef, dp.safe_pow(terms.base, h))
+
+
+def predict(model: Model, terms: Terms, theta: jax.Array) -> jax.Array:
+    """The model image `(P, 3)` at physical parameters `theta`."""
+    c = model.coefficients(theta[: model.num_linear])
+    image = terms.ambient * c[0][None] + terms.diffuse * c[1][None]
+    if model.has_h:
+        image = image + specular_sum(terms, theta[-1]) * c[2][None]
+    return image
+
+
+def softplus(y):
+    return jnp.logaddexp(y, 0.0)
+
+
+def softplus_inverse(z):
+    z = jnp.asarray(z)
+    return z + jnp.log(-jnp.expm1(-z))
+
+
+def to_physical(model: Model, y: jax.Array) -> jax.Array:
+    theta = softplus(y)
+    return theta.at[-1].add(1.0) if model.has_h else theta
+
+
+def from_physical(model: Model, theta, floor: float = 1e-8) -> jax.Array:
+    theta = jnp.asarray(theta)
+    z = theta.at[-1].add(-1.0) if model.has_h else theta
+    return softplus_inverse(jnp.maximum(z, floor))

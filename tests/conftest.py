@@ -1,0 +1,22 @@
+import pathlib
+
+import jax
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+SHARED_MESHES = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+
+
+@pytest.fixture
+def shared_mesh():
+    """Path to a mesh in ../shared/meshes; skips the test where it is absent."""
+
+    def get(name: str) -> pathlib.Path:
+        path = SHARED_MESHES / name
+        if not path.exists():
+            pytest.skip(f"{path} not present")
+        return path
+
+    return get

@@ -1,0 +1,73 @@
+"""Slow, obviously-correct references and a catalog of problems with known answers."""
+
+import numpy as np
+
+
+def camera_rays(eye, target, up, fov_y, width, height):
+    """Unit-forward ray directions through every pixel centre, (H, W, 3), float64."""
+    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
+    f = target - eye
+    f /= np.linalg.norm(f)
+    s = np.cross(f, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    t = np.tan(np.deg2rad(fov_y) / 2)
+    j, i = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    x = (2 * j / width - 1) * t * width / height
+    y = (1 - 2 * i / height) * t
+    return f + x[..., None] * s + y[..., None] * u  # component along f is exactly 1
+
+
+def ray_cast(vertices, faces, eye, target, up, fov_y, width, height):
+    """Per pixel: nearest face hit by the ray through its centre (Moller-Trumbore), its 3D
+    barycentrics and depth along the forward axis, and how close the hit was to an edge.
+
+    **Returns:** `(face_id (H, W), bary (H, W, 3), depth (H, W), margin (H, W))`.
+    """
+    v = np.asarray(vertices, np.float64)
+    tri = v[np.asarray(faces)]
+    d = camera_rays(eye, target, up, fov_y, width, height).reshape(-1, 1, 3)
+    o = np.asarray(eye, np.float64)
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    p = np.cross(d, e2[None])
+    det = np.sum(e1[None] * p, axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1 / det
+        s = o - tri[:, 0]
+        b1 = np.sum(s[None] * p, axis=-1) * inv
+        q = np.cross(s, e1)
+        b2 = np.sum(d * q[None], axis=-1) * inv
+        t = np.sum(e2 * q, axis=-1)[None] * inv
+    b0 = 1 - b1 - b2
+    hit = (det != 0) & (b0 > 0) & (b1 > 0) & (b2 > 0) & (t > 0)
+    depth = np.where(hit, t, np.inf)
+    best = np.argmin(depth, axis=1)
+    rows = np.arange(depth.shape[0])
+    covered = np.isfinite(depth[rows, best])
+    face_id = np.where(covered, best, -1)
+    bary = np.stack([b0[rows, best], b1[rows, best], b2[rows, best]], axis=-1) * covered[:, None]
+    margin = np.where(covered, np.min(np.abs(np.stack([b0, b1, b2]))[:, rows, best], axis=0), 0)
+    shape = (height, width)
+    return face_id.reshape(shape), bary.reshape(shape + (3,)), depth[rows, best].reshape(shape), margin.reshape(shape)
+
+
+def phong_reference(p, n, eye, light_pos, light_int, ambient, ra, rd, rs, h, specular="phong"):
+    """The seed's formula at one point with explicit loops over lights and channels."""
+    p, n, eye = (np.asarray(a, np.float64) for a in (p, n, eye))
+    n = n / np.linalg.norm(n)
+    e = (eye - p) / np.linalg.norm(eye - p)
+    ra, rd, rs, ambient = (np.broadcast_to(np.asarray(a, np.float64), (3,)) for a in (ra, rd, rs, ambient))
+    out = ambient * ra
+    for lp, li in zip(np.asarray(light_pos, np.float64), np.asarray(light_int, np.float64)):
+        li = np.broadcast_to(li, (3,))
+        l = (lp - p) / np.linalg.norm(lp - p)
+        nl = float(n @ l)
+        if specular == "phong":
+            r = 2 * nl * n - l
+            c = max(float(r @ e), 0.0)
+        else:
+            hv = (l + e) / np.linalg.norm(l + e)
+            c = max(float(n @ hv), 0.0)
+        spec = c**h if nl > 0 else 0.0
+        out = out + li * (rd * max(nl, 0.0) + rs * spec)
+    return out
