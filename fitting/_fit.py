@@ -1,0 +1,243 @@
+"""`fit`: recover a Phong material from target images with an optimistix least-squares solve."""
+
+import time
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+import diffphong as dp
+from diffphong._errors import check_option
+
+from ._linear import grid_start, solve_linear
+from ._model import MODELS, from_physical, get_model, predict, specular_sum, to_physical
+from ._problem import FitError, build_problem
+from ._result import FitResult, diagnose
+
+SOLVERS = ("lm", "dogleg", "gauss-newton", "bfgs", "varpro")
+LOSSES = ("l2", "huber", "cauchy")
+H_GRID = np.geomspace(1.0, 1000.0, 25)
+
+
+@dataclass(frozen=True)
+class _Config:
+    model: str
+    solver: str
+    loss: str
+    rtol: float
+    atol: float
+    max_steps: int
+    verbose: bool
+
+
+def _robust(r, loss: str, scale):
+    """Residuals whose sum of squares is `2 sum rho(r)`: `sign(r) sqrt(2 rho(r))`, smooth at 0."""
+    if loss == "l2":
+        return r
+    a = jnp.abs(r)
+    safe = jnp.where(a > 0, a, 1)
+    if loss == "huber":
+        factor = jnp.where(a <= scale, 1, jnp.sqrt(scale * jnp.maximum(2 * a - scale, 0)) / safe)
+    else:
+        factor = jnp.where(a > 0, scale * jnp.sqrt(jnp.log1p((r / scale) ** 2)) / safe, 1)
+    return r * factor
+
+
+def _solver(cfg: _Config, verbose):
+    kw = dict(rtol=cfg.rtol, atol=cfg.atol, verbose=verbose)
+    if cfg.solver in ("lm", "varpro"):
+        return optx.LevenbergMarquardt(**kw)
+    if cfg.solver == "dogleg":
+        return optx.Dogleg(**kw)
+    if cfg.solver == "gauss-newton":
+        return optx.GaussNewton(**kw, linear_solver=lx.AutoLinearSolver(well_posed=None))
+    return optx.BFGS(**kw)
+
+
+def _print_step(step, loss, theta, names):
+    values = ", ".join(f"{n}={v:.6g}" for n, v in zip(names, np.asarray(theta)))
+    print(f"step {int(step):4d}  loss {float(loss):.6e}  {values}", flush=True)
+
+
+def _solve(terms, target, weight, y0, scale, *, cfg: _Config):
+    """One jit-compiled solve. Returns arrays only (an optimistix Solution does not leave jit)."""
+    model = get_model(cfg.model)
+    sqrt_w = jnp.sqrt(weight)
+    varpro = cfg.solver == "varpro"
+
+    def theta_of(y):
+        if not varpro:
+            return to_physical(model, y)
+        h = 1 + jax.nn.softplus(y[0])
+        x, _ = solve_linear(model, terms, target, weight, h)
+        return jnp.concatenate([x, h[None]])
+
+    def residual(y, args):
+        r = sqrt_w * (predict(model, terms, theta_of(y)) - target)
+        return _robust(r.reshape(-1), cfg.loss, scale)
+
+    def verbose(**kw):
+        step = kw.get("num_steps", ("", 0))[1]
+        loss = kw.get("loss_this_step", kw.get("loss", ("", jnp.nan)))[1]
+        y = kw.get("y", ("", y0))[1]
+        jax.debug.callback(partial(_print_step, names=model.names), step, loss, theta_of(y))
+
+    solver = _solver(cfg, verbose if cfg.verbose else False)
+    options = {} if cfg.solver == "bfgs" else {"jac": "fwd"}
+    if varpro and not model.has_h:
+        y, result, steps = y0, jnp.asarray(0), jnp.asarray(0)
+    else:
+        sol = optx.least_squares(residual, solver, y0, options=options, max_steps=cfg.max_steps, throw=False)
+        y, result, steps = sol.value, sol.result._value, sol.stats["num_steps"]
+    theta = theta_of(y)
+
+    def physical_residual(th):
+        return (sqrt_w * (predict(model, terms, th) - target)).reshape(-1)
+
+    jac = jax.jacfwd(physical_residual)(theta)
+    r = physical_residual(theta)
+    loss = 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
+    if model.has_h:
+        spec = specular_sum(terms, theta[-1])
+        peak = jnp.max(jnp.where(weight > 0, spec, 0)) / jnp.maximum(jnp.max(jnp.where(weight > 0, terms.diffuse, 0)), 1e-300)
+    else:
+        peak = jnp.zeros((), theta.dtype)
+    return dict(theta=theta, result=result, steps=steps, jtj=jac.T @ jac, rss=jnp.sum(r * r), loss=loss, peak=peak)
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(cfg: _Config, args):
+    """The compiled solve for these static options and argument shapes, compiled on first use."""
+    key = (cfg, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
+    if key in _COMPILED:
+        return _COMPILED[key], 0.0
+    start = time.perf_counter()
+    compiled = jax.jit(partial(_solve, cfg=cfg)).lower(*args).compile()
+    _COMPILED[key] = compiled
+    return compiled, time.perf_counter() - start
+
+
+def _check_init(init, model) -> np.ndarray:
+    if isinstance(init, dict):
+        init = dp.Material(**init)
+    if not isinstance(init, dp.Material):
+        raise FitError(f"init must be a diffphong.Material or a dict of ra, rd, rs, h; got {type(init).__name__}")
+    return model.theta_from_material(init)
+
+
+def fit(
+    targets,
+    scenes,
+    *,
+    shading: str = "phong",
+    specular: str = "phong",
+    interpolation: str = "perspective",
+    two_sided: bool = False,
+    model: str = "gray",
+    solver: str = "lm",
+    init=None,
+    mask=None,
+    weights=None,
+    loss: str = "l2",
+    loss_scale: float | None = None,
+    max_steps: int = 256,
+    rtol: float | None = None,
+    atol: float | None = None,
+    verbose: bool = False,
+    throw: bool = False,
+) -> FitResult:
+    """Recover the Phong material `(ra, rd, rs, h)` from target images of known scenes.
+
+    Rasterisation and every material-independent term are computed once; the solve is
+    one jit-compiled optimistix least-squares call on the residuals
+    `sqrt(w) (I(theta) - target)` over covered, finite, unsaturated pixels, with
+    forward-mode Jacobians and the constraints `ra, rd, rs >= 0`, `h >= 1` kept by a
+    softplus reparametrisation (`fitting._model`). A second fit with inputs of the same
+    shapes reuses the compilation.
+
+    **Arguments:**
+
+    - `targets`: one image or a list: `(H, W, 3)`/`(H, W)` linear float arrays, integer
+      arrays of sRGB code values, or paths read with `diffphong.read_image_info` (LDR
+      files are decoded to linear and their pixels at the top code value are masked).
+    - `scenes`: one `diffphong.Scene`, or one per target (views/lightings fitted jointly).
+    - `shading`, `specular`, `interpolation`, `two_sided`: as `diffphong.shade`.
+    - `model`: `"gray"` (ra, rd, rs, h), `"rgb"` (RGB ra, rd, rs; h), `"diffuse"`
+      (ra, rd) or `"rgb-white-specular"` (RGB ra, rd; scalar rs, h).
+    - `solver`: `"lm"`, `"dogleg"`, `"gauss-newton"`, `"bfgs"` or `"varpro"` (variable
+      projection: exact NNLS for the linear coefficients, LM on h alone).
+    - `init`: a `diffphong.Material` (or dict) to start from; default: the NNLS solution
+      at the best h of a log grid from 1 to 1000.
+    - `mask`, `weights`: per pixel `(H, W)` or `(H, W, 3)` (one, or a list per target);
+      background pixels never count.
+    - `loss`: `"l2"`, `"huber"` or `"cauchy"`; `loss_scale` defaults to 1.4826 times the
+      median absolute residual at the start.
+    - `max_steps`, `rtol`, `atol`: solver limits (tolerances default by dtype).
+    - `verbose`: print one line per iteration. `throw`: raise `FitError` on failure.
+
+    **Returns:** a `FitResult`.
+    """
+    check_option("model", model, MODELS)
+    check_option("solver", solver, SOLVERS)
+    check_option("loss", loss, LOSSES)
+    check_option("shading", shading, dp.SHADINGS)
+    check_option("specular", specular, dp.SPECULARS)
+    check_option("interpolation", interpolation, dp.INTERPOLATIONS)
+    if solver == "varpro" and loss != "l2":
+        raise FitError("solver 'varpro' solves the linear part in the least-squares sense: use loss='l2'")
+    if not (isinstance(max_steps, int) and max_steps > 0):
+        raise FitError(f"max_steps must be a positive integer, got {max_steps!r}")
+    mdl = get_model(model)
+    t0 = time.perf_counter()
+    problem = build_problem(
+        targets, scenes, shading=shading, specular=specular, interpolation=interpolation,
+        two_sided=two_sided, mask=mask, weights=weights,
+    )
+    dtype = problem.target.dtype
+    tol = 1e-10 if dtype == jnp.float64 else 1e-6
+    rtol, atol = (tol if rtol is None else rtol), (tol if atol is None else atol)
+    terms, target, weight = problem.terms, problem.target, problem.weight
+    if init is None:
+        theta0 = np.asarray(_grid_start(mdl.name, terms, target, weight))
+    else:
+        theta0 = _check_init(init, mdl)
+    floor = 1e-6 * max(float(np.max(theta0[: mdl.num_linear])), 1e-12)
+    theta0 = np.concatenate([np.maximum(theta0[: mdl.num_linear], floor), theta0[mdl.num_linear :]])
+    if solver == "varpro":
+        y0 = from_physical(mdl, theta0)[-1:] if mdl.has_h else jnp.zeros((1,), dtype)
+    else:
+        y0 = from_physical(mdl, theta0)
+    y0 = jnp.asarray(y0, dtype)
+    if loss_scale is None:
+        r0 = np.asarray(jnp.sqrt(weight) * (predict(mdl, terms, jnp.asarray(theta0, dtype)) - target))
+        r0 = np.abs(r0[np.asarray(weight) > 0])
+        loss_scale = max(1.4826 * float(np.median(r0)), 1e-6 * float(np.max(np.abs(np.asarray(target)))))
+    elif not loss_scale > 0:
+        raise FitError(f"loss_scale must be positive, got {loss_scale}")
+    setup = time.perf_counter() - t0
+    cfg = _Config(model, solver, loss, float(rtol), float(atol), max_steps, bool(verbose))
+    args = (terms, target, weight, y0, jnp.asarray(loss_scale, dtype))
+    compiled, compile_seconds = _compiled(cfg, args)
+    t1 = time.perf_counter()
+    out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args)))
+    run_seconds = time.perf_counter() - t1
+    result = diagnose(
+        out, mdl, problem, cfg=dict(model=model, solver=solver, loss=loss, shading=shading, specular=specular,
+                                   interpolation=interpolation, two_sided=two_sided),
+        compile_seconds=compile_seconds, run_seconds=run_seconds, setup_seconds=setup,
+        message=optx.RESULTS._index_to_message[int(out["result"])],
+    )
+    if throw and not result.success:
+        raise FitError(f"fit failed: {result.message}")
+    return result
+
+
+@partial(jax.jit, static_argnums=0)
+def _grid_start(model_name, terms, target, weight):
+    return grid_start(get_model(model_name), terms, target, weight, H_GRID)

@@ -1,0 +1,173 @@
+"""Turning targets and scenes into a fit problem: the pixels that count, their weights and terms."""
+
+import os
+import pathlib
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+import diffphong as dp
+from diffphong._errors import DiffPhongError
+
+from ._terms import Terms, concatenate, shading_terms
+
+
+class FitError(DiffPhongError):
+    """A fit's inputs are inconsistent or carry no information (the message says which)."""
+
+
+@dataclass(frozen=True)
+class View:
+    """One target image and its scene, after masking. `pixels` index the flat `(H * W)` image."""
+
+    scene: dp.Scene
+    target: np.ndarray  # (H, W, 3) as given, linear
+    pixels: np.ndarray  # (P_v,) int
+    weight: np.ndarray  # (P_v, 3)
+    saturated: int
+    nonfinite: int
+
+
+@dataclass(frozen=True)
+class Problem:
+    """All views stacked: `P` rows (padded), terms, targets, weights."""
+
+    views: tuple[View, ...]
+    terms: Terms
+    target: jnp.ndarray  # (P, 3)
+    weight: jnp.ndarray  # (P, 3)
+    num_residuals: int  # residuals with non-zero weight
+
+    @property
+    def rows(self) -> int:
+        return int(self.target.shape[0])
+
+
+def _load_target(t, index: int):
+    """`(image (H, W, 3) float, saturated (H, W) bool)` from a path or an array."""
+    if isinstance(t, (str, os.PathLike)):
+        info = dp.read_image_info(t)
+        saturated = info.saturated if info.ldr else np.zeros(info.image.shape[:2], bool)
+        return np.asarray(info.image), saturated
+    a = np.asarray(t)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=-1)
+    if a.ndim != 3 or a.shape[-1] != 3:
+        raise FitError(f"target {index} must be an (H, W, 3) or (H, W) image, got shape {a.shape}")
+    if np.issubdtype(a.dtype, np.integer):
+        # Integer arrays are LDR code values: decode sRGB, and the top code is saturated.
+        top = np.iinfo(a.dtype).max
+        return dp.srgb_to_linear(a / top), np.any(a == top, axis=-1)
+    if not np.issubdtype(a.dtype, np.floating):
+        raise FitError(f"target {index} has unsupported dtype {a.dtype}")
+    return a, np.zeros(a.shape[:2], bool)
+
+
+def _per_view(value, n: int, name: str, shapes) -> list:
+    """A mask/weights argument as one array (or None) per view, shape-checked."""
+    if value is None:
+        return [None] * n
+    values = list(value) if isinstance(value, (list, tuple)) else [value] * n
+    if len(values) != n:
+        raise FitError(f"{name}: got {len(values)} for {n} target(s)")
+    out = []
+    for i, (v, (h, w)) in enumerate(zip(values, shapes)):
+        if isinstance(v, (str, os.PathLike)):
+            v = dp.read_image(v)
+            v = v[..., 0] if name == "mask" else v
+        v = np.asarray(v)
+        if v.shape not in ((h, w), (h, w, 1), (h, w, 3)):
+            raise FitError(f"{name} {i} has shape {v.shape}; expected ({h}, {w}) or ({h}, {w}, 3) like its target")
+        v = np.broadcast_to(v.reshape(h, w, -1), (h, w, 3)).astype(np.float64)
+        if not np.all(np.isfinite(v)) or np.any(v < 0):
+            raise FitError(f"{name} {i} must be finite and non-negative")
+        out.append(v)
+    return out
+
+
+def _bucket(n: int) -> int:
+    """Round a row count up to 1 of 8 sizes per octave, so that fits of similar size share a compilation."""
+    if n <= 64:
+        return 64
+    step = 1 << max((n - 1).bit_length() - 3, 0)
+    return -(-n // step) * step
+
+
+def build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights) -> Problem:
+    single = not isinstance(targets, (list, tuple))
+    targets = [targets] if single else list(targets)
+    if not targets:
+        raise FitError("no target given")
+    scenes = list(scenes) if isinstance(scenes, (list, tuple)) else [scenes]
+    if len(scenes) == 1 and len(targets) > 1:
+        scenes = scenes * len(targets)
+    if len(scenes) != len(targets):
+        raise FitError(f"got {len(targets)} target(s) but {len(scenes)} scene(s); give one scene or one per target")
+    for i, s in enumerate(scenes):
+        if not isinstance(s, dp.Scene):
+            raise FitError(f"scene {i} must be a diffphong.Scene, got {type(s).__name__}")
+    loaded = [_load_target(t, i) for i, t in enumerate(targets)]
+    for i, ((img, _), s) in enumerate(zip(loaded, scenes)):
+        if img.shape[:2] != s.camera.shape:
+            raise FitError(f"target {i} is {img.shape[1]}x{img.shape[0]} but its camera renders {s.camera.width}x{s.camera.height}")
+    shapes = [s.camera.shape for s in scenes]
+    masks = _per_view(mask, len(targets), "mask", shapes)
+    wts = _per_view(weights, len(targets), "weights", shapes)
+    dtype = jnp.result_type(*(s.mesh.vertices.dtype for s in scenes), *(s.camera.eye.dtype for s in scenes))
+    views, terms = [], []
+    for i, ((img, sat), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
+        frags = dp.rasterize(scene)
+        covered = np.asarray(frags.mask)
+        finite = np.isfinite(img)
+        weight = np.ones(img.shape, np.float64) if w is None else w.copy()
+        if m is not None:
+            weight *= m > 0
+        weight *= covered[..., None] & finite & ~sat[..., None]
+        if not covered.any():
+            raise FitError(f"target {i}: the mesh covers no pixel of its camera's image")
+        pixels = np.flatnonzero(np.any(weight > 0, axis=-1).reshape(-1))
+        if pixels.size == 0:
+            raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
+        all_terms = _terms_all(frags, scene, shading, specular, interpolation, two_sided)
+        terms.append(Terms(*(x[pixels] for x in (all_terms.ambient, all_terms.diffuse, all_terms.coef, all_terms.base))))
+        views.append(
+            View(
+                scene=scene,
+                target=img,
+                pixels=pixels,
+                weight=weight.reshape(-1, 3)[pixels],
+                saturated=int(np.sum(sat & covered)),
+                nonfinite=int(np.sum(~np.all(finite, axis=-1) & covered)),
+            )
+        )
+    values = np.concatenate([np.nan_to_num(v.target.reshape(-1, 3)[v.pixels]) for v in views])
+    wcat = np.concatenate([v.weight for v in views])
+    used = values[wcat > 0]
+    if np.all(used == 0):
+        raise FitError("the target is zero on every pixel that counts: nothing to fit")
+    if np.ptp(used) == 0:
+        raise FitError("the target is constant on every pixel that counts: the material is not identifiable")
+    n = int(wcat.shape[0])
+    rows = _bucket(n)
+    pad = ((0, rows - n), (0, 0))
+    stacked = concatenate(terms, rows)
+    stacked = Terms(*(x.astype(dtype) for x in (stacked.ambient, stacked.diffuse, stacked.coef, stacked.base)))
+    return Problem(
+        views=tuple(views),
+        terms=stacked,
+        target=jnp.asarray(np.pad(values, pad), dtype),
+        weight=jnp.asarray(np.pad(wcat, pad), dtype),
+        num_residuals=int(np.sum(wcat > 0)),
+    )
+
+
+@eqx.filter_jit
+def _terms_all(frags, scene, shading, specular, interpolation, two_sided) -> Terms:
+    pixels = jnp.arange(scene.camera.width * scene.camera.height)
+    return shading_terms(frags, scene, pixels, shading, specular, interpolation, two_sided)
+
+
+def pathlike(t) -> bool:
+    return isinstance(t, (str, os.PathLike, pathlib.Path))

@@ -1,0 +1,236 @@
+"""`FitResult` and the honest part of a fit: standard errors, correlations and identifiability.
+
+Uncertainty comes from the Jacobian `J` of the weighted residuals with respect to the
+physical parameters at the solution: `cov = s^2 (J^T J)^-1`, `s^2 = RSS / (m - k)`. A
+parameter is reported not identifiable, with `stderr = inf`, when the image carries no
+information on it: no highlight in view (rs, h), rs ~ 0 (h), a (near) zero Jacobian
+column, or a column (near) collinear with others (a variance inflation factor beyond
+1e8: e.g. ambient and diffuse under a constant N.L). Its covariance is then computed
+without it rather than through a pseudo-inverse.
+"""
+
+import json
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+
+import diffphong as dp
+
+from ._model import Model, predict
+
+NO_HIGHLIGHT = 1e-3  # peak specular / peak diffuse below this: no highlight in view
+MAX_VIF = 1e8
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """The outcome of `fitting.fit`, in physical units.
+
+    **Attributes:** `material` (`diffphong.Material`), `params`/`stderr` (dicts by
+    parameter name; `stderr` is `inf` where not identifiable), `success`, `message`,
+    `num_steps`, `loss` (`0.5 sum rho(r)`), `rmse` (weighted, over the `num_residuals`
+    residuals that count), `correlation` (`k x k`, NaN for unidentifiable parameters),
+    `condition_number` (of the column-normalised Jacobian), `identifiable` (name -> bool),
+    `reasons` (name -> why not), `masked_saturated`, `masked_nonfinite` (pixel counts),
+    `model`, `solver`, `options`, `compile_seconds`, `run_seconds`, `setup_seconds`.
+    `images()` and `residual_images()` give the fitted and residual images per target.
+    """
+
+    material: dp.Material
+    params: dict
+    stderr: dict
+    success: bool
+    message: str
+    num_steps: int
+    loss: float
+    rmse: float
+    num_residuals: int
+    correlation: np.ndarray
+    condition_number: float
+    identifiable: dict
+    reasons: dict
+    masked_saturated: int
+    masked_nonfinite: int
+    model: str
+    solver: str
+    options: dict
+    compile_seconds: float
+    run_seconds: float
+    setup_seconds: float
+    _model: Model = field(repr=False, compare=False)
+    _problem: object = field(repr=False, compare=False)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self.params)
+
+    def images(self) -> list[np.ndarray]:
+        """The fitted model image `(H, W, 3)` of each target (0 outside the fitted pixels)."""
+        theta = jnp.asarray([self.params[n] for n in self.names], self._problem.target.dtype)
+        rows = np.asarray(predict(self._model, self._problem.terms, theta))
+        out, start = [], 0
+        for v in self._problem.views:
+            img = np.zeros(v.target.shape, rows.dtype).reshape(-1, 3)
+            img[v.pixels] = rows[start : start + v.pixels.size]
+            start += v.pixels.size
+            out.append(img.reshape(v.target.shape))
+        return out
+
+    def residual_images(self) -> list[np.ndarray]:
+        """`fitted - target` per target, NaN where a pixel did not count."""
+        out = []
+        for img, v in zip(self.images(), self._problem.views):
+            res = np.full(v.target.shape, np.nan).reshape(-1, 3)
+            w = v.weight > 0
+            res[v.pixels] = np.where(w, img.reshape(-1, 3)[v.pixels] - v.target.reshape(-1, 3)[v.pixels], np.nan)
+            out.append(res.reshape(v.target.shape))
+        return out
+
+    def to_dict(self) -> dict:
+        """Plain JSON-able values (infinities and NaN as None)."""
+
+        def clean(x):
+            if isinstance(x, dict):
+                return {k: clean(v) for k, v in x.items()}
+            if isinstance(x, (list, tuple, np.ndarray)):
+                return [clean(v) for v in np.asarray(x, dtype=object).tolist()] if np.ndim(x) else clean(np.asarray(x).item())
+            if isinstance(x, (float, np.floating)):
+                return float(x) if np.isfinite(x) else None
+            if isinstance(x, np.integer):
+                return int(x)
+            return x
+
+        return clean(
+            dict(
+                material=self.material.to_dict(), params=self.params, stderr=self.stderr, success=self.success,
+                message=self.message, num_steps=self.num_steps, loss=self.loss, rmse=self.rmse,
+                num_residuals=self.num_residuals, correlation=self.correlation, names=list(self.names),
+                condition_number=self.condition_number, identifiable=self.identifiable, reasons=self.reasons,
+                masked_saturated=self.masked_saturated, masked_nonfinite=self.masked_nonfinite, model=self.model,
+                solver=self.solver, options=self.options, compile_seconds=self.compile_seconds,
+                run_seconds=self.run_seconds, setup_seconds=self.setup_seconds,
+            )
+        )
+
+    def to_json(self, indent: int = 2) -> str:
+        return json.dumps(self.to_dict(), indent=indent)
+
+    def summary(self) -> str:
+        """A human-readable table of the parameters with standard errors."""
+        lines = [f"model {self.model}, solver {self.solver}: {'success' if self.success else 'FAILED'}"
+                 f" ({self.message or 'converged'}), {self.num_steps} steps, rmse {self.rmse:.3g},"
+                 f" {self.compile_seconds:.2f} s compile + {self.run_seconds * 1e3:.1f} ms solve"]
+        for n in self.names:
+            err = self.stderr[n]
+            e = f"+/- {err:.3g}" if np.isfinite(err) else "not identifiable: " + self.reasons.get(n, "")
+            lines.append(f"  {n:>6} = {self.params[n]:.6g}  {e}")
+        if self.masked_saturated or self.masked_nonfinite:
+            lines.append(f"  masked: {self.masked_saturated} saturated, {self.masked_nonfinite} non-finite pixel(s)")
+        return "\n".join(lines)
+
+
+def _unidentifiable(names, theta, jtj, rss, m, peak, model: Model) -> dict:
+    """Reasons, by parameter name, for those the data do not pin down."""
+    reasons: dict = {}
+    k = len(names)
+    spec = [i for i, n in enumerate(names) if n.startswith("rs")]
+    if model.has_h and peak < NO_HIGHLIGHT:
+        for i in spec + [k - 1]:
+            reasons[names[i]] = "no highlight in view"
+    d = np.sqrt(np.maximum(np.diag(jtj), 0))
+    for i in range(k):
+        if names[i] not in reasons and d[i] <= 1e-12 * max(d.max(), 1e-300):
+            reasons[names[i]] = "no effect on the image"
+    if model.has_h and "h" not in reasons:
+        rs = theta[spec]
+        cov = _covariance(jtj, rss, m, [i for i in range(k - 1) if names[i] not in reasons])
+        se = np.sqrt(np.maximum(np.diag(cov), 0)) if cov is not None else None
+        idx = [i for i in range(k - 1) if names[i] not in reasons]
+        rs_se = {i: se[idx.index(i)] for i in spec if i in idx} if se is not None else {}
+        if np.all(rs <= 1e-9 * max(np.max(theta[:-1]), 1e-300)) or all(theta[i] < 1.96 * rs_se.get(i, 0.0) for i in spec):
+            reasons["h"] = "rs ~ 0: h has no effect"
+    while True:
+        keep = [i for i in range(k) if names[i] not in reasons]
+        if len(keep) < 2:
+            break
+        sub = jtj[np.ix_(keep, keep)]
+        dd = np.sqrt(np.diag(sub))
+        corr = sub / np.outer(dd, dd)
+        try:
+            vif = np.diag(np.linalg.inv(corr))
+        except np.linalg.LinAlgError:
+            vif = np.full(len(keep), np.inf)
+        if np.all(np.isfinite(vif)) and vif.max() < MAX_VIF:
+            break
+        worst = int(np.argmax(np.where(np.isfinite(vif), vif, np.inf)))
+        c = np.abs(corr[worst]).copy()
+        c[worst] = -1
+        other = int(np.argmax(c))
+        reasons[names[keep[worst]]] = f"confounded with {names[keep[other]]} (|correlation| {c[other]:.6f})"
+    return reasons
+
+
+def _covariance(jtj, rss, m, keep):
+    if not keep:
+        return None
+    sub = jtj[np.ix_(keep, keep)]
+    s2 = rss / max(m - len(keep), 1)
+    try:
+        return s2 * np.linalg.inv(sub)
+    except np.linalg.LinAlgError:
+        return None
+
+
+def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, setup_seconds, message) -> FitResult:
+    names = model.names
+    k = len(names)
+    theta = np.asarray(out["theta"], np.float64)
+    jtj = np.asarray(out["jtj"], np.float64)
+    rss, m = float(out["rss"]), problem.num_residuals
+    finite = bool(np.all(np.isfinite(theta)))
+    success = int(out["result"]) == 0 and finite
+    if not finite:
+        message = (message + "; " if message else "") + "the solve produced non-finite parameters"
+    reasons = _unidentifiable(names, theta, jtj, rss, m, float(out["peak"]), model) if finite else {n: "fit failed" for n in names}
+    keep = [i for i in range(k) if names[i] not in reasons]
+    cov = _covariance(jtj, rss, m, keep)
+    stderr = np.full(k, np.inf)
+    corr = np.full((k, k), np.nan)
+    if cov is not None:
+        se = np.sqrt(np.maximum(np.diag(cov), 0))
+        stderr[keep] = se
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr[np.ix_(keep, keep)] = cov / np.outer(se, se)
+    np.fill_diagonal(corr, 1.0)
+    d = np.sqrt(np.maximum(np.diag(jtj), 0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sv = np.linalg.svd(jtj / np.outer(d, d), compute_uv=False) if np.all(d > 0) and finite else np.array([1.0, 0.0])
+    cond = float(np.sqrt(sv[0] / sv[-1])) if sv[-1] > 0 else float("inf")
+    material = model.material(np.where(np.isfinite(theta), np.maximum(theta, 0), 0)) if finite else None
+    views = problem.views
+    return FitResult(
+        material=material,
+        params={n: float(v) for n, v in zip(names, theta)},
+        stderr={n: float(v) for n, v in zip(names, stderr)},
+        success=success,
+        message=message,
+        num_steps=int(out["steps"]),
+        loss=float(out["loss"]),
+        rmse=float(np.sqrt(rss / max(m, 1))),
+        num_residuals=m,
+        correlation=corr,
+        condition_number=cond,
+        identifiable={n: n not in reasons for n in names},
+        reasons=reasons,
+        masked_saturated=sum(v.saturated for v in views),
+        masked_nonfinite=sum(v.nonfinite for v in views),
+        model=cfg["model"],
+        solver=cfg["solver"],
+        options=cfg,
+        compile_seconds=compile_seconds,
+        run_seconds=run_seconds,
+        setup_seconds=setup_seconds,
+        _model=model,
+        _problem=problem,
+    )
