@@ -118,7 +118,11 @@ def _compiled(cfg: _Config, args):
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     start = time.perf_counter()
-    compiled = jax.jit(partial(_solve, cfg=cfg)).lower(*args).compile()
+    single = all(x.dtype != jnp.float64 for x in jax.tree.leaves(args))
+    # optimistix makes some internal constants (e.g. LM's step size) at the default float
+    # width; under x64 a float32 problem would then mix widths, so trace it without x64.
+    with jax.enable_x64(not single and jax.config.jax_enable_x64):
+        compiled = jax.jit(partial(_solve, cfg=cfg)).lower(*args).compile()
     _COMPILED[key] = compiled
     return compiled, time.perf_counter() - start
 
@@ -176,8 +180,9 @@ def fit(
       at the best h of a log grid from 1 to 1000.
     - `mask`, `weights`: per pixel `(H, W)` or `(H, W, 3)` (one, or a list per target);
       background pixels never count.
-    - `loss`: `"l2"`, `"huber"` or `"cauchy"`; `loss_scale` defaults to 1.4826 times the
-      median absolute residual at the start.
+    - `loss`: `"l2"`, `"huber"` or `"cauchy"`; `loss_scale` (the residual size where the
+      robust loss turns from quadratic) defaults to 1% of the 99th percentile of the
+      counted target values.
     - `max_steps`, `rtol`, `atol`: solver limits (tolerances default by dtype).
     - `verbose`: print one line per iteration. `throw`: raise `FitError` on failure.
 
@@ -215,9 +220,8 @@ def fit(
         y0 = from_physical(mdl, theta0)
     y0 = jnp.asarray(y0, dtype)
     if loss_scale is None:
-        r0 = np.asarray(jnp.sqrt(weight) * (predict(mdl, terms, jnp.asarray(theta0, dtype)) - target))
-        r0 = np.abs(r0[np.asarray(weight) > 0])
-        loss_scale = max(1.4826 * float(np.median(r0)), 1e-6 * float(np.max(np.abs(np.asarray(target)))))
+        counted = np.abs(np.asarray(target)[np.asarray(weight) > 0])
+        loss_scale = max(0.01 * float(np.percentile(counted, 99)), 1e-12)
     elif not loss_scale > 0:
         raise FitError(f"loss_scale must be positive, got {loss_scale}")
     setup = time.perf_counter() - t0

@@ -50,7 +50,7 @@ def nnls(gram, rhs, const):
     # A relative ridge of a few ulps keeps empty columns (e.g. no highlight) solvable.
     ridge = 16 * jnp.finfo(gram.dtype).eps * scale
     both = free[:, :, None] & free[:, None, :]
-    g = jnp.where(both, gram[None] + jnp.diag(ridge)[None], 0) + jnp.where(free, 0, 1)[:, :, None] * jnp.eye(n, dtype=gram.dtype)
+    g = jnp.where(both, gram[None] + jnp.diag(ridge)[None], 0) + jnp.where(free, 0, 1)[:, :, None] * jnp.eye(n, dtype=gram.dtype)[None]
     r = jnp.where(free, rhs[None], 0)
     x = jnp.linalg.solve(g, r[..., None])[..., 0]
     rss = const - 2 * x @ rhs + jnp.einsum("si,ij,sj->s", x, gram, x)

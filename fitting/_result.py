@@ -157,17 +157,22 @@ def _unidentifiable(names, theta, jtj, rss, m, peak, model: Model) -> dict:
         sub = jtj[np.ix_(keep, keep)]
         dd = np.sqrt(np.diag(sub))
         corr = sub / np.outer(dd, dd)
+        eig = np.linalg.eigvalsh(corr)
         try:
-            vif = np.diag(np.linalg.inv(corr))
+            # Rounding can make the inverse of a singular matrix indefinite: take magnitudes.
+            vif = np.abs(np.diag(np.linalg.inv(corr)))
         except np.linalg.LinAlgError:
             vif = np.full(len(keep), np.inf)
-        if np.all(np.isfinite(vif)) and vif.max() < MAX_VIF:
+        if np.all(np.isfinite(vif)) and vif.max() < MAX_VIF and eig[0] > eig[-1] / MAX_VIF:
             break
         worst = int(np.argmax(np.where(np.isfinite(vif), vif, np.inf)))
         c = np.abs(corr[worst]).copy()
         c[worst] = -1
         other = int(np.argmax(c))
-        reasons[names[keep[worst]]] = f"confounded with {names[keep[other]]} (|correlation| {c[other]:.6f})"
+        # Both sides of a confounded pair are unknown: neither is reported as a confident number.
+        a, b = names[keep[worst]], names[keep[other]]
+        reasons[a] = f"confounded with {b} (|correlation| {c[other]:.6f})"
+        reasons[b] = f"confounded with {a} (|correlation| {c[other]:.6f})"
     return reasons
 
 

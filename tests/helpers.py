@@ -71,3 +71,90 @@ def phong_reference(p, n, eye, light_pos, light_int, ambient, ra, rd, rs, h, spe
         spec = c**h if nl > 0 else 0.0
         out = out + li * (rd * max(nl, 0.0) + rs * spec)
     return out
+
+
+# --- A catalog of fitting problems with known materials ---------------------------------
+
+import pathlib  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+
+DATA = pathlib.Path(__file__).resolve().parents[1] / "data" / "meshes"
+SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "meshes"
+
+LIGHTS = {
+    "one-white": ([[2.0, 2.5, 3.0]], [1.0]),
+    "two-coloured": ([[2.0, 2.0, 3.0], [-3.0, 0.7, 1.3]], [[1.0, 0.85, 0.7], [0.25, 0.35, 0.6]]),
+    "three-mixed": ([[2.0, 2.0, 3.0], [-2.5, 1.2, 2.0], [0.3, -2.5, 2.5]], [[0.9, 0.9, 0.9], [0.5, 0.3, 0.2], 0.4]),
+}
+
+MATERIALS = {
+    "gray": dict(ra=0.25, rd=0.6, rs=0.45, h=25.0),
+    "rgb": dict(ra=(0.2, 0.25, 0.3), rd=(0.7, 0.45, 0.3), rs=(0.5, 0.55, 0.6), h=40.0),
+}
+
+
+@dataclass(frozen=True)
+class Case:
+    """One synthetic problem: mesh, shading, specular form, model and lights."""
+
+    mesh: str
+    shading: str
+    specular: str
+    model: str
+    lights: str
+    crease_angle: float | None = None
+    size: int = 40
+
+    @property
+    def id(self) -> str:
+        return f"{self.mesh.split('.')[0]}-{self.shading}-{self.specular}-{self.model}-{self.lights}"
+
+
+CATALOG = [
+    Case("sphere.obj", "phong", "phong", "gray", "one-white"),
+    Case("sphere.obj", "gouraud", "blinn", "rgb", "two-coloured"),
+    Case("sphere.obj", "flat", "phong", "rgb", "three-mixed"),
+    Case("torus.obj", "phong", "blinn", "rgb", "two-coloured"),
+    Case("torus.obj", "gouraud", "phong", "gray", "three-mixed"),
+    Case("cylinder.obj", "phong", "phong", "rgb", "one-white", crease_angle=30.0),
+    Case("cylinder.obj", "gouraud", "blinn", "gray", "two-coloured", crease_angle=30.0),
+    Case("suzanne.obj", "phong", "blinn", "gray", "two-coloured"),
+    Case("spot.obj", "gouraud", "phong", "rgb", "one-white"),
+]
+
+
+def load_case_mesh(case: Case):
+    import diffphong as dp
+
+    path = DATA / case.mesh if (DATA / case.mesh).exists() else SHARED / case.mesh
+    if not path.exists():
+        return None
+    return dp.load_mesh(path, crease_angle=case.crease_angle).normalized()
+
+
+def case_scene(case: Case, mesh, eye=(0.6, 1.0, 2.8)):
+    import diffphong as dp
+
+    cam = dp.Camera.look_at(eye, (0.0, 0.0, 0.0), fov_y=50.0, width=case.size, height=case.size)
+    pos, inten = LIGHTS[case.lights]
+    inten = [np.broadcast_to(np.asarray(i, float), (3,)) for i in inten]
+    return dp.Scene(mesh, cam, dp.PointLights(np.array(pos), np.array(inten)), (0.15, 0.15, 0.2))
+
+
+def case_truth(case: Case) -> dict:
+    return MATERIALS[case.model]
+
+
+def relative_errors(params: dict, truth: dict) -> dict:
+    """Per-parameter relative error of a fit's `params` against a material dict."""
+    out = {}
+    for key, value in truth.items():
+        value = np.broadcast_to(np.asarray(value, float), (3,)) if key != "h" else np.asarray([value])
+        if key == "h":
+            got = [params["h"]]
+        elif key in params:
+            got = [params[key]] * 3
+        else:
+            got = [params[f"{key}_{c}"] for c in "rgb"]
+        out[key] = float(np.max(np.abs(np.asarray(got) - value) / np.abs(value)))
+    return out

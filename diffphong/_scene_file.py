@@ -1,0 +1,283 @@
+"""TOML scene files: a mesh, a camera, point lights, ambient light, and optionally a material and
+render options.
+
+The format (`ambient` is a top-level key, so it comes before the first table):
+
+```toml
+ambient = 0.1                   # optional, default 0; scalar or RGB
+
+[mesh]
+path = "../meshes/sphere.obj"   # relative to this file
+crease_angle = 30.0             # optional, degrees
+normalize = false               # optional: center and scale to the unit sphere
+
+[camera]
+eye = [0.0, 0.4, 3.2]
+target = [0.0, 0.0, 0.0]
+up = [0.0, 1.0, 0.0]            # optional
+fov_y = 40.0                    # optional, degrees (perspective), default 45
+width = 256
+height = 256
+projection = "perspective"      # optional; or "orthographic" with ortho_height
+ortho_height = 2.0              # optional, world units (orthographic)
+near = 0.001                    # optional
+
+[[lights]]                      # one table per point light, at least one
+position = [2.0, 2.0, 3.0]
+intensity = [1.0, 0.9, 0.8]     # optional, default 1; scalar or RGB
+
+[[lights]]
+position = [-3.0, 1.0, 1.0]
+intensity = 0.4
+
+[material]                      # optional; ra and rd required, rs default 0, h default 1
+ra = 0.3                        # each of ra, rd, rs: scalar or RGB
+rd = [0.6, 0.4, 0.3]
+rs = 0.5
+h = 40.0
+
+[render]                        # optional; each key optional
+shading = "phong"               # "flat", "gouraud" or "phong"
+specular = "phong"              # "phong" or "blinn"
+interpolation = "perspective"   # "perspective" or "screen"
+two_sided = false
+```
+
+Every problem raises `SceneFileError` with a message that starts with the file's path and names the
+key (`camera.width`, `lights[1].position`); errors from the constructors (`MeshError`,
+`CameraError`, ...) are re-raised as `SceneFileError` with the path and table prefixed.
+"""
+
+import os
+import pathlib
+import tomllib
+from typing import NamedTuple
+
+import numpy as np
+
+from ._camera import PROJECTIONS, Camera
+from ._errors import DiffPhongError, SceneFileError, check_option
+from ._mesh import load_mesh
+from ._scene import Material, PointLights, Scene
+from ._shading import INTERPOLATIONS, SHADINGS, SPECULARS
+
+_KEYS = {
+    "": ("ambient", "mesh", "camera", "lights", "material", "render"),
+    "mesh": ("path", "crease_angle", "normalize"),
+    "camera": ("eye", "target", "up", "fov_y", "width", "height", "projection", "ortho_height", "near"),
+    "lights": ("position", "intensity"),
+    "material": ("ra", "rd", "rs", "h"),
+    "render": ("shading", "specular", "interpolation", "two_sided"),
+}
+_RENDER_CHOICES = {"shading": SHADINGS, "specular": SPECULARS, "interpolation": INTERPOLATIONS}
+
+
+class LoadedScene(NamedTuple):
+    """What `load_scene` returns.
+
+    **Fields:**
+
+    - `scene`: the `Scene` (mesh, camera, lights, ambient).
+    - `material`: the file's `[material]`, or `None` if it has none.
+    - `options`: the file's `[render]` keys that are present, as `render` keyword arguments.
+    - `path`: the scene file.
+    - `mesh_path`: the mesh file it names, resolved against the scene file's folder.
+    """
+
+    scene: Scene
+    material: Material | None
+    options: dict
+    path: pathlib.Path
+    mesh_path: pathlib.Path
+
+
+class _Reader:
+    """Typed access to the tables of one file, every error prefixed with its path."""
+
+    def __init__(self, path: pathlib.Path):
+        self.path = path
+
+    def error(self, message: str) -> SceneFileError:
+        return SceneFileError(f"{self.path}: {message}")
+
+    def table(self, data: dict, name: str, required: bool) -> dict | None:
+        """The table `name` of `data`, its keys checked against `_KEYS`."""
+        if name not in data:
+            if required:
+                raise self.error(f"missing required table [{name}]")
+            return None
+        table = data[name]
+        if not isinstance(table, dict):
+            raise self.error(f"{name} must be a table [{name}], got {_describe(table)}")
+        self.check_keys(table, name, _KEYS[name])
+        return table
+
+    def check_keys(self, table: dict, where: str, valid) -> None:
+        unknown = [k for k in table if k not in valid]
+        if unknown:
+            place = "the top level" if not where else where if "[" in where else f"[{where}]"
+            names = ", ".join(f"{where}.{k}" if where else k for k in unknown)
+            raise self.error(f"unknown key {names} in {place}; valid: {', '.join(valid)}")
+
+    def get(self, table: dict, where: str, key: str, kind, default=None, required: bool = False):
+        """`table[key]` checked by `kind` (one of the `_as_*` functions below)."""
+        name = f"{where}.{key}" if where else key
+        if key not in table:
+            if required:
+                raise self.error(f"missing required key {name}")
+            return default
+        value = table[key]
+        try:
+            return kind(value)
+        except TypeError as e:
+            raise self.error(f"{name} must be {e}, got {_describe(value)}") from None
+
+    def option(self, table: dict, where: str, key: str, valid) -> str | None:
+        """`table[key]`, a string that must be one of `valid`, or `None` if absent."""
+        value = self.get(table, where, key, _string)
+        if value is not None:
+            _build(self, f"{where}.{key}:", lambda: check_option(key, value, valid))
+        return value
+
+
+def _describe(value) -> str:
+    if isinstance(value, dict):
+        return "a table"
+    return f"{type(value).__name__} {value!r}"
+
+
+def _number(value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError("a number")
+    return float(value)
+
+
+def _vector3(value) -> list[float]:
+    if not isinstance(value, list) or len(value) != 3:
+        raise TypeError("a list of 3 numbers")
+    try:
+        return [_number(v) for v in value]
+    except TypeError:
+        raise TypeError("a list of 3 numbers") from None
+
+
+def _rgb(value) -> list[float]:
+    try:
+        return [_number(value)] * 3
+    except TypeError:
+        pass
+    try:
+        return _vector3(value)
+    except TypeError:
+        raise TypeError("a number or an RGB list of 3 numbers") from None
+
+
+def _integer(value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError("an integer")
+    return value
+
+
+def _boolean(value) -> bool:
+    if not isinstance(value, bool):
+        raise TypeError("true or false")
+    return value
+
+
+def _string(value) -> str:
+    if not isinstance(value, str):
+        raise TypeError("a string")
+    return value
+
+
+def _build(reader: _Reader, where: str, make):
+    """`make()`, with a constructor's error re-raised as a `SceneFileError` naming `where`."""
+    try:
+        return make()
+    except DiffPhongError as e:
+        raise reader.error(f"{where} {e}" if where else str(e)) from e
+
+
+def _read_toml(path: pathlib.Path) -> dict:
+    reader = _Reader(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise reader.error(f"cannot read the scene file ({e.strerror or e})") from None
+    try:
+        return tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise reader.error(f"not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise reader.error(f"TOML syntax error: {e}") from None
+
+
+def load_scene(path: str | os.PathLike) -> LoadedScene:
+    """Read a TOML scene file (the format is in this module's docstring).
+
+    **Arguments:**
+
+    - `path`: the `.toml` file. The mesh path inside it is relative to the file's folder.
+
+    **Returns:**
+
+    A `LoadedScene` `(scene, material, options, path, mesh_path)`.
+
+    **Raises:** `SceneFileError`, its message starting with `path`, for a missing or unreadable
+    file, a TOML syntax error (with its line), a missing required table or key, an unknown key (the
+    valid ones listed), a value of the wrong type or shape, an invalid option, or anything the
+    `Mesh`, `Camera`, `PointLights`, `Scene` or `Material` constructors reject.
+    """
+    path = pathlib.Path(path)
+    r = _Reader(path)
+    data = _read_toml(path)
+    r.check_keys(data, "", _KEYS[""])
+
+    m = r.table(data, "mesh", required=True)
+    mesh_path = path.parent / r.get(m, "mesh", "path", _string, required=True)
+    crease = r.get(m, "mesh", "crease_angle", _number)
+    mesh = _build(r, "[mesh]", lambda: load_mesh(mesh_path, crease_angle=crease))
+    if r.get(m, "mesh", "normalize", _boolean, default=False):
+        mesh = mesh.normalized()
+
+    c = r.table(data, "camera", required=True)
+    kinds = {"eye": _vector3, "target": _vector3, "up": _vector3, "fov_y": _number, "width": _integer,
+             "height": _integer, "ortho_height": _number, "near": _number}
+    required = ("eye", "target", "width", "height")
+    camera_args = {k: r.get(c, "camera", k, kind, required=k in required) for k, kind in kinds.items()}
+    camera_args["projection"] = r.option(c, "camera", "projection", PROJECTIONS)
+    camera_args = {k: v for k, v in camera_args.items() if v is not None}
+    camera = _build(r, "[camera]", lambda: Camera(**camera_args))
+
+    lights = data.get("lights")
+    if lights is None:
+        raise r.error("no [[lights]]: at least one point light is required")
+    if not isinstance(lights, list) or not lights or not all(isinstance(t, dict) for t in lights):
+        raise r.error(f"lights must be an array of tables [[lights]], got {_describe(lights)}")
+    positions, intensities = [], []
+    for i, light in enumerate(lights):
+        where = f"lights[{i}]"
+        r.check_keys(light, where, _KEYS["lights"])
+        positions.append(r.get(light, where, "position", _vector3, required=True))
+        intensities.append(r.get(light, where, "intensity", _rgb, default=[1.0] * 3))
+    point_lights = _build(r, "[lights]", lambda: PointLights(np.array(positions), np.array(intensities)))
+
+    ambient = r.get(data, "", "ambient", _rgb, default=[0.0] * 3)
+    scene = _build(r, "", lambda: Scene(mesh, camera, point_lights, np.array(ambient)))
+
+    material = None
+    t = r.table(data, "material", required=False)
+    if t is not None:
+        ra = r.get(t, "material", "ra", _rgb, required=True)
+        rd = r.get(t, "material", "rd", _rgb, required=True)
+        rs = r.get(t, "material", "rs", _rgb, default=[0.0] * 3)
+        h = r.get(t, "material", "h", _number, default=1.0)
+        material = _build(r, "[material]", lambda: Material(np.array(ra), np.array(rd), np.array(rs), h))
+
+    options = {}
+    t = r.table(data, "render", required=False)
+    if t is not None:
+        options = {key: r.option(t, "render", key, valid) for key, valid in _RENDER_CHOICES.items()}
+        options["two_sided"] = r.get(t, "render", "two_sided", _boolean)
+        options = {k: v for k, v in options.items() if v is not None}
+    return LoadedScene(scene, material, options, path, mesh_path)

@@ -1,0 +1,272 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffphong as dp
+import fitting
+from fitting import _fit as fit_module
+from fitting._model import get_model, predict
+
+from helpers import CATALOG, Case, case_scene, case_truth, load_case_mesh, relative_errors
+
+SPHERE = Case("sphere.obj", "phong", "phong", "gray", "two-coloured")
+
+
+def _problem(case: Case):
+    mesh = load_case_mesh(case)
+    if mesh is None:
+        pytest.skip(f"{case.mesh} not present")
+    scene = case_scene(case, mesh)
+    truth = dp.Material(**case_truth(case))
+    return scene, truth, dp.render(scene, truth, shading=case.shading, specular=case.specular)
+
+
+@pytest.mark.parametrize("solver", fitting.SOLVERS)
+@pytest.mark.parametrize("case", CATALOG, ids=lambda c: c.id)
+def test_noise_free_recovery_from_the_default_start(case, solver):
+    scene, truth, target = _problem(case)
+    r = fitting.fit(target, scene, shading=case.shading, specular=case.specular, model=case.model, solver=solver)
+    assert r.success, r.message
+    errors = relative_errors(r.params, case_truth(case))
+    assert max(errors.values()) <= 1e-6, errors
+
+
+@pytest.mark.parametrize("shading", dp.SHADINGS)
+@pytest.mark.parametrize("two_sided", [False, True])
+def test_precomputed_terms_reproduce_the_renderer(shading, two_sided):
+    case = Case("torus.obj", shading, "blinn", "rgb", "three-mixed")
+    scene, truth, _ = _problem(case)
+    eye = (0.2, 2.5, 1.5)  # sees the inside of the torus, where faces turn away
+    scene = case_scene(case, scene.mesh, eye=eye)
+    target = dp.render(scene, truth, shading=shading, specular="blinn", two_sided=two_sided)
+    r = fitting.fit(target, scene, shading=shading, specular="blinn", model="rgb", two_sided=two_sided, max_steps=1, init=truth)
+    (image,) = r.images()
+    np.testing.assert_allclose(image, np.asarray(target), rtol=1e-12, atol=1e-13)
+
+
+def _noisy(target, sigma, seed):
+    rng = np.random.default_rng(seed)
+    t = np.asarray(target)
+    return t + sigma * rng.standard_normal(t.shape)
+
+
+@pytest.mark.parametrize("model", ["gray", "rgb"])
+def test_one_percent_noise_truth_within_three_stderr(model):
+    case = Case("sphere.obj", "phong", "phong", model, "two-coloured", size=48)
+    scene, truth, target = _problem(case)
+    sigma = 0.01 * float(np.max(target))
+    r = fitting.fit(_noisy(target, sigma, 0), scene, model=model)
+    assert r.success
+    t = get_model(model).theta_from_material(truth)
+    for name, value in zip(r.names, t):
+        assert np.isfinite(r.stderr[name]) and r.stderr[name] > 0
+        assert abs(r.params[name] - value) <= 3 * r.stderr[name], (name, r.params[name], value, r.stderr[name])
+    assert r.rmse == pytest.approx(sigma, rel=0.1)
+
+
+def test_intervals_are_calibrated_over_fifty_trials():
+    scene, truth, target = _problem(SPHERE)
+    sigma = 0.01 * float(np.max(target))
+    t = get_model("gray").theta_from_material(truth)
+    hits, total = 0, 0
+    for seed in range(50):
+        r = fitting.fit(_noisy(target, sigma, 100 + seed), scene)
+        assert r.success
+        for name, value in zip(r.names, t):
+            hits += abs(r.params[name] - value) <= 1.96 * r.stderr[name]
+            total += 1
+    assert hits / total >= 0.85, hits / total
+
+
+def _plane_scene(eye, size=40):
+    v = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
+    n = 8  # a subdivided plane, so Gouraud has vertices inside
+    xs = np.linspace(-1, 1, n + 1)
+    gx, gy = np.meshgrid(xs, xs)
+    v = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
+    f = []
+    for i in range(n):
+        for j in range(n):
+            a, b, c, d = i * (n + 1) + j, i * (n + 1) + j + 1, (i + 1) * (n + 1) + j + 1, (i + 1) * (n + 1) + j
+            f += [[a, b, c], [a, c, d]]
+    mesh = dp.Mesh(v, np.array(f))
+    cam = dp.Camera.look_at(eye, (0.0, 0.0, 0.0), fov_y=60.0, width=size, height=size)
+    return dp.Scene(mesh, cam, dp.PointLights([[0.2, 0.1, 2.0]], [1.0]), 0.2)
+
+
+def test_joint_views_pin_down_what_one_view_cannot():
+    truth = dp.Material(0.3, 0.5, 0.6, 30.0)
+    side = _plane_scene((0.0, -3.0, 1.0))  # the mirror direction misses this camera
+    top = _plane_scene((0.3, 0.4, 3.0))  # this one sees the highlight
+    t_side, t_top = dp.render(side, truth), dp.render(top, truth)
+    alone = fitting.fit(t_side, side)
+    assert not alone.identifiable["h"] and "highlight" in alone.reasons["h"]
+    assert not alone.identifiable["rs"]
+    assert alone.stderr["h"] == np.inf
+    joint = fitting.fit([t_side, t_top], [side, top])
+    assert joint.success and all(joint.identifiable.values())
+    errors = relative_errors(joint.params, dict(ra=0.3, rd=0.5, rs=0.6, h=30.0))
+    assert max(errors.values()) <= 1e-6, errors
+
+
+def test_rs_zero_flags_h_not_identifiable():
+    scene, _, _ = _problem(SPHERE)
+    target = dp.render(scene, dp.Material(0.3, 0.6, 0.0, 20.0))
+    r = fitting.fit(_noisy(target, 0.002, 3), scene)
+    assert not r.identifiable["h"]
+    assert r.reasons["h"].startswith("rs ~ 0")
+    assert r.stderr["h"] == np.inf
+    assert r.params["rs"] - 1.96 * r.stderr["rs"] <= 0  # rs's interval includes 0
+
+
+def test_confounded_ambient_and_diffuse_are_flagged():
+    # An orthographic view of a plane under a distant light: N.L is constant, so ambient and
+    # diffuse have proportional columns.
+    v = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
+    mesh = dp.Mesh(v, np.array([[0, 1, 2], [0, 2, 3]]))
+    cam = dp.Camera.orthographic((0, 0, 3), (0, 0, 0), ortho_height=3.0, width=24, height=24)
+    scene = dp.Scene(mesh, cam, dp.PointLights([[0.0, 0.0, 1e6]], [1.0]), 0.2)
+    target = _noisy(dp.render(scene, dp.Material(0.3, 0.5, 0.0)), 0.001, 0)
+    r = fitting.fit(target, scene, model="diffuse")
+    assert not all(r.identifiable.values())
+    assert any("confounded" in why for why in r.reasons.values())
+    assert r.condition_number > 1e6
+
+
+def test_saturated_ldr_target_is_recovered_with_the_automatic_mask(tmp_path):
+    scene, _, _ = _problem(SPHERE)
+    truth = dp.Material(0.3, 0.7, 0.8, 20.0)
+    bright = dp.Scene(scene.mesh, scene.camera, dp.PointLights(scene.lights.position, scene.lights.intensity * 1.3), scene.ambient)
+    target = np.asarray(dp.render(bright, truth))
+    assert target.max() > 1.0
+    path = dp.write_image(tmp_path / "target.png", target, bits=16)
+    r = fitting.fit(path, bright)
+    assert r.masked_saturated > 0
+    assert r.success
+    errors = relative_errors(r.params, dict(ra=0.3, rd=0.7, rs=0.8, h=20.0))
+    assert max(errors.values()) < 2e-3, errors
+
+
+def test_nonfinite_target_pixels_are_masked_and_counted():
+    scene, truth, target = _problem(SPHERE)
+    t = np.array(target)
+    covered = np.argwhere(np.asarray(dp.rasterize(scene).mask))
+    for i, j in covered[:5]:
+        t[i, j, 1] = np.nan
+    t[tuple(covered[6])] = np.inf
+    r = fitting.fit(t, scene)
+    assert r.masked_nonfinite == 6
+    assert max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-6
+
+
+def test_second_fit_does_not_retrace(monkeypatch):
+    calls = []
+    original = fit_module._solve
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(fit_module, "_solve", counting)
+    monkeypatch.setattr(fit_module, "_COMPILED", {})
+    scene, truth, target = _problem(SPHERE)
+    first = fitting.fit(target, scene)
+    second = fitting.fit(np.asarray(target) * 0.9, scene)
+    assert len(calls) == 1
+    assert first.compile_seconds > 0 and second.compile_seconds == 0.0
+    assert second.params["rd"] == pytest.approx(0.9 * first.params["rd"], rel=1e-6)
+
+
+def test_float32_fit():
+    scene, truth, target = _problem(SPHERE)
+    to32 = lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
+    scene32 = jax.tree.map(to32, scene)
+    r = fitting.fit(np.asarray(target, np.float32), scene32)
+    assert r.success
+    assert max(relative_errors(r.params, case_truth(SPHERE)).values()) < 1e-3
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_robust_losses_resist_outliers(loss):
+    scene, truth, target = _problem(SPHERE)
+    t = _noisy(target, 0.002, 1)
+    covered = np.argwhere(np.asarray(dp.rasterize(scene).mask))
+    rng = np.random.default_rng(5)
+    for i, j in covered[rng.choice(len(covered), len(covered) // 20, replace=False)]:
+        t[i, j] = 3.0  # specks far brighter than anything the material makes
+    l2 = max(relative_errors(fitting.fit(t, scene).params, case_truth(SPHERE)).values())
+    robust = max(relative_errors(fitting.fit(t, scene, loss=loss).params, case_truth(SPHERE)).values())
+    assert robust < 0.05 and robust < l2 / 20
+
+
+def test_throw_and_failure_reporting():
+    scene, truth, target = _problem(SPHERE)
+    r = fitting.fit(target, scene, max_steps=1, init=dp.Material(0.01, 0.01, 0.01, 500.0))
+    assert not r.success and "maximum number of steps" in r.message
+    with pytest.raises(fitting.FitError, match="maximum number of steps"):
+        fitting.fit(target, scene, max_steps=1, init=dp.Material(0.01, 0.01, 0.01, 500.0), throw=True)
+
+
+def test_verbose_prints_one_line_per_step(capsys):
+    scene, truth, target = _problem(SPHERE)
+    r = fitting.fit(target, scene, verbose=True, solver="dogleg")
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("step")]
+    assert len(lines) >= r.num_steps >= 1
+    assert "h=" in lines[-1] and "loss" in lines[-1]
+
+
+def test_result_to_json_and_images():
+    import json
+
+    scene, truth, target = _problem(SPHERE)
+    r = fitting.fit(target, scene)
+    d = json.loads(r.to_json())
+    assert d["success"] and d["names"] == ["ra", "rd", "rs", "h"] and d["material"]["h"] == pytest.approx(25.0)
+    (res,) = r.residual_images()
+    assert np.nanmax(np.abs(res)) < 1e-9
+    assert np.isnan(res[0, 0, 0])  # background does not count
+    assert "h =" in r.summary() or "h" in r.summary()
+
+
+def test_gouraud_model_is_predicted_at_pixels_exactly():
+    case = Case("sphere.obj", "gouraud", "phong", "gray", "one-white")
+    scene, truth, target = _problem(case)
+    r = fitting.fit(target, scene, shading="gouraud", init=truth, max_steps=2)
+    theta = jnp.asarray(get_model("gray").theta_from_material(truth))
+    rows = predict(get_model("gray"), r._problem.terms, theta)[: r._problem.views[0].pixels.size]
+    np.testing.assert_allclose(rows, np.asarray(target).reshape(-1, 3)[r._problem.views[0].pixels], rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(model="glossy"), "model"),
+        (dict(solver="newton"), "solver"),
+        (dict(loss="l1"), "loss"),
+        (dict(init=dict(ra=-1.0, rd=0.1, rs=0.1, h=2.0)), "ra"),
+        (dict(init=dict(ra=0.1, rd=0.1, rs=0.1, h=0.5)), "h must"),
+        (dict(mask=np.ones((5, 5))), "mask 0 has shape"),
+        (dict(mask=np.zeros((40, 40))), "no covered"),
+        (dict(solver="varpro", loss="huber"), "varpro"),
+    ],
+)
+def test_bad_fit_arguments(kwargs, match):
+    scene, truth, target = _problem(SPHERE)
+    with pytest.raises(dp.DiffPhongError, match=match):
+        fitting.fit(target, scene, **kwargs)
+
+
+def test_bad_targets_and_scenes():
+    scene, truth, target = _problem(SPHERE)
+    with pytest.raises(fitting.FitError, match="40x40"):
+        fitting.fit(np.zeros((30, 40, 3)) + 0.5, scene)
+    with pytest.raises(fitting.FitError, match="2 target"):
+        fitting.fit([target, target], [scene, scene, scene])
+    with pytest.raises(fitting.FitError, match="zero"):
+        fitting.fit(np.zeros((40, 40, 3)), scene)
+    with pytest.raises(fitting.FitError, match="constant"):
+        fitting.fit(np.full((40, 40, 3), 0.5), scene)
+    away = dp.Scene(scene.mesh, dp.Camera.look_at((0, 0, 3), (0, 0, 6), width=40, height=40), scene.lights, scene.ambient)
+    with pytest.raises(fitting.FitError, match="covers no pixel"):
+        fitting.fit(target, away)
