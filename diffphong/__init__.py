@@ -26,6 +26,7 @@ from ._image_io import (
 from ._mesh import Mesh as Mesh, face_normals as face_normals, load_mesh as load_mesh, vertex_normals as vertex_normals
 from ._raster import Fragments as Fragments, rasterize as rasterize
 from ._scene import Material as Material, PointLights as PointLights, Scene as Scene
+from ._scene_file import LoadedScene as LoadedScene, load_scene as load_scene
 from ._shading import (
     INTERPOLATIONS as INTERPOLATIONS,
     SHADINGS as SHADINGS,

@@ -165,6 +165,12 @@ def main(argv: list[str] | None = None) -> int:
     a usage error (reported by argparse) or a `DiffPhongError`/`OSError` (one line on stderr).
     """
     try:
+        from fitting._cli import register  # the fitter's commands; imported late to avoid a cycle
+
+        register()
+    except ImportError:
+        pass
+    try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help, --version and usage errors: argparse has printed them
         return e.code if isinstance(e.code, int) else EXIT_ERROR

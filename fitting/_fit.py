@@ -29,7 +29,6 @@ class _Config:
     solver: str
     loss: str
     rtol: float
-    atol: float
     max_steps: int
     verbose: bool
 
@@ -47,8 +46,8 @@ def _robust(r, loss: str, scale):
     return r * factor
 
 
-def _solver(cfg: _Config, verbose):
-    kw = dict(rtol=cfg.rtol, atol=cfg.atol, verbose=verbose)
+def _solver(cfg: _Config, atol, verbose):
+    kw = dict(rtol=cfg.rtol, atol=atol, verbose=verbose)
     if cfg.solver in ("lm", "varpro"):
         return optx.LevenbergMarquardt(**kw)
     if cfg.solver == "dogleg":
@@ -63,7 +62,7 @@ def _print_step(step, loss, theta, names):
     print(f"step {int(step):4d}  loss {float(loss):.6e}  {values}", flush=True)
 
 
-def _solve(terms, target, weight, y0, scale, *, cfg: _Config):
+def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config):
     """One jit-compiled solve. Returns arrays only (an optimistix Solution does not leave jit)."""
     model = get_model(cfg.model)
     sqrt_w = jnp.sqrt(weight)
@@ -86,7 +85,7 @@ def _solve(terms, target, weight, y0, scale, *, cfg: _Config):
         y = kw.get("y", ("", y0))[1]
         jax.debug.callback(partial(_print_step, names=model.names), step, loss, theta_of(y))
 
-    solver = _solver(cfg, verbose if cfg.verbose else False)
+    solver = _solver(cfg, atol, verbose if cfg.verbose else False)
     options = {} if cfg.solver == "bfgs" else {"jac": "fwd"}
     if varpro and not model.has_h:
         y, result, steps = y0, jnp.asarray(0), jnp.asarray(0)
@@ -183,7 +182,8 @@ def fit(
     - `loss`: `"l2"`, `"huber"` or `"cauchy"`; `loss_scale` (the residual size where the
       robust loss turns from quadratic) defaults to 1% of the 99th percentile of the
       counted target values.
-    - `max_steps`, `rtol`, `atol`: solver limits (tolerances default by dtype).
+    - `max_steps`, `rtol`, `atol`: solver limits; `rtol` defaults to 1e-10 (float64) or 1e-6
+      (float32), `atol` to 100 ulps of the largest weighted target value.
     - `verbose`: print one line per iteration. `throw`: raise `FitError` on failure.
 
     **Returns:** a `FitResult`.
@@ -205,9 +205,14 @@ def fit(
         two_sided=two_sided, mask=mask, weights=weights,
     )
     dtype = problem.target.dtype
-    tol = 1e-10 if dtype == jnp.float64 else 1e-6
-    rtol, atol = (tol if rtol is None else rtol), (tol if atol is None else atol)
+    # optimistix stops when every residual and parameter changed by less than
+    # atol + rtol |value|. An exact fit's residuals stall at rounding level (eps |b|), so the
+    # default atol sits just above it: larger, and a start that is already good on the
+    # bright pixels stops before a faint highlight has pinned down rs and h.
+    rtol = (1e-10 if dtype == jnp.float64 else 1e-6) if rtol is None else rtol
     terms, target, weight = problem.terms, problem.target, problem.weight
+    if atol is None:
+        atol = 100 * float(jnp.finfo(dtype).eps) * float(np.max(np.sqrt(np.asarray(weight)) * np.abs(np.asarray(target))))
     if init is None:
         theta0 = np.asarray(_grid_start(mdl.name, terms, target, weight))
     else:
@@ -225,8 +230,8 @@ def fit(
     elif not loss_scale > 0:
         raise FitError(f"loss_scale must be positive, got {loss_scale}")
     setup = time.perf_counter() - t0
-    cfg = _Config(model, solver, loss, float(rtol), float(atol), max_steps, bool(verbose))
-    args = (terms, target, weight, y0, jnp.asarray(loss_scale, dtype))
+    cfg = _Config(model, solver, loss, float(rtol), max_steps, bool(verbose))
+    args = (terms, target, weight, y0, jnp.asarray(loss_scale, dtype), jnp.asarray(atol, dtype))
     compiled, compile_seconds = _compiled(cfg, args)
     t1 = time.perf_counter()
     out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args)))

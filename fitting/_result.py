@@ -19,7 +19,7 @@ import diffphong as dp
 
 from ._model import Model, predict
 
-NO_HIGHLIGHT = 1e-3  # peak specular / peak diffuse below this: no highlight in view
+NO_HIGHLIGHT = 1e-4  # peak specular / peak diffuse below this: no highlight in view
 MAX_VIF = 1e8
 
 

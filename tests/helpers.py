@@ -116,7 +116,7 @@ CATALOG = [
     Case("sphere.obj", "flat", "phong", "rgb", "three-mixed"),
     Case("torus.obj", "phong", "blinn", "rgb", "two-coloured"),
     Case("torus.obj", "gouraud", "phong", "gray", "three-mixed"),
-    Case("cylinder.obj", "phong", "phong", "rgb", "one-white", crease_angle=30.0),
+    Case("cylinder.obj", "phong", "phong", "rgb", "two-coloured", crease_angle=30.0),
     Case("cylinder.obj", "gouraud", "blinn", "gray", "two-coloured", crease_angle=30.0),
     Case("suzanne.obj", "phong", "blinn", "gray", "two-coloured"),
     Case("spot.obj", "gouraud", "phong", "rgb", "one-white"),
