@@ -131,8 +131,21 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_arguments(parser: argparse.ArgumentParser) -> None:
+    from ._bench import _arguments
+
+    _arguments(parser)
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from ._bench import _run
+
+    return _run(args)
+
+
 SUBCOMMANDS: list[Subcommand] = [
     Subcommand("render", "render a TOML scene to an image file", _render_arguments, _render),
+    Subcommand("bench", "time rendering on this machine (medians)", _bench_arguments, _bench),
 ]
 
 

@@ -97,7 +97,7 @@ def _plane_scene(eye, size=40):
 
 def test_joint_views_pin_down_what_one_view_cannot():
     truth = dp.Material(0.3, 0.5, 0.6, 30.0)
-    side = _plane_scene((0.0, -3.0, 1.0))  # the mirror direction misses this camera
+    side = _plane_scene((0.0, -3.0, 0.6))  # grazing: the mirror direction misses this camera
     top = _plane_scene((0.3, 0.4, 3.0))  # this one sees the highlight
     t_side, t_top = dp.render(side, truth), dp.render(top, truth)
     alone = fitting.fit(t_side, side)

@@ -1,0 +1,76 @@
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+import diffphong as dp
+from diffphong._cli import main
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+SCENE = """ambient = 0.15
+[mesh]
+path = "{mesh}"
+[camera]
+eye = [0.5, 0.8, 3.0]
+target = [0.0, 0.0, 0.0]
+fov_y = 45.0
+width = 48
+height = 40
+[[lights]]
+position = [2.0, 2.5, 3.0]
+intensity = [1.0, 0.9, 0.8]
+[material]
+ra = 0.2
+rd = 0.6
+rs = 0.5
+h = 25.0
+[render]
+shading = "gouraud"
+"""
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    path = tmp_path / "scene.toml"
+    path.write_text(SCENE.format(mesh=(ROOT / "data" / "meshes" / "sphere.obj").as_posix()))
+    return path
+
+
+def test_fit_end_to_end(tmp_path, scene_file, capsys):
+    assert main(["render", str(scene_file), "-o", str(tmp_path / "target.exr")]) == 0
+    out_json, fitted = tmp_path / "fit.json", tmp_path / "fitted.exr"
+    code = main(["fit", str(tmp_path / "target.exr"), "--scene", str(scene_file), "--json", str(out_json),
+                 "--render", str(fitted), "--solver", "dogleg"])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    result = json.loads(out_json.read_text())
+    assert result["success"] and result["options"]["shading"] == "gouraud"  # from the scene's [render]
+    for name, value in dict(ra=0.2, rd=0.6, rs=0.5, h=25.0).items():
+        assert result["params"][name] == pytest.approx(value, rel=1e-5)  # the EXR target is float32
+    assert "+/-" in text and "rd" in text
+    np.testing.assert_allclose(dp.read_image(fitted), dp.read_image(tmp_path / "target.exr"), atol=1e-5)
+
+
+def test_fit_refuses_to_overwrite_and_reports_bad_input(tmp_path, scene_file, capsys):
+    target = tmp_path / "target.exr"
+    assert main(["render", str(scene_file), "-o", str(target)]) == 0
+    capsys.readouterr()
+    assert main(["fit", str(target), "--scene", str(scene_file), "--json", str(target)]) == 2
+    assert "refusing to overwrite input" in capsys.readouterr().err
+    small = tmp_path / "small.exr"
+    dp.write_image(small, np.ones((8, 8, 3), np.float32))
+    assert main(["fit", str(small), "--scene", str(scene_file)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "8x8" in err[0]
+    assert main(["fit", str(target), "--scene", str(scene_file), "--model", "shiny"]) == 2
+
+
+def test_demo_recovers_the_bundled_material(capsys):
+    assert main(["demo", "--noise", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "success" in out and "rd_r" in out
+    errors = [float(line.split()[-1]) for line in out.splitlines() if line.strip().split()[:1] and line.split()[0] in
+              ("ra_r", "ra_g", "ra_b", "rd_r", "rd_g", "rd_b", "rs_r", "rs_g", "rs_b", "h")]
+    assert len(errors) == 10 and max(errors) < 1e-6
