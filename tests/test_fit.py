@@ -270,3 +270,17 @@ def test_bad_targets_and_scenes():
     away = dp.Scene(scene.mesh, dp.Camera.look_at((0, 0, 3), (0, 0, 6), width=40, height=40), scene.lights, scene.ambient)
     with pytest.raises(fitting.FitError, match="covers no pixel"):
         fitting.fit(target, away)
+
+
+def test_reparametrisation_is_stable_and_inverts_exactly():
+    from fitting._model import from_physical, softplus_inverse, to_physical
+
+    model = get_model("gray")
+    theta = jnp.array([0.0, 1e-6, 3.0, 1000.0])  # 0 is floored at 1e-8 (softplus^-1(0) = -inf)
+    y = from_physical(model, theta)
+    assert np.all(np.isfinite(np.asarray(y)))
+    np.testing.assert_allclose(to_physical(model, y)[1:], theta[1:], rtol=1e-12)
+    assert float(softplus_inverse(999.0)) == pytest.approx(999.0, rel=1e-15)
+    scene, truth, target = _problem(SPHERE)
+    r = fitting.fit(target, scene, init=dp.Material(0.5, 0.5, 0.5, 1000.0))
+    assert r.success and max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-6
