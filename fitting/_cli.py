@@ -25,16 +25,18 @@ def _fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("targets", nargs="+", type=pathlib.Path, metavar="TARGET", help="target image(s)")
     parser.add_argument("--scene", action="append", type=pathlib.Path, required=True,
                         help="TOML scene of the target (one, or one per target, in order)")
-    parser.add_argument("--shading", choices=SHADINGS, help="default: the scene file's, else phong")
-    parser.add_argument("--specular", choices=SPECULARS, help="default: the scene file's, else phong")
+    parser.add_argument("--shading", choices=SHADINGS + ("auto",), help="default: the scene file's, else phong")
+    parser.add_argument("--specular", choices=SPECULARS + ("auto",), help="default: the scene file's, else phong")
     parser.add_argument("--interpolation", choices=INTERPOLATIONS)
     parser.add_argument("--two-sided", action="store_true", default=None)
-    parser.add_argument("--model", choices=MODELS, default="gray")
+    parser.add_argument("--model", choices=MODELS + ("auto",), default="gray",
+                        help="material model; auto: the ladder diffuse, gray, rgb-white-specular, rgb by BIC")
     parser.add_argument("--solver", choices=SOLVERS, default="lm")
     parser.add_argument("--loss", choices=LOSSES, default="l2")
     parser.add_argument("--mask", type=pathlib.Path, action="append", help="mask image(s): pixels > 0 count")
     parser.add_argument("--init", type=_material_arg, metavar="RA,RD,RS,H", help="start (default: data-driven)")
     parser.add_argument("--max-steps", type=int, default=256)
+    parser.add_argument("--starts", type=int, default=1, help="multi-start: number of starts (default 1)")
     parser.add_argument("--json", type=pathlib.Path, help="write the result as JSON")
     parser.add_argument("--render", type=pathlib.Path, metavar="FITTED", help="write the fitted image(s)")
     parser.add_argument("--force", action="store_true", help="overwrite existing output files")
@@ -79,7 +81,7 @@ def _fit(args: argparse.Namespace) -> int:
     result = fit(
         [str(t) for t in args.targets], [s.scene for s in loaded], model=args.model, solver=args.solver,
         loss=args.loss, init=init, mask=[str(m) for m in args.mask] if args.mask else None,
-        max_steps=args.max_steps, verbose=args.verbose, **options,
+        max_steps=args.max_steps, starts=args.starts, verbose=args.verbose, **options,
     )
     print(result.summary())
     if args.json:

@@ -1,7 +1,7 @@
 """`fit`: recover a Phong material from target images with an optimistix least-squares solve."""
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 
 import jax
@@ -15,7 +15,7 @@ from diffphong._errors import check_option
 
 from ._linear import grid_start, solve_linear
 from ._model import MODELS, from_physical, get_model, predict, specular_sum, to_physical
-from ._problem import FitError, build_problem
+from ._problem import FitError, Problem, build_problem
 from ._result import FitResult, diagnose
 
 SOLVERS = ("lm", "dogleg", "gauss-newton", "bfgs", "varpro")
@@ -154,6 +154,8 @@ def fit(
     atol: float | None = None,
     verbose: bool = False,
     throw: bool = False,
+    starts: int = 1,
+    seed: int = 0,
 ) -> FitResult:
     """Recover the Phong material `(ra, rd, rs, h)` from target images of known scenes.
 
@@ -185,25 +187,61 @@ def fit(
     - `max_steps`, `rtol`, `atol`: solver limits; `rtol` defaults to 1e-10 (float64) or 1e-6
       (float32), `atol` to 100 ulps of the largest weighted target value.
     - `verbose`: print one line per iteration. `throw`: raise `FitError` on failure.
+    - `starts`: multi-start: the default (or given) start plus `starts - 1` random ones
+      (seeded by `seed`); the best solution is kept and `starts_agreed` says how many of
+      the starts reached it.
+
+    `model="auto"` (and `shading="auto"`, `specular="auto"`) chooses by BIC among the
+    candidates, see `fitting._select`.
 
     **Returns:** a `FitResult`.
     """
-    check_option("model", model, MODELS)
+    check_option("model", model, MODELS + ("auto",))
     check_option("solver", solver, SOLVERS)
     check_option("loss", loss, LOSSES)
-    check_option("shading", shading, dp.SHADINGS)
-    check_option("specular", specular, dp.SPECULARS)
+    check_option("shading", shading, dp.SHADINGS + ("auto",))
+    check_option("specular", specular, dp.SPECULARS + ("auto",))
     check_option("interpolation", interpolation, dp.INTERPOLATIONS)
     if solver == "varpro" and loss != "l2":
         raise FitError("solver 'varpro' solves the linear part in the least-squares sense: use loss='l2'")
     if not (isinstance(max_steps, int) and max_steps > 0):
         raise FitError(f"max_steps must be a positive integer, got {max_steps!r}")
-    mdl = get_model(model)
+    if not (isinstance(starts, int) and starts >= 1):
+        raise FitError(f"starts must be a positive integer, got {starts!r}")
+    options = dict(solver=solver, init=init, loss=loss, loss_scale=loss_scale, max_steps=max_steps, rtol=rtol,
+                   atol=atol, verbose=verbose, throw=throw, starts=starts, seed=seed)
+    geometry = dict(interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights)
+    if "auto" in (model, shading, specular):
+        from ._select import select
+
+        return select(targets, scenes, model=model, shading=shading, specular=specular, geometry=geometry, options=options)
     t0 = time.perf_counter()
-    problem = build_problem(
-        targets, scenes, shading=shading, specular=specular, interpolation=interpolation,
-        two_sided=two_sided, mask=mask, weights=weights,
-    )
+    problem = build_problem(targets, scenes, shading=shading, specular=specular, **geometry)
+    return fit_problem(problem, model, setup_seconds=time.perf_counter() - t0,
+                       labels=dict(shading=shading, specular=specular, interpolation=interpolation,
+                                   two_sided=two_sided), **options)
+
+
+def _random_start(mdl, theta0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A perturbed start for multi-start: coefficients scaled by up to 4x, h log-uniform in [1, 1000]."""
+    theta = np.array(theta0, np.float64)
+    n = mdl.num_linear
+    theta[:n] = np.maximum(theta[:n], 1e-3 * max(theta[:n].max(), 1e-9)) * np.exp(rng.uniform(-1.4, 1.4, n))
+    if mdl.has_h:
+        theta[-1] = float(np.exp(rng.uniform(0.0, np.log(1000.0))))
+    return theta
+
+
+def _agree(a: np.ndarray, b: np.ndarray, tol: float = 1e-4) -> bool:
+    return bool(np.all(np.abs(a - b) <= tol * np.maximum(np.abs(b), 1e-3 * np.max(np.abs(b)))))
+
+
+def fit_problem(
+    problem: Problem, model: str, *, solver="lm", init=None, loss="l2", loss_scale=None, max_steps=256,
+    rtol=None, atol=None, verbose=False, throw=False, starts=1, seed=0, setup_seconds=0.0, labels=None,
+) -> FitResult:
+    """Fit one material model to an already built `Problem` (what `fit` and model selection share)."""
+    mdl = get_model(model)
     dtype = problem.target.dtype
     # optimistix stops when every residual and parameter changed by less than
     # atol + rtol |value|. An exact fit's residuals stall at rounding level (eps |b|), so the
@@ -217,31 +255,37 @@ def fit(
         theta0 = np.asarray(_grid_start(mdl.name, terms, target, weight))
     else:
         theta0 = _check_init(init, mdl)
-    floor = 1e-6 * max(float(np.max(theta0[: mdl.num_linear])), 1e-12)
-    theta0 = np.concatenate([np.maximum(theta0[: mdl.num_linear], floor), theta0[mdl.num_linear :]])
-    if solver == "varpro":
-        y0 = from_physical(mdl, theta0)[-1:] if mdl.has_h else jnp.zeros((1,), dtype)
-    else:
-        y0 = from_physical(mdl, theta0)
-    y0 = jnp.asarray(y0, dtype)
     if loss_scale is None:
         counted = np.abs(np.asarray(target)[np.asarray(weight) > 0])
         loss_scale = max(0.01 * float(np.percentile(counted, 99)), 1e-12)
     elif not loss_scale > 0:
         raise FitError(f"loss_scale must be positive, got {loss_scale}")
-    setup = time.perf_counter() - t0
-    cfg = _Config(model, solver, loss, float(rtol), max_steps, bool(verbose))
-    args = (terms, target, weight, y0, jnp.asarray(loss_scale, dtype), jnp.asarray(atol, dtype))
-    compiled, compile_seconds = _compiled(cfg, args)
-    t1 = time.perf_counter()
-    out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args)))
-    run_seconds = time.perf_counter() - t1
+    rng = np.random.default_rng(seed)
+    thetas = [theta0] + [_random_start(mdl, theta0, rng) for _ in range(starts - 1)]
+    cfg = _Config(mdl.name, solver, loss, float(rtol), max_steps, bool(verbose))
+    compile_seconds, run_seconds, outs = 0.0, 0.0, []
+    for theta in thetas:
+        floor = 1e-6 * max(float(np.max(theta[: mdl.num_linear])), 1e-12)
+        theta = np.concatenate([np.maximum(theta[: mdl.num_linear], floor), theta[mdl.num_linear :]])
+        if solver == "varpro":
+            y0 = from_physical(mdl, theta)[-1:] if mdl.has_h else jnp.zeros((1,), dtype)
+        else:
+            y0 = from_physical(mdl, theta)
+        args = (terms, target, weight, jnp.asarray(y0, dtype), jnp.asarray(loss_scale, dtype), jnp.asarray(atol, dtype))
+        compiled, seconds = _compiled(cfg, args)
+        compile_seconds += seconds
+        t1 = time.perf_counter()
+        outs.append(jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args))))
+        run_seconds += time.perf_counter() - t1
+    good = [o for o in outs if int(o["result"]) == 0 and np.all(np.isfinite(o["theta"]))] or outs
+    out = min(good, key=lambda o: float(o["loss"]) if np.isfinite(o["loss"]) else np.inf)
+    agreed = sum(int(o["result"]) == 0 and _agree(o["theta"], out["theta"]) for o in outs)
     result = diagnose(
-        out, mdl, problem, cfg=dict(model=model, solver=solver, loss=loss, shading=shading, specular=specular,
-                                   interpolation=interpolation, two_sided=two_sided),
-        compile_seconds=compile_seconds, run_seconds=run_seconds, setup_seconds=setup,
+        out, mdl, problem, cfg=dict(model=mdl.name, solver=solver, loss=loss, **(labels or {})),
+        compile_seconds=compile_seconds, run_seconds=run_seconds, setup_seconds=setup_seconds,
         message=optx.RESULTS._index_to_message[int(out["result"])],
     )
+    result = replace(result, starts=starts, starts_agreed=agreed)
     if throw and not result.success:
         raise FitError(f"fit failed: {result.message}")
     return result

@@ -60,6 +60,10 @@ class FitResult:
     setup_seconds: float
     _model: Model = field(repr=False, compare=False)
     _problem: object = field(repr=False, compare=False)
+    starts: int = 1
+    starts_agreed: int = 1
+    candidates: tuple = ()  # model selection: one dict per candidate (see fitting._select)
+    warnings: tuple = ()
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -109,7 +113,8 @@ class FitResult:
                 condition_number=self.condition_number, identifiable=self.identifiable, reasons=self.reasons,
                 masked_saturated=self.masked_saturated, masked_nonfinite=self.masked_nonfinite, model=self.model,
                 solver=self.solver, options=self.options, compile_seconds=self.compile_seconds,
-                run_seconds=self.run_seconds, setup_seconds=self.setup_seconds,
+                run_seconds=self.run_seconds, setup_seconds=self.setup_seconds, starts=self.starts,
+                starts_agreed=self.starts_agreed, candidates=list(self.candidates), warnings=list(self.warnings),
             )
         )
 
@@ -125,6 +130,15 @@ class FitResult:
             err = self.stderr[n]
             e = f"+/- {err:.3g}" if np.isfinite(err) else "not identifiable: " + self.reasons.get(n, "")
             lines.append(f"  {n:>6} = {self.params[n]:.6g}  {e}")
+        if self.starts > 1:
+            lines.append(f"  {self.starts_agreed} of {self.starts} starts reached this solution")
+        if self.candidates:
+            lines.append(f"  {'candidate':>36} {'k':>3} {'RSS':>11} {'BIC':>12}")
+            for c in self.candidates:
+                mark = " <- chosen" if c["chosen"] else ""
+                lines.append(f"  {c['label']:>36} {c['k']:3d} {c['rss']:11.4e} {c['bic']:12.2f}{mark}")
+        for w in self.warnings:
+            lines.append(f"  warning: {w}")
         if self.masked_saturated or self.masked_nonfinite:
             lines.append(f"  masked: {self.masked_saturated} saturated, {self.masked_nonfinite} non-finite pixel(s)")
         return "\n".join(lines)
@@ -187,6 +201,47 @@ def _covariance(jtj, rss, m, keep):
         return None
 
 
+def _residual_correlation(rows: np.ndarray, problem) -> float:
+    """Lag-1 autocorrelation of the residuals between horizontal neighbours, over all views.
+
+    Independent noise gives about 0; a model that cannot explain the image (Gouraud where the
+    highlight falls between vertices, the wrong specular form) leaves smooth, correlated
+    residuals near 1.
+    """
+    num = den = 0.0
+    start = 0
+    for v in problem.views:
+        h, w = v.target.shape[:2]
+        res = np.full((h * w, 3), np.nan)
+        n = v.pixels.size
+        r = rows[start : start + n] - v.target.reshape(-1, 3)[v.pixels]
+        res[v.pixels] = np.where(v.weight > 0, r, np.nan)
+        start += n
+        res = res.reshape(h, w, 3)
+        a, b = res[:, :-1], res[:, 1:]
+        both = np.isfinite(a) & np.isfinite(b)
+        num += float(np.sum(np.where(both, a * b, 0)))
+        den += 0.5 * float(np.sum(np.where(both, a * a + b * b, 0)))
+    return num / den if den > 0 else 0.0
+
+
+def _warnings(theta, model: Model, problem, rss: float, m: int) -> tuple[str, ...]:
+    scale = float(np.max(np.abs(np.asarray(problem.target))))
+    rmse = np.sqrt(rss / max(m, 1))
+    if not rmse > 1e-9 * scale:
+        return ()
+    rows = np.asarray(predict(model, problem.terms, jnp.asarray(theta, problem.target.dtype)), np.float64)
+    rho = _residual_correlation(rows, problem)
+    if rho > 0.5:
+        return (
+            f"the residuals are spatially correlated (lag-1 autocorrelation {rho:.2f}): the model does not"
+            " explain the image, so the model error, not the noise, dominates the parameters' error;"
+            " check the shading mode (gouraud vs phong: try shading='auto'), the specular form"
+            " (specular='auto') and the geometry",
+        )
+    return ()
+
+
 def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, setup_seconds, message) -> FitResult:
     names = model.names
     k = len(names)
@@ -238,4 +293,5 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         setup_seconds=setup_seconds,
         _model=model,
         _problem=problem,
+        warnings=_warnings(theta, model, problem, rss, m) if finite else (),
     )

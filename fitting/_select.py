@@ -1,0 +1,75 @@
+"""Model selection: fit no more parameters than the image supports.
+
+`fit(..., model="auto")` fits the ladder `diffuse` (ra, rd: k = 2) -> `gray` (ra, rd, rs, h:
+4) -> `rgb-white-specular` (8) -> `rgb` (10); `shading="auto"` adds Gouraud and Phong shading
+as candidates and `specular="auto"` the Phong and Blinn specular forms. Every candidate is
+fitted to the same pixels and scored by
+
+    BIC = m ln(RSS / m) + k ln m        (m = number of residuals that count)
+
+**The rule:** among the candidates whose fit succeeded, take those within 2 of the smallest
+BIC (a difference below 2 is "not worth more than a bare mention") and choose the one with the
+fewest parameters; remaining ties go to the smaller BIC. The table of candidates (label, k,
+RSS, BIC, chosen) is in `FitResult.candidates` and in `summary()`.
+
+**Limits:** BIC assumes independent residuals. Correlated noise (demosaicing, compression,
+blur) makes m overstate the information and BIC then over-selects; and the specular-free
+model sits on the boundary rs = 0 of the gray model, where the usual asymptotics do not hold
+(BIC is then conservative: it keeps the diffuse model unless the highlight is clear). The
+rule is validated on held-out pixels in tests/test_select.py.
+"""
+
+from dataclasses import replace
+
+import numpy as np
+
+from ._fit import fit_problem
+from ._model import get_model
+from ._problem import build_problem
+
+LADDER = ("diffuse", "gray", "rgb-white-specular", "rgb")
+BIC_TIE = 2.0
+
+
+def bic(rss: float, m: int, k: int) -> float:
+    return m * np.log(max(rss, 1e-300) / m) + k * np.log(m)
+
+
+def choose(candidates: list[dict]) -> int:
+    """Index of the chosen candidate under the documented rule."""
+    ok = [i for i, c in enumerate(candidates) if c["success"]] or list(range(len(candidates)))
+    best = min(candidates[i]["bic"] for i in ok)
+    near = [i for i in ok if candidates[i]["bic"] <= best + BIC_TIE]
+    return min(near, key=lambda i: (candidates[i]["k"], candidates[i]["bic"]))
+
+
+def select(targets, scenes, *, model, shading, specular, geometry, options):
+    models = LADDER if model == "auto" else (model,)
+    shadings = ("gouraud", "phong") if shading == "auto" else (shading,)
+    speculars = ("phong", "blinn") if specular == "auto" else (specular,)
+    throw = options.pop("throw")
+    candidates, results = [], []
+    for sh in shadings:
+        for sp in speculars:
+            problem = build_problem(targets, scenes, shading=sh, specular=sp, **geometry)
+            for name in models:
+                if name == "diffuse" and sp != speculars[0]:
+                    continue  # no specular term: the specular form makes no difference
+                labels = dict(shading=sh, specular=sp, interpolation=geometry["interpolation"],
+                              two_sided=geometry["two_sided"])
+                r = fit_problem(problem, name, labels=labels, throw=False, **options)
+                k = get_model(name).num_params
+                rss = r.rmse**2 * r.num_residuals
+                label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
+                candidates.append(dict(label=label, model=name, shading=sh, specular=sp, k=k, rss=rss,
+                                       bic=bic(rss, r.num_residuals, k), success=r.success, chosen=False))
+                results.append(r)
+    chosen = choose(candidates)
+    candidates[chosen]["chosen"] = True
+    result = replace(results[chosen], candidates=tuple(candidates))
+    result = replace(result, options={**result.options, "selected_by": "BIC"})
+    if throw and not result.success:
+        from ._problem import FitError
+
+        raise FitError(f"fit failed: {result.message}")
+    return result
