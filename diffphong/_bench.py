@@ -1,75 +1,192 @@
-"""`diffphong bench render`: median render times on this machine (a first step of the benchmark).
+"""`diffphong bench [render|fit|all]`: our renderer and fitter timed beside their peers, in one process.
 
-Prints, per mesh and resolution, the compile time of the first call and the median (min-max)
-of repeated calls of `rasterize` and `render` (gouraud and phong). No peers yet: the OpenGL
-comparison, fit benchmarks and charts are the benchmark issue's.
+Writes to `--out` (default `bench-results/`): `benchmarks.csv` (every measurement, one row
+each), PNG charts and `benchmarks.md` (the summary, with the machine it ran on and which of
+the issue's goals are met). `--docs` writes the same into the repository's `docs/`.
+
+Every time is the median of repeated calls after a warm-up call, with the min-max spread;
+the warm-up's excess over the median is reported as compile time. Render peers: OpenGL on
+Mesa's llvmpipe (`diffphong._gl`). Fit peers: `scipy.optimize.least_squares` on a numpy
+model of the same image, and Adam on `diffphong.render` (`diffphong._bench_fit`).
 """
 
 import argparse
+import csv
+import math
+import os
 import pathlib
+import platform
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
-SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "meshes"
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "meshes"
 
 
-def _time(fn, repeats: int):
+@dataclass(frozen=True)
+class Level:
+    """How much to measure: `full` (~15 min on 2 cores), `quick` (~1 min) or `smoke` (seconds, for tests)."""
+
+    name: str
+    repeats: int  # timed calls after the warm-up (fewer when `budget_s` is spent)
+    budget_s: float  # stop repeating a case after this much time (at least 3 calls)
+    render_meshes: tuple  # icosphere subdivisions, then "bunny" where present
+    render_sizes: tuple
+    shadings: tuple
+    fit_size: int  # the size of the speed-accuracy front
+    solvers: tuple
+    budgets: tuple  # max_steps of each point of our solvers' fronts
+    fit_sizes: tuple  # time to 1e-4 vs image size
+    matrix_sizes: tuple
+    matrix_meshes: tuple
+    matrix_models: tuple
+    matrix_shadings: tuple
+    matrix_dtypes: tuple
+    adam_seconds: float  # Adam's time limit per run
+    subprocesses: bool  # cold-start and memory runs in fresh processes
+    bandwidth_mb: int
+
+
+LEVELS = {
+    "full": Level(
+        "full", 10, 2.0, (3, 5, 7, "bunny"), (128, 256, 512, 1024), ("flat", "gouraud", "phong"),
+        256, ("lm", "dogleg", "gauss-newton", "bfgs", "varpro"), (1, 2, 4, 8, 16, 32, 64, 128),
+        (64, 128, 256, 512), (64, 256, 512), ("sphere", "spot"), ("gray", "rgb"), ("phong", "gouraud"),
+        ("float64", "float32"), 30.0, True, 256,
+    ),
+    "quick": Level(
+        "quick", 3, 0.5, (3, "bunny"), (256,), ("gouraud", "phong"),
+        128, ("lm", "varpro"), (2, 8, 64), (64, 128), (128,), ("sphere",), ("gray", "rgb"), ("phong",),
+        ("float64",), 3.0, False, 64,
+    ),
+    "smoke": Level(
+        "smoke", 2, 0.2, (2,), (64,), ("gouraud",),
+        64, ("lm",), (64,), (64,), (64,), ("sphere",), ("gray",), ("phong",), ("float64",), 0.5, False, 16,
+    ),
+}
+
+
+def measure(fn, repeats: int, budget_s: float) -> dict:
+    """Call `fn` once (warm-up: compilation), then up to `repeats` times; times in seconds."""
     start = time.perf_counter()
     fn()
     first = time.perf_counter() - start
-    times = []
-    for _ in range(repeats):
+    times: list[float] = []
+    while len(times) < repeats and (len(times) < 3 or sum(times) < budget_s):
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
-    return first, np.median(times), min(times), max(times)
+    median = float(np.median(times))
+    return dict(
+        median_s=median, min_s=min(times), max_s=max(times), repeats=len(times),
+        first_s=first, compile_s=max(first - median, 0.0),
+    )
+
+
+class Progress:
+    """A tqdm bar over the cases of a run (plain dots where tqdm is absent or output is not a terminal)."""
+
+    def __init__(self, total: int, desc: str):
+        try:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit="case", leave=False, disable=None)
+        except ImportError:
+            self.bar = None
+
+    def step(self, label: str = "") -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(label, refresh=False)
+            self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def machine() -> dict:
+    """CPU model, core count and the versions that decide the numbers."""
+    import jax
+    import optimistix
+
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info = {
+        "cpu": cpu,
+        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "jax": jax.__version__,
+        "optimistix": optimistix.__version__,
+    }
+    for name in ("scipy", "optax", "OpenGL"):
+        try:
+            info[name if name != "OpenGL" else "pyopengl"] = __import__(name).__version__
+        except ImportError:
+            info[name if name != "OpenGL" else "pyopengl"] = "absent"
+    return info
+
+
+def write_csv(rows: list[dict], path: pathlib.Path) -> None:
+    keys: list[str] = []
+    for row in rows:
+        keys += [k for k in row if k not in keys]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: _cell(row.get(k)) for k in keys})
+
+
+def _cell(v):
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.6g}"
+    return "" if v is None else v
 
 
 def _arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["render"], help="what to measure")
-    parser.add_argument("--quick", action="store_true", help="fewer sizes and repeats")
-
-
-def _meshes(quick: bool):
-    import trimesh
-
-    from ._mesh import Mesh, load_mesh
-
-    for sub in (3, 5) if quick else (3, 5, 7):
-        tm = trimesh.creation.icosphere(subdivisions=sub)
-        yield f"icosphere-{sub}", Mesh(tm.vertices, tm.faces)
-    bunny = SHARED / "stanford-bunny.obj"
-    if bunny.exists():
-        yield "stanford-bunny", load_mesh(bunny).normalized()
-    else:
-        print(f"(skipping the bunny: {bunny} not present)")
+    parser.add_argument("what", nargs="?", default="all", choices=["render", "fit", "all"], help="what to measure (default all)")
+    parser.add_argument("--quick", action="store_true", help="a reduced run of about a minute")
+    parser.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)  # seconds: the test suite's run
+    parser.add_argument("--out", default="bench-results", help="output folder (default bench-results/)")
+    parser.add_argument("--docs", action="store_true", help="write into the repository's docs/ (docs/benchmarks.md)")
 
 
 def _run(args: argparse.Namespace) -> int:
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+    import matplotlib
+
+    matplotlib.use("Agg")
     import jax
 
-    from ._camera import Camera
-    from ._raster import rasterize
-    from ._scene import Material, PointLights, Scene
-    from ._shading import render
+    jax.config.update("jax_enable_x64", True)  # float32 cases pass float32 arrays explicitly
 
-    repeats = 3 if args.quick else 10
-    sizes = (256,) if args.quick else (128, 256, 512, 1024)
-    lights = PointLights([[2.0, 2.0, 3.0], [-3.0, 1.0, 1.0]], [[1.0, 0.9, 0.8], [0.3, 0.35, 0.5]])
-    material = Material(0.2, (0.7, 0.5, 0.3), 0.5, 30.0)
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}; times in ms, median (min-max) of {repeats}")
-    print(f"{'mesh':>16} {'faces':>8} {'size':>5} {'what':>9} {'compile':>9} {'median':>9} {'min-max':>17}")
-    for name, mesh in _meshes(args.quick):
-        for size in sizes:
-            scene = Scene(mesh, Camera.look_at((0.3, 0.5, 2.8), (0, 0, 0), fov_y=45.0, width=size, height=size), lights, 0.1)
-            cases = {
-                "raster": lambda: rasterize(scene).face_id.block_until_ready(),
-                "gouraud": lambda: render(scene, material, shading="gouraud").block_until_ready(),
-                "phong": lambda: render(scene, material, shading="phong").block_until_ready(),
-            }
-            for what, fn in cases.items():
-                first, med, lo, hi = _time(fn, repeats)
-                print(f"{name:>16} {mesh.num_faces:>8} {size:>5} {what:>9} {1e3 * first:9.0f} {1e3 * med:9.1f}"
-                      f" {1e3 * lo:8.1f}-{1e3 * hi:<8.1f}", flush=True)
+    from . import _bench_fit, _bench_render, _bench_report
+
+    level = LEVELS["smoke" if args.smoke else "quick" if args.quick else "full"]
+    out = REPO / "docs" if args.docs else pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    notes: list[str] = []
+    info = machine()
+    start = time.perf_counter()
+    if args.what in ("render", "all"):
+        info["mesa"] = _bench_render.run(level, rows, notes)
+    if args.what in ("fit", "all"):
+        _bench_fit.run(level, rows, notes)
+    info["seconds"] = time.perf_counter() - start
+    info["level"] = level.name
+    write_csv(rows, out / "benchmarks.csv")
+    summary = _bench_report.write(rows, notes, info, out)
+    print(summary)
+    print(f"wrote {out / 'benchmarks.md'}, {out / 'benchmarks.csv'} and charts in {info['seconds']:.0f} s")
     return 0

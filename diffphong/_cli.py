@@ -18,7 +18,7 @@ import numpy as np
 from ._atomic import check_writable_output
 from ._camera import Camera
 from ._errors import DiffPhongError
-from ._image_io import _check_extension, write_image
+from ._image_io import MAX_PIXELS, _check_extension, write_image
 from ._scene import Material, Scene
 from ._scene_file import load_scene
 from ._shading import INTERPOLATIONS, SHADINGS, SPECULARS, render
@@ -92,6 +92,8 @@ def scene_from_args(args: argparse.Namespace):
         c = scene.camera
         width = c.width if args.width is None else args.width
         height = c.height if args.height is None else args.height
+        if width > 0 and height > 0 and width * height > MAX_PIXELS:
+            raise DiffPhongError(f"--width/--height: {width}x{height} is more than the limit of {MAX_PIXELS} pixels")
         camera = _option_value("--width/--height", lambda: Camera(
             c.eye, c.target, c.up, c.fov_y, width, height, c.projection, c.ortho_height, c.near))
         loaded = loaded._replace(scene=Scene(scene.mesh, camera, scene.lights, scene.ambient))

@@ -5,8 +5,10 @@ files (PNG, JPEG, 8/16-bit TIFF) store sRGB-encoded code values and are converte
 float files (EXR, HDR, float TIFF) store linear values and are passed through unchanged.
 """
 
+import contextlib
 import os
 import pathlib
+import threading
 from typing import NamedTuple
 
 import numpy as np
@@ -18,6 +20,9 @@ from ._errors import ImageError
 
 # Refuse before allocating: a corrupt or hostile header can claim any size.
 MAX_PIXELS = 2**28
+# Deflate never compresses better than 1032:1, so a PNG holds at most this many bytes of pixels per
+# byte of file; a header that claims more is corrupt (OpenImageIO makes this check for EXR itself).
+_PNG_MAX_RATIO = 1100
 
 # Extension -> the valid `bits` for writing, the default first.
 _WRITE_BITS = {
@@ -109,6 +114,30 @@ def read_image_info(path: str | os.PathLike) -> ImageData:
         raise ImageError(f"cannot read image {path}: it is a folder, not a file")
     if path.stat().st_size == 0:
         raise ImageError(f"cannot read image {path}: the file is empty (0 bytes)")
+    # The whole dialogue with OpenImageIO, spec to close: libpng may print at any of its steps.
+    with _c_stderr_silenced():
+        pixels, fmt, (height, width, nchannels), nbytes, code_dtype = _read_pixels(path)
+    ldr = code_dtype is not None
+    pixels = np.asarray(pixels)
+    if pixels.shape != (height, width, nchannels):
+        raise ImageError(
+            f"cannot read image {path}: got pixel data of shape {pixels.shape}, "
+            f"expected {(height, width, nchannels)}"
+        )
+    colour = pixels[..., :1] if nchannels <= 2 else pixels[..., :3]
+    if ldr:
+        top = np.iinfo(code_dtype).max
+        saturated = np.any(colour == top, axis=-1)
+        linear = srgb_to_linear(colour.astype(np.float64) / top).astype(np.float32)
+    else:
+        saturated = np.zeros((height, width), dtype=bool)
+        linear = colour.astype(np.float32, copy=False)
+    image = np.ascontiguousarray(np.broadcast_to(linear, (height, width, 3)))
+    return ImageData(image, saturated, fmt, 8 * nbytes, bool(ldr), nchannels in (2, 4))
+
+
+def _read_pixels(path: pathlib.Path):
+    """The stored pixels of `path` and what `read_image_info` needs of its spec."""
     config = oiio.ImageSpec()
     # Keep PNG's unassociated colour as stored instead of letting OIIO multiply it by alpha.
     config.attribute("oiio:UnassociatedAlpha", 1)
@@ -133,9 +162,14 @@ def read_image_info(path: str | os.PathLike) -> ImageData:
                 "expected 1 (gray), 2 (gray + alpha), 3 (RGB) or 4 (RGBA)"
             )
         nbytes = spec.format.size()
+        file_size = path.stat().st_size
+        if fmt == "png" and width * height * nchannels * nbytes > _PNG_MAX_RATIO * file_size:
+            raise ImageError(
+                f"cannot read image {path}: header claims {width}x{height} pixels, more than a PNG "
+                f"file of {file_size} bytes can hold (truncated or corrupt)"
+            )
         code_dtype = _INTEGER_TYPES.get(str(spec.format))
-        ldr = code_dtype is not None
-        read_as = np.dtype(code_dtype).name if ldr else "float"
+        read_as = "float" if code_dtype is None else np.dtype(code_dtype).name
         try:
             pixels = inp.read_image(format=read_as)
         except Exception as e:  # the binding raises for some conversions instead of returning None
@@ -145,22 +179,7 @@ def read_image_info(path: str | os.PathLike) -> ImageData:
             raise ImageError(f"cannot read image {path}: {_oiio_message(inp.geterror())}")
     finally:
         inp.close()
-    pixels = np.asarray(pixels)
-    if pixels.shape != (height, width, nchannels):
-        raise ImageError(
-            f"cannot read image {path}: got pixel data of shape {pixels.shape}, "
-            f"expected {(height, width, nchannels)}"
-        )
-    colour = pixels[..., :1] if nchannels <= 2 else pixels[..., :3]
-    if ldr:
-        top = np.iinfo(code_dtype).max
-        saturated = np.any(colour == top, axis=-1)
-        linear = srgb_to_linear(colour.astype(np.float64) / top).astype(np.float32)
-    else:
-        saturated = np.zeros((height, width), dtype=bool)
-        linear = colour.astype(np.float32, copy=False)
-    image = np.ascontiguousarray(np.broadcast_to(linear, (height, width, 3)))
-    return ImageData(image, saturated, fmt, 8 * nbytes, bool(ldr), nchannels in (2, 4))
+    return pixels, fmt, (height, width, nchannels), nbytes, code_dtype
 
 
 def write_image(
@@ -269,6 +288,41 @@ def _check_extension(path: pathlib.Path) -> str:
             f"supported: {_SUPPORTED}"
         )
     return ext
+
+
+_stderr_lock = threading.Lock()
+_stderr_users = 0
+_stderr_saved: int | None = None
+
+
+@contextlib.contextmanager
+def _c_stderr_silenced():
+    """Point file descriptor 2 at the null device while OpenImageIO reads.
+
+    libpng prints each error to the C stderr besides handing it to OpenImageIO, which would add a
+    second line to the command line's one-line error; the message is in the `ImageError` anyway.
+    Counted, so that overlapping reads in several threads restore the real stderr only once.
+    """
+    global _stderr_users, _stderr_saved
+    with _stderr_lock:
+        if _stderr_users == 0:
+            try:
+                saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+                os.dup2(null, 2)
+                os.close(null)
+                _stderr_saved = saved
+            except OSError:
+                _stderr_saved = None
+        _stderr_users += 1
+    try:
+        yield
+    finally:
+        with _stderr_lock:
+            _stderr_users -= 1
+            if _stderr_users == 0 and _stderr_saved is not None:
+                os.dup2(_stderr_saved, 2)
+                os.close(_stderr_saved)
+                _stderr_saved = None
 
 
 def _oiio_message(message: str) -> str:

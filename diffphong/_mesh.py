@@ -3,6 +3,7 @@
 import math
 import os
 import pathlib
+import re
 
 import equinox as eqx
 import jax
@@ -399,8 +400,12 @@ def _concatenate_scene(scene):
         if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
             continue
         linear, shift = transform[:3, :3], transform[:3, 3]
-        points.append(geometry.vertices @ linear.T + shift[None, :])
-        tri = np.asarray(geometry.faces)
+        vertices = np.asarray(geometry.vertices)
+        # Transform only when needed: 0 * inf = NaN would misreport a file's infinite coordinate.
+        identity = np.array_equal(transform, np.eye(4))
+        points.append(vertices if identity else vertices @ linear.T + shift[None, :])
+        # Checked per part: an index past this part's vertices would silently pick the next part's.
+        tri = _check_faces(geometry.faces, len(vertices))
         # A mirroring transform turns counter-clockwise faces clockwise.
         faces.append((tri[:, ::-1] if np.linalg.det(linear) < 0 else tri) + offset)
         stored = _stored_normals(geometry)
@@ -422,6 +427,22 @@ def _weld(points, faces):
     rank = np.empty(len(order), dtype=np.int64)
     rank[order] = np.arange(len(order))
     return points[first[order]], rank[inverse.reshape(-1)][faces]
+
+
+# A face reference (v, v/vt, v//vn or v/vt/vn) that is 0: OBJ counts from 1 (or back from -1), and
+# trimesh would silently read 0 as the last vertex.
+_OBJ_ZERO_INDEX = re.compile(rb"(?m)^[ \t]*f[ \t][^\n#]*?(?<=[ \t/])[+-]?0+(?=[/ \t\r\n#]|$)")
+
+
+def _check_obj_zero_index(path: pathlib.Path) -> None:
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return  # trimesh reports it
+    match = _OBJ_ZERO_INDEX.search(data)
+    if match:
+        line = data.count(b"\n", 0, match.start()) + 1
+        raise MeshError(f"{path}: face index out of range on line {line}: OBJ indices start at 1, got 0")
 
 
 def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mesh:
@@ -454,10 +475,14 @@ def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mes
     if not path.is_file():
         raise MeshError(f"{path}: no such file")
     options = {"skip_materials": True} if ext == ".obj" else {}
+    if ext == ".obj":
+        _check_obj_zero_index(path)
     try:
         scene = trimesh.load_scene(str(path), file_type=ext[1:], process=False, **options)
     except Exception as e:
         why = f"{type(e).__name__}: {e}"[:200]
+        if ext == ".obj" and isinstance(e, IndexError):
+            raise MeshError(f"{path}: face index out of range in the OBJ file ({why})") from None
         raise MeshError(f"{path}: cannot read the {ext[1:].upper()} file ({why})") from None
     try:
         if not any(isinstance(g, trimesh.Trimesh) and len(g.faces) for g in scene.geometry.values()):

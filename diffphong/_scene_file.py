@@ -57,6 +57,7 @@ import numpy as np
 
 from ._camera import PROJECTIONS, Camera
 from ._errors import DiffPhongError, SceneFileError, check_option
+from ._image_io import MAX_PIXELS
 from ._mesh import load_mesh
 from ._scene import Material, PointLights, Scene
 from ._shading import INTERPOLATIONS, SHADINGS, SPECULARS
@@ -247,6 +248,10 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
     camera_args = {k: r.get(c, "camera", k, kind, required=k in required) for k, kind in kinds.items()}
     camera_args["projection"] = r.option(c, "camera", "projection", PROJECTIONS)
     camera_args = {k: v for k, v in camera_args.items() if v is not None}
+    width, height = camera_args["width"], camera_args["height"]
+    if width > 0 and height > 0 and width * height > MAX_PIXELS:
+        # Caught here: the renderer's int32 pixel indices overflow long before memory runs out.
+        raise r.error(f"camera.width x camera.height = {width}x{height} is more than the limit of {MAX_PIXELS} pixels")
     camera = _build(r, "[camera]", lambda: Camera(**camera_args))
 
     lights = data.get("lights")

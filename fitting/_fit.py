@@ -50,10 +50,12 @@ def _solver(cfg: _Config, atol, verbose):
     kw = dict(rtol=cfg.rtol, atol=atol, verbose=verbose)
     if cfg.solver in ("lm", "varpro"):
         return optx.LevenbergMarquardt(**kw)
+    # A parameter with no effect (h when rs = 0) makes the Jacobian rank-deficient; the
+    # Gauss-Newton steps of dogleg and gauss-newton then need a solver that accepts that (SVD).
     if cfg.solver == "dogleg":
-        return optx.Dogleg(**kw)
+        return optx.Dogleg(**kw, linear_solver=lx.AutoLinearSolver(well_posed=False))
     if cfg.solver == "gauss-newton":
-        return optx.GaussNewton(**kw, linear_solver=lx.AutoLinearSolver(well_posed=None))
+        return optx.GaussNewton(**kw, linear_solver=lx.AutoLinearSolver(well_posed=False))
     return optx.BFGS(**kw)
 
 
@@ -222,6 +224,12 @@ def fit(
                                    two_sided=two_sided), **options)
 
 
+def _message(index: int) -> str:
+    """optimistix's result in words: its first sentence (lineax's advice that follows is for solver authors)."""
+    text = " ".join(optx.RESULTS._index_to_message[index].split())
+    return text.split(". ")[0].rstrip(".") + "." if text else ""
+
+
 def _random_start(mdl, theta0: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A perturbed start for multi-start: coefficients scaled by up to 4x, h log-uniform in [1, 1000]."""
     theta = np.array(theta0, np.float64)
@@ -283,7 +291,7 @@ def fit_problem(
     result = diagnose(
         out, mdl, problem, cfg=dict(model=mdl.name, solver=solver, loss=loss, **(labels or {})),
         compile_seconds=compile_seconds, run_seconds=run_seconds, setup_seconds=setup_seconds,
-        message=optx.RESULTS._index_to_message[int(out["result"])],
+        message=_message(int(out["result"])),
     )
     result = replace(result, starts=starts, starts_agreed=agreed)
     if throw and not result.success:

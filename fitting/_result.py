@@ -295,3 +295,15 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         _problem=problem,
         warnings=_warnings(theta, model, problem, rss, m) if finite else (),
     )
+
+
+def failure(message: str, options: dict) -> FitResult:
+    """A `FitResult` for a fit that could not run: `success=False`, NaN parameters."""
+    return FitResult(
+        material=None, params={}, stderr={}, success=False, message=message, num_steps=0, loss=float("nan"),
+        rmse=float("nan"), num_residuals=0, correlation=np.zeros((0, 0)), condition_number=float("nan"),
+        identifiable={}, reasons={}, masked_saturated=0, masked_nonfinite=0, model=str(options.get("model", "gray")),
+        solver=str(options.get("solver", "lm")), options={}, compile_seconds=0.0, run_seconds=0.0,
+        setup_seconds=0.0, _model=None, _problem=None,
+    )
+

@@ -158,3 +158,12 @@ def relative_errors(params: dict, truth: dict) -> dict:
             got = [params[f"{key}_{c}"] for c in "rgb"]
         out[key] = float(np.max(np.abs(np.asarray(got) - value) / np.abs(value)))
     return out
+
+
+class KillsWorker:
+    """Unpickling this object ends the process at once: a worker that crashes mid-job."""
+
+    def __reduce__(self):
+        import os
+
+        return (os._exit, (3,))

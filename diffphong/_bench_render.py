@@ -1,0 +1,115 @@
+"""The render benchmark: `rasterize` and `render` (flat, gouraud, phong) beside OpenGL on llvmpipe.
+
+Scenes are icospheres and the Stanford bunny lit by two coloured point lights, in float32 (as
+OpenGL). Our Gouraud render uses Blinn specular, the model of OpenGL's fixed-function
+lighting, and our Phong render the peer's GLSL shader of the same model, so both images
+double as a correctness check: on interior pixels (whose 3x3 neighbourhood shows one face in
+our rasterizer) the two must agree to `CHECK_TOLERANCE`.
+"""
+
+import numpy as np
+
+from ._bench import SHARED, Level, Progress, measure
+
+CHECK_TOLERANCE = 1e-5
+SPECULAR = {"flat": "blinn", "gouraud": "blinn", "phong": "phong"}
+LIGHTS = ([[2.0, 2.0, 3.0], [-3.0, 1.0, 1.0]], [[0.8, 0.7, 0.6], [0.3, 0.35, 0.5]])
+MATERIAL = (0.2, (0.6, 0.5, 0.3), 0.4, 30.0)
+
+
+def meshes(spec: tuple, notes: list[str]):
+    """`(name, Mesh)` in float32 for icosphere subdivisions and `"bunny"` (where present)."""
+    import trimesh
+
+    from ._mesh import Mesh, load_mesh
+
+    for item in spec:
+        if item == "bunny":
+            path = SHARED / "stanford-bunny.obj"
+            if not path.exists():
+                notes.append(f"The Stanford bunny was skipped: {path} is not present.")
+                continue
+            m = load_mesh(path).normalized()
+            yield "stanford-bunny", Mesh(np.asarray(m.vertices, np.float32), np.asarray(m.faces), np.asarray(m.vertex_normals, np.float32))
+        else:
+            tm = trimesh.creation.icosphere(subdivisions=item)
+            yield f"icosphere-{item}", Mesh(np.asarray(tm.vertices, np.float32), tm.faces)
+
+
+def scene_at(mesh, size: int, dtype=np.float32):
+    """Our benchmark scene: the mesh in front of a gluLookAt camera, two coloured lights, Ia = 0.1."""
+    from ._camera import Camera
+    from ._scene import PointLights, Scene
+
+    f = lambda x: np.asarray(x, dtype)  # noqa: E731
+    camera = Camera(f((0.3, 0.5, 2.8)), f((0, 0, 0)), f((0, 1, 0)), f(45.0), size, size)
+    return Scene(mesh, camera, PointLights(f(LIGHTS[0]), f(LIGHTS[1])), f(0.1))
+
+
+def interior(face_id: np.ndarray) -> np.ndarray:
+    """Covered pixels whose 3x3 neighbourhood has a single face id."""
+    h, w = face_id.shape
+    padded = np.pad(face_id, 1, constant_values=-2)
+    same = face_id >= 0
+    for di in range(3):
+        for dj in range(3):
+            same &= padded[di : di + h, dj : dj + w] == face_id
+    return same
+
+
+def run(level: Level, rows: list[dict], notes: list[str]) -> str | None:
+    """Append one row per measurement to `rows`; return the Mesa version (None without OpenGL)."""
+    from ._gl import GLRenderer, GLUnavailable
+    from ._raster import rasterize
+    from ._scene import Material
+    from ._shading import render
+
+    f32 = np.float32
+    material = Material(f32(MATERIAL[0]), np.asarray(MATERIAL[1], f32), f32(MATERIAL[2]), f32(MATERIAL[3]))
+    try:
+        gl = GLRenderer()
+        mesa = gl.version
+    except GLUnavailable as e:
+        gl, mesa = None, None
+        notes.append(f"OpenGL peer skipped: {e}.")
+    found = list(meshes(level.render_meshes, notes))
+    progress = Progress(len(found) * len(level.render_sizes) * (1 + len(level.shadings)), "render")
+    for name, mesh in found:
+        if gl is not None:
+            gl.upload(scene_at(mesh, 16))
+        for size in level.render_sizes:
+            scene = scene_at(mesh, size)
+            base = dict(bench="render", scene=name, faces=mesh.num_faces, size=size, pixels=size * size, dtype="float32")
+            fragments = rasterize(scene)
+            face_id = np.asarray(fragments.face_id)
+            t = measure(lambda: rasterize(scene).face_id.block_until_ready(), level.repeats, level.budget_s)
+            rows.append(dict(base, method="diffphong", shading="raster only", coverage=float(np.mean(face_id >= 0)), **t))
+            progress.step(f"{name} {size}² raster")
+            for shading in level.shadings:
+                spec = SPECULAR[shading]
+                fn = lambda: render(scene, material, shading=shading, specular=spec).block_until_ready()  # noqa: B023
+                rows.append(dict(base, method="diffphong", shading=shading, specular=spec, **measure(fn, level.repeats, level.budget_s)))
+                if gl is not None:
+                    gl.setup(scene, material, shading)
+                    t = measure(gl.draw, level.repeats, level.budget_s)
+                    peer = "glsl" if shading == "phong" else "fixed-function"
+                    rows.append(dict(base, method="opengl-llvmpipe", shading=shading, specular=spec, note=peer, **t))
+                    if shading in ("gouraud", "phong"):
+                        ours = np.asarray(render(scene, material, shading=shading, specular=spec))
+                        rows.append(_check(base, shading, spec, ours, gl.draw(), face_id))
+                progress.step(f"{name} {size}² {shading}")
+    progress.close()
+    return mesa
+
+
+def _check(base: dict, shading: str, specular: str, ours: np.ndarray, theirs: np.ndarray, face_id: np.ndarray) -> dict:
+    inner = interior(face_id)
+    diff = np.abs(ours.astype(np.float64) - theirs.astype(np.float64)).max(axis=-1)
+    covered_ours, covered_gl = face_id >= 0, theirs.max(axis=-1) > 0
+    worst = float(diff[inner].max()) if inner.any() else float("nan")
+    return dict(
+        base, bench="check", method="diffphong vs opengl", shading=shading, specular=specular,
+        interior_pixels=int(inner.sum()), max_abs_diff=worst,
+        coverage_mismatch=int(np.sum(covered_ours != covered_gl)),
+        passed=bool(inner.any() and worst <= CHECK_TOLERANCE) if inner.any() else None,
+    )

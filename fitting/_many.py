@@ -1,0 +1,101 @@
+"""`fit_many`: many independent fits (studies, bootstrap, parameter sweeps) sharing one compilation.
+
+In one process the fits run one after another through the same compiled solve: fits whose
+inputs have the same shapes compile once. (Batching fits with `vmap` was measured no faster
+than this on the CPU: each fit is already vectorised over its pixels.) With an executor, the
+fits are spread over its workers; any `concurrent.futures.Executor` works, e.g.
+`ProcessPoolExecutor(mp_context=multiprocessing.get_context("spawn"))`, or on a cluster
+
+    from dask.distributed import Client
+    results = fitting.fit_many(problems, executor=Client(address).get_executor())
+
+A worker that dies (segfault, out of memory) costs only its own problem: the problems that
+were waiting in the broken pool are retried one by one in a fresh process, and a problem that
+kills its worker again gets a failed `FitResult` whose `message` says why.
+"""
+
+import concurrent.futures as cf
+import multiprocessing
+from collections.abc import Iterable
+
+import jax
+import numpy as np
+
+from ._fit import fit
+from ._problem import FitError
+from ._result import FitResult, failure
+
+
+def _host(x):
+    """Scenes and targets with NumPy leaves, so that a worker can unpickle them before JAX is configured."""
+    return jax.tree.map(lambda a: np.asarray(a) if isinstance(a, jax.Array) else a, x)
+
+
+def _job(problem, common: dict) -> dict:
+    if isinstance(problem, dict):
+        job = {**common, **problem}
+    elif isinstance(problem, (tuple, list)) and len(problem) == 2:
+        job = {**common, "targets": problem[0], "scenes": problem[1]}
+    else:
+        raise FitError("each problem must be a dict of fit() arguments or a (targets, scenes) pair")
+    if "targets" not in job or "scenes" not in job:
+        raise FitError("each problem needs 'targets' and 'scenes'")
+    job["targets"], job["scenes"] = _host(job["targets"]), _host(job["scenes"])
+    return job
+
+
+def run_job(job: dict, x64: bool) -> FitResult:
+    """Run one fit (in this process or a worker); a bad problem gives a failed result, not an exception."""
+    jax.config.update("jax_enable_x64", x64)
+    job = dict(job)
+    targets, scenes = job.pop("targets"), job.pop("scenes")
+    try:
+        return fit(targets, scenes, **job)
+    except FitError as e:
+        if job.get("throw"):
+            raise
+        return failure(f"bad problem: {e}", job)
+
+
+def fit_many(problems: Iterable, *, executor: cf.Executor | None = None, **common) -> list[FitResult]:
+    """Fit many independent problems; results in the order of `problems`.
+
+    **Arguments:**
+
+    - `problems`: each a dict of `fit` keyword arguments including `targets` and `scenes`,
+      or a `(targets, scenes)` pair.
+    - `executor`: a `concurrent.futures.Executor` to spread the fits over; `None` runs them
+      here, sharing compilations.
+    - `**common`: `fit` keyword arguments for every problem (a problem's own win).
+
+    **Returns:** a list of `FitResult`; a problem that could not be fitted or whose worker
+    died has `success=False` and the reason in `message`.
+    """
+    jobs = [_job(p, common) for p in problems]
+    x64 = bool(jax.config.jax_enable_x64)
+    if executor is None:
+        return [run_job(job, x64) for job in jobs]
+    futures = [executor.submit(run_job, job, x64) for job in jobs]
+    results: list = [None] * len(jobs)
+    broken = []
+    for i, future in enumerate(futures):
+        try:
+            results[i] = future.result()
+        except cf.BrokenExecutor:
+            broken.append(i)
+        except Exception as e:  # noqa: BLE001 - a worker's exception belongs to its problem
+            results[i] = failure(f"{type(e).__name__}: {e}", jobs[i])
+    for i in broken:
+        results[i] = _retry_alone(jobs[i], x64)
+    return results
+
+
+def _retry_alone(job: dict, x64: bool) -> FitResult:
+    context = multiprocessing.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=1, mp_context=context) as pool:
+        try:
+            return pool.submit(run_job, job, x64).result()
+        except cf.BrokenExecutor:
+            return failure("the worker process died while fitting this problem (crash or out of memory)", job)
+        except Exception as e:  # noqa: BLE001
+            return failure(f"{type(e).__name__}: {e}", job)
