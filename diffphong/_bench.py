@@ -163,9 +163,6 @@ def _arguments(parser: argparse.ArgumentParser) -> None:
 def _run(args: argparse.Namespace) -> int:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     os.environ.setdefault("EGL_PLATFORM", "surfaceless")
-    import matplotlib
-
-    matplotlib.use("Agg")
     import jax
 
     jax.config.update("jax_enable_x64", True)  # float32 cases pass float32 arrays explicitly

@@ -142,3 +142,7 @@ def register() -> None:
     if not any(c.name == "fit" for c in SUBCOMMANDS):
         add_subcommand("fit", "recover a Phong material from target image(s) of known scene(s)", _fit_arguments, _fit)
         add_subcommand("demo", "render the bundled scene with a known material and fit it back", _demo_arguments, _demo)
+        from . import _stability
+
+        add_subcommand("stability", "run the failure study and write stability.md with charts",
+                       _stability._arguments, _stability._run)

@@ -107,7 +107,8 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config):
         peak = jnp.max(jnp.where(weight > 0, spec, 0)) / jnp.maximum(jnp.max(jnp.where(weight > 0, terms.diffuse, 0)), 1e-300)
     else:
         peak = jnp.zeros((), theta.dtype)
-    return dict(theta=theta, result=result, steps=steps, jtj=jac.T @ jac, rss=jnp.sum(r * r), loss=loss, peak=peak)
+    return dict(theta=theta, result=result, steps=steps, jtj=jac.T @ jac, grad=jac.T @ r, rss=jnp.sum(r * r),
+                loss=loss, peak=peak)
 
 
 _COMPILED: dict = {}
@@ -273,8 +274,10 @@ def fit_problem(
     cfg = _Config(mdl.name, solver, loss, float(rtol), max_steps, bool(verbose))
     compile_seconds, run_seconds, outs = 0.0, 0.0, []
     for theta in thetas:
+        # Start off the bounds: softplus is flat there (a coefficient at 0, h at 1), and a
+        # solver started on them barely moves.
         floor = 1e-6 * max(float(np.max(theta[: mdl.num_linear])), 1e-12)
-        theta = np.concatenate([np.maximum(theta[: mdl.num_linear], floor), theta[mdl.num_linear :]])
+        theta = np.concatenate([np.maximum(theta[: mdl.num_linear], floor), np.maximum(theta[mdl.num_linear :], 1.05)])
         if solver == "varpro":
             y0 = from_physical(mdl, theta)[-1:] if mdl.has_h else jnp.zeros((1,), dtype)
         else:

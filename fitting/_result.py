@@ -21,6 +21,7 @@ from ._model import Model, predict
 
 NO_HIGHLIGHT = 1e-4  # peak specular / peak diffuse below this: no highlight in view
 MAX_VIF = 1e8
+H_DIVERGED = 1e4  # beyond the documented range 1..1000: a solve that ran off, not an answer
 
 
 @dataclass(frozen=True)
@@ -242,6 +243,41 @@ def _warnings(theta, model: Model, problem, rss: float, m: int) -> tuple[str, ..
     return ()
 
 
+def stationarity(out, model: Model, problem) -> str:
+    """Why the solution is not a (KKT) minimum, or "" if it is.
+
+    At a minimum of `0.5 |r|^2` the residual is orthogonal to every Jacobian column, except
+    for a parameter held at its bound (a coefficient at 0, h at 1) by a gradient pointing out
+    of the feasible set. Solvers can stall where this fails, most often at h = 1 or h huge,
+    where the softplus flattens the loss. The test is scale-free: the cosine between the
+    residual and each column.
+    """
+    theta = np.asarray(out["theta"], np.float64)
+    if model.has_h and theta[-1] > H_DIVERGED:
+        return (f"h diverged to {theta[-1]:.3g}: the specular term vanished from the model (a flat valley,"
+                " not a minimum); start closer (init=) or use several starts (starts=)")
+    dtype = np.asarray(problem.target).dtype
+    rss = float(out["rss"])
+    scale = float(np.max(np.abs(np.asarray(problem.target))))
+    if not np.sqrt(rss / max(problem.num_residuals, 1)) > 1e3 * np.finfo(dtype).eps * scale:
+        return ""  # an exact fit: the residual is rounding noise
+    g = np.asarray(out["grad"], np.float64)
+    d = np.sqrt(np.maximum(np.diag(np.asarray(out["jtj"], np.float64)), 0))
+    cos = np.where(d > 0, np.abs(g) / np.maximum(d * np.sqrt(rss), 1e-300), 0)
+    n = model.num_linear
+    lower = theta[:n] <= 1e-6 * max(theta[:n].max(), 1e-300)
+    if model.has_h:
+        lower = np.append(lower, theta[-1] - 1 <= 1e-6)
+    tol = 1e-5 if dtype == np.float64 else 1e-2
+    bad = (cos > tol) & ~(lower & (g > 0))
+    if not bad.any():
+        return ""
+    i = int(np.argmax(np.where(bad, cos, -1)))
+    where = " at its bound" if lower[i] else ""
+    return (f"stopped away from a minimum: the loss still decreases along {model.names[i]}{where}"
+            f" (cosine {cos[i]:.2g} between residual and its Jacobian column); try another start (init= or starts=)")
+
+
 def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, setup_seconds, message) -> FitResult:
     names = model.names
     k = len(names)
@@ -252,6 +288,9 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     success = int(out["result"]) == 0 and finite
     if not finite:
         message = (message + "; " if message else "") + "the solve produced non-finite parameters"
+    elif success:
+        stalled = stationarity(out, model, problem)
+        success, message = not stalled, stalled or message
     reasons = _unidentifiable(names, theta, jtj, rss, m, float(out["peak"]), model) if finite else {n: "fit failed" for n in names}
     keep = [i for i in range(k) if names[i] not in reasons]
     cov = _covariance(jtj, rss, m, keep)

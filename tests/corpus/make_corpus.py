@@ -54,6 +54,11 @@ def good_scene_text(mesh: str = "good.obj", size: int = SIZE) -> str:
     return GOOD_SCENE.format(mesh=mesh, size=size)
 
 
+def good_mesh_text() -> str:
+    """good.obj: the 80-face icosphere, without normals."""
+    return trimesh.exchange.obj.export_obj(_ico(), include_normals=False)
+
+
 # ---- meshes ----
 
 def _ico() -> trimesh.Trimesh:
@@ -260,10 +265,10 @@ SCENES = [
     Bad("width-float.toml", _scene({f"width = {SIZE}": "width = 24.0"}), ("camera.width must be an integer",)),
     Bad("eye-two-numbers.toml", _scene({"eye = [0.4, 0.7, 3.0]": "eye = [0.4, 0.7]"}), ("camera.eye",)),
     Bad("intensity-string.toml", _scene({"intensity = 1.0": 'intensity = "bright"'}), ("lights[0].intensity",)),
-    Bad("mesh-not-a-table.toml", _scene({"[mesh]\n": "mesh = 1\n[nothing]\n"}), ("mesh must be a table",)),
+    Bad("mesh-not-a-table.toml", _scene({'[mesh]\npath = "good.obj"': 'mesh = "good.obj"'}), ("mesh must be a table",)),
     Bad("lights-a-table.toml", _scene({"[[lights]]": "[lights]"}), ("lights must be an array",)),
     Bad("unknown-top-key.toml", _scene({"ambient = 0.2": "ambient = 0.2\ncolour = 1"}), ("unknown key colour",)),
-    Bad("unknown-camera-key.toml", _scene(add=""), ()),  # replaced below: needs the key inside [camera]
+    Bad("unknown-camera-key.toml", _scene({"fov_y = 40.0": "fov_y = 40.0\nzoom = 2.0"}), ("camera.zoom",)),
     Bad("unknown-table.toml", _scene(add="[extra]\nx = 1\n"), ("unknown key extra",)),
     Bad("unknown-light-key.toml", _scene({"intensity = 1.0": "intensity = 1.0\ncolour = 1.0"}),
         ("lights[0].colour",)),
@@ -277,8 +282,6 @@ SCENES = [
     Bad("mesh-nan.toml", _scene({'path = "good.obj"': 'path = "nan.obj"'}), ("finite",)),
     Bad("mesh-truncated.toml", _scene({'path = "good.obj"': 'path = "truncated.ply"'}), UNREADABLE),
 ]
-SCENES[SCENES.index(next(b for b in SCENES if b.name == "unknown-camera-key.toml"))] = Bad(
-    "unknown-camera-key.toml", _scene({"fov_y = 40.0": "fov_y = 40.0\nzoom = 2.0"}), ("camera.zoom",))
 
 
 def make_corpus(folder: pathlib.Path) -> pathlib.Path:
@@ -290,7 +293,7 @@ def make_corpus(folder: pathlib.Path) -> pathlib.Path:
 
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "good.obj").write_bytes(trimesh.exchange.obj.export_obj(_ico(), include_normals=False).encode())
+    (folder / "good.obj").write_text(good_mesh_text())
     (folder / "good.toml").write_text(good_scene_text())
     loaded = dp.load_scene(folder / "good.toml")
     target = np.asarray(dp.render(loaded.scene, loaded.material))

@@ -1,0 +1,349 @@
+"""`diffphong stability`: where the methods fail, measured; writes docs/stability.md and its charts.
+
+Eight studies, each pinned by a test (named in the report): the basin of convergence of every
+solver, no highlight / rs = 0, ambient-diffuse confounding, Gouraud on coarse meshes, float32
+against float64, noise and interval calibration, LDR saturation, and Phong/Blinn mismatch.
+"""
+
+import argparse
+import csv
+import pathlib
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "meshes"
+TRUTH = dict(ra=0.25, rd=0.6, rs=0.45, h=25.0)
+SOLVERS = ("lm", "dogleg", "gauss-newton", "bfgs", "varpro")
+
+
+def _scene(mesh, size, eye=(0.6, 1.0, 2.8), lights=None):
+    import diffphong as dp
+
+    cam = dp.Camera.look_at(eye, (0.0, 0.0, 0.0), fov_y=50.0, width=size, height=size)
+    pos, inten = lights or ([[2.0, 2.0, 3.0], [-3.0, 0.7, 1.3]], [[1.0, 0.85, 0.7], [0.25, 0.35, 0.6]])
+    return dp.Scene(mesh, cam, dp.PointLights(np.array(pos), np.array(inten)), (0.15, 0.15, 0.2))
+
+
+def _err(params: dict, truth: dict) -> float:
+    return max(abs(params[k] - v) / abs(v) for k, v in truth.items() if k in params)
+
+
+def _meshes(quick: bool):
+    import diffphong as dp
+
+    out = [("sphere", dp.load_mesh(ROOT / "data" / "meshes" / "sphere.obj"))]
+    if not quick and (SHARED / "spot.obj").exists():
+        out.append(("spot", dp.load_mesh(SHARED / "spot.obj").normalized()))
+    return out
+
+
+def basin(quick: bool, rows: list, report: list, charts):
+    import diffphong as dp
+    import fitting
+
+    n = 5 if quick else 9
+    grids = {"rs x h": (np.geomspace(0.01, 3.0, n), np.geomspace(1.0, 1000.0, n)),
+             "ra x rd": (np.geomspace(0.01, 3.0, n), np.geomspace(0.01, 3.0, n))}
+    size = 32 if quick else 48
+    table = []
+    for mesh_name, mesh in _meshes(quick):
+        scene = _scene(mesh, size)
+        target = np.asarray(dp.render(scene, dp.Material(**TRUTH)))
+        for grid_name, (xs, ys) in grids.items():
+            for solver in SOLVERS:
+                status = np.zeros((n, n), int)  # 0 converged, 1 wrong minimum, 2 failed
+                for i, y in enumerate(ys):
+                    for j, x in enumerate(xs):
+                        init = dict(ra=0.5, rd=0.5, rs=x, h=y) if grid_name == "rs x h" else dict(ra=x, rd=y, rs=0.5, h=10.0)
+                        r = fitting.fit(target, scene, solver=solver, init=init)
+                        e = _err(r.params, TRUTH) if r.success else np.inf
+                        status[i, j] = 0 if e < 1e-4 else (1 if r.success else 2)
+                        rows.append(dict(study="basin", mesh=mesh_name, grid=grid_name, solver=solver, x=x, y=y,
+                                         status=["converged", "wrong minimum", "failed"][status[i, j]], error=e))
+                table.append((mesh_name, grid_name, solver, *(np.mean(status == s) for s in range(3))))
+                charts.setdefault("basin", []).append((f"{mesh_name} {grid_name} {solver}", xs, ys, status))
+    rng = np.random.default_rng(0)
+    trials, ok = (20 if quick else 100), 0
+    sphere = _meshes(True)[0][1]
+    for _ in range(trials):
+        theta, phi = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.7)
+        eye = 3.0 * np.array([np.cos(phi) * np.sin(theta), np.sin(phi), np.cos(phi) * np.cos(theta)])
+        scene = _scene(sphere, 32, eye=eye, lights=([eye + rng.normal(0, 1.2, 3), eye + rng.normal(0, 1.2, 3)], [1.0, 0.4]))
+        truth = dict(ra=rng.uniform(0.1, 0.4), rd=rng.uniform(0.3, 0.8), rs=rng.uniform(0.2, 0.8), h=float(np.exp(rng.uniform(0, np.log(200)))))
+        r = fitting.fit(np.asarray(dp.render(scene, dp.Material(**truth))), scene)
+        ok += r.success and _err(r.params, truth) < 1e-6
+    report.append("## 1. Basin of convergence\n\nShare of a grid of starts (log-spaced, ra, rd = 0.5 for the rs x h grid; "
+                  "rs = 0.5, h = 10 for the ra x rd grid) that converged to the truth (1e-4), stopped at a wrong "
+                  "minimum, or failed; noise-free gray target, truth ra 0.25, rd 0.6, rs 0.45, h 25.\n\n"
+                  "| mesh | grid | solver | converged | wrong minimum | failed |\n|---|---|---|---|---|---|")
+    report += [f"| {m} | {g} | {s} | {a:.0%} | {b:.0%} | {c:.0%} |" for m, g, s, a, b, c in table]
+    report.append(f"\nThe default (data-driven) start recovered {ok}/{trials} random sphere scenes to 1e-6 "
+                  "(tests/test_stability.py::test_default_start_succeeds_on_random_scenes).\n\n![basins](stability-basin.png)\n")
+
+
+def gouraud_bias(quick: bool, rows: list, report: list, charts):
+    import trimesh
+
+    import diffphong as dp
+    import fitting
+
+    truth = dict(ra=0.2, rd=0.6, rs=0.5, h=40.0)
+    lines = ["## 4. Gouraud on coarse meshes\n\nTarget: Phong-shaded icospheres (the truth); fitted with Gouraud and with "
+             "Phong shading. Relative error of h, and whether the fitter warned that the model, not the noise, "
+             "dominates (tests/test_select.py::test_gouraud_mismatch_is_reported_and_auto_shading_fixes_it).\n",
+             "| faces | gouraud: h error | warned | phong: h error | warned |", "|---|---|---|---|---|"]
+    series = {"gouraud": [], "phong": []}
+    faces = []
+    for sub in range(0, 4 if quick else 6):
+        ico = trimesh.creation.icosphere(subdivisions=sub)
+        scene = _scene(dp.Mesh(ico.vertices, ico.faces), 48)
+        target = np.asarray(dp.render(scene, dp.Material(**truth), shading="phong"))
+        cells = []
+        for shading in ("gouraud", "phong"):
+            r = fitting.fit(target, scene, shading=shading)
+            e = abs(r.params["h"] - truth["h"]) / truth["h"]
+            series[shading].append(max(e, 1e-16))
+            cells += [f"{e:.2e}", "yes" if r.warnings else "no"]
+            rows.append(dict(study="gouraud", faces=len(ico.faces), shading=shading, h_error=e, warned=bool(r.warnings)))
+        faces.append(len(ico.faces))
+        lines.append(f"| {len(ico.faces)} | " + " | ".join(cells) + " |")
+    charts["gouraud"] = (faces, series)
+    report += lines + ["\n![gouraud bias](stability-gouraud.png)\n"]
+
+
+def precision(quick: bool, rows: list, report: list, charts):
+    import jax
+    import jax.numpy as jnp
+
+    import diffphong as dp
+    import fitting
+
+    mesh = _meshes(True)[0][1]
+    hs = [1.0, 10.0, 100.0, 1000.0] if quick else [1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0]
+    series = {"float64": [], "float32": []}
+    lines = ["## 5. Precision\n\nNoise-free targets, gray model, max relative parameter error "
+             "(tests/test_fit.py::test_float32_fit).\n", "| h | float64 | float32 |", "|---|---|---|"]
+    for h in hs:
+        truth = dict(TRUTH, h=h)
+        cells = []
+        for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
+            scene = jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, _scene(mesh, 48))
+            target = np.asarray(dp.render(scene, jax.tree.map(lambda x: x.astype(dtype), dp.Material(**truth))))
+            r = fitting.fit(target, scene)
+            e = _err(r.params, truth) if r.success else np.inf
+            series[name].append(max(e, 1e-17))
+            cells.append(f"{e:.1e}" + ("" if r.success else " (failed)"))
+            rows.append(dict(study="precision", h=h, dtype=name, error=e, success=r.success))
+        lines.append(f"| {h:g} | " + " | ".join(cells) + " |")
+    charts["precision"] = (hs, series)
+    report += lines + ["\n![precision](stability-precision.png)\n"]
+
+
+def noise(quick: bool, rows: list, report: list, charts):
+    import diffphong as dp
+    import fitting
+
+    mesh = _meshes(True)[0][1]
+    scene = _scene(mesh, 48)
+    target = np.asarray(dp.render(scene, dp.Material(**TRUTH)))
+    rng = np.random.default_rng(1)
+    levels = [0.001, 0.01, 0.1] if quick else [0.001, 0.003, 0.01, 0.03, 0.1]
+    trials = 5 if quick else 30
+    lines = ["## 6. Noise and calibration\n\nGaussian noise, sigma relative to the peak; median of the max relative "
+             f"error over {trials} trials and the coverage of the reported 95% intervals over all parameters "
+             "(tests/test_fit.py::test_intervals_are_calibrated_over_fifty_trials).\n",
+             "| noise | median max error | 95% coverage |", "|---|---|---|"]
+    med, cov = [], []
+    for level in levels:
+        errors, hits, total = [], 0, 0
+        for _ in range(trials):
+            r = fitting.fit(target + level * target.max() * rng.standard_normal(target.shape), scene)
+            errors.append(_err(r.params, TRUTH))
+            for k, v in TRUTH.items():
+                hits += abs(r.params[k] - v) <= 1.96 * r.stderr[k]
+                total += 1
+        med.append(float(np.median(errors)))
+        cov.append(hits / total)
+        rows.append(dict(study="noise", noise=level, median_error=med[-1], coverage=cov[-1]))
+        lines.append(f"| {level:g} | {med[-1]:.2e} | {cov[-1]:.0%} |")
+    charts["noise"] = (levels, med, cov)
+    report += lines + ["\n![noise](stability-noise.png)\n"]
+
+
+def saturation(quick: bool, rows: list, report: list, charts):
+    import diffphong as dp
+    import fitting
+
+    mesh = _meshes(True)[0][1]
+    base = _scene(mesh, 48)
+    lines = ["## 7. LDR saturation\n\nThe lights are made brighter until part of the object clips in an 8-bit PNG; "
+             "fitted from the file (saturated pixels masked automatically) and from the same decoded pixels with no mask "
+             "(tests/test_fit.py::test_saturated_ldr_target_is_recovered_with_the_automatic_mask).\n",
+             "| light scale | saturated pixels | error, masked | error, not masked |", "|---|---|---|---|"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for scale in [0.8, 1.2, 1.6, 2.4]:
+            scene = dp.Scene(base.mesh, base.camera, dp.PointLights(base.lights.position, base.lights.intensity * scale), base.ambient)
+            path = dp.write_image(pathlib.Path(tmp) / f"t{scale}.png", np.asarray(dp.render(scene, dp.Material(**TRUTH))))
+            masked = fitting.fit(path, scene)
+            plain = fitting.fit(dp.read_image(path).astype(np.float64), scene)
+            e1, e2 = _err(masked.params, TRUTH), _err(plain.params, TRUTH)
+            rows.append(dict(study="saturation", scale=scale, saturated=masked.masked_saturated, masked=e1, unmasked=e2))
+            lines.append(f"| {scale} | {masked.masked_saturated} | {e1:.2e} | {e2:.2e} |")
+    report += lines + ["\nBelow saturation both are limited by the 8-bit quantisation; above it, the unmasked fit is biased.\n"]
+
+
+def mismatch(quick: bool, rows: list, report: list, charts):
+    import diffphong as dp
+    import fitting
+
+    mesh = _meshes(True)[0][1]
+    scene = _scene(mesh, 48)
+    rng = np.random.default_rng(2)
+    lines = ["## 8. Phong / Blinn mismatch\n\n1% noise. The bias when the specular form is wrong, and what "
+             "`specular=\"auto\"` picks (tests/test_select.py::test_specular_form_is_selected).\n",
+             "| target | fitted with | rs error | h error | warned | auto picks |", "|---|---|---|---|---|---|"]
+    for truth_form in ("phong", "blinn"):
+        t = np.asarray(dp.render(scene, dp.Material(**TRUTH), specular=truth_form))
+        t = t + 0.01 * t.max() * rng.standard_normal(t.shape)
+        auto = fitting.fit(t, scene, specular="auto").options["specular"]
+        for form in ("phong", "blinn"):
+            r = fitting.fit(t, scene, specular=form)
+            es, eh = (abs(r.params[k] - TRUTH[k]) / TRUTH[k] for k in ("rs", "h"))
+            rows.append(dict(study="mismatch", target=truth_form, fitted=form, rs_error=es, h_error=eh, auto=auto))
+            lines.append(f"| {truth_form} | {form} | {es:.2e} | {eh:.2e} | {'yes' if r.warnings else 'no'} | {auto} |")
+    report += lines + [""]
+
+
+def identifiability(quick: bool, rows: list, report: list, charts):
+    import diffphong as dp
+    import fitting
+
+    mesh = _meshes(True)[0][1]
+    scene = _scene(mesh, 48)
+    rng = np.random.default_rng(3)
+    lines = ["## 2-3. No highlight, rs = 0, confounded ambient and diffuse\n\n"
+             "(tests/test_fit.py::test_rs_zero_flags_h_not_identifiable, "
+             "test_joint_views_pin_down_what_one_view_cannot, test_confounded_ambient_and_diffuse_are_flagged)\n",
+             "| case | ra | rd | rs | h | condition number |", "|---|---|---|---|---|---|"]
+
+    def cell(r, k):
+        if k not in r.params:
+            return "-"
+        return f"{r.params[k]:.3g} ± {r.stderr[k]:.2g}" if r.identifiable[k] else f"{r.params[k]:.3g}: *{r.reasons[k]}*"
+
+    t = np.asarray(dp.render(scene, dp.Material(0.25, 0.6, 0.0, 25.0)))
+    cases = [("rs = 0, 1% noise", fitting.fit(t + 0.01 * t.max() * rng.standard_normal(t.shape), scene))]
+    behind = _scene(mesh, 48, lights=([[0.0, 0.5, -3.0]], [1.0]))
+    t = np.asarray(dp.render(behind, dp.Material(**TRUTH)))
+    cases.append(("light behind: no highlight", fitting.fit(t + 0.002 * rng.standard_normal(t.shape), behind)))
+    v = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
+    plane = dp.Scene(dp.Mesh(v, np.array([[0, 1, 2], [0, 2, 3]])),
+                     dp.Camera.orthographic((0, 0, 3), (0, 0, 0), ortho_height=3.0, width=24, height=24),
+                     dp.PointLights([[0.0, 0.0, 1e6]], [1.0]), 0.2)
+    t = np.asarray(dp.render(plane, dp.Material(0.3, 0.5)))
+    cases.append(("plane, constant N.L (diffuse model)", fitting.fit(t + 0.001 * rng.standard_normal(t.shape), plane, model="diffuse")))
+    for name, r in cases:
+        lines.append(f"| {name} | " + " | ".join(cell(r, k) for k in ("ra", "rd", "rs", "h")) + f" | {r.condition_number:.3g} |")
+        rows.append(dict(study="identifiability", case=name, **{f"id_{k}": v for k, v in r.identifiable.items()}))
+    report += lines + [""]
+
+
+def _charts(charts, out: pathlib.Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    if "basin" in charts:
+        panels = charts["basin"]
+        cols = len(SOLVERS)
+        rows = len(panels) // cols
+        fig, axes = plt.subplots(rows, cols, figsize=(2.0 * cols, 2.0 * rows), squeeze=False)
+        cmap = ListedColormap(["#4c9a2a", "#e6b422", "#c0392b"])
+        for ax, (title, xs, ys, status) in zip(axes.ravel(), panels):
+            ax.imshow(status, cmap=cmap, vmin=0, vmax=2, origin="lower")
+            ax.set_title(title, fontsize=6)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        fig.suptitle("green: converged, yellow: wrong minimum, red: failed", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "stability-basin.png", dpi=80)
+        plt.close(fig)
+    if "gouraud" in charts:
+        faces, series = charts["gouraud"]
+        fig, ax = plt.subplots(figsize=(4.5, 3))
+        for k, v in series.items():
+            ax.loglog(faces, v, "o-", label=f"fitted with {k} shading")
+        ax.set_xlabel("faces (icosphere)")
+        ax.set_ylabel("relative error of h")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "stability-gouraud.png", dpi=90)
+        plt.close(fig)
+    if "precision" in charts:
+        hs, series = charts["precision"]
+        fig, ax = plt.subplots(figsize=(4.5, 3))
+        for k, v in series.items():
+            ax.loglog(hs, v, "o-", label=k)
+        ax.set_xlabel("h")
+        ax.set_ylabel("max relative error")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "stability-precision.png", dpi=90)
+        plt.close(fig)
+    if "noise" in charts:
+        levels, med, cov = charts["noise"]
+        fig, ax = plt.subplots(figsize=(4.5, 3))
+        ax.loglog(levels, med, "o-", label="median max relative error")
+        ax.set_xlabel("noise sigma / peak")
+        ax2 = ax.twinx()
+        ax2.semilogx(levels, cov, "s--", color="gray", label="95% coverage")
+        ax2.set_ylim(0, 1.05)
+        ax.legend(fontsize=7, loc="upper left")
+        ax2.legend(fontsize=7, loc="lower right")
+        fig.tight_layout()
+        fig.savefig(out / "stability-noise.png", dpi=90)
+        plt.close(fig)
+
+
+STUDIES = (basin, identifiability, gouraud_bias, precision, noise, saturation, mismatch)
+
+
+def run(out: pathlib.Path, quick: bool) -> pathlib.Path:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, report, charts = [], [], {}
+    start = time.perf_counter()
+    for study in STUDIES:
+        t = time.perf_counter()
+        study(quick, rows, report, charts)
+        print(f"{study.__name__}: {time.perf_counter() - t:.1f} s", flush=True)
+    _charts(charts, out)
+    keys = sorted({k for r in rows for k in r})
+    with open(out / "stability.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    head = ["# Where methods fail: stability of the fit", "",
+            f"Made by `diffphong stability{' --quick' if quick else ''} --out {out}` in {time.perf_counter() - start:.0f} s "
+            "(float64 unless stated; sphere = data/meshes/sphere.obj, Spot from ../shared/meshes; 2 coloured lights). "
+            "Raw numbers: stability.csv.", ""]
+    path = out / "stability.md"
+    path.write_text("\n".join(head + report) + "\n")
+    return path
+
+
+def _arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true", help="smaller grids and fewer trials (about a minute)")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"), help="output folder")
+
+
+def _run(args: argparse.Namespace) -> int:
+    print(f"wrote {run(args.out, args.quick)}")
+    return 0
