@@ -306,13 +306,7 @@ def _c_stderr_silenced():
     global _stderr_users, _stderr_saved
     with _stderr_lock:
         if _stderr_users == 0:
-            try:
-                saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-                os.dup2(null, 2)
-                os.close(null)
-                _stderr_saved = saved
-            except OSError:
-                _stderr_saved = None
+            _stderr_saved = _redirect_stderr_to_null()
         _stderr_users += 1
     try:
         yield
@@ -323,6 +317,24 @@ def _c_stderr_silenced():
                 os.dup2(_stderr_saved, 2)
                 os.close(_stderr_saved)
                 _stderr_saved = None
+
+
+def _redirect_stderr_to_null() -> int | None:
+    """Point descriptor 2 at the null device; return a duplicate of the old one (None if impossible)."""
+    try:
+        saved = os.dup(2)
+    except OSError:
+        return None
+    try:
+        null = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(null, 2)
+        finally:
+            os.close(null)
+    except OSError:
+        os.close(saved)
+        return None
+    return saved
 
 
 def _oiio_message(message: str) -> str:

@@ -474,9 +474,10 @@ def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mes
         )
     if not path.is_file():
         raise MeshError(f"{path}: no such file")
-    options = {"skip_materials": True} if ext == ".obj" else {}
+    options = {}
     if ext == ".obj":
         _check_obj_zero_index(path)
+        options = {"skip_materials": True}
     try:
         scene = trimesh.load_scene(str(path), file_type=ext[1:], process=False, **options)
     except Exception as e:

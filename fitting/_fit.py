@@ -48,14 +48,15 @@ def _robust(r, loss: str, scale):
 
 def _solver(cfg: _Config, atol, verbose):
     kw = dict(rtol=cfg.rtol, atol=atol, verbose=verbose)
+    # Steps solve with the normal equations: J^T J is k x k (k <= 10) and costs one pass over
+    # the m residuals, where a QR or SVD of the m x k Jacobian costs 15-30 times more. SVD of
+    # the small matrix keeps rank-deficient steps (h has no effect when rs = 0) finite.
     if cfg.solver in ("lm", "varpro"):
-        return optx.LevenbergMarquardt(**kw)
-    # A parameter with no effect (h when rs = 0) makes the Jacobian rank-deficient; the
-    # Gauss-Newton steps of dogleg and gauss-newton then need a solver that accepts that (SVD).
+        return optx.LevenbergMarquardt(**kw, linear_solver=lx.Normal(lx.Cholesky()))
     if cfg.solver == "dogleg":
-        return optx.Dogleg(**kw, linear_solver=lx.AutoLinearSolver(well_posed=False))
+        return optx.Dogleg(**kw, linear_solver=lx.Normal(lx.SVD()))
     if cfg.solver == "gauss-newton":
-        return optx.GaussNewton(**kw, linear_solver=lx.AutoLinearSolver(well_posed=False))
+        return optx.GaussNewton(**kw, linear_solver=lx.Normal(lx.SVD()))
     return optx.BFGS(**kw)
 
 

@@ -10,6 +10,7 @@ inverse `softplus^-1(z) = z + log(-expm1(-z))` is exact and finite for large `z`
 """
 
 from dataclasses import dataclass
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -107,13 +108,42 @@ def specular_sum(terms: Terms, h) -> jax.Array:
     return jnp.einsum("pjc,pj->pc", terms.coef, dp.safe_pow(terms.base, h))
 
 
+def _columns(model: Model, terms: Terms, h):
+    """`S(h)` and `dS/dh = sum_j C_j B_j^h ln B_j` in one pass over the specular terms."""
+    positive = terms.base > 0
+    log_base = jnp.log(jnp.where(positive, terms.base, 1))
+    power = jnp.where(positive, jnp.exp(h * log_base), 0)
+    return jnp.einsum("pjc,pj->pc", terms.coef, power), jnp.einsum("pjc,pj->pc", terms.coef, power * log_base)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0,))
 def predict(model: Model, terms: Terms, theta: jax.Array) -> jax.Array:
-    """The model image `(P, 3)` at physical parameters `theta`."""
+    """The model image `(P, 3)` at physical parameters `theta`.
+
+    Its derivative is written out (the Jacobian columns are A, D, S(h) and rs dS/dh), so
+    that a forward-mode Jacobian costs one pass over the pixels plus `k` cheap products,
+    instead of `k` passes through the power. `terms` are data: no derivative flows to them.
+    """
     c = model.coefficients(theta[: model.num_linear])
     image = terms.ambient * c[0][None] + terms.diffuse * c[1][None]
     if model.has_h:
         image = image + specular_sum(terms, theta[-1]) * c[2][None]
     return image
+
+
+@predict.defjvp
+def _predict_jvp(model: Model, primals, tangents):
+    terms, theta = primals
+    _, dtheta = tangents
+    n = model.num_linear
+    c, dc = model.coefficients(theta[:n]), model.coefficients(dtheta[:n])
+    image = terms.ambient * c[0][None] + terms.diffuse * c[1][None]
+    dimage = terms.ambient * dc[0][None] + terms.diffuse * dc[1][None]
+    if model.has_h:
+        spec, dspec = _columns(model, terms, theta[-1])
+        image = image + spec * c[2][None]
+        dimage = dimage + spec * dc[2][None] + dspec * (c[2] * dtheta[-1])[None]
+    return image, dimage
 
 
 def softplus(y):

@@ -104,6 +104,12 @@ def test_bad_scene(corpus, tmp_path, capfd, bad):
     assert not out.exists()
 
 
+def test_huge_size_flags_are_refused(corpus, tmp_path, capfd):
+    out = tmp_path / "out.exr"
+    assert main(["render", str(corpus / "good.toml"), "-o", str(out), "--width", "100000", "--height", "100000"]) == 2
+    assert "--width/--height" in one_error_line(capfd) and not out.exists()
+
+
 def test_debug_shows_the_traceback(corpus):
     bad = corpus / "truncated.png"
     with pytest.raises(dp.ImageError, match="truncated.png"):

@@ -111,8 +111,9 @@ MESHES = [
     Bad("index-zero.obj", lambda f: TRIANGLE + b"f 0 1 2\n", ("out of range",)),
     Bad("index-zero-normal.obj", lambda f: TRIANGLE + b"vn 0 0 1\nf 1//1 2//1 3//0\n", ("out of range",)),
     Bad("index-too-large.ply", lambda f: PLY_HEADER + b"0 0 0\n1 0 0\n0 1 0\n3 0 1 9\n", ("out of range",)),
-    Bad("nan.obj", lambda f: b"v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", FINITE),
-    Bad("inf.obj", lambda f: b"v 0 0 inf\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", FINITE),
+    # The message quotes the row as the file has it (no NaN made by moving an infinite point).
+    Bad("nan.obj", lambda f: b"v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", ("row 0 = [0.0, 0.0, nan]",)),
+    Bad("inf.obj", lambda f: b"v 0 0 inf\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", ("row 0 = [0.0, 0.0, inf]",)),
     Bad("overflow.obj", lambda f: b"v 0 0 1e400\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", FINITE),
     Bad("nan.ply", lambda f: PLY_HEADER + b"0 0 nan\n1 0 0\n0 1 0\n3 0 1 2\n", FINITE),
     Bad("nan.stl", lambda f: b"solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 nan\nvertex 1 0 0\n"
