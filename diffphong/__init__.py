@@ -39,4 +39,8 @@ from ._shading import (
     shade as shade,
 )
 
+from ._cache import enable_compilation_cache as enable_compilation_cache
+
 __version__ = "0.1.0"
+
+enable_compilation_cache()

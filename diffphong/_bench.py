@@ -53,8 +53,8 @@ LEVELS = {
     "full": Level(
         "full", 10, 2.0, (3, 5, 7, "bunny"), (128, 256, 512, 1024), ("flat", "gouraud", "phong"),
         256, ("lm", "dogleg", "gauss-newton", "bfgs", "varpro"), (1, 2, 4, 8, 16, 32, 64, 128),
-        (64, 128, 256, 512), (64, 256, 512), ("sphere", "spot"), ("gray", "rgb"), ("phong", "gouraud"),
-        ("float64", "float32"), 30.0, True, 256,
+        (64, 128, 256, 512), (64, 256), ("sphere", "spot"), ("gray", "rgb"), ("phong", "gouraud"),
+        ("float64", "float32"), 20.0, True, 256,
     ),
     "quick": Level(
         "quick", 3, 0.5, (3, "bunny"), (256,), ("gouraud", "phong"),
@@ -178,8 +178,11 @@ def _run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     if args.what in ("render", "all"):
         info["mesa"] = _bench_render.run(level, rows, notes)
+        info["render benchmark"] = f"{time.perf_counter() - start:.0f} s"
     if args.what in ("fit", "all"):
+        fit_start = time.perf_counter()
         _bench_fit.run(level, rows, notes)
+        info["fit benchmark"] = f"{time.perf_counter() - fit_start:.0f} s"
     info["seconds"] = time.perf_counter() - start
     info["level"] = level.name
     write_csv(rows, out / "benchmarks.csv")

@@ -91,15 +91,17 @@ class Problem:
                 "shading": self.shading, "dtype": self.dtype, **kw}
 
 
-def ours(p: Problem, solver: str, max_steps: int, repeats: int, init=INIT) -> dict:
-    """Fit `repeats + 1` times (the first compiles); median solve time, excluding the shared setup."""
+def ours(p: Problem, solver: str, max_steps: int, repeats: int, init=INIT, budget_s: float = 2.0) -> dict:
+    """Fit once to compile, then up to `repeats` times (fewer past `budget_s`); median solve time, setup apart."""
     import diffphong as dp
     import fitting
 
     kw = dict(p.options, solver=solver, max_steps=max_steps, throw=False,
               init=None if init is None else dp.Material(**init))
     first = fitting.fit(p.target, p.scene, **kw)
-    runs = [fitting.fit(p.target, p.scene, **kw) for _ in range(repeats)]
+    runs: list = []
+    while len(runs) < repeats and (len(runs) < 1 or sum(r.run_seconds + r.setup_seconds for r in runs) < budget_s):
+        runs.append(fitting.fit(p.target, p.scene, **kw))
     times = [r.run_seconds for r in runs]
     return dict(
         method=solver, budget=max_steps, steps=first.num_steps, success=first.success,
@@ -319,7 +321,7 @@ def matrix(level: Level, rows: list[dict], notes: list[str], progress: Progress)
                 for shading in level.matrix_shadings:
                     for dtype in level.matrix_dtypes:
                         p = Problem(mesh, size, model, shading, dtype)
-                        r = ours(p, "lm", 256, min(level.repeats, 3), init=None)
+                        r = ours(p, "lm", 256, min(level.repeats, 3), init=None, budget_s=level.budget_s)
                         rows.append(p.row(**dict(r, bench="fit-matrix")))
                         progress.step(f"{mesh} {size} {model} {shading} {dtype}")
 
@@ -360,6 +362,15 @@ def bandwidth(level: Level, rows: list[dict]) -> None:
 _CHILD = """
 import json, resource, sys, time
 t0 = time.perf_counter()
+def peak_kb():
+    # VmHWM starts afresh at exec; ru_maxrss would inherit the parent's peak across fork.
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 import numpy as np, jax
 jax.config.update("jax_enable_x64", True)
 import diffphong as dp, fitting
@@ -367,13 +378,13 @@ from diffphong._bench_fit import default_scene
 t1 = time.perf_counter()
 size, model = int(sys.argv[2]), sys.argv[3]
 scene, target = default_scene(size), np.load(sys.argv[1])
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+before = peak_kb()
 t2 = time.perf_counter()
 r = fitting.fit(target, scene, shading="phong", model=model)
 t3 = time.perf_counter()
 print(json.dumps(dict(import_s=t1 - t0, fit_s=t3 - t2, compile_s=r.compile_seconds, run_s=r.run_seconds,
     setup_s=r.setup_seconds, success=r.success, steps=r.num_steps,
-    rss_before_kb=before, rss_peak_kb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)))
+    rss_before_kb=before, rss_peak_kb=peak_kb())))
 """
 
 

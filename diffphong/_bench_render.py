@@ -11,7 +11,9 @@ import numpy as np
 
 from ._bench import SHARED, Level, Progress, measure
 
-CHECK_TOLERANCE = 1e-5
+CHECK_TOLERANCE = 1e-5  # Gouraud + Blinn against fixed-function OpenGL (the check)
+# Phong against the GLSL shader, both float32: x^h multiplies the relative rounding of the base by h.
+PHONG_TOLERANCE = 5e-5
 SPECULAR = {"flat": "blinn", "gouraud": "blinn", "phong": "phong"}
 LIGHTS = ([[2.0, 2.0, 3.0], [-3.0, 1.0, 1.0]], [[0.8, 0.7, 0.6], [0.3, 0.35, 0.5]])
 MATERIAL = (0.2, (0.6, 0.5, 0.3), 0.4, 30.0)
@@ -103,6 +105,7 @@ def run(level: Level, rows: list[dict], notes: list[str]) -> str | None:
 
 
 def _check(base: dict, shading: str, specular: str, ours: np.ndarray, theirs: np.ndarray, face_id: np.ndarray) -> dict:
+    tol = CHECK_TOLERANCE if shading == "gouraud" else PHONG_TOLERANCE
     inner = interior(face_id)
     diff = np.abs(ours.astype(np.float64) - theirs.astype(np.float64)).max(axis=-1)
     covered_ours, covered_gl = face_id >= 0, theirs.max(axis=-1) > 0
@@ -111,5 +114,5 @@ def _check(base: dict, shading: str, specular: str, ours: np.ndarray, theirs: np
         base, bench="check", method="diffphong vs opengl", shading=shading, specular=specular,
         interior_pixels=int(inner.sum()), max_abs_diff=worst,
         coverage_mismatch=int(np.sum(covered_ours != covered_gl)),
-        passed=bool(inner.any() and worst <= CHECK_TOLERANCE) if inner.any() else None,
+        tolerance=tol, passed=bool(worst <= tol) if inner.any() else None,
     )

@@ -6,7 +6,7 @@ import pathlib
 import numpy as np
 
 from ._bench_fit import TARGETS, first_below
-from ._bench_render import CHECK_TOLERANCE
+from ._bench_render import CHECK_TOLERANCE, PHONG_TOLERANCE
 
 CHARTS = ("render-triangles.png", "render-pixels.png", "fit-front.png", "fit-sizes.png")
 COLOURS = {"lm": "C0", "dogleg": "C1", "gauss-newton": "C2", "bfgs": "C3", "varpro": "C4", "scipy-trf": "C7", "adam": "C5"}
@@ -75,15 +75,18 @@ def goals(rows) -> list[tuple[str, str, str]]:
             text = ", ".join(f"{s} {k:.2f}" for s, k in slopes)
             out.append(("Phong render cost linear (or better) in pixels (log-log slope <= 1, from 256²)", text,
                         "met" if all(k <= 1.1 for _, k in slopes) else "not met"))
-    checks = _sel(rows, bench="check")
-    if checks:
+    for shading, label in (("gouraud", f"Gouraud+Blinn agrees with fixed-function OpenGL on interior pixels to {CHECK_TOLERANCE:g}"),
+                           ("phong", f"(extra) Phong agrees with a GLSL shader of the same model to {PHONG_TOLERANCE:g}, float32")):
+        checks = _sel(rows, bench="check", shading=shading)
+        if not checks:
+            continue
         done = [c for c in checks if c["passed"] is not None]
         worst = max((c["max_abs_diff"] for c in done), default=float("nan"))
         bad = [c for c in done if not c["passed"]]
         out.append((
-            f"Gouraud+Blinn (and Phong vs GLSL) agree with OpenGL on interior pixels to {CHECK_TOLERANCE:g}",
+            label,
             f"{len(done) - len(bad)} of {len(done)} cases pass; worst {worst:.2g}"
-            + (f"; {len(checks) - len(done)} cases without interior pixels" if len(done) < len(checks) else ""),
+            + (f"; {len(checks) - len(done)} cases have no interior pixel (triangles under ~3 px)" if len(done) < len(checks) else ""),
             "met" if done and not bad else "not met",
         ))
     fits = _sel(rows, bench="fit")
@@ -162,7 +165,8 @@ def _render_tables(rows) -> list[str]:
     checks = _sel(rows, bench="check")
     if checks:
         out += ["### Agreement with OpenGL", "",
-                f"Interior pixels: covered pixels whose 3x3 neighbourhood shows one face in our rasterizer. Tolerance {CHECK_TOLERANCE:g}.", ""]
+                f"Interior pixels: covered pixels whose 3x3 neighbourhood shows one face in our rasterizer. Tolerance {CHECK_TOLERANCE:g} "
+                f"(Gouraud + Blinn, the issue's check), {PHONG_TOLERANCE:g} (Phong vs GLSL: both float32, and x^h scales the base's rounding by h).", ""]
         body = [[c["scene"], f"{c['size']}²", c["shading"], c["specular"], c["interior_pixels"],
                  f"{c['max_abs_diff']:.2g}" if math.isfinite(c["max_abs_diff"]) else "—", c["coverage_mismatch"],
                  {True: "pass", False: "FAIL", None: "n/a"}[c["passed"]]] for c in checks]
@@ -252,7 +256,7 @@ def _process_tables(rows) -> list[str]:
     if mem:
         out += ["## Memory", "",
                 f"Peak resident memory of a fresh process fitting a 1024² rgb target (phong, float64, default options): "
-                f"**{mem['rss_peak_kb'] / 1024:.0f} MiB** (ru_maxrss), of which {mem['rss_before_kb'] / 1024:.0f} MiB before the fit "
+                f"**{mem['rss_peak_kb'] / 1024:.0f} MiB** (VmHWM), of which {mem['rss_before_kb'] / 1024:.0f} MiB before the fit "
                 f"(interpreter, jax, the target); the fit call took {mem['fit_s']:.1f} s ({mem['steps']} steps).", ""]
     return out
 
