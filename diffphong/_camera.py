@@ -10,6 +10,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ._errors import CameraError, check_option
 
 PROJECTIONS = ("perspective", "orthographic")
+MAX_PIXELS = 2**28
 
 
 def _as_float(x, dtype=None) -> Array:
@@ -83,6 +84,8 @@ class Camera(eqx.Module):
         for name, n in (("width", width), ("height", height)):
             if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
                 raise CameraError(f"image {name} must be a positive integer, got {n!r}")
+        if int(width) * int(height) > MAX_PIXELS:
+            raise CameraError(f"image size {width}x{height} exceeds {MAX_PIXELS} pixels (int32 pixel indices)")
         eye, target, up = (_as_float(v) for v in (eye, target, up))
         for name, v in (("eye", eye), ("target", target), ("up", up)):
             if v.shape != (3,):

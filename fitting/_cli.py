@@ -61,7 +61,10 @@ def _fit(args: argparse.Namespace) -> int:
     loaded = [dp.load_scene(s) for s in args.scene]
     inputs = [*args.targets, *args.scene, *(args.mask or []), *(s.mesh_path for s in loaded)]
     outs = _outputs(args.render, len(args.targets))
-    for out in [*outs, *([args.json] if args.json else [])]:
+    written = [*outs, *([args.json] if args.json else [])]
+    if len({p.resolve() for p in written}) < len(written):
+        raise DiffPhongError("--json and --render name the same file: give each output its own path")
+    for out in written:
         check_writable_output(out, force=args.force, inputs=inputs)
     if outs:
         from diffphong._image_io import _check_extension

@@ -265,11 +265,14 @@ def fit_problem(
         theta0 = np.asarray(_grid_start(mdl.name, terms, target, weight))
     else:
         theta0 = _check_init(init, mdl)
+        theta0[: mdl.num_linear] /= problem.scale  # the solve sees target / scale
     if loss_scale is None:
         counted = np.abs(np.asarray(target)[np.asarray(weight) > 0])
         loss_scale = max(0.01 * float(np.percentile(counted, 99)), 1e-12)
     elif not loss_scale > 0:
         raise FitError(f"loss_scale must be positive, got {loss_scale}")
+    else:
+        loss_scale = loss_scale / problem.scale
     rng = np.random.default_rng(seed)
     thetas = [theta0] + [_random_start(mdl, theta0, rng) for _ in range(starts - 1)]
     cfg = _Config(mdl.name, solver, loss, float(rtol), max_steps, bool(verbose))

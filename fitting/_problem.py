@@ -39,6 +39,7 @@ class Problem:
     target: jnp.ndarray  # (P, 3)
     weight: jnp.ndarray  # (P, 3)
     num_residuals: int  # residuals with non-zero weight
+    scale: float = 1.0  # `target` is the counted target divided by this power of two
 
     @property
     def rows(self) -> int:
@@ -149,6 +150,11 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
         raise FitError("the target is zero on every pixel that counts: nothing to fit")
     if np.ptp(used) == 0:
         raise FitError("the target is constant on every pixel that counts: the material is not identifiable")
+    # Solve for target / scale, a power of two near its peak (exact in floating point), so
+    # that targets of any magnitude (1e-100 or 1e150) meet the same well-scaled problem; the
+    # linear coefficients scale back exactly.
+    scale = float(2.0 ** np.round(np.log2(np.max(np.abs(used)))))
+    values = values / scale
     n = int(wcat.shape[0])
     rows = _bucket(n)
     pad = ((0, rows - n), (0, 0))
@@ -160,6 +166,7 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
         target=jnp.asarray(np.pad(values, pad), dtype),
         weight=jnp.asarray(np.pad(wcat, pad), dtype),
         num_residuals=int(np.sum(wcat > 0)),
+        scale=scale,
     )
 
 

@@ -215,7 +215,7 @@ def _residual_correlation(rows: np.ndarray, problem) -> float:
         h, w = v.target.shape[:2]
         res = np.full((h * w, 3), np.nan)
         n = v.pixels.size
-        r = rows[start : start + n] - v.target.reshape(-1, 3)[v.pixels]
+        r = rows[start : start + n] * problem.scale - v.target.reshape(-1, 3)[v.pixels]
         res[v.pixels] = np.where(v.weight > 0, r, np.nan)
         start += n
         res = res.reshape(h, w, 3)
@@ -306,6 +306,14 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     with np.errstate(invalid="ignore", divide="ignore"):
         sv = np.linalg.svd(jtj / np.outer(d, d), compute_uv=False) if np.all(d > 0) and finite else np.array([1.0, 0.0])
     cond = float(np.sqrt(sv[0] / sv[-1])) if sv[-1] > 0 else float("inf")
+    warnings = _warnings(theta, model, problem, rss, m) if finite else ()
+    # Everything above is in the units of the solve (target / scale): scale back.
+    n = model.num_linear
+    unit = np.concatenate([np.full(n, problem.scale), np.ones(k - n)])
+    theta, stderr = theta * unit, stderr * unit
+    rmse = float(np.sqrt(rss / max(m, 1)) * problem.scale)
+    with np.errstate(over="ignore"):  # a loss of 1e200-sized targets leaves float64: inf
+        loss = float(np.float64(out["loss"]) * np.float64(problem.scale) ** 2)
     material = model.material(np.where(np.isfinite(theta), np.maximum(theta, 0), 0)) if finite else None
     views = problem.views
     return FitResult(
@@ -315,8 +323,8 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         success=success,
         message=message,
         num_steps=int(out["steps"]),
-        loss=float(out["loss"]),
-        rmse=float(np.sqrt(rss / max(m, 1))),
+        loss=loss,
+        rmse=rmse,
         num_residuals=m,
         correlation=corr,
         condition_number=cond,
@@ -332,7 +340,7 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         setup_seconds=setup_seconds,
         _model=model,
         _problem=problem,
-        warnings=_warnings(theta, model, problem, rss, m) if finite else (),
+        warnings=warnings,
     )
 
 

@@ -35,6 +35,11 @@ def bic(rss: float, m: int, k: int) -> float:
     return m * np.log(max(rss, 1e-300) / m) + k * np.log(m)
 
 
+def _bic_of(rmse: float, m: int, k: int) -> float:
+    """`bic` from the rmse (`ln(RSS / m) = 2 ln rmse`), which cannot overflow."""
+    return 2 * m * np.log(max(rmse, 1e-300)) + k * np.log(m)
+
+
 def choose(candidates: list[dict]) -> int:
     """Index of the chosen candidate under the documented rule."""
     ok = [i for i, c in enumerate(candidates) if c["success"]] or list(range(len(candidates)))
@@ -62,7 +67,7 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                 rss = r.rmse**2 * r.num_residuals
                 label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
                 candidates.append(dict(label=label, model=name, shading=sh, specular=sp, k=k, rss=rss,
-                                       bic=bic(rss, r.num_residuals, k), success=r.success, chosen=False))
+                                       bic=_bic_of(r.rmse, r.num_residuals, k), success=r.success, chosen=False))
                 results.append(r)
     chosen = choose(candidates)
     candidates[chosen]["chosen"] = True

@@ -120,12 +120,13 @@ def test_debug_shows_the_traceback(corpus):
 def test_odd_images_are_read_as_rgb_and_fitted(corpus, good, odd):
     info = dp.read_image_info(corpus / odd.name)
     assert info.image.shape == (SIZE, SIZE, 3) and info.image.dtype == np.float32
-    assert np.array_equal(info.image[..., 0], info.image[..., 1]) and np.array_equal(info.image[..., 0], info.image[..., 2])
+    assert np.array_equal(info.image[..., :1].repeat(3, axis=-1), info.image)
     assert info.alpha == ("alpha" in odd.name or "rgba" in odd.name)
     gray = np.load(corpus / "target-gray.npy")
     if info.ldr:  # within half a code value of the sRGB encoding
         tol = 0.6 / (255 if info.bits == 8 else 65535)
-        np.testing.assert_allclose(dp.linear_to_srgb(info.image[..., 0]), np.clip(dp.linear_to_srgb(gray), 0, 1), atol=tol)
+        srgb = np.clip(dp.linear_to_srgb(gray), 0, 1)
+        np.testing.assert_allclose(dp.linear_to_srgb(info.image[..., 0]), srgb, atol=tol)
     else:
         np.testing.assert_allclose(info.image[..., 0], gray, rtol=1e-3 if info.bits == 16 else 1e-6)
 

@@ -199,8 +199,6 @@ def test_a_failed_run_leaves_forced_outputs_untouched(job, capsys):
     assert _snapshot(job) == before
 
 
-@pytest.mark.xfail(strict=True, reason="fitting/_cli.py: --json and --render naming the same file pass the "
-                                       "output checks, then the image silently replaces the JSON")
 def test_fit_refuses_json_and_render_to_the_same_file(job, capsys):
     out = job / "out.exr"
     code = main(_fit_args(job, "--json", str(out), "--render", str(out)))

@@ -247,12 +247,14 @@ def test_shadings_agree_on_a_plane_under_a_distant_light(case, data):
     normal /= np.linalg.norm(normal)
     # The camera on either side, at most 70 degrees from the normal; the light anywhere, 1e8 away.
     side = data.draw(st.sampled_from([1.0, -1.0]))
-    tilt = rng.standard_normal(3)
-    view = side * normal + np.tan(np.deg2rad(rng.uniform(0, 70))) * np.cross(normal, tilt) / np.linalg.norm(np.cross(normal, tilt))
-    camera = dp.Camera.orthographic(v.mean(0) + 3 * view / np.linalg.norm(view), v.mean(0),
-                                    up=np.cross(view, np.cross(normal, tilt)), ortho_height=1.5, width=SIZE, height=SIZE)
+    across = np.cross(normal, rng.standard_normal(3))
+    across /= np.linalg.norm(across)
+    view = side * normal + np.tan(np.deg2rad(rng.uniform(0, 70))) * across
+    centre = v.mean(0)
+    camera = dp.Camera.orthographic(centre + 3 * view / np.linalg.norm(view), centre, up=np.cross(view, across),
+                                    ortho_height=1.5, width=SIZE, height=SIZE)
     direction = rng.standard_normal(3)
-    light = dp.PointLights(v.mean(0) + 1e8 * direction / np.linalg.norm(direction), scene.lights.intensity[:1])
+    light = dp.PointLights(centre + 1e8 * direction / np.linalg.norm(direction), scene.lights.intensity[:1])
     lights = dp.PointLights(np.repeat(light.position, NUM_LIGHTS, 0), np.concatenate(
         [light.intensity, np.zeros((NUM_LIGHTS - 1, 3))]))
     flat = dp.Scene(scene.mesh, camera, lights, scene.ambient)
@@ -333,19 +335,14 @@ def test_fit_never_claims_success_with_non_finite_parameters(sphere_scene, kind,
         assert result.material is not None and np.isfinite(result.loss)
 
 
-# Reported to the lead (fitting/ is not this file's to fix); strict, so a fix shows up as XPASS.
+# Targets of extreme magnitude: the fit solves for target / scale (a power of two).
 
-@pytest.mark.xfail(strict=True, raises=np.linalg.LinAlgError,
-                   reason="fitting/_result.py diagnose: np.linalg.svd of an inf J^T J raises once target values "
-                          "pass ~1e154 (their squares overflow)")
 @pytest.mark.parametrize("kind, exponent", [("huge", 154), ("noise-scaled", 200)])
 def test_fit_survives_targets_whose_squares_overflow(sphere_scene, kind, exponent):
     result = _fit_or_refuse(_hostile(sphere_scene, kind, exponent, 0), sphere_scene)
     assert result is None or not result.success or all(np.isfinite(v) for v in result.params.values())
 
 
-@pytest.mark.xfail(strict=True, reason="fitting.fit stops after 2 steps, 'stopped away from a minimum', when "
-                                       "the target's values are below ~1e-5 (a dark but exact render)")
 def test_refitting_a_dark_render_recovers_the_material(sphere_scene):
     truth = dict(ra=0.2e-5, rd=0.6e-5, rs=0.4e-5, h=20.0)
     result = fitting.fit(np.asarray(dp.render(sphere_scene, dp.Material(**truth))), sphere_scene)
@@ -354,8 +351,6 @@ def test_refitting_a_dark_render_recovers_the_material(sphere_scene):
         assert abs(result.params[name] - value) < 1e-5 * value, (name, result.params)
 
 
-@pytest.mark.xfail(strict=True, reason="fitting.fit reports success=True with ra = rd = rs = 1e-8 (1e92 times "
-                                       "times the truth) for a 1e-100-scaled target with 10% inf pixels")
 def test_fit_does_not_claim_success_far_from_the_minimum(sphere_scene):
     target = _hostile(sphere_scene, "some-inf", -100, 0)
     result = fitting.fit(target, sphere_scene)
