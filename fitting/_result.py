@@ -268,8 +268,14 @@ def stationarity(out, model: Model, problem) -> str:
     lower = theta[:n] <= 1e-6 * max(theta[:n].max(), 1e-300)
     if model.has_h:
         lower = np.append(lower, theta[-1] - 1 <= 1e-6)
-    tol = 1e-5 if dtype == np.float64 else 1e-2
-    bad = (cos > tol) & ~(lower & (g > 0))
+    tol, step_tol = (1e-5, 1e-6) if dtype == np.float64 else (1e-2, 1e-3)
+    # A residual not orthogonal to a column only matters if a Gauss-Newton step would still
+    # move that parameter noticeably (a fit stopped a hair short of an exact solution is fine).
+    jtj = np.asarray(out["jtj"], np.float64)
+    safe = np.where(d > 0, d, 1)
+    step = np.linalg.lstsq(jtj / np.outer(safe, safe), g / safe, rcond=1e-10)[0] / safe
+    size = np.maximum(np.abs(theta), 1e-3 * max(np.abs(theta[:n]).max(), 1e-300))
+    bad = (cos > tol) & ~(lower & (g > 0)) & (np.abs(step) > step_tol * size)
     if not bad.any():
         return ""
     i = int(np.argmax(np.where(bad, cos, -1)))
