@@ -166,6 +166,8 @@ def _run(args: argparse.Namespace) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)  # float32 cases pass float32 arrays explicitly
+    # Compile times here must be compiles, not loads from the persistent cache diffphong turns on.
+    jax.config.update("jax_enable_compilation_cache", False)
 
     from . import _bench_fit, _bench_render, _bench_report
 
@@ -173,8 +175,9 @@ def _run(args: argparse.Namespace) -> int:
     out = REPO / "docs" if args.docs else pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
-    notes: list[str] = []
+    notes: list[str] = ["JAX's persistent compilation cache is off in the benchmark process: compile times are compiles."]
     info = machine()
+    load = os.getloadavg()[0]  # other processes on a shared machine skew every time below
     start = time.perf_counter()
     if args.what in ("render", "all"):
         info["mesa"] = _bench_render.run(level, rows, notes)
@@ -184,6 +187,7 @@ def _run(args: argparse.Namespace) -> int:
         _bench_fit.run(level, rows, notes)
         info["fit benchmark"] = f"{time.perf_counter() - fit_start:.0f} s"
     info["seconds"] = time.perf_counter() - start
+    info["load average (1 min) at start, end"] = f"{load:.1f}, {os.getloadavg()[0]:.1f}"
     info["level"] = level.name
     write_csv(rows, out / "benchmarks.csv")
     summary = _bench_report.write(rows, notes, info, out)

@@ -390,13 +390,12 @@ print(json.dumps(dict(import_s=t1 - t0, fit_s=t3 - t2, compile_s=r.compile_secon
 
 def _child(target_path, size: int, model: str, cache: str | None) -> dict:
     env = dict(os.environ)
-    for key in ("JAX_COMPILATION_CACHE_DIR", "JAX_ENABLE_COMPILATION_CACHE"):
+    for key in ("JAX_COMPILATION_CACHE_DIR", "JAX_ENABLE_COMPILATION_CACHE", "DIFFPHONG_COMPILATION_CACHE", "DIFFPHONG_CACHE_DIR"):
         env.pop(key, None)
     if cache is None:
-        env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
-    else:
-        env.update(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+        env.update(JAX_ENABLE_COMPILATION_CACHE="false", DIFFPHONG_COMPILATION_CACHE="0")
+    else:  # the project's own default cache (diffphong._cache), in a fresh folder
+        env.update(DIFFPHONG_CACHE_DIR=cache)
     start = time.perf_counter()
     done = subprocess.run([sys.executable, "-c", _CHILD, str(target_path), str(size), model], env=env,
                           capture_output=True, text=True, timeout=600)
@@ -413,9 +412,9 @@ def fresh_processes(rows: list[dict], notes: list[str]) -> None:
     import diffphong as dp
     import fitting  # noqa: F401  (the project would enable the cache on import)
 
-    if not jax.config.jax_compilation_cache_dir and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-        notes.append("The project does not enable JAX's persistent compilation cache by default (yet): the "
-                     "'persistent cache' row sets JAX_COMPILATION_CACHE_DIR in the child process.")
+    if not hasattr(dp, "enable_compilation_cache"):
+        notes.append("The project does not enable JAX's persistent compilation cache by default: the "
+                     "'persistent cache' row then runs without one.")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         for size, model in ((256, "gray"), (1024, "rgb")):

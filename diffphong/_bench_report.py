@@ -248,7 +248,8 @@ def _process_tables(rows) -> list[str]:
     if cold:
         out += ["## First fit in a fresh process", "",
                 "`python -c` a script that imports jax, diffphong and fitting, loads a 256² target and fits it (gray, phong). "
-                "With the cache: `JAX_COMPILATION_CACHE_DIR` set in the child, after one run that filled it.", ""]
+                "No cache: `DIFFPHONG_COMPILATION_CACHE=0`. Persistent cache: the project's default (`diffphong._cache`) in a fresh "
+                "`DIFFPHONG_CACHE_DIR`, after one run that filled it.", ""]
         body = [[r["method"], f"{r['import_s']:.2f} s", f"{r['fit_s']:.2f} s", f"{r['compile_s']:.2f} s", f"{r['setup_s']:.2f} s",
                  f"{r['run_s'] * 1e3:.0f} ms", f"{r['process_s']:.2f} s"] for r in cold]
         out += _table(["cache", "imports", "fit call", "of which solve compile", "setup (incl. its compiles)", "solve", "process wall"], body) + [""]

@@ -147,7 +147,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 SUBCOMMANDS: list[Subcommand] = [
     Subcommand("render", "render a TOML scene to an image file", _render_arguments, _render),
-    Subcommand("bench", "time rendering on this machine (medians)", _bench_arguments, _bench),
+    Subcommand("bench", "measure speed and accuracy against peers (OpenGL, scipy, Adam)", _bench_arguments, _bench),
 ]
 
 

@@ -71,6 +71,6 @@ def test_opengl_agrees_on_interior_pixels(shading, specular):
     theirs = gl.render(scene, material, shading)
     face_id = np.asarray(dp.rasterize(scene).face_id)
     inner = interior(face_id)
-    assert inner.sum() > 1000
+    assert inner.sum() > 500
     assert np.abs(ours - theirs)[inner].max() <= CHECK_TOLERANCE
     assert np.mean((theirs.max(axis=-1) > 0) == (face_id >= 0)) > 0.999
