@@ -335,6 +335,36 @@ def charts(rows, out: pathlib.Path) -> bool:
     return True
 
 
+# Why a goal is missed, where it is: the causes measured while building this benchmark.
+WHY = {
+    "Gouraud and Phong renders within 2x": (
+        "The z-buffer is two scatter-mins per sample on XLA's CPU backend, which runs scatters one element "
+        "at a time, where llvmpipe rasterises 4x4 blocks in SIMD with early depth rejection; large triangles "
+        "also waste samples in their K x K windows. Shading then evaluates (H, W, M, 3) arrays with "
+        "reductions over the last axis, the layout measured 3-6x slower than structure-of-arrays here."),
+    "At 256², our fastest solver to 1e-6 >= 20x": (
+        "Each optimistix step costs several model evaluations: the forward-mode Jacobian is materialised "
+        "through lineax and J^T J formed from it. A hand-written normal-equation step would cost about one "
+        "evaluation, but the solvers are optimistix's by design."),
+    "Cold first fit": (
+        "About 2.6 s are the setup's compilations (rasterize with its while_loop, the per-pixel terms, the "
+        "start grid) and 1.75 s the solve's; importing jax and the package adds about 2.8 s."),
+    "First fit < 1 s": (
+        "The persistent cache skips XLA's compilation but not tracing and lowering, which remain about a "
+        "second for the setup and the solve together."),
+}
+
+
+def _why(goal_rows) -> list[str]:
+    lines = []
+    for goal, _, verdict in goal_rows:
+        if verdict.startswith("not met"):
+            reason = next((v for k, v in WHY.items() if goal.startswith(k)), None)
+            if reason:
+                lines.append(f"- **{goal}**: {reason}")
+    return ["### Why the unmet goals are unmet", ""] + lines + [""] if lines else []
+
+
 def write(rows, notes, info, out: pathlib.Path) -> str:
     """Write `benchmarks.md` and the charts into `out`; return the Markdown."""
     if not charts(rows, out):
@@ -346,7 +376,7 @@ def write(rows, notes, info, out: pathlib.Path) -> str:
     lines += _table(["", ""], [[k, v] for k, v in info.items() if k not in ("seconds", "level")]) + [""]
     g = goals(rows)
     if g:
-        lines += ["## Goals", ""] + _table(["goal", "measured", "verdict"], g) + [""]
+        lines += ["## Goals", ""] + _table(["goal", "measured", "verdict"], g) + [""] + _why(g)
     lines += _render_tables(rows) + _fit_tables(rows) + _limit_tables(rows) + _process_tables(rows)
     if notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]

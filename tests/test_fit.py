@@ -22,8 +22,15 @@ def _problem(case: Case):
     return scene, truth, dp.render(scene, truth, shading=case.shading, specular=case.specular)
 
 
-@pytest.mark.parametrize("solver", fitting.SOLVERS)
-@pytest.mark.parametrize("case", CATALOG, ids=lambda c: c.id)
+# Every case with the default solver and varpro, the other solvers on a covering subset (each
+# shading, specular form, model and light set still meets every solver): every compilation
+# costs a second or two of the suite's budget.
+PAIRS = [(c, s) for c in CATALOG for s in ("lm", "varpro")] + [
+    (CATALOG[i], s) for i in (0, 1, 2, 6) for s in ("dogleg", "gauss-newton", "bfgs")
+]
+
+
+@pytest.mark.parametrize("case, solver", PAIRS, ids=lambda x: x.id if isinstance(x, Case) else x)
 def test_noise_free_recovery_from_the_default_start(case, solver):
     scene, truth, target = _problem(case)
     r = fitting.fit(target, scene, shading=case.shading, specular=case.specular, model=case.model, solver=solver)

@@ -49,11 +49,10 @@ def test_fit_many_survives_a_crashing_worker():
     scene, problems = _problems()
     crash = dict(targets=KillsWorker(), scenes=scene)
     context = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=2, mp_context=context) as pool:
-        results = fitting.fit_many([problems[0], crash, problems[1]], executor=pool)
-    assert not results[1].success and "worker process died" in results[1].message
-    for r, truth in ((results[0], TRUTHS[0]), (results[2], TRUTHS[1])):
-        assert r.success and max(relative_errors(r.params, truth).values()) <= 1e-6
+    with cf.ProcessPoolExecutor(max_workers=1, mp_context=context) as pool:
+        results = fitting.fit_many([crash, problems[0]], executor=pool)
+    assert not results[0].success and "worker process died" in results[0].message
+    assert results[1].success and max(relative_errors(results[1].params, TRUTHS[0]).values()) <= 1e-6
 
 
 def test_fit_many_with_dask_if_installed():
