@@ -407,7 +407,6 @@ def _child(target_path, size: int, model: str, cache: str | None) -> dict:
 
 def fresh_processes(rows: list[dict], notes: list[str]) -> None:
     """Cold first fit (256², gray) without and with the persistent compilation cache; peak memory at 1024² rgb."""
-    import jax
 
     import diffphong as dp
     import fitting  # noqa: F401  (the project would enable the cache on import)

@@ -1,7 +1,6 @@
 """Turning targets and scenes into a fit problem: the pixels that count, their weights and terms."""
 
 import os
-import pathlib
 from dataclasses import dataclass
 
 import equinox as eqx
@@ -174,7 +173,3 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
 def _terms_all(frags, scene, shading, specular, interpolation, two_sided) -> Terms:
     pixels = jnp.arange(scene.camera.width * scene.camera.height)
     return shading_terms(frags, scene, pixels, shading, specular, interpolation, two_sided)
-
-
-def pathlike(t) -> bool:
-    return isinstance(t, (str, os.PathLike, pathlib.Path))
