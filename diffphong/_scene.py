@@ -12,7 +12,10 @@ from ._mesh import Mesh
 
 def _rgb(x, name: str, error: type[DiffPhongError]) -> Float[Array, "3"]:
     """A scalar (white) or RGB value as a `(3,)` array."""
-    x = _as_float(x)
+    try:
+        x = _as_float(x)
+    except (TypeError, ValueError) as e:
+        raise error(f"{name} must be a number or an RGB 3-vector: {e}") from e
     if x.shape not in ((), (1,), (3,)):
         raise error(f"{name} must be a scalar or an RGB 3-vector, got shape {x.shape}")
     return jnp.broadcast_to(x.reshape(-1), (3,))
@@ -32,13 +35,15 @@ class PointLights(eqx.Module):
     intensity: Float[Array, "M 3"]
 
     def __init__(self, position: ArrayLike, intensity: ArrayLike = 1.0):
-        position = _as_float(position)
+        try:
+            position, intensity = _as_float(position), _as_float(intensity)
+        except (TypeError, ValueError) as e:
+            raise LightError(f"light positions and intensities must be numeric arrays: {e}") from e
         if position.ndim == 1 and position.shape == (3,):
             position = position[None]
         if position.ndim != 2 or position.shape[1] != 3 or position.shape[0] == 0:
             raise LightError(f"light positions must have shape (M, 3) with M >= 1, got {position.shape}")
         m = position.shape[0]
-        intensity = _as_float(intensity)
         if intensity.ndim == 0:
             intensity = jnp.broadcast_to(intensity, (m, 3))
         elif intensity.shape == (m,):

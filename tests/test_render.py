@@ -321,3 +321,10 @@ def test_bad_options_raise_with_the_valid_list():
 def test_bad_scene_values_raise(make, match):
     with pytest.raises(dp.DiffPhongError, match=match):
         make()
+
+
+def test_ragged_light_and_material_values_raise_project_errors():
+    with pytest.raises(dp.LightError, match="numeric"):
+        dp.PointLights([[2, 2, 3], [-3, 1, 1]], [[1, 0.9, 0.8], 0.3])
+    with pytest.raises(dp.MaterialError, match="rd"):
+        dp.Material(0.1, [0.5, [0.2]])
