@@ -103,11 +103,16 @@ def scene_from_args(args: argparse.Namespace):
         material = loaded.material
     else:
         raise DiffPhongError(f"{loaded.path}: no [material] in the scene file; pass --material RA,RD,RS,H")
-    options = dict(loaded.options)
+    return loaded, material, render_options(loaded.options, args)
+
+
+def render_options(file_options: dict, args: argparse.Namespace) -> dict:
+    """The scene file's `[render]` options, overridden by those given on the command line."""
+    options = dict(file_options)
     for key in ("shading", "specular", "interpolation", "two_sided"):
         if getattr(args, key) is not None:
             options[key] = getattr(args, key)
-    return loaded, material, options
+    return options
 
 
 # ---- render ----

@@ -54,6 +54,7 @@ def _fit(args: argparse.Namespace) -> int:
     _enable_x64(args)
     import diffphong as dp
     from diffphong._atomic import check_writable_output, write_text_atomic
+    from diffphong._cli import render_options
     from diffphong._errors import DiffPhongError
 
     from ._fit import fit
@@ -71,10 +72,7 @@ def _fit(args: argparse.Namespace) -> int:
 
         for out in outs:
             _check_extension(out)
-    options = dict(loaded[0].options)
-    for key in ("shading", "specular", "interpolation", "two_sided"):
-        if getattr(args, key) is not None:
-            options[key] = getattr(args, key)
+    options = render_options(loaded[0].options, args)
     init = None
     if args.init is not None:
         try:

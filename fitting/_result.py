@@ -262,7 +262,8 @@ def stationarity(out, model: Model, problem) -> str:
     if not np.sqrt(rss / max(problem.num_residuals, 1)) > 1e3 * np.finfo(dtype).eps * scale:
         return ""  # an exact fit: the residual is rounding noise
     g = np.asarray(out["grad"], np.float64)
-    d = np.sqrt(np.maximum(np.diag(np.asarray(out["jtj"], np.float64)), 0))
+    jtj = np.asarray(out["jtj"], np.float64)
+    d = np.sqrt(np.maximum(np.diag(jtj), 0))
     cos = np.where(d > 0, np.abs(g) / np.maximum(d * np.sqrt(rss), 1e-300), 0)
     n = model.num_linear
     lower = theta[:n] <= 1e-6 * max(theta[:n].max(), 1e-300)
@@ -271,7 +272,6 @@ def stationarity(out, model: Model, problem) -> str:
     tol, step_tol = (1e-5, 1e-6) if dtype == np.float64 else (1e-2, 1e-3)
     # A residual not orthogonal to a column only matters if a Gauss-Newton step would still
     # move that parameter noticeably (a fit stopped a hair short of an exact solution is fine).
-    jtj = np.asarray(out["jtj"], np.float64)
     safe = np.where(d > 0, d, 1)
     step = np.linalg.lstsq(jtj / np.outer(safe, safe), g / safe, rcond=1e-10)[0] / safe
     size = np.maximum(np.abs(theta), 1e-3 * max(np.abs(theta[:n]).max(), 1e-300))
