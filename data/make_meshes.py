@@ -1,4 +1,4 @@
-"""Write the project's small test meshes to data/meshes/ as OBJ files without normals.
+"""Write the project's small test meshes to data/meshes/ (and the default scene's to diffphong/data/) as OBJ files.
 
 Run as `python data/make_meshes.py`. Every mesh is built with `trimesh.creation`, turned so that its
 axis is +y, and written with outward counter-clockwise faces; the script refuses to write a mesh
@@ -11,6 +11,9 @@ import numpy as np
 import trimesh
 
 OUT = pathlib.Path(__file__).resolve().parent / "meshes"
+# The bundled default scene's mesh ships inside the package, beside diffphong/data/default.toml.
+PACKAGE_DATA = pathlib.Path(__file__).resolve().parents[1] / "diffphong" / "data"
+PACKAGED = ("sphere",)
 
 # trimesh builds solids of revolution around +z; a -90 degree turn about x takes +z to +y.
 Z_TO_Y = trimesh.transformations.rotation_matrix(-np.pi / 2, [1.0, 0.0, 0.0])
@@ -49,9 +52,11 @@ def main() -> None:
         tm = make()
         if not (tm.is_winding_consistent and tm.volume > 0):
             raise RuntimeError(f"{name}: faces are not consistently wound outwards")
-        path = OUT / f"{name}.obj"
-        path.write_text(trimesh.exchange.obj.export_obj(tm, include_normals=False, digits=12))
-        print(f"{path}: {len(tm.vertices)} vertices, {len(tm.faces)} faces, volume {tm.volume:.4f}")
+        text = trimesh.exchange.obj.export_obj(tm, include_normals=False, digits=12)
+        for folder in (OUT, PACKAGE_DATA) if name in PACKAGED else (OUT,):
+            path = folder / f"{name}.obj"
+            path.write_text(text)
+            print(f"{path}: {len(tm.vertices)} vertices, {len(tm.faces)} faces, volume {tm.volume:.4f}")
 
 
 if __name__ == "__main__":

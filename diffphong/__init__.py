@@ -1,8 +1,12 @@
 """diffphong: a jit-compiled, differentiable Phong/Gouraud renderer in JAX.
 
 The render path is a chain of small pure ops, `rasterize -> interpolate -> illuminate`,
-and `render` is their composition; scene objects are equinox Modules (JAX pytrees).
+and `render` is their composition; scene objects are equinox Modules (JAX pytrees). Importing
+the package changes no global state: `enable_compilation_cache()` turns on JAX's persistent
+compilation cache when you want it (the command line does).
 """
+
+import pathlib
 
 from ._camera import Camera as Camera
 from ._errors import (
@@ -23,7 +27,9 @@ from ._image_io import (
     srgb_to_linear as srgb_to_linear,
     write_image as write_image,
 )
-from ._mesh import Mesh as Mesh, face_normals as face_normals, load_mesh as load_mesh, vertex_normals as vertex_normals
+from ._math import normalize as normalize
+from ._mesh import Mesh as Mesh, face_normals as face_normals, vertex_normals as vertex_normals
+from ._mesh_io import load_mesh as load_mesh
 from ._raster import Fragments as Fragments, rasterize as rasterize
 from ._scene import Material as Material, PointLights as PointLights, Scene as Scene
 from ._scene_file import LoadedScene as LoadedScene, load_scene as load_scene
@@ -40,7 +46,8 @@ from ._shading import (
 )
 
 from ._cache import enable_compilation_cache as enable_compilation_cache
+from ._constants import MAX_PIXELS as MAX_PIXELS
+from ._version import __version__ as __version__
 
-__version__ = "0.1.0"
-
-enable_compilation_cache()
+DEFAULT_SCENE = pathlib.Path(__file__).resolve().parent / "data" / "default.toml"
+"""The bundled default scene (shipped inside the package): `diffphong.load_scene(diffphong.DEFAULT_SCENE)`."""

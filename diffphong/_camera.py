@@ -7,10 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._constants import MAX_PIXELS, PROJECTIONS
 from ._errors import CameraError, check_option
-
-PROJECTIONS = ("perspective", "orthographic")
-MAX_PIXELS = 2**28
+from ._math import expand as expand, normalize as normalize
 
 
 def _as_float(x, dtype=None) -> Array:
@@ -28,16 +27,6 @@ def _concrete(*xs) -> bool:
     except Exception:  # a tracer: values are not known at trace time
         return False
     return True
-
-
-def expand(x: Array, ndim: int) -> Array:
-    """`x` with leading unit axes up to `ndim` dimensions (explicit broadcasting)."""
-    return jnp.reshape(x, (1,) * (ndim - jnp.ndim(x)) + jnp.shape(x))
-
-
-def normalize(v: Float[Array, "... 3"], eps: float = 1e-30) -> Float[Array, "... 3"]:
-    """`v / |v|` with a value and gradient that stay finite at `v = 0`."""
-    return v / jnp.sqrt(jnp.maximum(jnp.sum(v * v, axis=-1, keepdims=True), eps))
 
 
 class Camera(eqx.Module):

@@ -1,51 +1,119 @@
-"""The `diffphong` command line: argparse subcommands, one project-wide error policy.
+"""The `diffphong` command line: a static table of subcommands, one project-wide error policy.
 
-A subcommand is a `Subcommand(name, help, add_arguments, run)` in `SUBCOMMANDS` (or added with
-`add_subcommand` before `main` runs): `add_arguments(parser)` declares its arguments, `run(args)`
-does the work and returns the exit code. Any `DiffPhongError` or `OSError` from `run` becomes one
-line `diffphong: error: ...` on stderr and exit code 2 (a traceback only with `--debug`).
+Each entry of `COMMANDS` names the module that implements it; that module defines
+`arguments(parser)` (declare the command's arguments) and `run(args) -> int` (do the work,
+return the exit code). Only the module of the command being run is imported, so `diffphong
+render` never loads the fitter, and a module that fails to import is reported with its real
+error instead of the command silently disappearing. This is the one place that sees both
+`diffphong` and `fitting`.
+
+Exit codes: 0 success; 1 a fit that ran but is not a success; 2 bad input (a
+`DiffPhongError` or `OSError`: one line `diffphong: error: ...` on stderr, a traceback only
+with `--debug`) or a usage error; 130 interrupted.
 """
 
 import argparse
-import pathlib
+import importlib
 import sys
-import time
-from collections.abc import Callable
 from typing import NamedTuple
-
-import numpy as np
-
-from ._atomic import check_writable_output
-from ._camera import Camera
-from ._errors import DiffPhongError
-from ._image_io import MAX_PIXELS, _check_extension, write_image
-from ._scene import Material, Scene
-from ._scene_file import load_scene
-from ._shading import INTERPOLATIONS, SHADINGS, SPECULARS, render
 
 EXIT_ERROR = 2
 
 
 class Subcommand(NamedTuple):
-    """One `diffphong NAME ...` command.
-
-    **Fields:**
-
-    - `name`: the word on the command line.
-    - `help`: one line for `diffphong --help`.
-    - `add_arguments`: `add_arguments(parser)` declares the command's arguments.
-    - `run`: `run(args) -> int` does the work and returns the exit code.
-    """
+    """One `diffphong NAME ...` command: its word, one line of help, and its module."""
 
     name: str
     help: str
-    add_arguments: Callable[[argparse.ArgumentParser], None]
-    run: Callable[[argparse.Namespace], int]
+    module: str
 
 
-# ---- shared argument helpers, for render and for the commands that also take a scene ----
+COMMANDS: tuple[Subcommand, ...] = (
+    Subcommand("render", "render a TOML scene to an image file", "diffphong._cli_render"),
+    Subcommand("fit", "recover a Phong material from target image(s) of known scene(s)", "fitting._cli_fit"),
+    Subcommand("demo", "render the bundled scene with a known material and fit it back", "fitting._cli_demo"),
+)
 
-def _material_arg(text: str):
+
+class CommandLoadError(Exception):
+    """A subcommand's module could not be imported: an installation problem, not bad input."""
+
+
+def _selected(argv: list[str]) -> str | None:
+    """The subcommand word: the first argument that is not a top-level option."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def _load(command: Subcommand):
+    try:
+        return importlib.import_module(command.module)
+    except ImportError as e:
+        raise CommandLoadError(f"the '{command.name}' command could not be loaded: {type(e).__name__}: {e}") from e
+
+
+def build_parser(argv: list[str], commands=None) -> tuple[argparse.ArgumentParser, dict]:
+    """The parser for `argv`: every command is listed, only the selected one's module is loaded.
+
+    **Returns:** `(parser, modules)`, `modules` mapping the loaded command's name to its module.
+    """
+    from ._version import __version__
+
+    commands = COMMANDS if commands is None else commands
+    parser = argparse.ArgumentParser(prog="diffphong", description="Differentiable Phong rendering in JAX.")
+    parser.add_argument("--version", action="version", version=f"diffphong {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    selected, modules = _selected(argv), {}
+    for command in commands:
+        p = sub.add_parser(command.name, help=command.help, description=command.help)
+        # SUPPRESS: an absent --debug after the command must not reset one given before it.
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
+        if command.name == selected:
+            modules[command.name] = _load(command)
+            modules[command.name].arguments(p)
+    return parser, modules
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def main(argv: list[str] | None = None, commands=None) -> int:
+    """Run `diffphong` with `argv` (default `sys.argv[1:]`) and return the exit code (see the module doc)."""
+    from ._errors import DiffPhongError
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv
+    try:
+        parser, modules = build_parser(argv, commands)
+    except CommandLoadError as e:
+        if debug:
+            raise
+        print(f"diffphong: error: {_one_line(e)}", file=sys.stderr)
+        return EXIT_ERROR
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, --version and usage errors: argparse has printed them
+        return e.code if isinstance(e.code, int) else EXIT_ERROR
+    from ._cache import enable_compilation_cache
+
+    enable_compilation_cache()  # the command line's choice; importing the library changes no jax.config
+    try:
+        return modules[args.command].run(args)
+    except KeyboardInterrupt:
+        print("diffphong: interrupted", file=sys.stderr)
+        return 130
+    except (DiffPhongError, OSError) as e:
+        if args.debug:
+            raise
+        print(f"diffphong: error: {_one_line(e)}", file=sys.stderr)
+        return EXIT_ERROR
+
+
+# ---- argument helpers shared by the commands that take a scene file ----
+
+def material_arg(text: str):
+    """`argparse` type of `--material`/`--init`: four numbers `ra,rd,rs,h`."""
     parts = text.split(",")
     try:
         values = [float(p) for p in parts]
@@ -59,6 +127,8 @@ def _material_arg(text: str):
 def add_render_options(parser: argparse.ArgumentParser) -> None:
     """Declare `--shading`, `--specular`, `--interpolation`, `--two-sided`, `--width`, `--height`
     and `--material`, each overriding the scene file (defaults `None`: use the file's)."""
+    from ._constants import INTERPOLATIONS, SHADINGS, SPECULARS
+
     g = parser.add_argument_group("rendering (overrides the scene file)")
     g.add_argument("--shading", choices=SHADINGS, help="shading model (file's [render], else phong)")
     g.add_argument("--specular", choices=SPECULARS, help="specular term: R.E (phong) or N.H (blinn)")
@@ -66,11 +136,14 @@ def add_render_options(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--two-sided", action="store_true", default=None, help="light back faces too")
     g.add_argument("--width", type=int, metavar="W", help="image width in pixels")
     g.add_argument("--height", type=int, metavar="H", help="image height in pixels")
-    g.add_argument("--material", type=_material_arg, metavar="RA,RD,RS,H",
+    g.add_argument("--material", type=material_arg, metavar="RA,RD,RS,H",
                    help="gray material coefficients, e.g. 0.2,0.6,0.5,30 (else the file's [material])")
 
 
-def _option_value(flag: str, make):
+def option_value(flag: str, make):
+    """`make()`, with a project error's message prefixed by the flag that caused it."""
+    from ._errors import DiffPhongError
+
     try:
         return make()
     except DiffPhongError as e:
@@ -86,6 +159,14 @@ def scene_from_args(args: argparse.Namespace):
 
     **Raises:** `DiffPhongError` for a bad file or if there is no material at all.
     """
+    import numpy as np
+
+    from ._camera import Camera
+    from ._constants import MAX_PIXELS
+    from ._errors import DiffPhongError
+    from ._scene import Material, Scene
+    from ._scene_file import load_scene
+
     loaded = load_scene(args.scene)
     scene = loaded.scene
     if args.width is not None or args.height is not None:
@@ -94,11 +175,11 @@ def scene_from_args(args: argparse.Namespace):
         height = c.height if args.height is None else args.height
         if width > 0 and height > 0 and width * height > MAX_PIXELS:
             raise DiffPhongError(f"--width/--height: {width}x{height} is more than the limit of {MAX_PIXELS} pixels")
-        camera = _option_value("--width/--height", lambda: Camera(
+        camera = option_value("--width/--height", lambda: Camera(
             c.eye, c.target, c.up, c.fov_y, width, height, c.projection, c.ortho_height, c.near))
         loaded = loaded._replace(scene=Scene(scene.mesh, camera, scene.lights, scene.ambient))
     if args.material is not None:
-        material = _option_value("--material", lambda: Material(*(np.float64(v) for v in args.material)))
+        material = option_value("--material", lambda: Material(*(np.float64(v) for v in args.material)))
     elif loaded.material is not None:
         material = loaded.material
     else:
@@ -113,95 +194,3 @@ def render_options(file_options: dict, args: argparse.Namespace) -> dict:
         if getattr(args, key) is not None:
             options[key] = getattr(args, key)
     return options
-
-
-# ---- render ----
-
-def _render_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scene", type=pathlib.Path, help="the TOML scene file")
-    parser.add_argument("-o", "--output", type=pathlib.Path, required=True,
-                        help="the image to write: .exr, .hdr, .tif, .png or .jpg (linear floats or sRGB)")
-    parser.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    add_render_options(parser)
-
-
-def _render(args: argparse.Namespace) -> int:
-    start = time.perf_counter()
-    loaded, material, options = scene_from_args(args)
-    out = check_writable_output(args.output, force=args.force, inputs=(loaded.path, loaded.mesh_path))
-    _check_extension(out)
-    image = np.asarray(render(loaded.scene, material, **options))
-    write_image(out, image)
-    h, w = image.shape[:2]
-    shading = options.get("shading", "phong")
-    print(f"wrote {out} ({w}x{h}, {shading} shading) in {time.perf_counter() - start:.2f} s")
-    return 0
-
-
-def _bench_arguments(parser: argparse.ArgumentParser) -> None:
-    from ._bench import _arguments
-
-    _arguments(parser)
-
-
-def _bench(args: argparse.Namespace) -> int:
-    from ._bench import _run
-
-    return _run(args)
-
-
-SUBCOMMANDS: list[Subcommand] = [
-    Subcommand("render", "render a TOML scene to an image file", _render_arguments, _render),
-    Subcommand("bench", "measure speed and accuracy against peers (OpenGL, scipy, Adam)", _bench_arguments, _bench),
-]
-
-
-def add_subcommand(name: str, help: str, add_arguments, run) -> None:
-    """Register `diffphong NAME` (see `Subcommand`); call before `main`."""
-    SUBCOMMANDS.append(Subcommand(name, help, add_arguments, run))
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The top-level parser with one subparser per entry of `SUBCOMMANDS`."""
-    from . import __version__  # here, not at the top: __init__ may import this module
-
-    parser = argparse.ArgumentParser(prog="diffphong", description="Differentiable Phong rendering in JAX.")
-    parser.add_argument("--version", action="version", version=f"diffphong {__version__}")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for command in SUBCOMMANDS:
-        p = sub.add_parser(command.name, help=command.help, description=command.help)
-        # SUPPRESS: an absent --debug after the command must not reset one given before it.
-        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
-        command.add_arguments(p)
-        p.set_defaults(_run=command.run)
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run `diffphong` with `argv` (default `sys.argv[1:]`) and return the exit code.
-
-    **Returns:** the subcommand's code (0 on success, also for `--help` and `--version`); 2 for
-    a usage error (reported by argparse) or a `DiffPhongError`/`OSError` (one line on stderr).
-    """
-    try:
-        from fitting._cli import register  # the fitter's commands; imported late to avoid a cycle
-
-        register()
-    except ImportError:
-        pass
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as e:  # --help, --version and usage errors: argparse has printed them
-        return e.code if isinstance(e.code, int) else EXIT_ERROR
-    try:
-        return args._run(args)
-    except KeyboardInterrupt:
-        print("diffphong: interrupted", file=sys.stderr)
-        return 130
-    except (DiffPhongError, OSError) as e:
-        if args.debug:
-            raise
-        message = " ".join(str(e).split()) or type(e).__name__
-        print(f"diffphong: error: {message}", file=sys.stderr)
-        return EXIT_ERROR

@@ -16,10 +16,10 @@ import OpenImageIO as oiio
 from jaxtyping import Bool, Float
 
 from ._atomic import atomic_write
+from ._constants import MAX_PIXELS
 from ._errors import ImageError
 
 # Refuse before allocating: a corrupt or hostile header can claim any size.
-MAX_PIXELS = 2**28
 # Deflate never compresses better than 1032:1, so a PNG holds at most this many bytes of pixels per
 # byte of file; a header that claims more is corrupt (OpenImageIO makes this check for EXR itself).
 _PNG_MAX_RATIO = 1100
@@ -107,7 +107,7 @@ def read_image(path: str | os.PathLike) -> Float[np.ndarray, "H W 3"]:
 def read_image_info(path: str | os.PathLike) -> ImageData:
     """Read an image file as `read_image` does, with its saturation mask and encoding (`ImageData`)."""
     path = pathlib.Path(path)
-    _check_extension(path)
+    check_extension(path)
     if not path.exists():
         raise ImageError(f"cannot read image {path}: no such file")
     if path.is_dir():
@@ -208,7 +208,7 @@ def write_image(
     an integer-coded format or HDR.
     """
     path = pathlib.Path(path)
-    ext = _check_extension(path)
+    ext = check_extension(path)
     valid_bits = _WRITE_BITS[ext]
     if bits is None:
         bits = valid_bits[0]
@@ -280,7 +280,7 @@ def _as_rgb(path: pathlib.Path, image) -> np.ndarray:
     return np.broadcast_to(arr, arr.shape[:2] + (3,)).astype(dtype)
 
 
-def _check_extension(path: pathlib.Path) -> str:
+def check_extension(path: pathlib.Path) -> str:
     ext = path.suffix.lower()
     if ext not in _WRITE_BITS:
         raise ImageError(

@@ -55,12 +55,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._camera import PROJECTIONS, Camera
+from ._camera import Camera
+from ._constants import INTERPOLATIONS, MAX_PIXELS, PROJECTIONS, SHADINGS, SPECULARS
 from ._errors import DiffPhongError, SceneFileError, check_option
-from ._image_io import MAX_PIXELS
-from ._mesh import load_mesh
+from ._mesh_io import load_mesh
 from ._scene import Material, PointLights, Scene
-from ._shading import INTERPOLATIONS, SHADINGS, SPECULARS
 
 _KEYS = {
     "": ("ambient", "mesh", "camera", "lights", "material", "render"),

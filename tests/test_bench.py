@@ -1,4 +1,4 @@
-"""The benchmark: a seconds-long smoke run of `diffphong bench`, its peers' models, and the OpenGL check."""
+"""The benchmark: a seconds-long smoke run of `python -m benchmarks`, its peers' models, and the OpenGL check."""
 
 import csv
 import math
@@ -6,13 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from diffphong._bench_render import CHECK_TOLERANCE, interior
+from benchmarks.render import CHECK_TOLERANCE, interior
 
 
 def test_smoke_run_writes_finite_numbers(tmp_path):
-    from diffphong._cli import main
+    from benchmarks.__main__ import main
 
-    assert main(["bench", "all", "--smoke", "--out", str(tmp_path)]) == 0
+    assert main(["all", "--smoke", "--out", str(tmp_path)]) == 0
     with open(tmp_path / "benchmarks.csv") as f:
         rows = list(csv.DictReader(f))
     benches = {r["bench"] for r in rows}
@@ -39,7 +39,7 @@ def test_interior_pixels():
 
 @pytest.mark.parametrize("model, shading", [("gray", "phong"), ("rgb", "gouraud")])
 def test_numpy_peer_is_the_same_image_model(model, shading):
-    from diffphong._bench_fit import Problem, numpy_model
+    from benchmarks.fit import Problem, numpy_model
 
     p = Problem("sphere", 48, model, shading, "float64")
     residual, x0, lower = numpy_model(p)
@@ -48,7 +48,7 @@ def test_numpy_peer_is_the_same_image_model(model, shading):
 
 
 def _gl():
-    from diffphong._gl import GLRenderer, GLUnavailable
+    from benchmarks.gl import GLRenderer, GLUnavailable
 
     try:
         return GLRenderer()
@@ -61,7 +61,7 @@ def test_opengl_agrees_on_interior_pixels(shading, specular):
     import trimesh
 
     import diffphong as dp
-    from diffphong._bench_render import MATERIAL, scene_at
+    from benchmarks.render import MATERIAL, scene_at
 
     gl = _gl()
     tm = trimesh.creation.icosphere(subdivisions=3)
@@ -74,3 +74,16 @@ def test_opengl_agrees_on_interior_pixels(shading, specular):
     assert inner.sum() > 500
     assert np.abs(ours - theirs)[inner].max() <= CHECK_TOLERANCE
     assert np.mean((theirs.max(axis=-1) > 0) == (face_id >= 0)) > 0.999
+
+
+def test_results_are_not_replaced_without_force(tmp_path):
+    from benchmarks.__main__ import main
+
+    (tmp_path / "benchmarks.md").write_text("someone's results")
+    with pytest.raises(SystemExit, match="--force"):
+        main(["render", "--smoke", "--out", str(tmp_path)])
+    (tmp_path / "stability.csv").write_text("someone's study")
+    with pytest.raises(SystemExit, match="stability.csv"):
+        main(["stability", "--quick", "--out", str(tmp_path)])
+    assert (tmp_path / "benchmarks.md").read_text() == "someone's results"
+    assert (tmp_path / "stability.csv").read_text() == "someone's study"

@@ -1,6 +1,7 @@
 import pathlib
 import subprocess
 import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from diffphong._cli import main
 from diffphong._scene_file import load_scene
 
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data"
-DEFAULT = DATA / "scenes" / "default.toml"
+DEFAULT = dp.DEFAULT_SCENE
 SPHERE = DATA / "meshes" / "sphere.obj"
 
 
@@ -24,7 +25,7 @@ def one_error_line(capsys) -> str:
 
 
 def small_scene(tmp_path, material=True) -> pathlib.Path:
-    text = DEFAULT.read_text().replace("../meshes/sphere.obj", SPHERE.as_posix())
+    text = DEFAULT.read_text().replace('path = "sphere.obj"', f'path = "{SPHERE.as_posix()}"')
     text = text.replace("width = 256", "width = 24").replace("height = 256", "height = 16")
     if not material:
         text = text.split("[material]")[0]
@@ -131,15 +132,48 @@ def test_unsupported_output_format(tmp_path, capsys):
     assert "unsupported image format" in one_error_line(capsys)
 
 
-def test_registered_subcommand_gets_the_error_policy(monkeypatch, capsys):
-    def run(args):
-        raise dp.MeshError(f"bad {args.thing}")
+def _poke_module(monkeypatch, tmp_path, source: str) -> _cli.Subcommand:
+    (tmp_path / "poke_command.py").write_text(textwrap.dedent(source))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "poke_command", raising=False)
+    return _cli.Subcommand("poke", "test command", "poke_command")
 
-    monkeypatch.setattr(_cli, "SUBCOMMANDS", list(_cli.SUBCOMMANDS))
-    _cli.add_subcommand("poke", "test command", lambda p: p.add_argument("thing"), run)
-    assert main(["poke", "mesh"]) == 2
+
+def test_a_table_command_gets_the_error_policy(monkeypatch, tmp_path, capsys):
+    poke = _poke_module(monkeypatch, tmp_path, """
+        import diffphong as dp
+
+        def arguments(parser):
+            parser.add_argument("thing")
+
+        def run(args):
+            raise dp.MeshError(f"bad {args.thing}")
+    """)
+    commands = _cli.COMMANDS + (poke,)
+    assert main(["poke", "mesh"], commands) == 2
     assert one_error_line(capsys) == "diffphong: error: bad mesh"
-    assert main(["--help"]) == 0 and "poke" in capsys.readouterr().out
+    assert main(["--help"], commands) == 0 and "poke" in capsys.readouterr().out
+
+
+def test_a_command_whose_module_fails_to_import_says_why(monkeypatch, tmp_path, capsys):
+    poke = _poke_module(monkeypatch, tmp_path, """
+        import a_package_that_is_not_installed_zz
+    """)
+    commands = _cli.COMMANDS + (poke,)
+    assert main(["poke", "x"], commands) == 2
+    line = one_error_line(capsys)
+    assert "'poke' command could not be loaded" in line and "a_package_that_is_not_installed_zz" in line
+    # The other commands are unaffected, and --debug shows the real traceback.
+    assert main(["--help"], commands) == 0 and "poke" in capsys.readouterr().out
+    with pytest.raises(_cli.CommandLoadError) as info:
+        main(["--debug", "poke", "x"], commands)
+    assert isinstance(info.value.__cause__, ModuleNotFoundError)
+
+
+def test_render_does_not_load_the_fitter():
+    code = "import sys; from diffphong._cli import build_parser; build_parser(['render']); print('fitting' in sys.modules)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert result.stdout.strip() == "False"
 
 
 def test_python_m_version():

@@ -8,7 +8,8 @@ import pytest
 import trimesh
 
 from diffphong._errors import MeshError
-from diffphong._mesh import FALLBACK_NORMAL, Mesh, face_normals, load_mesh, vertex_normals
+from diffphong._mesh import FALLBACK_NORMAL, Mesh, face_normals, vertex_normals
+from diffphong._mesh_io import load_mesh
 
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data" / "meshes"
 

@@ -43,7 +43,7 @@ def load_error(path) -> str:
 
 
 def test_default_scene_values():
-    loaded = load_scene(SCENES / "default.toml")
+    loaded = load_scene(dp.DEFAULT_SCENE)
     scene, cam = loaded.scene, loaded.scene.camera
     np.testing.assert_allclose(cam.eye, [0.0, 0.8, 3.2])
     np.testing.assert_allclose(cam.target, [0.0, 0.0, 0.0])
@@ -54,8 +54,10 @@ def test_default_scene_values():
     assert loaded.material.to_dict() == {"ra": 0.25, "rd": [0.7, 0.45, 0.3], "rs": 0.6, "h": 35.0}
     assert loaded.options == {"shading": "phong", "specular": "phong", "interpolation": "perspective",
                               "two_sided": False}
-    assert loaded.path == SCENES / "default.toml"
-    assert loaded.mesh_path.resolve() == (DATA / "meshes" / "sphere.obj").resolve()
+    assert loaded.path == dp.DEFAULT_SCENE
+    assert loaded.mesh_path.resolve() == (dp.DEFAULT_SCENE.parent / "sphere.obj").resolve()
+    # The package's copy of the generated sphere is the repository's (data/make_meshes.py writes both).
+    assert loaded.mesh_path.read_bytes() == (DATA / "meshes" / "sphere.obj").read_bytes()
     assert scene.mesh.num_faces == dp.load_mesh(DATA / "meshes" / "sphere.obj").num_faces
 
 

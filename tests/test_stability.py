@@ -1,11 +1,11 @@
-"""Pins the behaviour charted in docs/stability.md (made by `diffphong stability`)."""
+"""Pins the behaviour charted in docs/stability.md (made by `python -m benchmarks stability`)."""
 
 import numpy as np
 import pytest
 
 import diffphong as dp
 import fitting
-from fitting._stability import TRUTH, _err, _scene
+from benchmarks.stability import TRUTH, _err, _scene
 
 from helpers import DATA
 

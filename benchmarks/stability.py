@@ -1,4 +1,4 @@
-"""`diffphong stability`: where the methods fail, measured; writes docs/stability.md and its charts.
+"""`python -m benchmarks stability`: where the methods fail, measured; writes docs/stability.md and its charts.
 
 Eight studies, each pinned by a test (named in the report): the basin of convergence of every
 solver, no highlight / rs = 0, ambient-diffuse confounding, Gouraud on coarse meshes, float32
@@ -331,7 +331,7 @@ def run(out: pathlib.Path, quick: bool) -> pathlib.Path:
         w.writeheader()
         w.writerows(rows)
     head = ["# Where methods fail: stability of the fit", "",
-            f"Made by `diffphong stability{' --quick' if quick else ''} --out {out}` in {time.perf_counter() - start:.0f} s "
+            f"Made by `python -m benchmarks stability{' --quick' if quick else ''}` in {time.perf_counter() - start:.0f} s "
             "(float64 unless stated; sphere = data/meshes/sphere.obj, Spot from ../shared/meshes; 2 coloured lights). "
             "Raw numbers: stability.csv.", ""]
     path = out / "stability.md"
@@ -339,11 +339,10 @@ def run(out: pathlib.Path, quick: bool) -> pathlib.Path:
     return path
 
 
-def _arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--quick", action="store_true", help="smaller grids and fewer trials (about a minute)")
-    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"), help="output folder")
+OUTPUTS = ("stability.md", "stability.csv", "stability-basin.png", "stability-gouraud.png", "stability-precision.png",
+           "stability-noise.png")
 
 
-def _run(args: argparse.Namespace) -> int:
+def main(args: argparse.Namespace) -> int:
     print(f"wrote {run(args.out, args.quick)}")
     return 0

@@ -1,4 +1,4 @@
-"""`diffphong bench [render|fit|all]`: our renderer and fitter timed beside their peers, in one process.
+"""`python -m benchmarks [render|fit|all]`: our renderer and fitter timed beside their peers, in one process.
 
 Writes to `--out` (default `bench-results/`): `benchmarks.csv` (every measurement, one row
 each), PNG charts and `benchmarks.md` (the summary, with the machine it ran on and which of
@@ -6,8 +6,8 @@ the issue's goals are met). `--docs` writes the same into the repository's `docs
 
 Every time is the median of repeated calls after a warm-up call, with the min-max spread;
 the warm-up's excess over the median is reported as compile time. Render peers: OpenGL on
-Mesa's llvmpipe (`diffphong._gl`). Fit peers: `scipy.optimize.least_squares` on a numpy
-model of the same image, and Adam on `diffphong.render` (`diffphong._bench_fit`).
+Mesa's llvmpipe (`benchmarks.gl`). Fit peers: `scipy.optimize.least_squares` on a numpy
+model of the same image, and Adam on `diffphong.render` (`benchmarks.fit`).
 """
 
 import argparse
@@ -152,15 +152,8 @@ def _cell(v):
     return "" if v is None else v
 
 
-def _arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", nargs="?", default="all", choices=["render", "fit", "all"], help="what to measure (default all)")
-    parser.add_argument("--quick", action="store_true", help="a reduced run of about a minute")
-    parser.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)  # seconds: the test suite's run
-    parser.add_argument("--out", default="bench-results", help="output folder (default bench-results/)")
-    parser.add_argument("--docs", action="store_true", help="write into the repository's docs/ (docs/benchmarks.md)")
-
-
-def _run(args: argparse.Namespace) -> int:
+def main(args: argparse.Namespace, out: pathlib.Path) -> int:
+    """The speed benchmark (`what` in render, fit, all), writing into `out`."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     os.environ.setdefault("EGL_PLATFORM", "surfaceless")
     import jax
@@ -169,10 +162,9 @@ def _run(args: argparse.Namespace) -> int:
     # Compile times here must be compiles, not loads from the persistent cache diffphong turns on.
     jax.config.update("jax_enable_compilation_cache", False)
 
-    from . import _bench_fit, _bench_render, _bench_report
+    from . import fit as _bench_fit, render as _bench_render, report as _bench_report  # noqa: I001
 
     level = LEVELS["smoke" if args.smoke else "quick" if args.quick else "full"]
-    out = REPO / "docs" if args.docs else pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     notes: list[str] = ["JAX's persistent compilation cache is off in the benchmark process: compile times are compiles."]
@@ -194,3 +186,13 @@ def _run(args: argparse.Namespace) -> int:
     print(summary)
     print(f"wrote {out / 'benchmarks.md'}, {out / 'benchmarks.csv'} and charts in {info['seconds']:.0f} s")
     return 0
+
+
+BENCH_OUTPUTS = ("benchmarks.md", "benchmarks.csv")
+
+
+def check_outputs(out: pathlib.Path, names, force: bool) -> None:
+    """Refuse to replace existing results in `out` unless `force`: they may be someone's only copy."""
+    existing = [n for n in names if (out / n).exists()]
+    if existing and not force:
+        raise SystemExit(f"benchmarks: error: {out} already holds {', '.join(existing)}; pass --force to replace them")

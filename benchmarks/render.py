@@ -9,7 +9,7 @@ our rasterizer) the two must agree to `CHECK_TOLERANCE`.
 
 import numpy as np
 
-from ._bench import SHARED, Level, Progress, measure
+from ._common import SHARED, Level, Progress, measure
 
 CHECK_TOLERANCE = 1e-5  # Gouraud + Blinn against fixed-function OpenGL (the issue's check)
 # Phong against the GLSL shader, both float32: x^h multiplies the relative rounding of the base by h.
@@ -23,7 +23,7 @@ def meshes(spec: tuple, notes: list[str]):
     """`(name, Mesh)` in float32 for icosphere subdivisions and `"bunny"` (where present)."""
     import trimesh
 
-    from ._mesh import Mesh, load_mesh
+    from diffphong import Mesh, load_mesh
 
     for item in spec:
         if item == "bunny":
@@ -40,8 +40,8 @@ def meshes(spec: tuple, notes: list[str]):
 
 def scene_at(mesh, size: int, dtype=np.float32):
     """Our benchmark scene: the mesh in front of a gluLookAt camera, two coloured lights, Ia = 0.1."""
-    from ._camera import Camera
-    from ._scene import PointLights, Scene
+    from diffphong import Camera
+    from diffphong import PointLights, Scene
 
     f = lambda x: np.asarray(x, dtype)  # noqa: E731
     camera = Camera(f((0.3, 0.5, 2.8)), f((0, 0, 0)), f((0, 1, 0)), f(45.0), size, size)
@@ -61,10 +61,10 @@ def interior(face_id: np.ndarray) -> np.ndarray:
 
 def run(level: Level, rows: list[dict], notes: list[str]) -> str | None:
     """Append one row per measurement to `rows`; return the Mesa version (None without OpenGL)."""
-    from ._gl import GLRenderer, GLUnavailable
-    from ._raster import rasterize
-    from ._scene import Material
-    from ._shading import render
+    from .gl import GLRenderer, GLUnavailable
+    from diffphong import rasterize
+    from diffphong import Material
+    from diffphong import render
 
     f32 = np.float32
     material = Material(f32(MATERIAL[0]), np.asarray(MATERIAL[1], f32), f32(MATERIAL[2]), f32(MATERIAL[3]))

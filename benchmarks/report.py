@@ -5,8 +5,8 @@ import pathlib
 
 import numpy as np
 
-from ._bench_fit import TARGETS, first_below
-from ._bench_render import CHECK_TOLERANCE, PHONG_TOLERANCE
+from .fit import TARGETS, first_below
+from .render import CHECK_TOLERANCE, PHONG_TOLERANCE
 
 CHARTS = ("render-triangles.png", "render-pixels.png", "fit-front.png", "fit-sizes.png")
 COLOURS = {"lm": "C0", "dogleg": "C1", "gauss-newton": "C2", "bfgs": "C3", "varpro": "C4", "scipy-trf": "C7", "adam": "C5"}

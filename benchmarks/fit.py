@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from ._bench import REPO, SHARED, Level, Progress, measure
+from ._common import REPO, SHARED, Level, Progress, measure
 
 TRUTH = {
     "gray": dict(ra=0.25, rd=0.6, rs=0.5, h=35.0),
@@ -374,7 +374,7 @@ def peak_kb():
 import numpy as np, jax
 jax.config.update("jax_enable_x64", True)
 import diffphong as dp, fitting
-from diffphong._bench_fit import default_scene
+from benchmarks.fit import default_scene
 t1 = time.perf_counter()
 size, model = int(sys.argv[2]), sys.argv[3]
 scene, target = default_scene(size), np.load(sys.argv[1])

@@ -1,0 +1,40 @@
+"""`python -m benchmarks WHAT`: the speed benchmark against peers, or the stability study."""
+
+import argparse
+import pathlib
+import sys
+
+from ._common import BENCH_OUTPUTS, REPO, check_outputs
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
+    parser.add_argument("what", nargs="?", default="all", choices=["render", "fit", "all", "stability"],
+                        help="render/fit/all: speed against peers (docs/benchmarks.md); stability: where methods "
+                        "fail (docs/stability.md). Default all")
+    parser.add_argument("--quick", action="store_true", help="a reduced run of about a minute")
+    parser.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)  # seconds: the test suite's run
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"),
+                        help="output folder (default bench-results/)")
+    parser.add_argument("--docs", action="store_true", help="write into the repository's docs/")
+    parser.add_argument("--force", action="store_true", help="replace results already in the output folder")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    out = REPO / "docs" if args.docs else args.out
+    if args.what == "stability":
+        from . import stability
+
+        check_outputs(out, stability.OUTPUTS, args.force)
+        args.out = out
+        return stability.main(args)
+    from . import _common, report
+
+    check_outputs(out, BENCH_OUTPUTS + report.CHARTS, args.force)
+    return _common.main(args, out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""Reading mesh files with trimesh (imported on first use: it is slow to import)."""
+
+import os
+import pathlib
+import re
+
+import numpy as np
+
+from ._errors import MeshError
+from ._mesh import Mesh, check_faces
+
+FORMATS = (".obj", ".ply", ".stl", ".off", ".gltf", ".glb")
+
+
+def trimesh_arrays(tm):
+    """`(points, faces, normals or None)` of a `trimesh.Trimesh`, or of a `trimesh.Scene` concatenated."""
+    import trimesh
+
+    if isinstance(tm, trimesh.Scene):
+        return _concatenate_scene(tm)
+    if isinstance(tm, trimesh.Trimesh):
+        return tm.vertices, tm.faces, _stored_normals(tm)
+    raise MeshError(f"expected a trimesh.Trimesh or trimesh.Scene, got {type(tm).__name__}")
+
+
+def _stored_normals(tm):
+    """Normals trimesh holds without computing them, or None."""
+    if "vertex_normals" not in tm._cache:
+        return None
+    normals = np.asarray(tm._cache["vertex_normals"], dtype=np.float64)
+    if normals.shape != tm.vertices.shape or not np.all(np.isfinite(normals)):
+        return None
+    if np.any(np.linalg.norm(normals, axis=1) == 0):
+        return None
+    return normals
+
+
+def _concatenate_scene(scene):
+    import trimesh
+
+    """Every triangle geometry of a scene at its instance position, as one (V, F, normals or None).
+
+    Unlike `Scene.to_mesh`, this keeps normals read from the file and never copies visuals.
+    Normals are kept only if every part has them.
+    """
+    points, faces, normals, offset = [], [], [], 0
+    for node in scene.graph.nodes_geometry:
+        transform, name = scene.graph[node]
+        geometry = scene.geometry[name]
+        if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
+            continue
+        linear, shift = transform[:3, :3], transform[:3, 3]
+        vertices = np.asarray(geometry.vertices)
+        # Transform only when needed: 0 * inf = NaN would misreport a file's infinite coordinate.
+        identity = np.array_equal(transform, np.eye(4))
+        points.append(vertices if identity else vertices @ linear.T + shift[None, :])
+        # Checked per part: an index past this part's vertices would silently pick the next part's.
+        tri = check_faces(geometry.faces, len(vertices))
+        # A mirroring transform turns counter-clockwise faces clockwise.
+        faces.append((tri[:, ::-1] if np.linalg.det(linear) < 0 else tri) + offset)
+        stored = _stored_normals(geometry)
+        if stored is not None:
+            stored = stored @ np.linalg.inv(linear)
+            stored = stored / np.linalg.norm(stored, axis=1, keepdims=True)
+        normals.append(stored)
+        offset += len(geometry.vertices)
+    if not faces:
+        raise MeshError("no faces: the scene holds no triangle mesh")
+    keep = all(n is not None for n in normals)
+    return np.concatenate(points), np.concatenate(faces), np.concatenate(normals) if keep else None
+
+
+def _weld(points, faces):
+    """Merge vertices at bitwise-equal positions, keeping the order of first occurrence."""
+    _, first, inverse = np.unique(points, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    return points[first[order]], rank[inverse.reshape(-1)][faces]
+
+
+# A face reference (v, v/vt, v//vn or v/vt/vn) that is 0: OBJ counts from 1 (or back from -1), and
+# trimesh would silently read 0 as the last vertex.
+_OBJ_ZERO_INDEX = re.compile(rb"(?m)^[ \t]*f[ \t][^\n#]*?(?<=[ \t/])[+-]?0+(?=[/ \t\r\n#]|$)")
+
+
+def _check_obj_zero_index(path: pathlib.Path) -> None:
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return  # trimesh reports it
+    match = _OBJ_ZERO_INDEX.search(data)
+    if match:
+        line = data.count(b"\n", 0, match.start()) + 1
+        raise MeshError(f"{path}: face index out of range on line {line}: OBJ indices start at 1, got 0")
+
+
+def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mesh:
+    """Read a mesh file with trimesh: OBJ, PLY, STL, OFF, glTF or GLB.
+
+    A scene of several geometries is concatenated (instance transforms applied). Normals stored in
+    the file are used when every part has them and `crease_angle` is not given. Otherwise the
+    vertices are first welded (merged where positions are bitwise equal: STL stores a triangle
+    soup, and OBJ texture coordinates split vertices at UV seams) and normals are computed as in
+    `Mesh`; pass `crease_angle` to keep sharp edges sharp.
+
+    **Arguments:**
+
+    - `path`: the file; its extension picks the format.
+    - `crease_angle`: optional angle in degrees, as in `Mesh`.
+
+    **Returns:**
+
+    A `Mesh` with float64 vertices (float32 without x64).
+
+    Raises `MeshError` naming the path for a missing, unreadable or unsupported file, or one with
+    no faces or invalid data.
+    """
+    import trimesh
+
+    path = pathlib.Path(path)
+    ext = path.suffix.lower()
+    if ext not in FORMATS:
+        raise MeshError(
+            f"{path}: unsupported mesh format {ext or '(no extension)'!r}; valid: {', '.join(FORMATS)}"
+        )
+    if not path.is_file():
+        raise MeshError(f"{path}: no such file")
+    options = {}
+    if ext == ".obj":
+        _check_obj_zero_index(path)
+        options = {"skip_materials": True}
+    try:
+        scene = trimesh.load_scene(str(path), file_type=ext[1:], process=False, **options)
+    except Exception as e:
+        why = f"{type(e).__name__}: {e}"[:200]
+        if ext == ".obj" and isinstance(e, IndexError):
+            raise MeshError(f"{path}: face index out of range in the OBJ file ({why})") from None
+        raise MeshError(f"{path}: cannot read the {ext[1:].upper()} file ({why})") from None
+    try:
+        if not any(isinstance(g, trimesh.Trimesh) and len(g.faces) for g in scene.geometry.values()):
+            raise MeshError(
+                f"no faces: found no triangles (the file is empty, truncated or not valid {ext[1:].upper()})"
+            )
+        points, faces, normals = _concatenate_scene(scene)
+        if normals is None or crease_angle is not None:
+            points, faces = _weld(points, faces)
+            normals = None
+        return Mesh(points, faces, vertex_normals=normals, crease_angle=crease_angle)
+    except MeshError as e:
+        raise MeshError(f"{path}: {e}") from None

@@ -1,0 +1,89 @@
+"""`diffphong fit TARGET ... --scene SCENE.toml ...`: recover a material from target images.
+
+Exit codes: 0 when the fit is a success; 1 when it ran but is not a success (the summary and
+the JSON say why; the fitted image is then written only with `--force-output`); 2 for bad
+input, before any work is done and with nothing written.
+"""
+
+import argparse
+import pathlib
+
+from diffphong._cli import material_arg, option_value, render_options
+
+EXIT_NOT_A_SUCCESS = 1
+
+
+def arguments(parser: argparse.ArgumentParser) -> None:
+    from diffphong import INTERPOLATIONS, SHADINGS, SPECULARS
+
+    from ._fit import LOSSES, SOLVERS
+    from ._model import MODELS
+
+    parser.add_argument("targets", nargs="+", type=pathlib.Path, metavar="TARGET", help="target image(s)")
+    parser.add_argument("--scene", action="append", type=pathlib.Path, required=True,
+                        help="TOML scene of the target (one, or one per target, in order)")
+    parser.add_argument("--shading", choices=SHADINGS + ("auto",), help="default: the scene file's, else phong")
+    parser.add_argument("--specular", choices=SPECULARS + ("auto",), help="default: the scene file's, else phong")
+    parser.add_argument("--interpolation", choices=INTERPOLATIONS)
+    parser.add_argument("--two-sided", action="store_true", default=None)
+    parser.add_argument("--model", choices=MODELS + ("auto",), default="gray",
+                        help="material model; auto: the ladder diffuse, gray, rgb-white-specular, rgb by BIC")
+    parser.add_argument("--solver", choices=SOLVERS, default="lm")
+    parser.add_argument("--loss", choices=LOSSES, default="l2")
+    parser.add_argument("--mask", type=pathlib.Path, action="append", help="mask image(s): pixels > 0 count")
+    parser.add_argument("--init", type=material_arg, metavar="RA,RD,RS,H", help="start (default: data-driven)")
+    parser.add_argument("--max-steps", type=int, default=256)
+    parser.add_argument("--starts", type=int, default=1, help="multi-start: number of starts (default 1)")
+    parser.add_argument("--json", type=pathlib.Path, help="write the result as JSON (also when the fit fails)")
+    parser.add_argument("--render", type=pathlib.Path, metavar="FITTED",
+                        help="write the fitted image(s) (only for a successful fit, unless --force-output)")
+    parser.add_argument("--force", action="store_true", help="overwrite existing output files")
+    parser.add_argument("--force-output", action="store_true",
+                        help="write the --render image(s) even when the fit is not a success")
+    parser.add_argument("--float32", action="store_true", help="fit in float32 (default float64)")
+    parser.add_argument("--verbose", action="store_true", help="print one line per iteration")
+
+
+def _outputs(path: pathlib.Path | None, n: int) -> list[pathlib.Path]:
+    if path is None:
+        return []
+    return [path] if n == 1 else [path.with_name(f"{path.stem}-{i}{path.suffix}") for i in range(n)]
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", not args.float32)
+    import diffphong as dp
+    from diffphong._atomic import check_writable_output, write_text_atomic
+    from diffphong._image_io import check_extension
+
+    from ._fit import fit
+
+    loaded = [dp.load_scene(s) for s in args.scene]
+    inputs = [*args.targets, *args.scene, *(args.mask or []), *(s.mesh_path for s in loaded)]
+    outs = _outputs(args.render, len(args.targets))
+    written = [*outs, *([args.json] if args.json else [])]
+    if len({p.resolve() for p in written}) < len(written):
+        raise dp.DiffPhongError("--json and --render name the same file: give each output its own path")
+    for out in written:
+        check_writable_output(out, force=args.force, inputs=inputs)
+    for out in outs:
+        check_extension(out)
+    init = None if args.init is None else option_value("--init", lambda: dp.Material(*args.init))
+    result = fit(
+        [str(t) for t in args.targets], [s.scene for s in loaded], model=args.model, solver=args.solver,
+        loss=args.loss, init=init, mask=[str(m) for m in args.mask] if args.mask else None,
+        max_steps=args.max_steps, starts=args.starts, verbose=args.verbose, **render_options(loaded[0].options, args),
+    )
+    print(result.summary())
+    if args.json:
+        write_text_atomic(args.json, result.to_json() + "\n")
+        print(f"wrote {args.json}")
+    if result.success or args.force_output:
+        for out, image in zip(outs, result.images()):
+            dp.write_image(out, image)
+            print(f"wrote {out}")
+    elif outs:
+        print(f"not written: {', '.join(map(str, outs))} (the fit is not a success; --force-output writes it anyway)")
+    return 0 if result.success else EXIT_NOT_A_SUCCESS

@@ -1,0 +1,106 @@
+"""The package's shape: what the wheel holds, no import side effects, dependencies one way."""
+
+import ast
+import pathlib
+import subprocess
+import sys
+import zipfile
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PACKAGES = ("diffphong", "fitting")
+
+
+def test_importing_the_packages_leaves_jax_config_unchanged():
+    code = (
+        "import jax; before = dict(jax.config.values)\n"
+        "import diffphong, fitting\n"
+        "after = dict(jax.config.values)\n"
+        "print(sorted(k for k in set(before) | set(after) if before.get(k) != after.get(k)))\n"
+    )
+    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith(("JAX_", "DIFFPHONG_"))}
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True,
+                            env=env, cwd=ROOT)
+    assert result.stdout.strip() == "[]"
+
+
+def test_enable_compilation_cache_sets_the_two_documented_values(tmp_path):
+    code = (
+        "import jax, diffphong, pathlib, sys\n"
+        "before = dict(jax.config.values)\n"
+        "print(diffphong.enable_compilation_cache(sys.argv[1]))\n"
+        "print(sorted(k for k in before if before[k] != jax.config.values[k]))\n"
+    )
+    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith(("JAX_", "DIFFPHONG_"))}
+    folder = tmp_path / "cache"
+    result = subprocess.run([sys.executable, "-c", code, str(folder)], capture_output=True, text=True, timeout=120,
+                            check=True, env=env, cwd=ROOT)
+    path, changed = result.stdout.strip().splitlines()
+    assert path == str(folder) and folder.is_dir()
+    assert changed == "['jax_compilation_cache_dir', 'jax_persistent_cache_min_compile_time_secs']"
+
+
+def _imports(path: pathlib.Path, top_level_only: bool) -> set[str]:
+    """Modules `path` imports (absolute names), at module level only or anywhere."""
+    package = ".".join(path.relative_to(ROOT).with_suffix("").parts[:-1])
+    tree = ast.parse(path.read_text())
+    nodes = tree.body if top_level_only else list(ast.walk(tree))
+    out = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+            out.add(base)
+            out |= {f"{base}.{a.name}" for a in node.names}
+    return out
+
+
+def _modules() -> dict[str, pathlib.Path]:
+    return {".".join(p.relative_to(ROOT).with_suffix("").parts): p for pkg in PACKAGES for p in (ROOT / pkg).glob("*.py")}
+
+
+def test_the_renderer_never_imports_the_fitter():
+    offenders = [name for name, path in _modules().items()
+                 if name.startswith("diffphong.") and not name.startswith("diffphong._cli")
+                 and any(m == "fitting" or m.startswith("fitting.") for m in _imports(path, top_level_only=False))]
+    assert offenders == []
+    # The command line names the fitter's commands in its table, as strings, and imports them on use.
+    cli = _imports(ROOT / "diffphong" / "_cli.py", top_level_only=False)
+    assert not any(m.startswith("fitting") for m in cli)
+
+
+def test_no_import_cycle_between_files_at_module_level():
+    modules = _modules()
+    graph = {name: {m for m in _imports(path, top_level_only=True) if m in modules and m != name}
+             for name, path in modules.items()}
+    for name in graph:  # `import diffphong` runs diffphong/__init__.py
+        graph[name] |= {m + ".__init__" for m in list(graph[name]) if m + ".__init__" in modules}
+    state: dict[str, int] = {}
+
+    def visit(node, stack):
+        state[node] = 1
+        for nxt in graph[node]:
+            if state.get(nxt) == 1 and not nxt.endswith("__init__"):
+                pytest.fail(f"import cycle: {' -> '.join(stack + [node, nxt])}")
+            if nxt not in state:
+                visit(nxt, stack + [node])
+        state[node] = 2
+
+    for name in graph:
+        if name not in state:
+            visit(name, [])
+
+
+def test_wheel_holds_the_library_and_the_default_scene_only(tmp_path):
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
+                    str(tmp_path), str(ROOT)], check=True, capture_output=True, timeout=600)
+    (wheel,) = tmp_path.glob("diffphong-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
+    assert top == {"diffphong", "fitting"}
+    assert "diffphong/data/default.toml" in names and "diffphong/data/sphere.obj" in names
+    assert not [n for n in names if any(w in n for w in ("bench", "_gl", "stability", "tests/"))]
