@@ -15,6 +15,7 @@ CHECK_TOLERANCE = 1e-5  # Gouraud + Blinn against fixed-function OpenGL (the iss
 # Phong against the GLSL shader, both float32: x^h multiplies the relative rounding of the base by h.
 PHONG_TOLERANCE = 5e-5
 SPECULAR = {"flat": "blinn", "gouraud": "blinn", "phong": "phong"}
+METHOD = {"compiled": "diffphong", "jax": "diffphong (jax path)"}  # "diffphong": the default, the compiled kernel on CPU
 LIGHTS = ([[2.0, 2.0, 3.0], [-3.0, 1.0, 1.0]], [[0.8, 0.7, 0.6], [0.3, 0.35, 0.5]])
 MATERIAL = (0.2, (0.6, 0.5, 0.3), 0.4, 30.0)
 
@@ -61,10 +62,15 @@ def interior(face_id: np.ndarray) -> np.ndarray:
 
 def run(level: Level, rows: list[dict], notes: list[str]) -> str | None:
     """Append one row per measurement to `rows`; return the Mesa version (None without OpenGL)."""
+    import jax
+    import jax.numpy as jnp
+
+    from diffphong import Material, rasterize, render
+
     from .gl import GLRenderer, GLUnavailable
-    from diffphong import rasterize
-    from diffphong import Material
-    from diffphong import render
+
+    # The floor: read the face ids once and write an (H, W, 3) float32 image once.
+    floor = jax.jit(lambda face_id: jnp.where((face_id >= 0)[..., None], jnp.float32(0.5), jnp.float32(0)) * jnp.ones(3, jnp.float32))
 
     f32 = np.float32
     material = Material(f32(MATERIAL[0]), np.asarray(MATERIAL[1], f32), f32(MATERIAL[2]), f32(MATERIAL[3]))
@@ -75,22 +81,32 @@ def run(level: Level, rows: list[dict], notes: list[str]) -> str | None:
         gl, mesa = None, None
         notes.append(f"OpenGL peer skipped: {e}.")
     found = list(meshes(level.render_meshes, notes))
-    progress = Progress(len(found) * len(level.render_sizes) * (1 + len(level.shadings)), "render")
+    progress = Progress(len(found) * len(level.render_sizes) * (2 + len(level.shadings)), "render")
     for name, mesh in found:
         if gl is not None:
             gl.upload(scene_at(mesh, 16))
         for size in level.render_sizes:
             scene = scene_at(mesh, size)
             base = dict(bench="render", scene=name, faces=mesh.num_faces, size=size, pixels=size * size, dtype="float32")
-            fragments = rasterize(scene)
-            face_id = np.asarray(fragments.face_id)
-            t = measure(lambda: rasterize(scene).face_id.block_until_ready(), level.repeats, level.budget_s)
-            rows.append(dict(base, method="diffphong", shading="raster only", coverage=float(np.mean(face_id >= 0)), **t))
+            face_id = np.asarray(rasterize(scene).face_id)
+            for backend in ("compiled", "jax"):
+                fn = lambda: rasterize(scene, backend=backend).face_id.block_until_ready()  # noqa: B023
+                rows.append(dict(base, method=METHOD[backend], shading="raster only", coverage=float(np.mean(face_id >= 0)),
+                                 **measure(fn, level.repeats, level.budget_s)))
+            rows.append(dict(base, bench="backends", method="compiled vs jax",
+                             mismatched_pixels=int(np.sum(face_id != np.asarray(rasterize(scene, backend="jax").face_id)))))
+            fid = jnp.asarray(face_id)
+            rows.append(dict(base, method="floor", shading="floor", **measure(lambda: floor(fid).block_until_ready(),  # noqa: B023
+                                                                             level.repeats, level.budget_s)))
             progress.step(f"{name} {size}² raster")
             for shading in level.shadings:
                 spec = SPECULAR[shading]
                 fn = lambda: render(scene, material, shading=shading, specular=spec).block_until_ready()  # noqa: B023
                 rows.append(dict(base, method="diffphong", shading=shading, specular=spec, **measure(fn, level.repeats, level.budget_s)))
+                if shading == "gouraud":  # the whole render on the pure-JAX path (GPU/TPU, or no compiler), once per case
+                    fn = lambda: render(scene, material, shading=shading, specular=spec, backend="jax").block_until_ready()  # noqa: B023
+                    rows.append(dict(base, method=METHOD["jax"], shading=shading, specular=spec,
+                                     **measure(fn, level.repeats, level.budget_s)))
                 if gl is not None:
                     gl.setup(scene, material, shading)
                     t = measure(gl.draw, level.repeats, level.budget_s)

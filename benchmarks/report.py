@@ -50,22 +50,17 @@ def goals(rows) -> list[tuple[str, str, str]]:
     """`(goal, measured, verdict)` for each of the issue's goals that this run measured."""
     out = []
     render = _sel(rows, bench="render")
-    ratios = []
-    for r in render:
-        if r["method"] != "diffphong" or r["shading"] not in ("gouraud", "phong") or r["faces"] < 20000:
-            continue
-        gl = _one(render, method="opengl-llvmpipe", scene=r["scene"], size=r["size"], shading=r["shading"])
-        if gl:
-            ratios.append((r["median_s"] / gl["median_s"], r))
+    ratios = _render_ratios(render)
     if ratios:
-        worst, r = max(ratios, key=lambda x: x[0])
-        met = sum(q <= 2 for q, _ in ratios)
-        out.append((
-            "Gouraud and Phong renders within 2x of llvmpipe, every size, >= 20k triangles",
-            f"{met} of {len(ratios)} cases within 2x; worst {worst:.1f}x ({r['scene']}, {r['size']}², {r['shading']}); "
-            f"median {np.median([q for q, _ in ratios]):.1f}x",
-            "met" if met == len(ratios) else f"not met: {worst / 2:.1f}x over at worst",
-        ))
+        big = [x for x in ratios if x[1]["faces"] >= 20000 and x[1]["size"] in (512, 1024)]
+        bunny = [x for x in ratios if x[1]["scene"] == "stanford-bunny" and x[1]["size"] == 1024]
+        for label, cases, bound in (
+            (">= 20k triangles at 512² and 1024²: flat/Gouraud vs fixed-function, Phong vs GLSL, ours <= 1.0x OpenGL's time", big, 1.0),
+            ("Every case of the render table: ours <= 2.0x OpenGL's time", ratios, 2.0),
+            ("Stretch: the bunny at 1024², ours <= 0.5x OpenGL's time", bunny, 0.5),
+        ):
+            if cases:
+                out.append(_ratio_goal(label, cases, bound, rows))
         slopes = []
         for scene in sorted({r["scene"] for r in render}):
             pts = [(r["pixels"], r["median_s"]) for r in _sel(render, method="diffphong", shading="phong", scene=scene) if r["size"] >= 256]
@@ -75,6 +70,13 @@ def goals(rows) -> list[tuple[str, str, str]]:
             text = ", ".join(f"{s} {k:.2f}" for s, k in slopes)
             out.append(("Phong render cost linear (or better) in pixels (log-log slope <= 1, from 256²)", text,
                         "met" if all(k <= 1.1 for _, k in slopes) else "not met"))
+    backends = _sel(rows, bench="backends")
+    if backends:
+        bad = [b for b in backends if b["mismatched_pixels"]]
+        out.append(("Face ids of the compiled kernel and the pure-JAX path identical on every benchmark scene",
+                    f"{len(backends) - len(bad)} of {len(backends)} scenes identical"
+                    + (f"; {sum(b['mismatched_pixels'] for b in bad)} pixels differ" if bad else ""),
+                    "met" if not bad else "not met"))
     for shading, label in (("gouraud", f"Gouraud+Blinn agrees with fixed-function OpenGL on interior pixels to {CHECK_TOLERANCE:g}"),
                            ("phong", f"(extra) Phong agrees with a GLSL shader of the same model to {PHONG_TOLERANCE:g}, float32")):
         checks = _sel(rows, bench="check", shading=shading)
@@ -134,6 +136,34 @@ def goals(rows) -> list[tuple[str, str, str]]:
     return out
 
 
+def _render_ratios(render) -> list[tuple[float, dict, dict]]:
+    """`(ours / GL, ours, GL)` for every shaded case measured on both sides."""
+    out = []
+    for r in _sel(render, method="diffphong"):
+        if r["shading"] in ("flat", "gouraud", "phong"):
+            gl = _one(render, method="opengl-llvmpipe", scene=r["scene"], size=r["size"], shading=r["shading"])
+            if gl:
+                out.append((r["median_s"] / gl["median_s"], r, gl))
+    return out
+
+
+def _ratio_goal(label: str, cases, bound: float, rows) -> tuple[str, str, str]:
+    """A render-ratio goal; when unmet, the worst case's time split says where the time goes."""
+    worst, r, gl = max(cases, key=lambda x: x[0])
+    met = sum(q <= bound for q, _, _ in cases)
+    measured = (f"{met} of {len(cases)} cases; worst {worst:.2f}x ({r['scene']}, {r['size']}², {r['shading']}); "
+                f"median {np.median([q for q, _, _ in cases]):.2f}x")
+    if met == len(cases):
+        return label, measured, "met"
+    raster = _one(rows, bench="render", method="diffphong", shading="raster only", scene=r["scene"], size=r["size"])
+    floor = _one(rows, bench="render", method="floor", scene=r["scene"], size=r["size"])
+    why = f"not met: worst {worst / bound:.1f}x over the bound"
+    if raster and floor:
+        why += (f"; there ours {_s(r['median_s'])} = raster {_s(raster['median_s'])} + shading "
+                f"{_s(r['median_s'] - raster['median_s'])}, vs GL {_s(gl['median_s'])} (image-write floor {_s(floor['median_s'])})")
+    return label, measured, why
+
+
 def _table(header, body) -> list[str]:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in body]
@@ -145,21 +175,28 @@ def _render_tables(rows) -> list[str]:
     if not render:
         return []
     shadings = [s for s in ("flat", "gouraud", "phong") if _sel(render, shading=s)]
-    header = ["scene", "triangles", "size", "ours: raster only"]
-    for s in shadings:
-        header += [f"ours {s}", f"GL {s}" + (" (GLSL)" if s == "phong" else ""), "ratio"]
+    header = ["scene", "triangles", "size", "floor", "ours: raster", "raster (jax path)"]
+    for sh in shadings:
+        header += [f"ours {sh}", f"GL {sh}" + (" (GLSL)" if sh == "phong" else ""), "ratio"]
+    header += ["gouraud (jax path)"]
     body = []
     for r in _sel(render, method="diffphong", shading="raster only"):
-        line = [r["scene"], f"{r['faces']:,}", f"{r['size']}²", _ms(r)]
-        for s in shadings:
-            o = _one(render, method="diffphong", scene=r["scene"], size=r["size"], shading=s)
-            g = _one(render, method="opengl-llvmpipe", scene=r["scene"], size=r["size"], shading=s)
-            line += [_ms(o), _ms(g), f"{o['median_s'] / g['median_s']:.1f}x" if o and g else "—"]
+        key = dict(scene=r["scene"], size=r["size"])
+        line = [r["scene"], f"{r['faces']:,}", f"{r['size']}²", _ms(_one(render, method="floor", **key)), _ms(r),
+                _ms(_one(render, method="diffphong (jax path)", shading="raster only", **key))]
+        for sh in shadings:
+            o = _one(render, method="diffphong", shading=sh, **key)
+            g = _one(render, method="opengl-llvmpipe", shading=sh, **key)
+            line += [_ms(o), _ms(g), f"{o['median_s'] / g['median_s']:.2f}x" if o and g else "—"]
+        line.append(_ms(_one(render, method="diffphong (jax path)", shading="gouraud", **key)))
         body.append(line)
     out = ["## Render", "", "Times in ms: median (min–max) after a warm-up call; float32; 2 coloured point lights. "
+           "Ours: `render`/`rasterize` with the default backend (the compiled C++ z-buffer on the CPU); "
+           "jax path: `backend=\"jax\"` (the scatter z-buffer kept for GPU/TPU and for installs without a compiler). "
+           "Floor: reading the face ids and writing the (H, W, 3) float32 image once. "
            "Ratio = ours / OpenGL (llvmpipe; GL flat is GL_FLAT, the provoking vertex's colour, not our centroid model).", ""]
     out += _table(header, body)
-    comp = [r["compile_s"] for r in render if r["method"] == "diffphong"]
+    comp = [r["compile_s"] for r in render if r["method"].startswith("diffphong")]
     out += ["", f"Compile time of our renders (first call minus median): median {np.median(comp):.2f} s, max {max(comp):.2f} s.", ""]
     out += ["![render time against triangles](render-triangles.png) ![render time against pixels](render-pixels.png)", ""]
     checks = _sel(rows, bench="check")
