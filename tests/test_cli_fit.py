@@ -74,3 +74,17 @@ def test_demo_recovers_the_bundled_material(capsys):
     errors = [float(line.split()[-1]) for line in out.splitlines() if line.strip().split()[:1] and line.split()[0] in
               ("ra_r", "ra_g", "ra_b", "rd_r", "rd_g", "rd_b", "rs_r", "rs_g", "rs_b", "h")]
     assert len(errors) == 10 and max(errors) < 1e-6
+
+
+def test_a_fit_that_is_not_a_success_exits_1_and_writes_the_json_only(tmp_path, scene_file, capsys):
+    target = tmp_path / "target.exr"
+    assert main(["render", str(scene_file), "-o", str(target)]) == 0
+    out_json, fitted = tmp_path / "fit.json", tmp_path / "fitted.exr"
+    argv = ["fit", str(target), "--scene", str(scene_file), "--json", str(out_json), "--render", str(fitted),
+            "--max-steps", "1"]
+    assert main(argv) == 1
+    result = json.loads(out_json.read_text())
+    assert result["success"] is False and result["message"]
+    assert not fitted.exists() and "--force-output" in capsys.readouterr().out
+    assert main(argv + ["--force", "--force-output"]) == 1
+    assert fitted.exists()
