@@ -1,20 +1,28 @@
 """Visibility: which triangle covers each pixel centre, with its barycentrics and depth.
 
-The z-buffer is built by scattering, not by looping over triangles per pixel: every
+Two backends find the face ids, with the same rules and bit-identical results: a C++ kernel
+called through `jax.ffi` (`_zbuffer.cc`, CPU only, built at install) and the pure-JAX path
+below, which runs anywhere. The JAX z-buffer is built by scattering, not by looping over triangles per pixel: every
 triangle's pixel-centre bounding box is cut into `K x K` windows; the windows of all
 triangles are enumerated from a prefix sum and processed in fixed-size chunks inside a
 `lax.while_loop`, so shapes are static (jit-able) and the cost grows with the number of
 windows, i.e. with covered area plus triangle count, never with pixels x triangles.
 """
 
+import functools
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from . import _compiled
 from ._camera import Camera
+from ._errors import OptionError, check_option
 from ._scene import Scene
 
+BACKENDS = ("auto", "compiled", "jax")
 _NO_FACE = jnp.iinfo(jnp.int32).max
 
 
@@ -180,9 +188,65 @@ def _default_window(scene: Scene) -> int:
     return 2 if scene.mesh.faces.shape[0] * 8 > pixels else 4
 
 
+def _visibility_compiled(scene: Scene, cull_backfaces: bool, threads: int = 0) -> Int[Array, "H W"]:
+    camera = scene.camera
+    x, y, w = camera.to_pixels(scene.mesh.vertices)
+    return _compiled.face_ids(
+        x,
+        y,
+        w,
+        scene.mesh.faces,
+        camera.near,
+        width=camera.width,
+        height=camera.height,
+        perspective=camera.projection == "perspective",
+        cull_backfaces=cull_backfaces,
+        threads=threads,
+    )
+
+
+@functools.cache
+def _warn_missing_kernel() -> None:
+    warnings.warn(
+        _compiled.missing_message() + "; rasterize(backend='auto') uses the slower pure-JAX path",
+        RuntimeWarning,
+        stacklevel=4,
+    )
+
+
+def _face_id(scene: Scene, backend: str, window: int | None, cull_backfaces: bool) -> Int[Array, "H W"]:
+    check_option("backend", backend, BACKENDS)
+    window = _default_window(scene) if window is None else window
+
+    def scatter(s):
+        return _visibility(s, window, _chunk_size(s, window), cull_backfaces)
+
+    def compiled(s):
+        return _visibility_compiled(s, cull_backfaces)
+
+    if backend == "jax":
+        return scatter(scene)
+    dtype = jnp.result_type(scene.mesh.vertices.dtype, scene.camera.eye.dtype)
+    if backend == "compiled":
+        if not _compiled.available():
+            raise OptionError(_compiled.missing_message() + "; or pass backend='jax'")
+        return compiled(scene)
+    if not _compiled.available():
+        _warn_missing_kernel()
+        return scatter(scene)
+    if dtype not in _compiled.DTYPES:
+        return scatter(scene)
+    # Chosen where the computation is lowered, not where it is traced: GPU/TPU keep scatters.
+    return jax.lax.platform_dependent(scene, cpu=compiled, default=scatter)
+
+
 @eqx.filter_jit
 def rasterize(
-    scene: Scene, *, window: int | None = None, cull_backfaces: bool = False
+    scene: Scene,
+    *,
+    backend: str = "auto",
+    window: int | None = None,
+    cull_backfaces: bool = False,
 ) -> Fragments:
     """Find the nearest face at every pixel centre (an exact z-buffer).
 
@@ -190,21 +254,24 @@ def rasterize(
     one face only (top-left rule), so closed meshes have no holes or double coverage.
     Faces with a vertex in front of the camera's near plane are culled whole (not
     clipped); zero-area faces cover nothing. Back faces are rasterised unless
-    `cull_backfaces=True`.
+    `cull_backfaces=True`. Nearest depth wins; equal depths go to the smaller face id.
 
     **Arguments:**
 
     - `scene`: the scene; only mesh and camera are used.
-    - `window`: size `K` of the `K x K` pixel windows triangles are cut into (static;
-      default 2 for meshes with more than one face per 8 pixels, else 4).
+    - `backend`: how visibility is found (static). `"compiled"`: the C++ z-buffer, CPU
+      only, float32/float64; raises `OptionError` where it was not built. `"jax"`: the
+      pure-JAX scatter z-buffer, any platform and dtype. `"auto"` (default): the compiled
+      kernel when the computation runs on CPU and the kernel is built (else the JAX path,
+      with a warning once per process if the kernel is missing). Both give the same face
+      ids; the barycentrics and depth, and so all gradients, are computed in JAX either way.
+    - `window`: size `K` of the `K x K` pixel windows triangles are cut into on the JAX
+      path (static; default 2 for meshes with more than one face per 8 pixels, else 4).
     - `cull_backfaces`: drop faces whose screen projection is clockwise (facing away).
 
     **Returns:** `Fragments` with `(H, W)` face ids, barycentrics and depth.
     """
-    if window is None:
-        window = _default_window(scene)
-    face_id = _visibility(scene, window, _chunk_size(scene, window), cull_backfaces)
-    return _fragments(scene, face_id)
+    return _fragments(scene, _face_id(scene, backend, window, cull_backfaces))
 
 
 def pixel_centres(camera: Camera, dtype) -> tuple[Array, Array]:
