@@ -184,12 +184,14 @@ def render(
     interpolation: Literal["perspective", "screen"] = "perspective",
     two_sided: bool = False,
     cull_backfaces: bool = False,
+    backend: Literal["auto", "compiled", "jax"] = "auto",
 ) -> Float[Array, "H W 3"]:
     """`shade(rasterize(scene), scene, material, ...)`: an `(H, W, 3)` linear image.
 
     Differentiable with respect to the material, the lights, and (inside faces) vertex
     positions and the camera. Jit-compiled (`equinox.filter_jit`: the option strings are
-    static); calls with same-shaped scenes reuse one compilation.
+    static); calls with same-shaped scenes reuse one compilation. `backend` is passed to
+    `rasterize` (`"auto"`, `"compiled"` or `"jax"`).
     """
-    fragments = rasterize(scene, cull_backfaces=cull_backfaces)
+    fragments = rasterize(scene, backend=backend, cull_backfaces=cull_backfaces)
     return shade(fragments, scene, material, shading, specular, interpolation, two_sided)
