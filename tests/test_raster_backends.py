@@ -1,0 +1,440 @@
+"""The compiled (C++ through jax.ffi) and pure-JAX visibility backends of `rasterize`.
+
+Every check compares against the JAX path, the ray caster in helpers.py, or an exact
+rational reference for the fill rule; never against the kernel's own output.
+"""
+
+import fractions
+import shutil
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import diffphong as dp
+from diffphong import _compiled, _raster
+from diffphong._raster import coverage_count
+
+from helpers import ray_cast
+
+DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "meshes"
+PROJECT_MESHES = ["sphere.obj", "torus.obj", "cylinder.obj", "cone.obj"]
+SHARED_MESHES = ["stanford-bunny.obj", "spot.obj", "suzanne.obj", "teapot.obj"]
+LIGHTS = dp.PointLights([[2.0, 2.0, 3.0], [-3.0, 0.7, 1.3]], [[1.0, 0.9, 0.8], [0.3, 0.4, 0.6]])
+
+needs_kernel = pytest.mark.skipif(not _compiled.available(), reason="the compiled z-buffer is not built")
+
+
+def _cast(tree, dtype):
+    return jax.tree.map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
+def _scene(mesh, eye=(0.7, 1.1, 2.6), width=72, height=64, projection="perspective", dtype=np.float64, fov_y=50.0):
+    cam = dp.Camera(eye, (0.0, 0.0, 0.0), fov_y=fov_y, width=width, height=height, projection=projection)
+    return dp.Scene(_cast(mesh, dtype), _cast(cam, dtype), LIGHTS, 0.1)
+
+
+def _ids(scene, backend, **kw):
+    return np.asarray(dp.rasterize(scene, backend=backend, **kw).face_id)
+
+
+def _raw_mesh(vertices, faces):
+    """A Mesh that skips validation, so that it may hold NaN, inf or degenerate faces."""
+    mesh = dp.Mesh.__new__(dp.Mesh)
+    v = jnp.asarray(vertices)
+    for key, value in (
+        ("vertices", v),
+        ("faces", jnp.asarray(faces, jnp.int32)),
+        ("vertex_normals", jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], v.dtype), v.shape)),
+        ("source_vertex", jnp.arange(v.shape[0], dtype=jnp.int32)),
+    ):
+        object.__setattr__(mesh, key, value)
+    return mesh
+
+
+def _ray_cast(mesh, eye, width, height, fov_y=50.0):
+    """helpers.ray_cast, given only the faces whose screen bounding box holds a pixel centre.
+
+    The ray caster's memory and time grow with pixels x faces; a face whose projection (in
+    float64 numpy, with a margin) contains no pixel centre cannot be hit by any ray.
+    Faces reaching behind the eye are always kept.
+    """
+    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
+    eye = np.asarray(eye, np.float64)
+    fwd = -eye / np.linalg.norm(eye)
+    right = np.cross(fwd, (0.0, 1.0, 0.0))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    d = v - eye
+    depth = d @ fwd
+    t = np.tan(np.deg2rad(fov_y) / 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        px = (d @ right / (depth * t * width / height) + 1) * width / 2
+        py = (1 - d @ up / (depth * t)) * height / 2
+    px, py, depth = px[f], py[f], depth[f]
+    eps = 1e-6
+    hit_cols = np.ceil(px.min(1) - 0.5 - eps) <= np.minimum(np.floor(px.max(1) - 0.5 + eps), width - 1)
+    hit_rows = np.ceil(py.min(1) - 0.5 - eps) <= np.minimum(np.floor(py.max(1) - 0.5 + eps), height - 1)
+    in_image = (px.max(1) >= 0) & (py.max(1) >= 0)
+    keep = np.flatnonzero(np.any(depth <= 0, axis=1) | (hit_cols & hit_rows & in_image))
+    ids, _, dist, margin = ray_cast(v, f[keep], eye, (0, 0, 0), (0, 1, 0), fov_y, width, height)
+    return np.where(ids >= 0, keep[np.maximum(ids, 0)], -1), dist, margin
+
+
+def _assert_agrees_with_ray_cast(ids, mesh, eye, width, height, fov_y=50.0, min_clear=100, margin=1e-7):
+    faces, _, bary_margin = _ray_cast(mesh, eye, width, height, fov_y)
+    clear = (bary_margin > margin) | (faces < 0)
+    assert np.sum(clear & (faces >= 0)) >= min_clear
+    wrong = clear & (ids != faces)
+    # A background ray may graze a silhouette within rounding: allow a couple of such pixels.
+    assert np.sum(wrong & (faces >= 0)) == 0
+    assert np.sum(wrong) <= 2
+
+
+def _rounding_decides(scene, i, j, a, b):
+    """Whether faces `a` and `b` (or the background, -1) may both own pixel (i, j) within
+    rounding: one of them has the pixel centre on an edge, or their depths there tie.
+
+    XLA contracts multiply-adds into FMAs and rewrites the normalisation of the JAX path, so
+    its rounding is the compiler's choice; the C++ kernel rounds every operation (no FMA).
+    The two can therefore differ, by construction, only where rounding decides.
+    """
+    f32 = scene.mesh.vertices.dtype == np.float32
+    edge_tol, depth_tol = (1e-3, 1e-5) if f32 else (1e-9, 1e-12)  # pixels; relative depth
+    s64 = _cast(scene, np.float64)
+    x, y, w = (np.asarray(t) for t in s64.camera.to_pixels(s64.mesh.vertices))
+    faces = np.asarray(scene.mesh.faces)
+    px, py = j + 0.5, i + 0.5
+
+    def margin_and_depth(face):
+        X, Y, W = x[faces[face]], y[faces[face]], w[faces[face]]
+        area = (X[1] - X[0]) * (Y[2] - Y[0]) - (X[2] - X[0]) * (Y[1] - Y[0])
+        n = [1, 2, 0]
+        e = np.sign(area) * ((X[n] - X) * (py - Y) - (Y[n] - Y) * (px - X))
+        lam = np.roll(e, -1) / np.sum(e)
+        depth = 1 / np.sum(lam / W) if scene.camera.projection == "perspective" else np.sum(lam * W)
+        return np.min(e / np.hypot(X[n] - X, Y[n] - Y)), depth
+
+    if a < 0 or b < 0:
+        return abs(margin_and_depth(max(a, b))[0]) <= edge_tol
+    (ma, da), (mb, db) = margin_and_depth(a), margin_and_depth(b)
+    return min(abs(ma), abs(mb)) <= edge_tol or abs(da - db) <= depth_tol * abs(da)
+
+
+def _assert_same_up_to_rounding(scene, got, want):
+    diff = np.argwhere(got != want)
+    assert len(diff) <= max(2, np.sum(want >= 0) // 1000), f"{len(diff)} pixels differ"
+    for i, j in diff:
+        assert _rounding_decides(scene, i, j, got[i, j], want[i, j]), f"pixel {(i, j)}: {got[i, j]} vs {want[i, j]}"
+
+
+def _assert_agrees_with_jax(scene, ids, cull_backfaces=False):
+    _assert_same_up_to_rounding(scene, ids, _ids(scene, "jax", cull_backfaces=cull_backfaces))
+
+
+def test_kernel_is_built_where_a_compiler_is():
+    # CI must never run the JAX path silently where the kernel could have been built.
+    compiler = shutil.which("c++") or shutil.which("g++")
+    if compiler is None:
+        pytest.skip("no C++ compiler on PATH")
+    assert _compiled.available(), f"{compiler} is on PATH but: {_compiled.missing_message()}"
+
+
+@needs_kernel
+@pytest.mark.parametrize(
+    "name,dtype", [(m, np.float64) for m in PROJECT_MESHES] + [("sphere.obj", np.float32), ("torus.obj", np.float32)]
+)
+def test_project_meshes_agree_with_jax_and_ray_cast(name, dtype):
+    mesh = dp.load_mesh(DATA / name)
+    eye = (0.7, 1.1, 2.6) if dtype == np.float64 else (2.0, 1.5, -1.0)
+    scene = _scene(mesh, eye, dtype=dtype)
+    ids = _ids(scene, "compiled")
+    _assert_agrees_with_jax(scene, ids)
+    _assert_agrees_with_ray_cast(ids, mesh, eye, 72, 64, min_clear=500)
+    if dtype == np.float32:
+        ortho = _scene(mesh, (0.3, 2.0, 1.5), projection="orthographic", dtype=dtype)
+        _assert_agrees_with_jax(ortho, _ids(ortho, "compiled"))
+
+
+@needs_kernel
+@pytest.mark.parametrize("name", SHARED_MESHES)
+def test_real_meshes_agree_with_jax_and_ray_cast(name, shared_mesh):
+    mesh = dp.load_mesh(shared_mesh(name)).normalized()
+    eye = (0.6, 1.0, 2.8)
+    scene = _scene(mesh, eye, width=48, height=40, dtype=np.float32)
+    ids = _ids(scene, "compiled")
+    _assert_agrees_with_jax(scene, ids)
+    _assert_agrees_with_ray_cast(ids, mesh, eye, 48, 40, min_clear=150, margin=1e-4)
+
+
+@needs_kernel
+@pytest.mark.parametrize("name", ["cylinder.obj", "cone.obj"])
+def test_closed_meshes_have_no_holes(name):
+    mesh = dp.load_mesh(DATA / name)
+    eye = (0.0, 3.0, 0.01)  # looking down on the caps: many faces meet at one vertex
+    scene = _scene(mesh, eye)
+    ids = _ids(scene, "compiled", cull_backfaces=True)
+    faces, _, _ = _ray_cast(mesh, eye, 72, 64)
+    assert np.all(ids[faces >= 0] >= 0)
+    assert np.sum((ids >= 0) & (faces < 0)) <= 2
+    _assert_agrees_with_jax(scene, ids, cull_backfaces=True)
+    # No double coverage: a pixel drawn twice shows in ids only where the later face is
+    # nearer, so the kernel's fill rule is checked pixel by pixel in the test below; here
+    # the JAX path's coverage count is the reference that the rule holds on this mesh.
+    assert int(np.max(coverage_count(scene, cull_backfaces=True))) <= 1
+
+
+def _exact_owners(pixel_xy, faces, width, height):
+    """Which faces cover each pixel centre, in exact rationals with the top-left rule as stated:
+    a centre on an edge belongs to the face for which that edge is a top or a left edge."""
+    owners = [[[] for _ in range(width)] for _ in range(height)]
+    p = [(fractions.Fraction(x), fractions.Fraction(y)) for x, y in pixel_xy]
+    for f, tri in enumerate(faces):
+        a = [p[k] for k in tri]
+        area = (a[1][0] - a[0][0]) * (a[2][1] - a[0][1]) - (a[2][0] - a[0][0]) * (a[1][1] - a[0][1])
+        if area == 0:
+            continue
+        o = a if area > 0 else a[::-1]  # interior on the positive side of each edge below
+        for i in range(height):
+            for j in range(width):
+                cx, cy = fractions.Fraction(2 * j + 1, 2), fractions.Fraction(2 * i + 1, 2)
+                inside = True
+                for k in range(3):
+                    (x0, y0), (x1, y1) = o[k], o[(k + 1) % 3]
+                    e = (x1 - x0) * (cy - y0) - (y1 - y0) * (cx - x0)
+                    # Rows grow downwards: dy > 0 is a left edge, dy == 0 and dx < 0 a top edge.
+                    top_left = (y1 - y0) > 0 or ((y1 - y0) == 0 and (x1 - x0) < 0)
+                    inside &= e > 0 or (e == 0 and top_left)
+                if inside:
+                    owners[i][j].append(f)
+    return owners
+
+
+@needs_kernel
+def test_shared_edges_through_pixel_centres_follow_the_top_left_rule():
+    # A fan of triangles and a grid of squares split both ways, every vertex on a pixel centre,
+    # so many edges (horizontal, vertical, diagonal, slope 1/2 and 2) run through pixel centres.
+    width = height = 16
+    pix = [(8.5, 8.5)] + [(x + 0.5, y + 0.5) for x, y in [(14, 8), (14, 2), (8, 2), (4, 2), (2, 6), (2, 12), (6, 14), (13, 14)]]
+    fan = [(0, k, k % 8 + 1) for k in range(1, 9)]
+    grid0 = len(pix)
+    pix += [(x + 0.5, y + 0.5) for y in range(1, 16, 3) for x in range(1, 16, 3)]
+    n = 5
+    grid = []
+    for r in range(n - 1):
+        for c in range(n - 1):
+            a, b, d, e = (grid0 + r * n + c + k for k in (0, 1, n, n + 1))
+            grid += [(a, b, e), (a, e, d)] if (r + c) % 2 else [(a, b, d), (b, e, d)]
+    # Orthographic, ortho_height = H: world (x, y) = (px - W/2, H/2 - py), exactly.
+    cam = dp.Camera.orthographic((0, 0, 3), (0, 0, 0), ortho_height=float(height), width=width, height=height)
+    for faces in (fan, grid):
+        world = np.array([[x - width / 2, height / 2 - y, 0.0] for x, y in pix])
+        scene = dp.Scene(_raw_mesh(world, faces), cam, LIGHTS, 0.0)
+        owners = _exact_owners(pix, faces, width, height)
+        assert max(len(o) for row in owners for o in row) == 1  # the rule itself is watertight
+        expected = np.array([[o[0] if o else -1 for o in row] for row in owners])
+        assert np.sum(expected >= 0) > 100
+        np.testing.assert_array_equal(_ids(scene, "compiled"), expected)
+        np.testing.assert_array_equal(_ids(scene, "jax"), expected)
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_triangles_reaching_behind_the_near_plane_are_culled(dtype):
+    rng = np.random.default_rng(3)
+    # Camera at the origin looking down -z; w = -z. Triangles straddle w = near and w = 0.
+    v = rng.uniform([-2, -2, -3], [2, 2, 1], size=(90, 3))
+    v[:3] = [[-1, -1, -0.5], [1, -1, -2], [0, 1, -2]]  # a vertex exactly at w = near: culled
+    v[3:6] = [[-1, -1, -0.51], [1, -1, -2], [0, 1, -2]]  # just beyond the near plane: drawn
+    faces = np.arange(90).reshape(30, 3)
+    cam = dp.Camera((0.0, 0.0, 0.0), (0.0, 0.0, -1.0), fov_y=70.0, width=40, height=36, near=0.5)
+    scene = dp.Scene(_cast(_raw_mesh(v, faces), dtype), _cast(cam, dtype), LIGHTS, 0.0)
+    ids = _ids(scene, "compiled")
+    _assert_agrees_with_jax(scene, ids)
+    w = -v[faces][..., 2]
+    drawn = np.unique(ids[ids >= 0])
+    assert np.all(w[drawn] > 0.5)
+    assert 1 in drawn and 0 not in drawn and len(drawn) >= 3
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_degenerate_and_non_finite_triangles_cover_nothing(dtype):
+    big = 1e30 if dtype == np.float32 else 1e200
+    v = np.array(
+        [
+            [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [0.0, 1.0, 0.0],  # 0: an ordinary face
+            [-1.0, 0.0, 0.2], [0.0, 0.0, 0.2], [1.0, 0.0, 0.2],  # 1: collinear, zero area
+            [0.5, 0.5, 0.3], [0.5, 0.5, 0.3], [0.0, 0.9, 0.3],  # 2: a repeated vertex
+            [np.nan, 0.0, 0.4], [1.0, 0.0, 0.4], [0.0, 1.0, 0.4],  # 3: NaN
+            [np.inf, 0.0, 0.4], [1.0, 0.0, 0.4], [0.0, 1.0, 0.4],  # 4: inf
+            [-big, -big, -1.0], [big, -big, -1.0], [0.0, big, -1.0],  # 5: overflows the area
+            [-1e6, -1e6, -0.5], [1e6, -1e6, -0.5], [0.0, 1e6, -0.5],  # 6: huge but finite: behind 0
+        ]
+    )
+    faces = np.arange(len(v)).reshape(-1, 3)
+    cam = dp.Camera.look_at((0.0, 0.0, 5.0), (0.0, 0.0, 0.0), fov_y=60.0, width=30, height=20)
+    scene = dp.Scene(_cast(_raw_mesh(v, faces), dtype), _cast(cam, dtype), LIGHTS, 0.0)
+    ids = _ids(scene, "compiled")
+    _assert_agrees_with_jax(scene, ids)
+    assert set(np.unique(ids)) == {0, 6}
+    assert np.sum(ids == 6) == 30 * 20 - np.sum(ids == 0)
+
+
+@needs_kernel
+@pytest.mark.parametrize("width,height", [(1, 1), (7, 1), (1, 9), (50, 3), (31, 45)])
+def test_tiny_and_non_square_images(width, height):
+    mesh = dp.load_mesh(DATA / "sphere.obj")
+    eye = (0.3, 0.4, 3.2)
+    scene = _scene(mesh, eye, width=width, height=height)
+    ids = _ids(scene, "compiled")
+    _assert_agrees_with_jax(scene, ids)
+    faces, _, margin = _ray_cast(mesh, eye, width, height)
+    clear = margin > 1e-7
+    np.testing.assert_array_equal(ids[clear], faces[clear])
+
+
+@needs_kernel
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+def test_one_triangle_covering_the_whole_image(projection):
+    v = np.array([[-50.0, -50.0, 0.0], [50.0, -50.0, 0.0], [0.0, 80.0, 0.0]])
+    cam = dp.Camera((0.1, 0.2, 4.0), (0.0, 0.0, 0.0), width=64, height=48, projection=projection)
+    scene = dp.Scene(dp.Mesh(v, [[0, 1, 2]]), cam, LIGHTS, 0.0)
+    assert np.all(_ids(scene, "compiled") == 0)
+    assert np.all(_ids(scene, "jax") == 0)
+
+
+@needs_kernel
+def test_result_does_not_depend_on_the_thread_count():
+    mesh = dp.load_mesh(DATA / "torus.obj")
+    scene = _scene(mesh, width=96, height=80)
+    cam = scene.camera
+    x, y, w = cam.to_pixels(scene.mesh.vertices)
+    results = []
+    for threads in (1, 2, 3, 16):
+        ids = _compiled.face_ids(
+            x, y, w, scene.mesh.faces, cam.near, width=96, height=80, perspective=True, cull_backfaces=False, threads=threads
+        )
+        results.append(np.asarray(ids))
+        _assert_agrees_with_jax(scene, results[-1])
+    assert all(np.array_equal(r, results[0]) for r in results)
+
+
+def _sphere(width=20, height=16):
+    return _scene(dp.load_mesh(DATA / "sphere.obj"), (0.3, 0.4, 3.2), width=width, height=height)
+
+
+def _with_vertices(mesh, vertices):
+    m = _raw_mesh(vertices, mesh.faces)
+    object.__setattr__(m, "vertex_normals", mesh.vertex_normals)
+    return m
+
+
+@needs_kernel
+def test_render_gradients_with_the_compiled_backend():
+    scene = _sphere()
+    weights = jax.random.uniform(jax.random.PRNGKey(2), (16, 20, 3))
+
+    # Visibility carries no gradient; barycentrics and depth are differentiated in JAX.
+    def loss(vertices, eye, ra, rd, rs, h, pos, inten):
+        cam = dp.Camera.look_at(eye, (0.0, 0.0, 0.0), fov_y=50.0, width=20, height=16)
+        s = dp.Scene(_with_vertices(scene.mesh, vertices), cam, dp.PointLights(pos, inten), 0.1)
+        return jnp.sum(weights * dp.render(s, dp.Material(ra, rd, rs, h), backend="compiled"))
+
+    args = (scene.mesh.vertices, scene.camera.eye, 0.2, jnp.array([0.5, 0.4, 0.3]), 0.4, 15.0, LIGHTS.position, LIGHTS.intensity)
+    check_grads(loss, args, order=1, modes=("fwd", "rev"), eps=1e-6)
+
+
+@needs_kernel
+def test_no_retrace_for_new_values_of_the_same_shapes():
+    traces = []
+
+    @jax.jit
+    def face_ids(scene):
+        traces.append(1)
+        return dp.rasterize(scene, backend="compiled").face_id
+
+    mesh = dp.load_mesh(DATA / "sphere.obj")
+    a = _scene(mesh, (0.3, 0.4, 3.2), width=40, height=30)
+    cam = dp.Camera((0.5, -0.2, 2.9), (0.0, 0.1, 0.0), fov_y=40.0, width=40, height=30, near=0.01)
+    b = dp.Scene(_with_vertices(mesh, mesh.vertices * 1.1), cam, LIGHTS, 0.3)
+    ids_a, ids_b = np.asarray(face_ids(a)), np.asarray(face_ids(b))
+    assert len(traces) == 1
+    _assert_agrees_with_jax(a, ids_a)
+    _assert_agrees_with_jax(b, ids_b)
+    assert not np.array_equal(ids_a, ids_b)
+
+
+@pytest.mark.parametrize("backend", ["compiled", "jax", "auto"])
+def test_vmap_over_cameras_and_vertices(backend):
+    if backend == "compiled" and not _compiled.available():
+        pytest.skip("the compiled z-buffer is not built")
+    mesh = dp.load_mesh(DATA / "torus.obj")
+    eyes = jnp.array([[0.7, 1.1, 2.6], [2.0, 1.5, -1.0], [-1.0, 0.3, 2.2]])
+    scales = jnp.array([1.0, 0.8, 1.2])
+
+    def scene(eye, scale, near):
+        cam = dp.Camera(eye, (0.0, 0.0, 0.0), fov_y=50.0, width=48, height=40, near=near)
+        return dp.Scene(_with_vertices(mesh, mesh.vertices * scale), cam, LIGHTS, 0.1)
+
+    def ids(eye, scale, near):
+        return dp.rasterize(scene(eye, scale, near), backend=backend).face_id
+
+    batch = np.asarray(jax.vmap(ids)(eyes, scales, jnp.array([1e-3, 1e-3, 10.0])))
+    assert batch.shape == (3, 40, 48)
+    assert np.all(batch[2] == -1)  # the third camera's near plane is beyond the torus
+    for k in range(2):
+        one = scene(eyes[k], scales[k], 1e-3)
+        _assert_same_up_to_rounding(one, batch[k], _ids(one, backend))
+    # Faces and near unbatched, so broadcast to the batch: vmap over the eye alone.
+    eye_only = np.asarray(jax.vmap(lambda e: ids(e, 1.0, 1e-3))(eyes))
+    one = scene(eyes[1], 1.0, 1e-3)
+    _assert_same_up_to_rounding(one, eye_only[1], _ids(one, "jax"))
+
+
+def test_backend_jax_runs_without_the_kernel():
+    scene = _sphere(width=24, height=18)
+    lowered = jax.jit(lambda s: dp.rasterize(s, backend="jax").face_id).lower(scene).as_text()
+    assert _compiled.TARGET not in lowered
+    faces, _, margin = _ray_cast(scene.mesh, (0.3, 0.4, 3.2), 24, 18)
+    clear = margin > 1e-7
+    np.testing.assert_array_equal(_ids(scene, "jax")[clear], faces[clear])
+
+
+@needs_kernel
+def test_auto_uses_the_kernel_on_cpu():
+    scene = _sphere(width=26, height=18)
+    lowered = jax.jit(lambda s: dp.rasterize(s).face_id).lower(scene).as_text()
+    assert _compiled.TARGET in lowered
+
+
+def test_missing_kernel_warns_once_and_compiled_raises(monkeypatch):
+    monkeypatch.setattr(_compiled, "_load", lambda: (None, "simulated: no such file"))
+    _raster._warn_missing_kernel.cache_clear()
+    try:
+        # Shapes no other test uses, so that rasterize is traced afresh here.
+        a, b = _sphere(width=11, height=13), _sphere(width=13, height=11)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            ids_a, ids_b = _ids(a, "auto"), _ids(b, "auto")
+        messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+        assert len(messages) == 1 and "C++17 compiler" in messages[0] and "simulated" in messages[0]
+        np.testing.assert_array_equal(ids_a, _ids(a, "jax"))
+        assert ids_b.shape == (11, 13) and np.any(ids_b >= 0)
+        with pytest.raises(dp.OptionError, match="C\\+\\+17 compiler"):
+            dp.rasterize(_sphere(width=12, height=12), backend="compiled")
+    finally:
+        _raster._warn_missing_kernel.cache_clear()
+
+
+def test_bad_backend_and_dtype_raise():
+    with pytest.raises(dp.OptionError, match="'auto', 'compiled', 'jax'"):
+        dp.rasterize(_sphere(), backend="opengl")
+    with pytest.raises(dp.OptionError, match="backend"):
+        dp.render(_sphere(), dp.Material(0.1, 0.5), backend="cuda")
+    x = jnp.zeros(3, jnp.float16)
+    with pytest.raises(dp.OptionError, match="float32 and float64"):
+        _compiled.face_ids(x, x, x, jnp.array([[0, 1, 2]]), 0.1, width=4, height=4, perspective=True, cull_backfaces=False)
