@@ -1,8 +1,10 @@
 """Visibility: which triangle covers each pixel centre, with its barycentrics and depth.
 
-Two backends find the face ids, with the same rules and bit-identical results: a C++ kernel
+Two backends find the face ids with the same rules and the same arithmetic: a C++ kernel
 called through `jax.ffi` (`_zbuffer.cc`, CPU only, built at install) and the pure-JAX path
-below, which runs anywhere. The JAX z-buffer is built by scattering, not by looping over triangles per pixel: every
+below, which runs anywhere. They agree on every pixel except where rounding decides (a pixel
+centre within an ulp of an edge, or two faces' depths within an ulp): XLA fuses multiply-adds
+into FMAs and rewrites the normalisation, the kernel rounds every operation as written. The JAX z-buffer is built by scattering, not by looping over triangles per pixel: every
 triangle's pixel-centre bounding box is cut into `K x K` windows; the windows of all
 triangles are enumerated from a prefix sum and processed in fixed-size chunks inside a
 `lax.while_loop`, so shapes are static (jit-able) and the cost grows with the number of
@@ -264,7 +266,8 @@ def rasterize(
       pure-JAX scatter z-buffer, any platform and dtype. `"auto"` (default): the compiled
       kernel when the computation runs on CPU and the kernel is built (else the JAX path,
       with a warning once per process if the kernel is missing). Both give the same face
-      ids; the barycentrics and depth, and so all gradients, are computed in JAX either way.
+      ids up to rounding at edges and depth ties; the barycentrics and depth, and so all
+      gradients, are computed in JAX either way.
     - `window`: size `K` of the `K x K` pixel windows triangles are cut into on the JAX
       path (static; default 2 for meshes with more than one face per 8 pixels, else 4).
     - `cull_backfaces`: drop faces whose screen projection is clockwise (facing away).

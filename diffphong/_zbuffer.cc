@@ -1,8 +1,9 @@
 // The CPU z-buffer behind `rasterize(backend="compiled")`: an XLA FFI handler that maps
 // per-vertex screen coordinates (x, y, w) and faces to the visible face id of every pixel
 // centre. It repeats the arithmetic of the JAX path in `_raster.py` operation for operation,
-// in the vertices' own precision, so both paths give the same ids bit for bit; build it with
-// -ffp-contract=off so that no multiply-add is fused into a differently rounded FMA.
+// in the vertices' own precision, rounding each one as written: build it with
+// -ffp-contract=off so that no multiply-add becomes an FMA. (XLA does fuse them, so the two
+// paths can differ where rounding decides: a centre within an ulp of an edge, a depth tie.)
 //
 // Inputs (leading batch axes `...` are shared by all, as vmap's "broadcast_all" makes them):
 //   x, y, w  (..., V)     float32 or float64, one dtype for all four
