@@ -1,6 +1,7 @@
 """diffphong: a jit-compiled, differentiable Phong/Gouraud renderer in JAX.
 
-The render path is a chain of small pure ops, `rasterize -> interpolate -> illuminate`,
+The render path is a chain of small pure ops, `rasterize -> interpolate -> illuminate`
+(the lighting model in structure-of-arrays layout, `_lighting`, shared with the fitter),
 and `render` is their composition; scene objects are equinox Modules (JAX pytrees).
 """
 
@@ -27,15 +28,18 @@ from ._mesh import Mesh as Mesh, face_normals as face_normals, load_mesh as load
 from ._raster import Fragments as Fragments, rasterize as rasterize
 from ._scene import Material as Material, PointLights as PointLights, Scene as Scene
 from ._scene_file import LoadedScene as LoadedScene, load_scene as load_scene
-from ._shading import (
+from ._lighting import safe_pow as safe_pow
+from ._options import (
     INTERPOLATIONS as INTERPOLATIONS,
     SHADINGS as SHADINGS,
     SPECULARS as SPECULARS,
+    RenderOptions as RenderOptions,
+)
+from ._shading import (
     illuminate as illuminate,
     interpolate as interpolate,
     light_geometry as light_geometry,
     render as render,
-    safe_pow as safe_pow,
     shade as shade,
 )
 

@@ -1,8 +1,9 @@
-"""The Phong illumination model, attribute interpolation, and the three shading modes.
+"""Attribute interpolation and the three shading modes, on the lighting model of `_lighting`.
 
     I = Ia ra + sum_i Ii (rd max(L_i.N, 0) + rs max(R_i.E, 0)^h),   R_i = 2 (N.L_i) N - L_i
 
 with the specular term zero wherever N.L_i <= 0. Products are element-wise over RGB.
+Internally pixels (and vertices, faces) lie along the last axis: `(C, P)`, as `_lighting`.
 """
 
 from typing import Literal
@@ -11,21 +12,17 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._camera import expand, normalize
+from ._camera import Camera
 from ._errors import check_option
+from ._lighting import geometry, radiance, safe_pow, unit  # noqa: F401 (safe_pow: re-exported)
 from ._mesh import face_normals
+from ._options import INTERPOLATIONS, SHADINGS, SPECULARS, RenderOptions, resolve_options  # noqa: F401
 from ._raster import Fragments, rasterize
 from ._scene import Material, PointLights, Scene
 
-SHADINGS = ("flat", "gouraud", "phong")
-SPECULARS = ("phong", "blinn")
-INTERPOLATIONS = ("perspective", "screen")
 
-
-def safe_pow(x: Array, h: Array) -> Array:
-    """`x^h` for `x >= 0`, `h >= 1`, with finite values and gradients at `x = 0` (there: 0)."""
-    positive = x > 0
-    return jnp.where(positive, jnp.exp(h * jnp.log(jnp.where(positive, x, 1))), 0)
+def _flat(x: Float[Array, "*B 3"]) -> Float[Array, "3 P"]:
+    return x.reshape(-1, 3).T
 
 
 def light_geometry(
@@ -35,7 +32,7 @@ def light_geometry(
     lights: PointLights,
     specular: Literal["phong", "blinn"] = "phong",
 ) -> tuple[Float[Array, "*B M"], Float[Array, "*B M"]]:
-    """The material-independent terms of the model at points, per light.
+    """The material-independent terms of the model at points, per light (`_lighting.geometry`).
 
     **Arguments:**
 
@@ -47,31 +44,9 @@ def light_geometry(
     **Returns:** `(n_dot_l, base)`, each `(..., M)`: `N.L_i` (unclamped) and the base of
     the specular power, `max(R_i.E, 0)` or `max(N.H_i, 0)`, set to 0 where `N.L_i <= 0`.
     """
-    to_light = normalize(expand(lights.position, position.ndim + 1) - position[..., None, :])  # (..., M, 3)
-    n = normal[..., None, :]
-    n_dot_l = jnp.sum(n * to_light, axis=-1)
-    e = view[..., None, :]
-    if specular == "phong":
-        mirror = 2 * n_dot_l[..., None] * n - to_light
-        base = jnp.sum(mirror * e, axis=-1)
-    else:
-        base = jnp.sum(n * normalize(to_light + e), axis=-1)
-    base = jnp.where(n_dot_l > 0, jnp.maximum(base, 0), 0)
-    return n_dot_l, base
-
-
-def phong(
-    n_dot_l: Float[Array, "*B M"],
-    base: Float[Array, "*B M"],
-    lights: PointLights,
-    ambient: Float[Array, "3"],
-    material: Material,
-) -> Float[Array, "*B 3"]:
-    """Combine the geometric terms of `light_geometry` with a material into RGB intensities."""
-    diffuse = jnp.maximum(n_dot_l, 0) @ lights.intensity
-    spec = safe_pow(base, material.h) @ lights.intensity
-    nd = diffuse.ndim
-    return expand(ambient * material.ra, nd) + expand(material.rd, nd) * diffuse + expand(material.rs, nd) * spec
+    batch = position.shape[:-1]
+    n_dot_l, base = geometry(_flat(position), _flat(normal), _flat(view), lights.position, specular)
+    return n_dot_l.T.reshape(batch + (-1,)), base.T.reshape(batch + (-1,))
 
 
 def illuminate(
@@ -83,8 +58,33 @@ def illuminate(
     specular: Literal["phong", "blinn"] = "phong",
 ) -> Float[Array, "*B 3"]:
     """The Phong model at points with unit `normal` and unit `view` direction E: `(..., 3)` RGB."""
-    n_dot_l, base = light_geometry(position, normal, view, scene.lights, specular)
-    return phong(n_dot_l, base, scene.lights, scene.ambient, material)
+    n_dot_l, base = geometry(_flat(position), _flat(normal), _flat(view), scene.lights.position, specular)
+    m = material
+    colour = radiance(n_dot_l, base, scene.lights.intensity, scene.ambient, m.ra, m.rd, m.rs, m.h)
+    return colour.T.reshape(position.shape)
+
+
+def pixel_samples(
+    fragments: Fragments, interpolation: Literal["perspective", "screen"] = "perspective"
+) -> tuple[Int[Array, "P"], Float[Array, "3 P"]]:
+    """Every pixel's face (0 on the background) and barycentrics, row-major: `(P,)`, `(3, P)`."""
+    bary = fragments.bary if interpolation == "perspective" else fragments.bary_screen
+    return jnp.maximum(fragments.face_id, 0).reshape(-1), bary.reshape(-1, 3).T
+
+
+def interpolate_points(
+    attr: Float[Array, "C V"], faces: Int[Array, "F 3"], face: Int[Array, "P"], bary: Float[Array, "3 P"]
+) -> Float[Array, "C P"]:
+    """`sum_k bary_k attr[:, faces[face, k]]`: per-vertex attributes `(C, V)` at `P` points.
+
+    One gather per triangle corner brings all `C` attributes at once; gathering the three
+    corners separately, not as one `(P, 3, C)` block, is ~10x faster on CPU (measured).
+    """
+    out = jnp.zeros((attr.shape[0], face.shape[0]), jnp.result_type(attr, bary))
+    for k in range(3):
+        vertex = jnp.take(faces[:, k], face, mode="clip")
+        out = out + bary[k][None] * jnp.take(attr, vertex, axis=1, mode="clip")
+    return out
 
 
 def interpolate(
@@ -101,9 +101,16 @@ def interpolate(
     scanline `IQ = [IA (xB - xQ) + IB (xQ - xA)] / (xB - xA)`. Background pixels are 0.
     """
     check_option("interpolation", interpolation, INTERPOLATIONS)
-    bary = fragments.bary if interpolation == "perspective" else fragments.bary_screen
-    corner = attr[faces[jnp.maximum(fragments.face_id, 0)]]  # (H, W, 3, C)
-    return jnp.sum(bary[..., None] * corner, axis=-2)
+    face, bary = pixel_samples(fragments, interpolation)
+    return interpolate_points(attr.T, faces, face, bary).T.reshape(fragments.face_id.shape + (-1,))
+
+
+def view_points(camera: Camera, points: Float[Array, "3 P"]) -> Float[Array, "3 P"]:
+    """`camera.view_direction` for points along the last axis: unit E towards the viewer, `(3, P)`."""
+    if camera.projection == "perspective":
+        return unit(camera.eye[:, None] - points)
+    _, _, forward = camera.frame()
+    return jnp.broadcast_to(-forward[:, None], points.shape)
 
 
 def front_facing(scene: Scene) -> Bool[Array, "F"]:
@@ -113,8 +120,34 @@ def front_facing(scene: Scene) -> Bool[Array, "F"]:
     return jnp.sum(face_normals(v, f) * scene.camera.view_direction(centroid), axis=-1) > 0
 
 
-def _pixel_facing(scene: Scene, fragments: Fragments) -> Bool[Array, "H W"]:
-    return front_facing(scene)[jnp.maximum(fragments.face_id, 0)]
+def face_geometry(scene: Scene, options: RenderOptions) -> tuple[Float[Array, "M F"], Float[Array, "M F"]]:
+    """Flat shading's terms: `geometry` at each face centroid with the face normal."""
+    v, f = scene.mesh.vertices, scene.mesh.faces
+    centroid = jnp.mean(v[f], axis=1)
+    normal = face_normals(v, f)
+    if options.two_sided:
+        normal = jnp.where(front_facing(scene)[:, None], normal, -normal)
+    centroid = centroid.T
+    return geometry(centroid, normal.T, view_points(scene.camera, centroid), scene.lights.position, options.specular)
+
+
+def vertex_geometry(scene: Scene, options: RenderOptions, flip: bool = False):
+    """Gouraud shading's terms: `geometry` at the vertices with the vertex normals (negated if `flip`)."""
+    v, n = scene.mesh.vertices.T, scene.mesh.vertex_normals.T
+    return geometry(v, -n if flip else n, view_points(scene.camera, v), scene.lights.position, options.specular)
+
+
+def point_geometry(
+    scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions
+) -> tuple[Float[Array, "M P"], Float[Array, "M P"]]:
+    """Phong shading's terms at `P` pixels: position and normal interpolated, the normal renormalised."""
+    mesh = scene.mesh
+    attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T  # (6, V)
+    both = interpolate_points(attr, mesh.faces, face, bary)
+    position, normal = both[:3], unit(both[3:])
+    if options.two_sided:
+        normal = jnp.where(front_facing(scene)[face][None], normal, -normal)
+    return geometry(position, normal, view_points(scene.camera, position), scene.lights.position, options.specular)
 
 
 @eqx.filter_jit
@@ -122,10 +155,12 @@ def shade(
     fragments: Fragments,
     scene: Scene,
     material: Material,
-    shading: Literal["flat", "gouraud", "phong"] = "phong",
-    specular: Literal["phong", "blinn"] = "phong",
-    interpolation: Literal["perspective", "screen"] = "perspective",
-    two_sided: bool = False,
+    options: RenderOptions | str | None = None,
+    *,
+    shading: Literal["flat", "gouraud", "phong"] | None = None,
+    specular: Literal["phong", "blinn"] | None = None,
+    interpolation: Literal["perspective", "screen"] | None = None,
+    two_sided: bool | None = None,
 ) -> Float[Array, "H W 3"]:
     """Shade rasterised fragments with the Phong model.
 
@@ -133,6 +168,9 @@ def shade(
 
     - `fragments`: from `rasterize(scene)`.
     - `scene`, `material`: lights, ambient `Ia` and the material `(ra, rd, rs, h)`.
+    - `options`: a `RenderOptions` (or a shading name); or give its fields as keywords
+      (defaults: `"phong"` shading, `"phong"` specular, `"perspective"` interpolation,
+      one-sided). A keyword that contradicts `options` raises `OptionError`.
     - `shading`: `"flat"` (the model at each face centroid with the face normal),
       `"gouraud"` (the model at the vertices with vertex normals, the intensity
       interpolated) or `"phong"` (position and normal interpolated, the normal
@@ -144,52 +182,46 @@ def shade(
 
     **Returns:** `(H, W, 3)` linear RGB, unclamped, 0 on the background.
     """
-    check_option("shading", shading, SHADINGS)
-    check_option("specular", specular, SPECULARS)
-    check_option("interpolation", interpolation, INTERPOLATIONS)
-    mesh, camera = scene.mesh, scene.camera
-    covered = fragments.mask[..., None]
-    if shading == "flat":
-        v, f = mesh.vertices, mesh.faces
-        centroid = jnp.mean(v[f], axis=1)
-        normal = face_normals(v, f)
-        if two_sided:
-            normal = jnp.where(front_facing(scene)[:, None], normal, -normal)
-        colour = illuminate(centroid, normal, camera.view_direction(centroid), scene, material, specular)
-        image = colour[jnp.maximum(fragments.face_id, 0)]
-    elif shading == "gouraud":
-        v, n = mesh.vertices, mesh.vertex_normals
-        view = camera.view_direction(v)
-        colour = illuminate(v, n, view, scene, material, specular)
-        image = interpolate(colour, fragments, mesh.faces, interpolation)
-        if two_sided:
-            back = interpolate(illuminate(v, -n, view, scene, material, specular), fragments, mesh.faces, interpolation)
-            image = jnp.where(_pixel_facing(scene, fragments)[..., None], image, back)
+    opts = resolve_options(options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
+    m, lights, ambient = material, scene.lights, scene.ambient
+
+    def colour(terms):
+        return radiance(*terms, lights.intensity, ambient, m.ra, m.rd, m.rs, m.h)
+
+    face, bary = pixel_samples(fragments, opts.interpolation)
+    if opts.shading == "flat":
+        image = jnp.take(colour(face_geometry(scene, opts)), face, axis=1, mode="clip")
+    elif opts.shading == "gouraud":
+        faces = scene.mesh.faces
+        image = interpolate_points(colour(vertex_geometry(scene, opts)), faces, face, bary)
+        if opts.two_sided:
+            back = interpolate_points(colour(vertex_geometry(scene, opts, flip=True)), faces, face, bary)
+            image = jnp.where(front_facing(scene)[face][None], image, back)
     else:
-        attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1)
-        both = interpolate(attr, fragments, mesh.faces, interpolation)
-        position, normal = both[..., :3], normalize(both[..., 3:])
-        if two_sided:
-            normal = jnp.where(_pixel_facing(scene, fragments)[..., None], normal, -normal)
-        image = illuminate(position, normal, camera.view_direction(position), scene, material, specular)
-    return jnp.where(covered, image, 0)
+        image = colour(point_geometry(scene, face, bary, opts))
+    image = jnp.where(fragments.mask.reshape(1, -1), image, 0)
+    return image.T.reshape(fragments.face_id.shape + (3,))
 
 
 @eqx.filter_jit
 def render(
     scene: Scene,
     material: Material,
-    shading: Literal["flat", "gouraud", "phong"] = "phong",
-    specular: Literal["phong", "blinn"] = "phong",
-    interpolation: Literal["perspective", "screen"] = "perspective",
-    two_sided: bool = False,
+    options: RenderOptions | str | None = None,
+    *,
+    shading: Literal["flat", "gouraud", "phong"] | None = None,
+    specular: Literal["phong", "blinn"] | None = None,
+    interpolation: Literal["perspective", "screen"] | None = None,
+    two_sided: bool | None = None,
     cull_backfaces: bool = False,
 ) -> Float[Array, "H W 3"]:
-    """`shade(rasterize(scene), scene, material, ...)`: an `(H, W, 3)` linear image.
+    """`shade(rasterize(scene), scene, material, options)`: an `(H, W, 3)` linear image.
 
-    Differentiable with respect to the material, the lights, and (inside faces) vertex
-    positions and the camera. Jit-compiled (`equinox.filter_jit`: the option strings are
-    static); calls with same-shaped scenes reuse one compilation.
+    `options` and the shading keywords are as in `shade`; `cull_backfaces` is passed to
+    `rasterize`. Differentiable with respect to the material, the lights, and (inside
+    faces) vertex positions and the camera. Jit-compiled (`equinox.filter_jit`: the
+    options are static); calls with same-shaped scenes reuse one compilation.
     """
+    opts = resolve_options(options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
     fragments = rasterize(scene, cull_backfaces=cull_backfaces)
-    return shade(fragments, scene, material, shading, specular, interpolation, two_sided)
+    return shade(fragments, scene, material, opts)

@@ -1,0 +1,67 @@
+"""`RenderOptions`: how fragments are shaded, as one checked, static value."""
+
+import equinox as eqx
+
+from ._errors import OptionError, check_option
+
+SHADINGS = ("flat", "gouraud", "phong")
+SPECULARS = ("phong", "blinn")
+INTERPOLATIONS = ("perspective", "screen")
+
+
+class RenderOptions(eqx.Module):
+    """The shading options of `render` and `shade` (and of the fitter's terms).
+
+    All fields are static: a `RenderOptions` is a pytree without leaves, so two renders
+    with equal options share one compilation.
+
+    **Attributes:**
+
+    - `shading`: `"flat"` (the model at each face centroid with the face normal),
+      `"gouraud"` (the model at the vertices with vertex normals, the intensity
+      interpolated) or `"phong"` (position and normal interpolated, the normal
+      renormalised, the model per pixel).
+    - `specular`: `"phong"` (`max(R.E, 0)`) or `"blinn"` (`max(N.H, 0)`, OpenGL).
+    - `interpolation`: `"perspective"` (perspective-correct, as OpenGL) or `"screen"`
+      (linear in pixel coordinates: the seed's scanline rule).
+    - `two_sided`: flip the normal of faces seen from behind (OpenGL's
+      `GL_LIGHT_MODEL_TWO_SIDE`); one-sided by default, as OpenGL.
+
+    Invalid values raise `OptionError` listing the valid ones.
+    """
+
+    shading: str = eqx.field(default="phong", static=True)
+    specular: str = eqx.field(default="phong", static=True)
+    interpolation: str = eqx.field(default="perspective", static=True)
+    two_sided: bool = eqx.field(default=False, static=True)
+
+    def __check_init__(self):
+        check_option("shading", self.shading, SHADINGS)
+        check_option("specular", self.specular, SPECULARS)
+        check_option("interpolation", self.interpolation, INTERPOLATIONS)
+        check_option("two_sided", self.two_sided, (False, True))
+
+
+def resolve_options(options: RenderOptions | str | None = None, **keywords) -> RenderOptions:
+    """One `RenderOptions` from an optional `options` value and keyword options (`None`: not given).
+
+    A string `options` is the shading (so `shade(fragments, scene, material, "flat")` keeps
+    working). A keyword that disagrees with a given `options` raises `OptionError` naming
+    it, so that neither silently wins.
+    """
+    given = {k: v for k, v in keywords.items() if v is not None}
+    if isinstance(options, str):
+        given = {"shading": options, **given}
+        if given["shading"] != options:
+            raise OptionError(f"shading={given['shading']!r} conflicts with the positional shading {options!r}")
+        options = None
+    if options is None:
+        return RenderOptions(**given)
+    if not isinstance(options, RenderOptions):
+        raise OptionError(f"options must be a diffphong.RenderOptions, got {type(options).__name__}")
+    for name, value in given.items():
+        if getattr(options, name) != value:
+            raise OptionError(
+                f"{name}={value!r} conflicts with options.{name}={getattr(options, name)!r}; give one or the other"
+            )
+    return options
