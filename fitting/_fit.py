@@ -105,7 +105,8 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config):
     loss = 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
     if model.has_h:
         spec = specular_sum(terms, theta[-1])
-        peak = jnp.max(jnp.where(weight > 0, spec, 0)) / jnp.maximum(jnp.max(jnp.where(weight > 0, terms.diffuse, 0)), 1e-300)
+        counted = weight.T > 0  # terms are channels-first, (3, P)
+        peak = jnp.max(jnp.where(counted, spec, 0)) / jnp.maximum(jnp.max(jnp.where(counted, terms.diffuse, 0)), 1e-300)
     else:
         peak = jnp.zeros((), theta.dtype)
     return dict(theta=theta, result=result, steps=steps, jtj=jac.T @ jac, grad=jac.T @ r, rss=jnp.sum(r * r),

@@ -19,17 +19,16 @@ from ._terms import Terms
 
 
 def _columns(model: Model, terms: Terms, h) -> jax.Array:
-    """Per-channel model columns `(P, 3, 3)`: [p, channel, (ambient, diffuse, specular)]."""
-    cols = [terms.ambient, terms.diffuse]
-    cols.append(specular_sum(terms, h) if model.has_h else jnp.zeros_like(terms.ambient))
-    return jnp.stack(cols, axis=-1)
+    """Per-channel model columns `(3, 3, P)`: [(ambient, diffuse, specular), channel, p]."""
+    spec = specular_sum(terms, h) if model.has_h else jnp.zeros_like(terms.ambient)
+    return jnp.stack([terms.ambient, terms.diffuse, spec])
 
 
 def normal_equations(model: Model, terms: Terms, target, weight, h):
-    """`(G, g, c)`: `G = A^T W A` `(n, n)`, `g = A^T W b` `(n,)`, `c = b^T W b`."""
+    """`(G, g, c)`: `G = A^T W A` `(n, n)`, `g = A^T W b` `(n,)`, `c = b^T W b`; `target`, `weight` `(P, 3)`."""
     cols = _columns(model, terms, h)
-    gram9 = jnp.einsum("pc,pck,pcl->ckl", weight, cols, cols)  # block c of the 9x9 Gram
-    rhs9 = jnp.einsum("pc,pck,pc->ck", weight, cols, target)
+    gram9 = jnp.einsum("pc,kcp,lcp->ckl", weight, cols, cols)  # block c of the 9x9 Gram
+    rhs9 = jnp.einsum("pc,kcp,pc->ck", weight, cols, target)
     # Reorder the per-channel blocks to the coefficient order (ra_rgb, rd_rgb, rs_rgb).
     eye = jnp.eye(3, dtype=gram9.dtype)
     gram = jnp.einsum("ckl,cd->kcld", gram9, eye).reshape(9, 9)

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
+from diffphong import _lighting as lighting
 from diffphong._errors import check_option
 
 from ._terms import Terms
@@ -104,46 +105,43 @@ def get_model(name: str) -> Model:
 
 
 def specular_sum(terms: Terms, h) -> jax.Array:
-    """`S(h)`: `(P, 3)`."""
-    return jnp.einsum("pjc,pj->pc", terms.coef, dp.safe_pow(terms.base, h))
+    """`S(h)`: `(3, P)`."""
+    return lighting.specular_sum(terms.coef, terms.base, h)
 
 
-def _columns(model: Model, terms: Terms, h):
-    """`S(h)` and `dS/dh = sum_j C_j B_j^h ln B_j` in one pass over the specular terms."""
-    positive = terms.base > 0
-    log_base = jnp.log(jnp.where(positive, terms.base, 1))
-    power = jnp.where(positive, jnp.exp(h * log_base), 0)
-    return jnp.einsum("pjc,pj->pc", terms.coef, power), jnp.einsum("pjc,pj->pc", terms.coef, power * log_base)
+def _image(model: Model, terms: Terms, c, spec) -> jax.Array:
+    """`A ra + D rd + S rs` `(3, P)` for per-channel coefficients `c` `(3, 3)` (rows ra, rd, rs)."""
+    return lighting.combine(terms.ambient, terms.diffuse, spec if model.has_h else None, c[0], c[1], c[2])
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(0,))
-def predict(model: Model, terms: Terms, theta: jax.Array) -> jax.Array:
-    """The model image `(P, 3)` at physical parameters `theta`.
+def model_image(model: Model, terms: Terms, theta: jax.Array) -> jax.Array:
+    """The model image `(3, P)` (channels first, as `terms`) at physical parameters `theta`.
 
     Its derivative is written out (the Jacobian columns are A, D, S(h) and rs dS/dh), so
     that a forward-mode Jacobian costs one pass over the pixels plus `k` cheap products,
     instead of `k` passes through the power. `terms` are data: no derivative flows to them.
     """
     c = model.coefficients(theta[: model.num_linear])
-    image = terms.ambient * c[0][None] + terms.diffuse * c[1][None]
-    if model.has_h:
-        image = image + specular_sum(terms, theta[-1]) * c[2][None]
-    return image
+    return _image(model, terms, c, specular_sum(terms, theta[-1]) if model.has_h else None)
 
 
-@predict.defjvp
-def _predict_jvp(model: Model, primals, tangents):
+@model_image.defjvp
+def _model_image_jvp(model: Model, primals, tangents):
     terms, theta = primals
     _, dtheta = tangents
     n = model.num_linear
     c, dc = model.coefficients(theta[:n]), model.coefficients(dtheta[:n])
-    image = terms.ambient * c[0][None] + terms.diffuse * c[1][None]
-    dimage = terms.ambient * dc[0][None] + terms.diffuse * dc[1][None]
-    if model.has_h:
-        spec, dspec = _columns(model, terms, theta[-1])
-        image = image + spec * c[2][None]
-        dimage = dimage + spec * dc[2][None] + dspec * (c[2] * dtheta[-1])[None]
-    return image, dimage
+    if not model.has_h:
+        return _image(model, terms, c, None), _image(model, terms, dc, None)
+    spec, dspec = lighting.specular_sum_and_derivative(terms.coef, terms.base, theta[-1])
+    dimage = _image(model, terms, dc, spec) + dspec * (c[2] * dtheta[-1])[:, None]
+    return _image(model, terms, c, spec), dimage
+
+
+def predict(model: Model, terms: Terms, theta: jax.Array) -> jax.Array:
+    """The model image `(P, 3)`, one RGB row per pixel, at physical parameters `theta`."""
+    return model_image(model, terms, theta).T
 
 
 def softplus(y):

@@ -116,6 +116,7 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
     masks = _per_view(mask, len(targets), "mask", shapes)
     wts = _per_view(weights, len(targets), "weights", shapes)
     dtype = jnp.result_type(*(s.mesh.vertices.dtype for s in scenes), *(s.camera.eye.dtype for s in scenes))
+    options = dp.RenderOptions(shading, specular, interpolation, two_sided)
     views, terms = [], []
     for i, ((img, sat), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
         frags = dp.rasterize(scene)
@@ -130,8 +131,7 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
         pixels = np.flatnonzero(np.any(weight > 0, axis=-1).reshape(-1))
         if pixels.size == 0:
             raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
-        all_terms = _terms_all(frags, scene, shading, specular, interpolation, two_sided)
-        terms.append(Terms(*(x[pixels] for x in (all_terms.ambient, all_terms.diffuse, all_terms.coef, all_terms.base))))
+        terms.append(_terms_all(frags, scene, options).take(pixels))
         views.append(
             View(
                 scene=scene,
@@ -157,8 +157,7 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
     n = int(wcat.shape[0])
     rows = _bucket(n)
     pad = ((0, rows - n), (0, 0))
-    stacked = concatenate(terms, rows)
-    stacked = Terms(*(x.astype(dtype) for x in (stacked.ambient, stacked.diffuse, stacked.coef, stacked.base)))
+    stacked = concatenate(terms, rows).astype(dtype)
     return Problem(
         views=tuple(views),
         terms=stacked,
@@ -170,6 +169,6 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
 
 
 @eqx.filter_jit
-def _terms_all(frags, scene, shading, specular, interpolation, two_sided) -> Terms:
+def _terms_all(frags, scene, options: dp.RenderOptions) -> Terms:
     pixels = jnp.arange(scene.camera.width * scene.camera.height)
-    return shading_terms(frags, scene, pixels, shading, specular, interpolation, two_sided)
+    return shading_terms(frags, scene, pixels, options)

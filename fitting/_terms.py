@@ -2,109 +2,105 @@
 
 For every covered pixel p and channel c the rendered image is
 
-    I_pc = A_pc ra_c + D_pc rd_c + rs_c S_pc(h),   S_pc(h) = sum_j C_pjc B_pj^h
+    I_cp = A_cp ra_c + D_cp rd_c + rs_c S_cp(h),   S_cp(h) = sum_j C_jcp B_jp^h
 
-where A = Ia, D = sum_i Ii max(N.L_i, 0), and the `J` specular terms are one per light
+where A = Ia, D = sum_j C_j max(N.L_j, 0), and the `J` specular terms are one per light
 for phong/flat shading (C = Ii, B = max(R_i.E, 0) or max(N.H_i, 0), 0 where N.L_i <= 0) and
 one per light and triangle corner for Gouraud shading (C = w_k Ii, B the base at vertex
 k, w_k the interpolation weight), since Gouraud interpolates intensities linearly.
+
+The geometric terms come from `diffphong`'s lighting module (`geometry`, `diffuse_sum`)
+through the same per-face, per-vertex and per-pixel functions `diffphong.shade` uses, and
+the model image combines them with `_lighting.combine`: one formula for both.
 """
 
 import equinox as eqx
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float
 
 import diffphong as dp
-from diffphong._camera import normalize
-from diffphong._shading import front_facing, interpolate, light_geometry
+from diffphong._lighting import diffuse_sum
+from diffphong._shading import face_geometry, front_facing, pixel_samples, point_geometry, vertex_geometry
 
 
 class Terms(eqx.Module):
-    """Material-independent terms for `P` pixels and `J` specular terms.
+    """Material-independent terms for `P` pixels and `J` specular terms, pixels along the last axis.
 
-    **Attributes:** `ambient` `(P, 3)` = A, `diffuse` `(P, 3)` = D, `coef` `(P, J, 3)` = C,
-    `base` `(P, J)` = B (all zero on padding rows).
+    **Attributes:** `ambient` `(3, P)` = A, `diffuse` `(3, P)` = D, `coef` `(J, 3, P)` = C,
+    `base` `(J, P)` = B (all zero on padding columns).
     """
 
-    ambient: Float[Array, "P 3"]
-    diffuse: Float[Array, "P 3"]
-    coef: Float[Array, "P J 3"]
-    base: Float[Array, "P J"]
+    ambient: Float[Array, "3 P"]
+    diffuse: Float[Array, "3 P"]
+    coef: Float[Array, "J 3 P"]
+    base: Float[Array, "J P"]
+
+    @property
+    def rows(self) -> int:
+        """`P`, the number of pixels (the model image has `P` rows of RGB)."""
+        return self.base.shape[-1]
+
+    def take(self, pixels) -> "Terms":
+        """The terms at the given pixel indices (along the last axis)."""
+        return Terms(*(x[..., pixels] for x in (self.ambient, self.diffuse, self.coef, self.base)))
+
+    def astype(self, dtype) -> "Terms":
+        return Terms(*(x.astype(dtype) for x in (self.ambient, self.diffuse, self.coef, self.base)))
 
 
-def _pixel_terms(n_dot_l, base, intensity, ambient, weight=None):
-    """Terms from per-point geometry `(P, K, M)` with interpolation weights `(P, K)`."""
-    p, k, m = n_dot_l.shape
-    if weight is None:
-        weight = jnp.ones((p, k), n_dot_l.dtype)
-    diffuse = jnp.einsum("pk,pkm,mc->pc", weight, jnp.maximum(n_dot_l, 0), intensity)
-    coef = (weight[:, :, None, None] * intensity[None, None]).reshape(p, k * m, 3)
-    amb = jnp.broadcast_to(ambient[None], (p, 3))
-    return Terms(ambient=amb, diffuse=diffuse, coef=coef, base=base.reshape(p, k * m))
+def _terms(n_dot_l, base, coef, ambient) -> Terms:
+    """Terms from per-pixel geometry `(J, P)` and coefficients `(J, 3, P)`."""
+    p = base.shape[-1]
+    coef = jnp.broadcast_to(coef, (base.shape[0], 3, p))
+    amb = jnp.broadcast_to(ambient[:, None], (3, p))
+    return Terms(ambient=amb, diffuse=diffuse_sum(coef, n_dot_l), coef=coef, base=base)
 
 
-def shading_terms(
-    fragments: dp.Fragments,
-    scene: dp.Scene,
-    pixels: np.ndarray,
-    shading: str = "phong",
-    specular: str = "phong",
-    interpolation: str = "perspective",
-    two_sided: bool = False,
-) -> Terms:
+def shading_terms(fragments: dp.Fragments, scene: dp.Scene, pixels, options: dp.RenderOptions) -> Terms:
     """The terms at the flat pixel indices `pixels` (row-major into `(H, W)`), all covered.
 
-    Evaluates exactly what `diffphong.shade` evaluates, split at the material.
+    Evaluates exactly what `diffphong.shade` evaluates with `options`, split at the material.
     """
-    mesh, camera, lights = scene.mesh, scene.camera, scene.lights
-    face = fragments.face_id.reshape(-1)[pixels]
-    facing = front_facing(scene)
-    if shading == "flat":
-        v, f = mesh.vertices, mesh.faces
-        centroid = jnp.mean(v[f], axis=1)
-        normal = dp.face_normals(v, f)
-        if two_sided:
-            normal = jnp.where(facing[:, None], normal, -normal)
-        nl, base = light_geometry(centroid, normal, camera.view_direction(centroid), lights, specular)
-        return _pixel_terms(nl[face][:, None], base[face][:, None], lights.intensity, scene.ambient)
-    bary = (fragments.bary if interpolation == "perspective" else fragments.bary_screen).reshape(-1, 3)[pixels]
-    if shading == "gouraud":
-        v, n = mesh.vertices, mesh.vertex_normals
-        view = camera.view_direction(v)
-        corner = mesh.faces[face]  # (P, 3)
-        nl, base = light_geometry(v, n, view, lights, specular)
-        nl, base = nl[corner], base[corner]
-        if two_sided:
-            nl_b, base_b = light_geometry(v, -n, view, lights, specular)
-            front = facing[face][:, None, None]
-            nl = jnp.where(front, nl, nl_b[corner])
-            base = jnp.where(front, base, base_b[corner])
-        return _pixel_terms(nl, base, lights.intensity, scene.ambient, bary)
-    attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1)
-    both = interpolate(attr, fragments, mesh.faces, interpolation).reshape(-1, 6)[pixels]
-    position, normal = both[:, :3], normalize(both[:, 3:])
-    if two_sided:
-        normal = jnp.where(facing[face][:, None], normal, -normal)
-    nl, base = light_geometry(position, normal, camera.view_direction(position), lights, specular)
-    return _pixel_terms(nl[:, None], base[:, None], lights.intensity, scene.ambient)
+    face, bary = pixel_samples(fragments, options.interpolation)
+    face, bary = face[pixels], bary[:, pixels]
+    intensity = scene.lights.intensity[:, :, None]  # (M, 3, 1)
+    if options.shading == "flat":
+        n_dot_l, base = face_geometry(scene, options)
+        return _terms(n_dot_l[:, face], base[:, face], intensity, scene.ambient)
+    if options.shading == "phong":
+        n_dot_l, base = point_geometry(scene, face, bary, options)
+        return _terms(n_dot_l, base, intensity, scene.ambient)
+    front = vertex_geometry(scene, options)
+    back = vertex_geometry(scene, options, flip=True) if options.two_sided else None
+    facing = front_facing(scene)[face][None]
+    n_dot_l, base, coef = [], [], []
+    for k in range(3):  # one block of M terms per triangle corner: j = k M + i
+        vertex = scene.mesh.faces[face, k]
+        nl_k, base_k = (x[:, vertex] for x in front)
+        if back is not None:
+            nl_k = jnp.where(facing, nl_k, back[0][:, vertex])
+            base_k = jnp.where(facing, base_k, back[1][:, vertex])
+        n_dot_l.append(nl_k)
+        base.append(base_k)
+        coef.append(intensity * bary[k][None, None])
+    return _terms(jnp.concatenate(n_dot_l), jnp.concatenate(base), jnp.concatenate(coef), scene.ambient)
 
 
 def concatenate(terms: list[Terms], rows: int) -> Terms:
-    """Stack the terms of several views, padding `J` with zero terms and `P` to `rows`."""
-    j = max(t.base.shape[1] for t in terms)
+    """Stack the terms of several views along the pixels, padding `J` with zero terms and `P` to `rows`."""
+    j = max(t.base.shape[0] for t in terms)
 
-    def pad(x, axis1):
+    def pad(x, extra_j):
         widths = [(0, 0)] * x.ndim
-        if axis1:
-            widths[1] = (0, j - x.shape[1])
+        widths[0] = (0, extra_j)
         return jnp.pad(x, widths)
 
     out = Terms(
-        ambient=jnp.concatenate([t.ambient for t in terms]),
-        diffuse=jnp.concatenate([t.diffuse for t in terms]),
-        coef=jnp.concatenate([pad(t.coef, True) for t in terms]),
-        base=jnp.concatenate([pad(t.base, True) for t in terms]),
+        ambient=jnp.concatenate([t.ambient for t in terms], axis=-1),
+        diffuse=jnp.concatenate([t.diffuse for t in terms], axis=-1),
+        coef=jnp.concatenate([pad(t.coef, j - t.base.shape[0]) for t in terms], axis=-1),
+        base=jnp.concatenate([pad(t.base, j - t.base.shape[0]) for t in terms], axis=-1),
     )
-    extra = rows - out.ambient.shape[0]
-    return Terms(*(jnp.pad(x, [(0, extra)] + [(0, 0)] * (x.ndim - 1)) for x in (out.ambient, out.diffuse, out.coef, out.base)))
+    extra = rows - out.rows
+    return Terms(*(jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, extra)]) for x in (out.ambient, out.diffuse, out.coef, out.base)))
+
