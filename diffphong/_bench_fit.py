@@ -121,7 +121,8 @@ def numpy_model(p: Problem):
                             two_sided=False, mask=None, weights=None)
     keep = np.asarray(problem.weight).max(axis=1) > 0
     t = problem.terms
-    a, d, c, b = (np.asarray(x, np.float64)[keep] for x in (t.ambient, t.diffuse, t.coef, t.base))
+    a, d = (np.asarray(x, np.float64)[:, keep].T for x in (t.ambient, t.diffuse))  # terms are (3, P): to rows
+    c, b = (np.asarray(x, np.float64)[..., keep] for x in (t.coef, t.base))
     target = np.asarray(problem.target, np.float64)[keep]
     sqrt_w = np.sqrt(np.asarray(problem.weight, np.float64)[keep])
     mdl = get_model(p.model)
@@ -129,7 +130,7 @@ def numpy_model(p: Problem):
 
     def residual(theta):
         k = (tie @ theta[:n]).reshape(3, 3)
-        image = a * k[0] + d * k[1] + k[2] * np.einsum("pjc,pj->pc", c, b ** theta[-1])
+        image = a * k[0] + d * k[1] + k[2] * np.einsum("jcp,jp->pc", c, b ** theta[-1])
         return (sqrt_w * (image - target)).ravel()
 
     x0 = mdl.theta_from_material(material(INIT))
@@ -345,7 +346,7 @@ def per_iteration(level: Level, p: Problem, rows: list[dict]) -> None:
     fn = jax.jit(lambda th, terms: predict(mdl, terms, th))
     t = measure(lambda: fn(theta, problem.terms).block_until_ready(), level.repeats, level.budget_s)
     rows.append(p.row(bench="eval", method="predict", fit_rows=problem.rows, **t))
-    j = problem.terms.base.shape[1]
+    j = problem.terms.base.shape[0]
     rows.append(p.row(bench="bytes", method="shade", bytes=p.size**2 * (4 + 24 + 24)))
     rows.append(p.row(bench="bytes", method="lm-iteration", bytes=problem.rows * (3 + 3 + 3 * j + j + 3 + 3) * 8))
 

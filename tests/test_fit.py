@@ -52,6 +52,28 @@ def test_precomputed_terms_reproduce_the_renderer(shading, two_sided):
     np.testing.assert_allclose(image, np.asarray(target), rtol=1e-12, atol=1e-13)
 
 
+@pytest.mark.parametrize("shading", dp.SHADINGS)
+@pytest.mark.parametrize("specular", dp.SPECULARS)
+@pytest.mark.parametrize("interpolation", dp.INTERPOLATIONS)
+@pytest.mark.parametrize("two_sided", [False, True])
+def test_terms_and_predict_reproduce_the_renderer_for_every_option(shading, specular, interpolation, two_sided):
+    from fitting._terms import shading_terms
+
+    case = Case("torus.obj", shading, specular, "rgb", "three-mixed")
+    mesh = load_case_mesh(case)
+    if mesh is None:
+        pytest.skip(f"{case.mesh} not present")
+    scene = case_scene(case, mesh, eye=(0.2, 2.5, 1.5))  # sees faces turned away
+    truth = dp.Material(**case_truth(case))
+    options = dp.RenderOptions(shading, specular, interpolation, two_sided)
+    frags = dp.rasterize(scene)
+    pixels = np.flatnonzero(np.asarray(frags.mask))
+    model = get_model("rgb")
+    rows = predict(model, shading_terms(frags, scene, pixels, options), jnp.asarray(model.theta_from_material(truth)))
+    image = np.asarray(dp.render(scene, truth, options)).reshape(-1, 3)[pixels]
+    np.testing.assert_allclose(rows, image, rtol=1e-12, atol=1e-13)
+
+
 def _noisy(target, sigma, seed):
     rng = np.random.default_rng(seed)
     t = np.asarray(target)
