@@ -156,11 +156,11 @@ def shade(
     scene: Scene,
     material: Material,
     options: RenderOptions | str | None = None,
-    *,
-    shading: Literal["flat", "gouraud", "phong"] | None = None,
     specular: Literal["phong", "blinn"] | None = None,
     interpolation: Literal["perspective", "screen"] | None = None,
     two_sided: bool | None = None,
+    *,
+    shading: Literal["flat", "gouraud", "phong"] | None = None,
 ) -> Float[Array, "H W 3"]:
     """Shade rasterised fragments with the Phong model.
 
@@ -168,9 +168,11 @@ def shade(
 
     - `fragments`: from `rasterize(scene)`.
     - `scene`, `material`: lights, ambient `Ia` and the material `(ra, rd, rs, h)`.
-    - `options`: a `RenderOptions` (or a shading name); or give its fields as keywords
-      (defaults: `"phong"` shading, `"phong"` specular, `"perspective"` interpolation,
-      one-sided). A keyword that contradicts `options` raises `OptionError`.
+    - `options`: a `RenderOptions`; or give its fields as keywords (defaults: `"phong"`
+      shading, `"phong"` specular, `"perspective"` interpolation, one-sided). A keyword
+      that contradicts `options` raises `OptionError`. A shading name in its place keeps
+      the older positional order `shade(fragments, scene, material, shading, specular,
+      interpolation, two_sided)` working.
     - `shading`: `"flat"` (the model at each face centroid with the face normal),
       `"gouraud"` (the model at the vertices with vertex normals, the intensity
       interpolated) or `"phong"` (position and normal interpolated, the normal

@@ -252,7 +252,7 @@ def test_gradients_material_and_lights(shading, specular):
 
     def loss(ra, rd, rs, h, pos, inten, amb):
         s = dp.Scene(scene.mesh, scene.camera, dp.PointLights(pos, inten), amb)
-        return jnp.sum(weights * dp.shade(frags, s, dp.Material(ra, rd, rs, h), shading=shading, specular=specular))
+        return jnp.sum(weights * dp.shade(frags, s, dp.Material(ra, rd, rs, h), shading, specular))
 
     args = (jnp.array([0.2, 0.3, 0.1]), 0.5, jnp.array([0.4, 0.3, 0.5]), 15.0, scene.lights.position, scene.lights.intensity, scene.ambient)
     check_grads(loss, args, order=1, modes=("fwd", "rev"), eps=1e-6)
