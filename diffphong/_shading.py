@@ -210,17 +210,18 @@ def render(
     scene: Scene,
     material: Material,
     options: RenderOptions | str | None = None,
-    *,
-    shading: Literal["flat", "gouraud", "phong"] | None = None,
     specular: Literal["phong", "blinn"] | None = None,
     interpolation: Literal["perspective", "screen"] | None = None,
     two_sided: bool | None = None,
     cull_backfaces: bool = False,
+    *,
+    shading: Literal["flat", "gouraud", "phong"] | None = None,
 ) -> Float[Array, "H W 3"]:
     """`shade(rasterize(scene), scene, material, options)`: an `(H, W, 3)` linear image.
 
-    `options` and the shading keywords are as in `shade`; `cull_backfaces` is passed to
-    `rasterize`. Differentiable with respect to the material, the lights, and (inside
+    `options` and the shading keywords are as in `shade` (the older positional order
+    `render(scene, material, shading, specular, interpolation, two_sided, cull_backfaces)`
+    still works); `cull_backfaces` is passed to `rasterize`. Differentiable with respect to the material, the lights, and (inside
     faces) vertex positions and the camera. Jit-compiled (`equinox.filter_jit`: the
     options are static); calls with same-shaped scenes reuse one compilation.
     """
