@@ -15,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from functools import partial
 
 import jax
 
@@ -101,7 +102,7 @@ def bench_shade(old_shading, sizes, repeats):
                 print(f"{name:12s} {size:5d} {shading:8s} {tb * 1e3:8.2f} {ta * 1e3:8.2f} {tb / ta:6.2f} {diff:10.2e}")
 
 
-def bench_fit(old_model, old_problem, repeats, size=256, dtype=np.float64):
+def bench_fit(old_model, old_problem, repeats, fit_repeats, size=256, dtype=np.float64):
     ico = trimesh.creation.icosphere(subdivisions=3)
     mesh = dp.Mesh(np.asarray(ico.vertices, dtype), ico.faces)
     scene = scene_at(mesh, size, dtype)
@@ -110,13 +111,10 @@ def bench_fit(old_model, old_problem, repeats, size=256, dtype=np.float64):
     kw = dict(shading="phong", specular="phong", interpolation="perspective", two_sided=False, mask=None, weights=None)
     theta = jnp.asarray([0.25, 0.6, 0.45, 25.0], dtype)
     print(f"\nfitter, icosphere-3 {size}x{size}, gray model, Phong shading, 2 lights, {np.dtype(dtype).name}; warm medians in ms")
-    print(f"{'evaluation':28s} {'before':>8s} {'after':>8s} {'ratio':>6s} {'max |diff|':>10s}")
-    results = {}
-    for label, mod, prob in (("before", old_model, old_problem), ("after", sys.modules["fitting._model"], sys.modules["fitting._problem"])):
-        if label == "before":
-            problem = old_problem.build_problem(target, scene, **kw)
-        else:
-            problem = prob.build_problem(target, scene, **kw)
+    print(f"{'evaluation':40s} {'before':>8s} {'after':>8s} {'ratio':>6s} {'max |diff|':>10s}")
+    fns = {}
+    for label, mod in (("before", old_model), ("after", sys.modules["fitting._model"])):
+        problem = (old_problem if label == "before" else sys.modules["fitting._problem"]).build_problem(target, scene, **kw)
         mdl = mod.get_model("gray")
         sqrt_w, tgt = jnp.sqrt(problem.weight), problem.target
 
@@ -125,18 +123,44 @@ def bench_fit(old_model, old_problem, repeats, size=256, dtype=np.float64):
 
         pred = jax.jit(lambda th, terms, mod=mod, mdl=mdl: mod.predict(mdl, terms, th))
         both = jax.jit(lambda th, terms, residual=residual: (residual(th, terms), jax.jacfwd(residual)(th, terms)))
-        results[label] = dict(
-            predict=(median_time(lambda: pred(theta, problem.terms), repeats), np.asarray(pred(theta, problem.terms))),
-            jac=(median_time(lambda: both(theta, problem.terms), repeats), np.asarray(both(theta, problem.terms)[1])),
-            rows=problem.rows,
-        )
+        fns[label] = dict(predict=partial(pred, theta, problem.terms), jac=partial(both, theta, problem.terms), rows=problem.rows)
+    results = {label: {"rows": f["rows"]} for label, f in fns.items()}
+    for key in ("predict", "jac"):
+        times = {label: [] for label in fns}
+        for label in fns:
+            jax.block_until_ready(fns[label][key]())
+        for _ in range(repeats):  # interleaved, as above
+            for label in fns:
+                t = time.perf_counter()
+                jax.block_until_ready(fns[label][key]())
+                times[label].append(time.perf_counter() - t)
+        for label in fns:
+            out = fns[label][key]()
+            results[label][key] = (float(np.median(times[label])), np.asarray(out if key == "predict" else out[1]))
     for key, label in (("predict", "predict (model image)"), ("jac", "residual + Jacobian (fwd)")):
         (tb, vb), (ta, va) = results["before"][key], results["after"][key]
         # The new model image may be laid out channel-major; compare values as sets of rows.
         va = va.T if va.shape != vb.shape and va.T.shape == vb.shape else va
         diff = float(np.max(np.abs(np.sort(vb, axis=None) - np.sort(va, axis=None))))
-        print(f"{label:28s} {tb * 1e3:8.3f} {ta * 1e3:8.3f} {tb / ta:6.2f} {diff:10.2e}")
+        print(f"{label:40s} {tb * 1e3:8.3f} {ta * 1e3:8.3f} {tb / ta:6.2f} {diff:10.2e}")
     print(f"rows: {results['before']['rows']} (after: {results['after']['rows']})")
+    # The whole fit (LM from the default start): the solve, and the setup (raster + terms).
+    import old_fitting._fit as old_fit
+
+    fits = {"before": old_fit.fit, "after": fitting.fit}
+    noisy = target + 0.01 * float(target.max()) * np.random.default_rng(0).standard_normal(target.shape)
+    for name, tgt in (("noise-free", target), ("1% noise", noisy)):
+        runs = {k: [] for k in fits}
+        for _ in range(fit_repeats):
+            for label, fit in fits.items():  # interleaved, so that load from other processes hits both alike
+                runs[label].append(fit(tgt, scene))
+        for key, label in (("run_seconds", "solve (LM)"), ("setup_seconds", "setup (raster + terms)")):
+            tb, ta = (float(np.median([getattr(r, key) for r in runs[k][1:]])) for k in ("before", "after"))
+            print(f"{'fit ' + name + ': ' + label:40s} {tb * 1e3:8.3f} {ta * 1e3:8.3f} {tb / ta:6.2f}")
+        rb, ra = runs["before"][-1], runs["after"][-1]
+        loss = lambda r: float(r.loss)  # noqa: E731
+        print(f"  steps {rb.num_steps} / {ra.num_steps}; final loss {loss(rb):.3e} / {loss(ra):.3e}; "
+              f"max |param diff| {max(abs(rb.params[k] - ra.params[k]) for k in rb.params):.2e}")
 
 
 def main():
@@ -150,7 +174,7 @@ def main():
     if args.only in (None, "shade"):
         bench_shade(old_shading, (512,) if args.quick else (512, 1024), repeats)
     if args.only in (None, "fit"):
-        bench_fit(old_model, old_problem, 21 if args.quick else 51)
+        bench_fit(old_model, old_problem, 21 if args.quick else 101, 4 if args.quick else 8)
 
 
 if __name__ == "__main__":
