@@ -29,9 +29,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import diffphong as dp  # noqa: E402
-import fitting  # noqa: E402,F401
-from fitting._model import get_model, predict  # noqa: E402
-from fitting._problem import build_problem  # noqa: E402
+import fitting  # noqa: E402
 
 BUNNY = REPO.parent / "shared" / "meshes" / "stanford-bunny.obj"
 LIGHTS = ([[2.0, 2.0, 3.0], [-3.0, 1.0, 1.0]], [[0.8, 0.7, 0.6], [0.3, 0.35, 0.5]])
@@ -95,8 +93,8 @@ def bench_shade(old_shading, sizes, repeats):
             scene = scene_at(mesh, size, f32)
             frags = jax.block_until_ready(dp.rasterize(scene))
             for shading in dp.SHADINGS:
-                before = lambda: old_shading.shade(frags, scene, material, shading=shading)  # noqa: E731
-                after = lambda: dp.shade(frags, scene, material, shading=shading)  # noqa: E731
+                before = partial(old_shading.shade, frags, scene, material, shading=shading)
+                after = partial(dp.shade, frags, scene, material, shading=shading)
                 diff = float(jnp.max(jnp.abs(before() - after())))
                 tb, ta = median_time(before, repeats), median_time(after, repeats)
                 print(f"{name:12s} {size:5d} {shading:8s} {tb * 1e3:8.2f} {ta * 1e3:8.2f} {tb / ta:6.2f} {diff:10.2e}")

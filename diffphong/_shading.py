@@ -16,7 +16,13 @@ from ._camera import Camera
 from ._errors import check_option
 from ._lighting import geometry, radiance, safe_pow, unit  # noqa: F401 (safe_pow: re-exported)
 from ._mesh import face_normals
-from ._options import INTERPOLATIONS, SHADINGS, SPECULARS, RenderOptions, resolve_options  # noqa: F401
+from ._options import (  # noqa: F401
+    INTERPOLATIONS,
+    SHADINGS,
+    SPECULARS,
+    RenderOptions,
+    resolve_options,
+)
 from ._raster import Fragments, rasterize
 from ._scene import Material, PointLights, Scene
 

@@ -5,12 +5,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import phong_reference
 from jax.test_util import check_grads
 
 import diffphong as dp
 from diffphong import _lighting as lighting
-
-from helpers import phong_reference
 
 DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "meshes"
 LIGHT_POS = np.array([[2.0, 2.0, 3.0], [-3.0, 0.7, 1.3], [0.3, -2.5, 2.5]])
@@ -41,7 +40,7 @@ def test_radiance_matches_the_seeds_formula_at_many_points(dtype, specular):
         return lighting.radiance(n_dot_l, base, light_int, jnp.asarray([0.1, 0.1, 0.12], dtype),
                                  m.ra.astype(dtype), m.rd.astype(dtype), m.rs.astype(dtype), m.h.astype(dtype))
 
-    f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    f = lambda x: jnp.asarray(x, dtype)
     out = np.asarray(image(f(position.T), f(normal.T), f(view.T), f(LIGHT_POS), f(LIGHT_INT)))
     assert out.shape == (3, 40_000) and out.dtype == dtype
     rtol, atol = (1e-12, 1e-14) if dtype == np.float64 else (2e-5, 1e-6)
@@ -153,4 +152,4 @@ def test_the_models_jacobian_matches_finite_differences():
         terms = shading_terms(frags, scene, pixels, dp.RenderOptions(shading=shading))
         for name, theta in [("gray", [0.2, 0.5, 0.4, 15.0]), ("rgb-white-specular", [0.2, 0.3, 0.1, 0.5, 0.6, 0.7, 0.4, 15.0])]:
             model = get_model(name)
-            check_grads(lambda th: predict(model, terms, th), (jnp.asarray(theta),), order=1, modes=("fwd",), eps=1e-6)
+            check_grads(lambda th, model=model, terms=terms: predict(model, terms, th), (jnp.asarray(theta),), order=1, modes=("fwd",), eps=1e-6)
