@@ -70,7 +70,8 @@ def run(level: Level, rows: list[dict], notes: list[str]) -> str | None:
     from .gl import GLRenderer, GLUnavailable
 
     # The floor: read the face ids once and write an (H, W, 3) float32 image once.
-    floor = jax.jit(lambda face_id: jnp.where((face_id >= 0)[..., None], jnp.float32(0.5), jnp.float32(0)) * jnp.ones(3, jnp.float32))
+    floor = jax.jit(lambda face_id: jnp.where(jnp.broadcast_to((face_id >= 0)[..., None], (*face_id.shape, 3)),
+                                              jnp.float32(0.5), jnp.float32(0)))
 
     f32 = np.float32
     material = Material(f32(MATERIAL[0]), np.asarray(MATERIAL[1], f32), f32(MATERIAL[2]), f32(MATERIAL[3]))

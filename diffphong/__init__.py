@@ -19,6 +19,7 @@ from ._errors import (
     MeshError as MeshError,
     OptionError as OptionError,
     SceneFileError as SceneFileError,
+    check_option as check_option,
 )
 from ._image_io import (
     ImageData as ImageData,
@@ -49,6 +50,7 @@ from ._shading import (
     shade as shade,
 )
 
+from . import lighting as lighting
 from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._constants import MAX_PIXELS as MAX_PIXELS
 from ._version import __version__ as __version__

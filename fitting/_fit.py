@@ -11,7 +11,6 @@ import numpy as np
 import optimistix as optx
 
 import diffphong as dp
-from diffphong._errors import check_option
 
 from ._linear import grid_start, solve_linear
 from ._model import MODELS, from_physical, get_model, predict, specular_sum, to_physical
@@ -201,12 +200,12 @@ def fit(
 
     **Returns:** a `FitResult`.
     """
-    check_option("model", model, MODELS + ("auto",))
-    check_option("solver", solver, SOLVERS)
-    check_option("loss", loss, LOSSES)
-    check_option("shading", shading, dp.SHADINGS + ("auto",))
-    check_option("specular", specular, dp.SPECULARS + ("auto",))
-    check_option("interpolation", interpolation, dp.INTERPOLATIONS)
+    dp.check_option("model", model, MODELS + ("auto",))
+    dp.check_option("solver", solver, SOLVERS)
+    dp.check_option("loss", loss, LOSSES)
+    dp.check_option("shading", shading, dp.SHADINGS + ("auto",))
+    dp.check_option("specular", specular, dp.SPECULARS + ("auto",))
+    dp.check_option("interpolation", interpolation, dp.INTERPOLATIONS)
     if solver == "varpro" and loss != "l2":
         raise FitError("solver 'varpro' solves the linear part in the least-squares sense: use loss='l2'")
     if not (isinstance(max_steps, int) and max_steps > 0):

@@ -17,8 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
-from diffphong import _lighting as lighting
-from diffphong._errors import check_option
+from diffphong import lighting
 
 from ._terms import Terms
 
@@ -93,7 +92,7 @@ def _channel_tie(ra: str, rd: str, rs: str) -> tuple[tuple[str, ...], tuple[int,
 
 
 def get_model(name: str) -> Model:
-    check_option("model", name, MODELS)
+    dp.check_option("model", name, MODELS)
     modes = {
         "gray": ("gray", "gray", "gray"),
         "rgb": ("rgb", "rgb", "rgb"),

@@ -8,12 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
-from diffphong._errors import DiffPhongError
 
 from ._terms import Terms, concatenate, shading_terms
 
 
-class FitError(DiffPhongError):
+class FitError(dp.DiffPhongError):
     """A fit's inputs are inconsistent or carry no information (the message says which)."""
 
 

@@ -19,14 +19,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 import diffphong as dp
-from diffphong._lighting import diffuse_sum
-from diffphong._shading import (
-    face_geometry,
-    front_facing,
-    pixel_samples,
-    point_geometry,
-    vertex_geometry,
-)
+from diffphong.lighting import diffuse_sum, face_geometry, front_facing, pixel_samples, point_geometry, vertex_geometry
 
 
 class Terms(eqx.Module):

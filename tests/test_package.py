@@ -104,3 +104,10 @@ def test_wheel_holds_the_library_and_the_default_scene_only(tmp_path):
     assert top == {"diffphong", "fitting"}
     assert "diffphong/data/default.toml" in names and "diffphong/data/sphere.obj" in names
     assert not [n for n in names if any(w in n for w in ("bench", "_gl", "stability", "tests/"))]
+
+
+def test_the_fitter_uses_the_renderers_public_names():
+    # The command-line modules share the CLI's private helpers; the library itself uses public names only.
+    reach = {name: sorted(m for m in _imports(path, top_level_only=False) if m.startswith("diffphong._"))
+             for name, path in _modules().items() if name.startswith("fitting.") and not name.startswith("fitting._cli")}
+    assert {name: r for name, r in reach.items() if r} == {}

@@ -1,0 +1,29 @@
+"""The renderer's lighting, split at the material: the public surface the fitter builds on.
+
+`shade` evaluates these same functions; code that precomputes the material-independent terms
+once (e.g. `fitting`) uses them instead of reaching into private modules, so the Phong formula
+has one definition in the project.
+
+- `face_geometry`, `vertex_geometry`, `point_geometry`: the material-independent terms
+  `(n_dot_l, base)` of flat, Gouraud and Phong shading; `pixel_samples` the pixels' corner
+  gathers; `front_facing` which faces face the camera.
+- `diffuse_sum`, `specular_sum`, `specular_sum_and_derivative`, `combine`: the terms combined
+  with the light intensities and the material; `radiance` the whole model; `safe_pow`.
+"""
+
+from ._lighting import (
+    combine as combine,
+    diffuse_sum as diffuse_sum,
+    geometry as geometry,
+    radiance as radiance,
+    safe_pow as safe_pow,
+    specular_sum as specular_sum,
+    specular_sum_and_derivative as specular_sum_and_derivative,
+)
+from ._shading import (
+    face_geometry as face_geometry,
+    front_facing as front_facing,
+    pixel_samples as pixel_samples,
+    point_geometry as point_geometry,
+    vertex_geometry as vertex_geometry,
+)
