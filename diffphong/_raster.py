@@ -22,6 +22,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import _compiled
 from ._camera import Camera
 from ._errors import OptionError, check_option
+from ._mesh import Mesh
 from ._scene import Scene
 
 BACKENDS = ("auto", "compiled", "jax")
@@ -285,26 +286,61 @@ def pixel_centres(camera: Camera, dtype) -> tuple[Array, Array]:
     return x, y
 
 
-def _fragments(scene: Scene, face_id: Int[Array, "H W"]) -> Fragments:
-    """Differentiable barycentrics and depth of the visible face at each pixel centre."""
-    camera, mesh = scene.camera, scene.mesh
-    covered = face_id >= 0
-    tri = mesh.faces[jnp.maximum(face_id, 0)]  # (H, W, 3)
+def _face_coefficients(camera: Camera, mesh: Mesh) -> tuple[Array, ...]:
+    """Per face, the nine numbers that make its fragments cheap at any pixel centre.
+
+    With `u = px - x0`, `v = py - y0` (pixel centre relative to vertex 0), the edge functions
+    through vertex 0, divided by twice the signed area `A`, are the screen-space weights
+    `lam2 = a0 v - b0 u` and `lam1 = a2 v - b2 u`, and `lam0 = 1 - lam1 - lam2` (the three
+    edge functions sum to `A` everywhere). Anchoring at a vertex, not expanding to
+    `a px + b py + c`, keeps the cancellation at the scale of the triangle, not of the image.
+
+    **Returns:** `(x0, y0, a0, b0, a2, b2, k0, k1, k2)`, each `(F,)`: `k = 1 / w` per vertex
+    for a perspective camera, `k = w` for an orthographic one.
+    """
     x, y, w = camera.to_pixels(mesh.vertices)
-    x, y, w = x[tri], y[tri], w[tri]
-    px, py = pixel_centres(camera, x.dtype)
-    xn, yn = jnp.roll(x, -1, axis=-1), jnp.roll(y, -1, axis=-1)
-    edge = (xn - x) * (py[..., None] - y) - (yn - y) * (px[..., None] - x)
-    lam = jnp.roll(edge, -1, axis=-1)
-    total = jnp.sum(lam, axis=-1, keepdims=True)
-    lam = jnp.where(covered[..., None], lam / jnp.where(covered[..., None], total, 1), 0)
-    safe_w = jnp.where(covered[..., None], w, 1)
+    # (3, F) rows: XLA's CPU gather is per element and fast only for 1-D index rows.
+    x, y, w = (a.at[mesh.faces.T].get(mode="promise_in_bounds") for a in (x, y, w))
+    area2 = (x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0])
+    # Zero-area and culled faces are never visible: the guards only keep their NaNs out of
+    # gradients that the background pixels (face 0 stands in for them) send back with weight 0.
+    inv = 1 / jnp.where(area2 != 0, area2, 1)
+    safe_w = jnp.where(w != 0, w, 1)
+    k = 1 / safe_w if camera.projection == "perspective" else safe_w
+    a0, b0 = (x[1] - x[0]) * inv, (y[1] - y[0]) * inv
+    a2, b2 = (x[0] - x[2]) * inv, (y[0] - y[2]) * inv
+    return x[0], y[0], a0, b0, a2, b2, k[0], k[1], k[2]
+
+
+def _fragments(scene: Scene, face_id: Int[Array, "H W"]) -> Fragments:
+    """Differentiable barycentrics and depth of the visible face at each pixel centre.
+
+    Per face, `_face_coefficients`; per pixel, one 1-D gather of each and a few flops, on
+    `(H * W,)` rows that XLA vectorises; the `(H, W, 3)` fields are transposed in at the end.
+    Perspective-correct weights are `lam_k / w_k` normalised, depth `1 / sum(lam_k / w_k)`;
+    orthographic ones are `lam` and `sum(lam_k w_k)`.
+    """
+    camera = scene.camera
+    fid = face_id.reshape(-1)
+    covered = fid >= 0
+    safe = jnp.maximum(fid, 0)
+    x0, y0, a0, b0, a2, b2, k0, k1, k2 = (
+        c.at[safe].get(mode="promise_in_bounds") for c in _face_coefficients(camera, scene.mesh)
+    )
+    px, py = pixel_centres(camera, x0.dtype)
+    u, v = px.reshape(-1) - x0, py.reshape(-1) - y0
+    lam1, lam2 = a2 * v - b2 * u, a0 * v - b0 * u
+    lam = [jnp.where(covered, t, 0) for t in (1 - lam1 - lam2, lam1, lam2)]
     if camera.projection == "perspective":
-        q = lam / safe_w
-        qsum = jnp.sum(q, axis=-1, keepdims=True)
-        bary = jnp.where(covered[..., None], q / jnp.where(covered[..., None], qsum, 1), 0)
-        depth = jnp.where(covered, 1 / jnp.where(covered, qsum[..., 0], 1), jnp.inf)
+        q = [t * k for t, k in zip(lam, (k0, k1, k2))]
+        qsum = jnp.where(covered, q[0] + q[1] + q[2], 1)
+        bary = [jnp.where(covered, t / qsum, 0) for t in q]
+        depth = jnp.where(covered, 1 / qsum, jnp.inf)
     else:
         bary = lam
-        depth = jnp.where(covered, jnp.sum(lam * safe_w, axis=-1), jnp.inf)
-    return Fragments(face_id=face_id, bary=bary, bary_screen=lam, depth=depth)
+        depth = jnp.where(covered, lam[0] * k0 + lam[1] * k1 + lam[2] * k2, jnp.inf)
+
+    def field(rows):
+        return jnp.stack(rows).T.reshape(*face_id.shape, 3)
+
+    return Fragments(face_id=face_id, bary=field(bary), bary_screen=field(lam), depth=depth.reshape(face_id.shape))

@@ -438,3 +438,109 @@ def test_bad_backend_and_dtype_raise():
     x = jnp.zeros(3, jnp.float16)
     with pytest.raises(dp.OptionError, match="float32 and float64"):
         _compiled.face_ids(x, x, x, jnp.array([[0, 1, 2]]), 0.1, width=4, height=4, perspective=True, cull_backfaces=False)
+
+
+def _reference_fragments(scene, face_id):
+    """The per-pixel formula `_fragments` used before its per-face coefficients: corners
+    gathered per pixel, each edge function from its own start vertex. Slow and plain."""
+    camera, mesh = scene.camera, scene.mesh
+    covered = face_id >= 0
+    tri = mesh.faces[jnp.maximum(face_id, 0)]
+    x, y, w = camera.to_pixels(mesh.vertices)
+    x, y, w = x[tri], y[tri], w[tri]
+    px, py = _raster.pixel_centres(camera, x.dtype)
+    xn, yn = jnp.roll(x, -1, axis=-1), jnp.roll(y, -1, axis=-1)
+    edge = (xn - x) * (py[..., None] - y) - (yn - y) * (px[..., None] - x)
+    lam = jnp.roll(edge, -1, axis=-1)
+    total = jnp.sum(lam, axis=-1, keepdims=True)
+    lam = jnp.where(covered[..., None], lam / jnp.where(covered[..., None], total, 1), 0)
+    safe_w = jnp.where(covered[..., None], w, 1)
+    if camera.projection == "perspective":
+        q = lam / safe_w
+        qsum = jnp.sum(q, axis=-1, keepdims=True)
+        bary = jnp.where(covered[..., None], q / jnp.where(covered[..., None], qsum, 1), 0)
+        depth = jnp.where(covered, 1 / jnp.where(covered, qsum[..., 0], 1), jnp.inf)
+    else:
+        bary = lam
+        depth = jnp.where(covered, jnp.sum(lam * safe_w, axis=-1), jnp.inf)
+    return dp.Fragments(face_id=face_id, bary=bary, bary_screen=lam, depth=depth)
+
+
+FRAGMENT_CASES = [
+    ("sphere.obj", (0.7, 1.1, 2.6), "perspective"),
+    ("torus.obj", (2.0, 1.5, -1.0), "perspective"),
+    ("cone.obj", (0.0, 3.0, 0.01), "perspective"),
+    ("cylinder.obj", (0.3, 2.0, 1.5), "orthographic"),
+    ("torus.obj", (-1.0, 0.3, 2.2), "orthographic"),
+]
+
+
+@pytest.mark.parametrize("name,eye,projection", FRAGMENT_CASES)
+def test_fragments_match_the_per_pixel_reference(name, eye, projection):
+    mesh = dp.load_mesh(DATA / name)
+    for dtype in (np.float64, np.float32):
+        scene = _scene(mesh, eye, width=80, height=66, projection=projection, dtype=dtype)
+        face_id = dp.rasterize(scene, backend="jax").face_id
+        covered = np.asarray(face_id >= 0)
+        assert 300 < covered.sum() < covered.size
+        got = jax.jit(_raster._fragments)(scene, face_id)
+        want = _reference_fragments(scene, face_id)
+        for field in ("bary", "bary_screen", "depth"):
+            assert getattr(got, field).shape == getattr(want, field).shape
+            assert getattr(got, field).dtype == dtype
+        np.testing.assert_array_equal(got.face_id, face_id)
+        # Exact on the background; weights sum to one to rounding.
+        assert np.all(np.asarray(got.bary)[~covered] == 0) and np.all(np.asarray(got.bary_screen)[~covered] == 0)
+        assert np.all(np.isinf(np.asarray(got.depth)[~covered]))
+        eps = np.finfo(dtype).eps
+        for field in ("bary", "bary_screen"):
+            np.testing.assert_allclose(np.sum(np.asarray(getattr(got, field))[covered], -1), 1, atol=8 * eps)
+        if dtype == np.float64:
+            for field in ("bary", "bary_screen", "depth"):
+                g, w = np.asarray(getattr(got, field))[covered], np.asarray(getattr(want, field))[covered]
+                np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12)
+        else:
+            # The two formulas round differently, by up to ~1e-5 where the projection's own
+            # rounding is amplified (slivers); against the float64 result (same face ids) the new
+            # one must be as accurate as the old, at its worst pixel and on average.
+            truth = _reference_fragments(_cast(scene, np.float64), face_id)
+            for field in ("bary", "bary_screen", "depth"):
+                t = np.asarray(getattr(truth, field))[covered]
+                g, w = (np.abs(np.asarray(getattr(f, field), np.float64)[covered] - t) for f in (got, want))
+                scale = np.max(np.abs(t))
+                assert g.max() <= 1.25 * w.max() + 8 * eps * scale, field
+                assert np.sqrt(np.mean(g**2)) <= 1.25 * np.sqrt(np.mean(w**2)) + eps * scale, field
+
+
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+def test_fragment_gradients_through_rasterize_and_interpolate(projection):
+    mesh = dp.load_mesh(DATA / "sphere.obj")
+    base = _scene(mesh, (0.3, 0.4, 3.2), width=20, height=16, projection=projection)
+    colours = jax.random.uniform(jax.random.PRNGKey(4), (mesh.vertices.shape[0], 3))
+    weights = jax.random.uniform(jax.random.PRNGKey(5), (16, 20, 3))
+
+    def loss(vertices, eye, zoom):
+        cam = dp.Camera(eye, (0.0, 0.0, 0.0), fov_y=zoom, ortho_height=zoom / 20, width=20, height=16, projection=projection)
+        s = dp.Scene(_with_vertices(base.mesh, vertices), cam, LIGHTS, 0.1)
+        frags = dp.rasterize(s)
+        rgb = dp.interpolate(colours, frags, s.mesh.faces)
+        screen = dp.interpolate(colours, frags, s.mesh.faces, "screen")
+        depth = jnp.where(frags.mask, frags.depth, 0)
+        return jnp.sum(weights * rgb) + jnp.sum(weights[::-1] * screen) + jnp.sum(weights[..., 0] * depth)
+
+    check_grads(loss, (base.mesh.vertices, base.camera.eye, 50.0), order=1, modes=("fwd", "rev"), eps=1e-6)
+
+
+def test_fragments_under_vmap_match_one_at_a_time():
+    mesh = dp.load_mesh(DATA / "torus.obj")
+    eyes = jnp.array([[0.7, 1.1, 2.6], [2.0, 1.5, -1.0]])
+
+    def frags(eye):
+        cam = dp.Camera(eye, (0.0, 0.0, 0.0), fov_y=50.0, width=36, height=30)
+        return dp.rasterize(dp.Scene(mesh, cam, LIGHTS, 0.1))
+
+    batch = jax.vmap(frags)(eyes)
+    for k in range(2):
+        one = frags(eyes[k])
+        for field in ("face_id", "bary", "bary_screen", "depth"):
+            np.testing.assert_allclose(getattr(batch, field)[k], getattr(one, field), rtol=1e-13, atol=1e-13)
