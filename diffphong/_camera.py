@@ -3,6 +3,7 @@
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -14,6 +15,10 @@ from ._math import expand as expand, normalize as normalize
 
 def _as_float(x, dtype=None) -> Array:
     """A float array; Python scalars lose their weak type so that jit caches do not split."""
+    if not isinstance(x, (jax.Array, jax.core.Tracer)):
+        host = np.asarray(x, dtype=dtype)
+        if host.dtype.kind in "biuf":  # numbers: convert on the host (jnp.asarray compiles a program for it)
+            return jax.device_put(host if host.dtype.kind == "f" else host.astype(np.float64))
     x = jnp.asarray(x, dtype=dtype)
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))

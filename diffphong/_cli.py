@@ -96,10 +96,14 @@ def main(argv: list[str] | None = None, commands=None) -> int:
     except SystemExit as e:  # --help, --version and usage errors: argparse has printed them
         return e.code if isinstance(e.code, int) else EXIT_ERROR
     from ._cache import enable_compilation_cache
+    from ._programs import program_cache
 
-    enable_compilation_cache()  # the command line's choice; importing the library changes no jax.config
+    # The command line's choice; importing the library changes no jax.config. The same folder
+    # keeps traced programs and parsed meshes, so a fresh process neither re-traces nor imports trimesh.
+    folder = enable_compilation_cache()
     try:
-        return modules[args.command].run(args)
+        with program_cache(folder):
+            return modules[args.command].run(args)
     except KeyboardInterrupt:
         print("diffphong: interrupted", file=sys.stderr)
         return 130

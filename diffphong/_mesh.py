@@ -144,10 +144,11 @@ class Mesh(eqx.Module):
             normals, source = _check_normals(vertex_normals, len(points)), np.arange(len(points))
         else:
             points, indices, normals, source = _smooth_normals(points, indices, crease)
-        self.vertices = jnp.asarray(points, dtype=dtype)
-        self.faces = jnp.asarray(indices, dtype=jnp.int32)
-        self.vertex_normals = jnp.asarray(normals, dtype=dtype)
-        self.source_vertex = jnp.asarray(source, dtype=jnp.int32)
+        # Cast on the host, then device_put: jnp.asarray(host, dtype) compiles a conversion program.
+        self.vertices = jax.device_put(np.asarray(points, dtype=dtype))
+        self.faces = jax.device_put(np.asarray(indices, dtype=np.int32))
+        self.vertex_normals = jax.device_put(np.asarray(normals, dtype=dtype))
+        self.source_vertex = jax.device_put(np.asarray(source, dtype=np.int32))
 
     @property
     def num_vertices(self) -> int:

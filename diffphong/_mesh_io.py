@@ -1,5 +1,8 @@
 """Reading mesh files with trimesh (imported on first use: it is slow to import)."""
 
+import contextlib
+import hashlib
+import io
 import os
 import pathlib
 import re
@@ -8,6 +11,7 @@ import numpy as np
 
 from ._errors import MeshError
 from ._mesh import Mesh, check_faces
+from ._programs import program_dir
 
 FORMATS = (".obj", ".ply", ".stl", ".off", ".gltf", ".glb")
 
@@ -95,6 +99,50 @@ def _check_obj_zero_index(path: pathlib.Path) -> None:
         raise MeshError(f"{path}: face index out of range on line {line}: OBJ indices start at 1, got 0")
 
 
+def _cache_path(path: pathlib.Path, data: bytes, welded: bool) -> pathlib.Path | None:
+    """Where the parsed arrays of this file's content are kept, or None when no cache is on.
+
+    Keyed by the content (not the name or time), the weld choice, trimesh's version and the
+    package's sources, so an edited file, another trimesh or an edited parser re-parses.
+    """
+    from importlib import metadata
+
+    from ._programs import fingerprint, program_dir
+
+    folder = program_dir()
+    if folder is None:
+        return None
+    try:
+        trimesh_version = metadata.version("trimesh")
+    except metadata.PackageNotFoundError:
+        trimesh_version = None
+    digest = hashlib.sha256(data)
+    digest.update(repr((path.suffix.lower(), welded, trimesh_version, fingerprint())).encode())
+    return folder / "diffphong-meshes" / f"{digest.hexdigest()[:32]}.npz"
+
+
+def _read_cached(cache: pathlib.Path | None):
+    if cache is None:
+        return None
+    try:
+        with np.load(cache, allow_pickle=False) as f:
+            return f["points"], f["faces"], (f["normals"] if "normals" in f else None)
+    except (OSError, ValueError, KeyError, EOFError):
+        return None
+
+
+def _write_cached(cache: pathlib.Path | None, points, faces, normals) -> None:
+    if cache is None:
+        return
+    from ._programs import _write_atomic
+
+    buffer = io.BytesIO()
+    arrays = dict(points=points, faces=faces, **({} if normals is None else dict(normals=normals)))
+    np.savez(buffer, **arrays)
+    with contextlib.suppress(OSError):  # a read-only cache costs speed, never the result
+        _write_atomic(cache, buffer.getvalue())
+
+
 def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mesh:
     """Read a mesh file with trimesh: OBJ, PLY, STL, OFF, glTF or GLB.
 
@@ -115,9 +163,11 @@ def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mes
 
     Raises `MeshError` naming the path for a missing, unreadable or unsupported file, or one with
     no faces or invalid data.
-    """
-    import trimesh
 
+    Inside `diffphong._programs.program_cache` (the command line) the parsed arrays are kept by
+    the file's content hash, so a later process skips importing trimesh (~1 s); `Mesh` checks
+    them as always.
+    """
     path = pathlib.Path(path)
     ext = path.suffix.lower()
     if ext not in FORMATS:
@@ -126,6 +176,18 @@ def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mes
         )
     if not path.is_file():
         raise MeshError(f"{path}: no such file")
+    cache = None
+    if program_dir() is not None:
+        with contextlib.suppress(OSError):  # unreadable: trimesh reports it below
+            cache = _cache_path(path, path.read_bytes(), crease_angle is not None)
+    cached = _read_cached(cache)
+    if cached is not None:
+        try:
+            return Mesh(cached[0], cached[1], vertex_normals=cached[2], crease_angle=crease_angle)
+        except MeshError as e:
+            raise MeshError(f"{path}: {e}") from None
+    import trimesh
+
     options = {}
     if ext == ".obj":
         _check_obj_zero_index(path)
@@ -146,6 +208,8 @@ def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mes
         if normals is None or crease_angle is not None:
             points, faces = _weld(points, faces)
             normals = None
-        return Mesh(points, faces, vertex_normals=normals, crease_angle=crease_angle)
+        mesh = Mesh(points, faces, vertex_normals=normals, crease_angle=crease_angle)
+        _write_cached(cache, points, faces, normals)  # only what `Mesh` accepted
+        return mesh
     except MeshError as e:
         raise MeshError(f"{path}: {e}") from None

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         write_text_atomic(args.json, result.to_json() + "\n")
         print(f"wrote {args.json}")
-    if result.success or args.force_output:
+    if outs and (result.success or args.force_output):
         for out, image in zip(outs, result.images()):
             dp.write_image(out, image)
             print(f"wrote {out}")

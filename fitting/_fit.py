@@ -6,12 +6,11 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 import diffphong as dp
 from diffphong._errors import check_option
+from diffphong._programs import exported
 
 from ._linear import grid_start, solve_linear
 from ._model import MODELS, from_physical, get_model, predict, specular_sum, to_physical
@@ -47,6 +46,11 @@ def _robust(r, loss: str, scale):
 
 
 def _solver(cfg: _Config, atol, verbose):
+    # optimistix and lineax are imported where a solve is traced: a process that loads the
+    # solve as a stored program (diffphong._programs) never needs them (~0.2 s of imports).
+    import lineax as lx
+    import optimistix as optx
+
     kw = dict(rtol=cfg.rtol, atol=atol, verbose=verbose)
     # Steps solve with the normal equations: J^T J is k x k (k <= 10) and costs one pass over
     # the m residuals, where a QR or SVD of the m x k Jacobian costs 15-30 times more. SVD of
@@ -67,6 +71,8 @@ def _print_step(step, loss, theta, names):
 
 def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config):
     """One jit-compiled solve. Returns arrays only (an optimistix Solution does not leave jit)."""
+    import optimistix as optx
+
     model = get_model(cfg.model)
     sqrt_w = jnp.sqrt(weight)
     varpro = cfg.solver == "varpro"
@@ -125,7 +131,11 @@ def _compiled(cfg: _Config, args):
     # optimistix makes some internal constants (e.g. LM's step size) at the default float
     # width; under x64 a float32 problem would then mix widths, so trace it without x64.
     with jax.enable_x64(not single and jax.config.jax_enable_x64):
-        compiled = jax.jit(partial(_solve, cfg=cfg)).lower(*args).compile()
+        solve = partial(_solve, cfg=cfg)
+        # A stored program where the command line keeps them (diffphong._programs); verbose
+        # prints from a host callback, which JAX cannot export.
+        jitted = jax.jit(solve) if cfg.verbose else exported("solve", solve, args, static=cfg)
+        compiled = jitted.lower(*args).compile()
     _COMPILED[key] = compiled
     return compiled, time.perf_counter() - start
 
@@ -228,6 +238,10 @@ def fit(
 
 def _message(index: int) -> str:
     """optimistix's result in words: its first sentence (lineax's advice that follows is for solver authors)."""
+    if index == 0:
+        return ""  # success has no message; and optimistix need not be imported for it
+    import optimistix as optx
+
     text = " ".join(optx.RESULTS._index_to_message[index].split())
     return text.split(". ")[0].rstrip(".") + "." if text else ""
 
@@ -262,7 +276,8 @@ def fit_problem(
     if atol is None:
         atol = 100 * float(jnp.finfo(dtype).eps) * float(np.max(np.sqrt(np.asarray(weight)) * np.abs(np.asarray(target))))
     if init is None:
-        theta0 = np.asarray(_grid_start(mdl.name, terms, target, weight))
+        grid = exported("grid_start", partial(_grid_start, mdl.name), (terms, target, weight), static=mdl.name)
+        theta0 = np.asarray(grid(terms, target, weight))
     else:
         theta0 = _check_init(init, mdl)
         theta0[: mdl.num_linear] /= problem.scale  # the solve sees target / scale
@@ -282,11 +297,11 @@ def fit_problem(
         # solver started on them barely moves.
         floor = 1e-6 * max(float(np.max(theta[: mdl.num_linear])), 1e-12)
         theta = np.concatenate([np.maximum(theta[: mdl.num_linear], floor), np.maximum(theta[mdl.num_linear :], 1.05)])
+        # One program, not a dozen eager ops (each is a compilation in a fresh process).
+        y0 = np.asarray(exported("start", partial(from_physical, mdl), (theta,), static=mdl)(theta))
         if solver == "varpro":
-            y0 = from_physical(mdl, theta)[-1:] if mdl.has_h else jnp.zeros((1,), dtype)
-        else:
-            y0 = from_physical(mdl, theta)
-        args = (terms, target, weight, jnp.asarray(y0, dtype), jnp.asarray(loss_scale, dtype), jnp.asarray(atol, dtype))
+            y0 = y0[-1:] if mdl.has_h else np.zeros((1,), dtype)
+        args = (terms, target, weight, *(jax.device_put(np.asarray(x, dtype)) for x in (y0, loss_scale, atol)))
         compiled, seconds = _compiled(cfg, args)
         compile_seconds += seconds
         t1 = time.perf_counter()

@@ -2,13 +2,16 @@
 
 import os
 from dataclasses import dataclass
+from functools import partial
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
 from diffphong._errors import DiffPhongError
+from diffphong._programs import exported
 
 from ._terms import Terms, concatenate, shading_terms
 
@@ -118,8 +121,8 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
     dtype = jnp.result_type(*(s.mesh.vertices.dtype for s in scenes), *(s.camera.eye.dtype for s in scenes))
     views, terms = [], []
     for i, ((img, sat), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
-        frags = dp.rasterize(scene)
-        covered = np.asarray(frags.mask)
+        frags, covered = exported("rasterize", _rasterize, (scene,))(scene)
+        covered = np.asarray(covered)
         finite = np.isfinite(img)
         weight = np.ones(img.shape, np.float64) if w is None else w.copy()
         if m is not None:
@@ -130,7 +133,10 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
         pixels = np.flatnonzero(np.any(weight > 0, axis=-1).reshape(-1))
         if pixels.size == 0:
             raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
-        all_terms = _terms_all(frags, scene, shading, specular, interpolation, two_sided)
+        options = (shading, specular, interpolation, two_sided)
+        all_terms = exported("terms", partial(_terms_all, **dict(zip(_TERM_OPTIONS, options))), (frags, scene),
+                             static=options)(frags, scene)
+        all_terms = jax.tree.map(np.asarray, all_terms)  # pixels are picked on the host: no eager gathers
         terms.append(Terms(*(x[pixels] for x in (all_terms.ambient, all_terms.diffuse, all_terms.coef, all_terms.base))))
         views.append(
             View(
@@ -157,16 +163,31 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
     n = int(wcat.shape[0])
     rows = _bucket(n)
     pad = ((0, rows - n), (0, 0))
-    stacked = concatenate(terms, rows)
-    stacked = Terms(*(x.astype(dtype) for x in (stacked.ambient, stacked.diffuse, stacked.coef, stacked.base)))
+    stack = partial(_stack, rows=rows, dtype=dtype)
+    stacked = exported("stack", stack, (terms,), static=(rows, str(dtype)))(terms)
     return Problem(
         views=tuple(views),
         terms=stacked,
-        target=jnp.asarray(np.pad(values, pad), dtype),
-        weight=jnp.asarray(np.pad(wcat, pad), dtype),
+        # Cast on the host and device_put: jnp.asarray of host data compiles a copy program.
+        target=jax.device_put(np.pad(values, pad).astype(dtype)),
+        weight=jax.device_put(np.pad(wcat, pad).astype(dtype)),
         num_residuals=int(np.sum(wcat > 0)),
         scale=scale,
     )
+
+
+_TERM_OPTIONS = ("shading", "specular", "interpolation", "two_sided")
+
+
+def _rasterize(scene):
+    """Fragments and coverage in one program (`Fragments.mask` alone would be an eager op)."""
+    frags = dp.rasterize(scene)
+    return frags, frags.mask
+
+
+def _stack(terms: list[Terms], rows: int, dtype) -> Terms:
+    """The views' terms stacked and padded to `rows`, in `dtype`: one program instead of many eager ops."""
+    return jax.tree.map(lambda x: x.astype(dtype), concatenate(terms, rows))
 
 
 @eqx.filter_jit

@@ -12,6 +12,7 @@ without it rather than through a pseudo-inverse.
 import json
 from dataclasses import dataclass, field
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -226,12 +227,15 @@ def _residual_correlation(rows: np.ndarray, problem) -> float:
     return num / den if den > 0 else 0.0
 
 
+_predict = jax.jit(predict, static_argnums=0)  # one program: eagerly, each op compiles in a fresh process
+
+
 def _warnings(theta, model: Model, problem, rss: float, m: int) -> tuple[str, ...]:
     scale = float(np.max(np.abs(np.asarray(problem.target))))
     rmse = np.sqrt(rss / max(m, 1))
     if not rmse > 1e-9 * scale:
         return ()
-    rows = np.asarray(predict(model, problem.terms, jnp.asarray(theta, problem.target.dtype)), np.float64)
+    rows = np.asarray(_predict(model, problem.terms, np.asarray(theta, problem.target.dtype)), np.float64)
     rho = _residual_correlation(rows, problem)
     if rho > 0.5:
         return (
