@@ -12,7 +12,7 @@ options, the argument tree (with the static fields of equinox Modules) and avals
 the platform, the versions of JAX and the packages around it, and a hash of the source files of
 `diffphong` and of `fun`'s own package, so an edited checkout never runs a stale program. Outside
 `program_cache`, or for a function JAX cannot export (host callbacks, unregistered custom calls),
-`exported` is plain `jax.jit(fun)`.
+`exported` returns `fun` itself (or `jax.jit(fun)` for what cannot be exported).
 """
 
 import contextlib
@@ -135,7 +135,7 @@ def _load(path: pathlib.Path):
 
 
 def exported(name: str, fun, args: tuple, *, static=None):
-    """`jax.jit(fun)`, backed by a stored exported program inside `program_cache`.
+    """`fun`, or inside `program_cache` a `jax.jit` function backed by a stored exported program.
 
     **Arguments:**
 
@@ -144,11 +144,12 @@ def exported(name: str, fun, args: tuple, *, static=None):
     - `args`: example arguments (pytrees of arrays); the program is for their shapes and dtypes.
     - `static`: every option bound into `fun` that changes the program (its `repr` is keyed).
 
-    **Returns:** a `jax.jit` function of `*args` (so `.lower(*args).compile()` works).
+    **Returns:** a function of `*args`: `fun` itself outside `program_cache` (so the caller's own
+    jit caches work as before), else a `jax.jit` function.
     """
     folder = program_dir()
     if folder is None:
-        return jax.jit(fun)
+        return fun
     leaves, in_tree = jax.tree.flatten(args)
     key = _key(name, fun, static, in_tree, leaves)
     if key in _LOADED:
@@ -164,6 +165,9 @@ def exported(name: str, fun, args: tuple, *, static=None):
         try:
             exp, out_tree = _export(fun, in_tree, leaves)
             blob = bytes(exp.serialize())
+        except ImportError:  # serialisation needs the flatbuffers package: trace as usual, mark nothing
+            _LOADED[key] = jax.jit(fun)
+            return _LOADED[key]
         except Exception:  # noqa: BLE001 - not exportable (a host callback, a custom call): trace as usual
             with contextlib.suppress(OSError):
                 _write_atomic(unexportable, b"")

@@ -42,6 +42,8 @@ def arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the --render image(s) even when the fit is not a success")
     parser.add_argument("--float32", action="store_true", help="fit in float32 (default float64)")
     parser.add_argument("--verbose", action="store_true", help="print one line per iteration")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress line on stderr (shown for fits over a second, on a terminal)")
 
 
 def _outputs(path: pathlib.Path | None, n: int) -> list[pathlib.Path]:
@@ -71,11 +73,17 @@ def run(args: argparse.Namespace) -> int:
     for out in outs:
         check_extension(out)
     init = None if args.init is None else option_value("--init", lambda: dp.Material(*args.init))
-    result = fit(
-        [str(t) for t in args.targets], [s.scene for s in loaded], model=args.model, solver=args.solver,
-        loss=args.loss, init=init, mask=[str(m) for m in args.mask] if args.mask else None,
-        max_steps=args.max_steps, starts=args.starts, verbose=args.verbose, **render_options(loaded[0].options, args),
-    )
+    from ._progress import progress
+
+    label = "diffphong: fitting" + (" (choosing the model)" if "auto" in (args.model, args.shading, args.specular) else "")
+    # --verbose prints its own line per iteration: a progress line would interleave with it.
+    with progress(label, enabled=not (args.quiet or args.verbose)):
+        result = fit(
+            [str(t) for t in args.targets], [s.scene for s in loaded], model=args.model, solver=args.solver,
+            loss=args.loss, init=init, mask=[str(m) for m in args.mask] if args.mask else None,
+            max_steps=args.max_steps, starts=args.starts, verbose=args.verbose,
+            **render_options(loaded[0].options, args),
+        )
     print(result.summary())
     if args.json:
         write_text_atomic(args.json, result.to_json() + "\n")

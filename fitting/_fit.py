@@ -12,6 +12,7 @@ import diffphong as dp
 from diffphong._errors import check_option
 from diffphong._programs import exported
 
+from . import _batch
 from ._linear import grid_start, solve_linear
 from ._model import MODELS, from_physical, get_model, predict, specular_sum, to_physical
 from ._problem import FitError, Problem, build_problem
@@ -123,6 +124,8 @@ _COMPILED: dict = {}
 
 def _compiled(cfg: _Config, args):
     """The compiled solve for these static options and argument shapes, compiled on first use."""
+    if _batch.active() and not cfg.verbose:  # fit_many: run with the batch's other solves
+        return (lambda *a: _batch.batched("solve", cfg, partial(_solve, cfg=cfg), a)), 0.0
     key = (cfg, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
     if key in _COMPILED:
         return _COMPILED[key], 0.0
@@ -134,7 +137,7 @@ def _compiled(cfg: _Config, args):
         solve = partial(_solve, cfg=cfg)
         # A stored program where the command line keeps them (diffphong._programs); verbose
         # prints from a host callback, which JAX cannot export.
-        jitted = jax.jit(solve) if cfg.verbose else exported("solve", solve, args, static=cfg)
+        jitted = jax.jit(solve if cfg.verbose else exported("solve", solve, args, static=cfg))
         compiled = jitted.lower(*args).compile()
     _COMPILED[key] = compiled
     return compiled, time.perf_counter() - start
@@ -276,8 +279,7 @@ def fit_problem(
     if atol is None:
         atol = 100 * float(jnp.finfo(dtype).eps) * float(np.max(np.sqrt(np.asarray(weight)) * np.abs(np.asarray(target))))
     if init is None:
-        grid = exported("grid_start", partial(_grid_start, mdl.name), (terms, target, weight), static=mdl.name)
-        theta0 = np.asarray(grid(terms, target, weight))
+        theta0 = np.asarray(_start(mdl.name, terms, target, weight))
     else:
         theta0 = _check_init(init, mdl)
         theta0[: mdl.num_linear] /= problem.scale  # the solve sees target / scale
@@ -319,6 +321,14 @@ def fit_problem(
     if throw and not result.success:
         raise FitError(f"fit failed: {result.message}")
     return result
+
+
+def _start(model_name: str, terms, target, weight):
+    """The default start (`_grid_start`): batched in fit_many, a stored program for the command line."""
+    args = (terms, target, weight)
+    if _batch.active():
+        return _batch.batched("grid_start", model_name, partial(_grid_start, model_name), args)
+    return exported("grid_start", partial(_grid_start, model_name), args, static=model_name)(*args)
 
 
 @partial(jax.jit, static_argnums=0)

@@ -1,8 +1,14 @@
 """`fit_many`: many independent fits (studies, bootstrap, parameter sweeps) sharing one compilation.
 
-In one process the fits run one after another through the same compiled solve: fits whose
-inputs have the same shapes compile once. (Batching fits with `vmap` was measured no faster
-than this on the CPU: each fit is already vectorised over its pixels.) With an executor, the
+In one process (`executor=None`) the fits are batched (`fitting._batch`): each runs the code of
+`fit`, but the start grids and solves of problems with inputs of the same shapes run as one
+vmapped program (`batch="vmap"`; `"map"` runs `lax.map` over chunks of 8), and the
+rasterization and terms of one scene object are computed once. The default, `batch="serial"`,
+shares only that per-scene work and runs the fits' programs one after another: on the CPU it was
+measured fastest (benchmarks/fit_many_throughput.py: vmap runs every problem's LM loop until the
+slowest converges, and optimistix's branches become selects that compute both sides); `None`
+runs plain `fit` calls. Each problem keeps its own convergence, result and failure, and its results are
+those of `fit` on it alone (to rounding: tests/test_many.py). With an executor, the
 fits are spread over its workers; any `concurrent.futures.Executor` works, e.g.
 `ProcessPoolExecutor(mp_context=multiprocessing.get_context("spawn"))`, or on a cluster
 
@@ -17,10 +23,14 @@ kills its worker again gets a failed `FitResult` whose `message` says why.
 import concurrent.futures as cf
 import multiprocessing
 from collections.abc import Iterable
+from functools import partial
 
 import jax
 import numpy as np
 
+from diffphong._errors import check_option
+
+from . import _batch
 from ._fit import fit
 from ._problem import FitError
 from ._result import FitResult, failure
@@ -31,7 +41,7 @@ def _host(x):
     return jax.tree.map(lambda a: np.asarray(a) if isinstance(a, jax.Array) else a, x)
 
 
-def _job(problem, common: dict) -> dict:
+def _job(problem, common: dict, converted: dict) -> dict:
     if isinstance(problem, dict):
         job = {**common, **problem}
     elif isinstance(problem, (tuple, list)) and len(problem) == 2:
@@ -40,7 +50,11 @@ def _job(problem, common: dict) -> dict:
         raise FitError("each problem must be a dict of fit() arguments or a (targets, scenes) pair")
     if "targets" not in job or "scenes" not in job:
         raise FitError("each problem needs 'targets' and 'scenes'")
-    job["targets"], job["scenes"] = _host(job["targets"]), _host(job["scenes"])
+    # The same scene object stays one object after conversion, so a batch computes its terms once.
+    scenes = job["scenes"]
+    if id(scenes) not in converted:
+        converted[id(scenes)] = (scenes, _host(scenes))  # the original is kept alive: its id stays unique
+    job["targets"], job["scenes"] = _host(job["targets"]), converted[id(scenes)][1]
     return job
 
 
@@ -57,7 +71,8 @@ def run_job(job: dict, x64: bool) -> FitResult:
         return failure(f"bad problem: {e}", job)
 
 
-def fit_many(problems: Iterable, *, executor: cf.Executor | None = None, **common) -> list[FitResult]:
+def fit_many(problems: Iterable, *, executor: cf.Executor | None = None, batch: str | None = "serial",
+             **common) -> list[FitResult]:
     """Fit many independent problems; results in the order of `problems`.
 
     **Arguments:**
@@ -66,15 +81,22 @@ def fit_many(problems: Iterable, *, executor: cf.Executor | None = None, **commo
       or a `(targets, scenes)` pair.
     - `executor`: a `concurrent.futures.Executor` to spread the fits over; `None` runs them
       here, sharing compilations.
+    - `batch`: in process, `"serial"` (per-scene work shared, fits one after another),
+      `"vmap"` (one vmapped program per group of same-shaped problems), `"map"` (`lax.map`
+      over chunks) or `None` (plain `fit` calls).
     - `**common`: `fit` keyword arguments for every problem (a problem's own win).
 
     **Returns:** a list of `FitResult`; a problem that could not be fitted or whose worker
     died has `success=False` and the reason in `message`.
     """
-    jobs = [_job(p, common) for p in problems]
+    check_option("batch", batch, _batch.MODES + (None,))
+    converted: dict = {}
+    jobs = [_job(p, common, converted) for p in problems]
     x64 = bool(jax.config.jax_enable_x64)
     if executor is None:
-        return [run_job(job, x64) for job in jobs]
+        if batch is None:
+            return [run_job(job, x64) for job in jobs]
+        return _batch.run_batched([partial(run_job, job, x64) for job in jobs], mode=batch)
     futures = [executor.submit(run_job, job, x64) for job in jobs]
     results: list = [None] * len(jobs)
     broken = []

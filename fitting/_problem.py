@@ -13,6 +13,7 @@ import diffphong as dp
 from diffphong._errors import DiffPhongError
 from diffphong._programs import exported
 
+from ._batch import recorded, shared
 from ._terms import Terms, concatenate, shading_terms
 
 
@@ -99,6 +100,13 @@ def _bucket(n: int) -> int:
 
 
 def build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights) -> Problem:
+    # Inside a batched fit_many, a fit replayed after its batch reuses the problem it built.
+    return recorded(("build_problem", shading, specular, interpolation, two_sided),
+                    lambda: _build_problem(targets, scenes, shading=shading, specular=specular,
+                                           interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights))
+
+
+def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights) -> Problem:
     single = not isinstance(targets, (list, tuple))
     targets = [targets] if single else list(targets)
     if not targets:
@@ -121,7 +129,8 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
     dtype = jnp.result_type(*(s.mesh.vertices.dtype for s in scenes), *(s.camera.eye.dtype for s in scenes))
     views, terms = [], []
     for i, ((img, sat), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
-        frags, covered = exported("rasterize", _rasterize, (scene,))(scene)
+        # `shared`: once per scene object for all the fits of a batched fit_many (fitting._batch).
+        frags, covered = shared(("rasterize", id(scene)), lambda: exported("rasterize", _rasterize, (scene,))(scene))
         covered = np.asarray(covered)
         finite = np.isfinite(img)
         weight = np.ones(img.shape, np.float64) if w is None else w.copy()
@@ -134,9 +143,10 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
         if pixels.size == 0:
             raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
         options = (shading, specular, interpolation, two_sided)
-        all_terms = exported("terms", partial(_terms_all, **dict(zip(_TERM_OPTIONS, options))), (frags, scene),
-                             static=options)(frags, scene)
-        all_terms = jax.tree.map(np.asarray, all_terms)  # pixels are picked on the host: no eager gathers
+        terms_all = exported("terms", partial(_terms_all, **dict(zip(_TERM_OPTIONS, options))), (frags, scene),
+                             static=options)
+        # Pixels are picked on the host: no eager gathers.
+        all_terms = shared(("terms", id(scene), options), lambda: jax.tree.map(np.asarray, terms_all(frags, scene)))
         terms.append(Terms(*(x[pixels] for x in (all_terms.ambient, all_terms.diffuse, all_terms.coef, all_terms.base))))
         views.append(
             View(

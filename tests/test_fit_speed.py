@@ -1,0 +1,153 @@
+"""The fast command line's caches, batched fit_many and the progress line."""
+
+import io
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+import diffphong as dp
+import fitting
+from diffphong import _programs
+from diffphong._cli import main
+from fitting import _progress
+
+from helpers import Case, case_scene, load_case_mesh
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CASE = Case("sphere.obj", "phong", "phong", "gray", "two-coloured", size=24)
+TRUTHS = [dict(ra=0.2, rd=0.6, rs=0.5, h=20.0), dict(ra=0.3, rd=0.4, rs=0.8, h=60.0), dict(ra=0.1, rd=0.7, rs=0.3, h=8.0)]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return case_scene(CASE, load_case_mesh(CASE))
+
+
+def _targets(scene, noise):
+    rng = np.random.default_rng(3)
+    return [np.asarray(dp.render(scene, dp.Material(**t))) + rng.normal(0, noise, (24, 24, 3)) for t in TRUTHS]
+
+
+def _assert_same(a, b, tol=1e-12, se=None):
+    """Same verdict; parameters within `tol` relative (or `se` standard errors: a vmapped solve
+    rounds differently, so on noisy data it may stop a step earlier or later at the same minimum)."""
+    assert a.success == b.success and a.message == b.message
+    for k, v in b.params.items():
+        bound = tol * abs(v) if se is None else se * b.stderr[k]
+        assert abs(a.params[k] - v) <= bound, (k, a.params[k], v)
+        if se is not None:
+            continue
+        assert abs(a.stderr[k] - b.stderr[k]) <= 1e-9 * abs(b.stderr[k]) or a.stderr[k] == b.stderr[k]
+
+
+@pytest.mark.parametrize("batch", ["serial", "vmap"])
+def test_fit_many_matches_one_by_one_fits_and_fails_alone(scene, batch):
+    targets = _targets(scene, 0.01)
+    zero = np.zeros((24, 24, 3))
+    problems = [(targets[0], scene), (zero, scene), (targets[1], scene), (targets[2], scene)]
+    results = fitting.fit_many(problems, batch=batch)
+    alone = [fitting.fit(t, scene) for t in targets]
+    for r, a in zip([results[0], results[2], results[3]], alone):
+        if batch == "serial":
+            _assert_same(r, a)  # the same programs on the same inputs
+        else:
+            _assert_same(r, a, se=1e-6)
+    assert not results[1].success and "zero on every pixel" in results[1].message
+    assert fitting.fit_many([(zero, scene)], batch=batch)[0].message == results[1].message
+
+
+def test_fit_many_batches_rgb_like_fit(scene):
+    targets = _targets(scene, 0.005)[:2]
+    for kw in (dict(model="rgb"),):
+        results = fitting.fit_many([(t, scene) for t in targets], batch="vmap", **kw)
+        for r, t in zip(results, targets):
+            a = fitting.fit(t, scene, **kw)
+            assert r.model == a.model
+            _assert_same(r, a, se=1e-6)
+
+
+def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, scene, monkeypatch):
+    target = _targets(scene, 0.01)[0]
+    from fitting import _fit
+
+    plain = fitting.fit(target, scene, model="rgb")
+    monkeypatch.setattr(_fit, "_COMPILED", {})  # else this process's compiled solve is reused
+    with _programs.program_cache(tmp_path):
+        first = fitting.fit(target, scene, model="rgb")  # exports and stores the programs
+    stored = sorted(p.name.split("-")[0] for p in (tmp_path / "diffphong-programs").glob("*.bin"))
+    assert {"grid_start", "solve", "terms", "stack", "start"} <= set(stored)
+    monkeypatch.setattr(_programs, "_LOADED", {})  # as a fresh process: read them back from disk
+    monkeypatch.setattr(_fit, "_COMPILED", {})
+    with _programs.program_cache(tmp_path):
+        second = fitting.fit(target, scene, model="rgb")
+    for r in (first, second):
+        _assert_same(r, plain, tol=0)
+    assert _programs.program_dir() is None  # the cache is on only inside the block
+
+
+def test_the_key_changes_with_the_sources(tmp_path, monkeypatch):
+    a = _programs.fingerprint()
+    monkeypatch.setattr(_programs, "_source_hash", lambda d: "edited")
+    assert _programs.fingerprint() != a
+
+
+def test_mesh_cache_skips_the_parser_and_keeps_the_checks(tmp_path, monkeypatch):
+    obj = tmp_path / "tri.obj"
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    plain = dp.load_mesh(obj)
+    with _programs.program_cache(tmp_path / "cache"):
+        first = dp.load_mesh(obj)
+        import trimesh
+
+        monkeypatch.setattr(trimesh, "load_scene", lambda *a, **k: pytest.fail("parsed again"))
+        second = dp.load_mesh(obj)
+        monkeypatch.undo()
+        with pytest.raises(dp.MeshError, match="tri.obj: .*crease_angle"):
+            dp.load_mesh(obj, crease_angle=-5)  # Mesh's own check, message as without the cache
+    for m in (first, second):
+        np.testing.assert_array_equal(m.vertices, plain.vertices)
+        np.testing.assert_array_equal(m.faces, plain.faces)
+        np.testing.assert_array_equal(m.vertex_normals, plain.vertex_normals)
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 4\n")  # new content: a new key
+    with _programs.program_cache(tmp_path / "cache"):
+        assert dp.load_mesh(obj).num_vertices == 3
+
+
+@pytest.fixture
+def fit_args(tmp_path):
+    scene_file = tmp_path / "scene.toml"
+    text = (ROOT / "tests" / "test_cli_fit.py").read_text().split('SCENE = """')[1].split('"""')[0]
+    scene_file.write_text(text.format(mesh=(ROOT / "data" / "meshes" / "sphere.obj").as_posix()))
+    target = tmp_path / "target.exr"
+    assert main(["render", str(scene_file), "-o", str(target)]) == 0
+    return ["fit", str(target), "--scene", str(scene_file), "--solver", "dogleg", "--json", str(tmp_path / "o.json"),
+            "--force"]
+
+
+@pytest.mark.parametrize("tty, quiet, shown", [(True, False, True), (False, False, False), (True, True, False)])
+def test_cli_fit_shows_progress_only_on_a_terminal(fit_args, capsys, monkeypatch, tty, quiet, shown):
+    monkeypatch.setattr(_progress, "DELAY", 0.0)
+    capsys.readouterr()
+    monkeypatch.setattr(type(__import__("sys").stderr), "isatty", lambda self: tty, raising=False)
+    assert main(fit_args + (["--quiet"] if quiet else [])) == 0
+    err = capsys.readouterr().err
+    assert ("diffphong: fitting ..." in err) == shown, err
+    assert json.loads(pathlib.Path(fit_args[fit_args.index("--json") + 1]).read_text())["success"]
+
+
+def test_progress_line_waits_and_is_cleared():
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    stream = Tty()
+    with _progress.progress("work", stream=stream, delay=10.0):
+        pass
+    assert stream.getvalue() == ""  # shorter than the delay: nothing
+    with _progress.progress("work", stream=stream, delay=0.0):
+        import time
+
+        time.sleep(0.3)
+    assert "work ... " in stream.getvalue() and stream.getvalue().endswith("\r")
