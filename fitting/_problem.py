@@ -2,13 +2,17 @@
 
 import os
 from dataclasses import dataclass
+from functools import partial
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
+from diffphong import exported
 
+from ._batch import recorded, shared
 from ._terms import Terms, concatenate, shading_terms
 
 
@@ -95,6 +99,13 @@ def _bucket(n: int) -> int:
 
 
 def build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights) -> Problem:
+    # Inside a batched fit_many, a fit replayed after its batch reuses the problem it built.
+    return recorded(("build_problem", shading, specular, interpolation, two_sided),
+                    lambda: _build_problem(targets, scenes, shading=shading, specular=specular,
+                                           interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights))
+
+
+def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights) -> Problem:
     single = not isinstance(targets, (list, tuple))
     targets = [targets] if single else list(targets)
     if not targets:
@@ -118,8 +129,9 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
     options = dp.RenderOptions(shading, specular, interpolation, two_sided)
     views, terms = [], []
     for i, ((img, sat), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
-        frags = dp.rasterize(scene)
-        covered = np.asarray(frags.mask)
+        # `shared`: once per scene object for all the fits of a batched fit_many (fitting._batch).
+        frags, covered = shared(("rasterize", id(scene)), lambda: exported("rasterize", _rasterize, (scene,))(scene))
+        covered = np.asarray(covered)
         finite = np.isfinite(img)
         weight = np.ones(img.shape, np.float64) if w is None else w.copy()
         if m is not None:
@@ -130,7 +142,11 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
         pixels = np.flatnonzero(np.any(weight > 0, axis=-1).reshape(-1))
         if pixels.size == 0:
             raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
-        terms.append(_terms_all(frags, scene, options).take(pixels))
+        key = (shading, specular, interpolation, two_sided)
+        terms_all = exported("terms", partial(_terms_all, options=options), (frags, scene), static=key)
+        # Pixels are picked on the host: no eager gathers.
+        all_terms = shared(("terms", id(scene), key), lambda: jax.tree.map(np.asarray, terms_all(frags, scene)))
+        terms.append(all_terms.take(pixels))
         views.append(
             View(
                 scene=scene,
@@ -156,15 +172,28 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
     n = int(wcat.shape[0])
     rows = _bucket(n)
     pad = ((0, rows - n), (0, 0))
-    stacked = concatenate(terms, rows).astype(dtype)
+    stack = partial(_stack, rows=rows, dtype=dtype)
+    stacked = exported("stack", stack, (terms,), static=(rows, str(dtype)))(terms)
     return Problem(
         views=tuple(views),
         terms=stacked,
-        target=jnp.asarray(np.pad(values, pad), dtype),
-        weight=jnp.asarray(np.pad(wcat, pad), dtype),
+        # Cast on the host and device_put: jnp.asarray of host data compiles a copy program.
+        target=jax.device_put(np.pad(values, pad).astype(dtype)),
+        weight=jax.device_put(np.pad(wcat, pad).astype(dtype)),
         num_residuals=int(np.sum(wcat > 0)),
         scale=scale,
     )
+
+
+def _rasterize(scene):
+    """Fragments and coverage in one program (`Fragments.mask` alone would be an eager op)."""
+    frags = dp.rasterize(scene)
+    return frags, frags.mask
+
+
+def _stack(terms: list[Terms], rows: int, dtype) -> Terms:
+    """The views' terms stacked and padded to `rows`, in `dtype`: one program instead of many eager ops."""
+    return jax.tree.map(lambda x: x.astype(dtype), concatenate(terms, rows))
 
 
 @eqx.filter_jit
