@@ -158,8 +158,8 @@ def scene_from_args(args: argparse.Namespace):
     """Load `args.scene` and apply the options of `add_render_options`.
 
     **Returns:** `(loaded, material, options)`: the `LoadedScene` with its camera resized as asked,
-    the material (`--material`, else the file's) and the `render` keyword arguments (the file's
-    `[render]` overridden by the command line).
+    the material (`--material`, else the file's) and the `RenderOptions` (the file's `[render]`
+    overridden by the command line).
 
     **Raises:** `DiffPhongError` for a bad file or if there is no material at all.
     """
@@ -191,10 +191,11 @@ def scene_from_args(args: argparse.Namespace):
     return loaded, material, render_options(loaded.options, args)
 
 
-def render_options(file_options: dict, args: argparse.Namespace) -> dict:
-    """The scene file's `[render]` options, overridden by those given on the command line."""
-    options = dict(file_options)
-    for key in ("shading", "specular", "interpolation", "two_sided"):
+def render_options(file_options, args: argparse.Namespace) -> dict:
+    """The scene file's `[render]` options (a `RenderOptions`), overridden by those given on the
+    command line, as keyword arguments (the fitter's options may also be `"auto"`)."""
+    options = file_options.as_dict()
+    for key in options:
         if getattr(args, key) is not None:
             options[key] = getattr(args, key)
     return options

@@ -38,6 +38,17 @@ class RenderOptions(eqx.Module):
         check_option("interpolation", self.interpolation, INTERPOLATIONS)
         check_option("two_sided", self.two_sided, (False, True))
 
+    def as_dict(self) -> dict:
+        """The four options as keyword arguments (`render(scene, material, **options.as_dict())`)."""
+        return {name: getattr(self, name) for name in FIELDS}
+
+    def replace(self, **changes) -> "RenderOptions":
+        """A copy with some options changed (`None` values are ignored), validated again."""
+        return RenderOptions(**{**self.as_dict(), **{k: v for k, v in changes.items() if v is not None}})
+
+
+FIELDS = ("shading", "specular", "interpolation", "two_sided")
+
 
 def resolve_options(options: RenderOptions | str | None = None, **keywords) -> RenderOptions:
     """One `RenderOptions` from an optional `options` value and keyword options (`None`: not given).

@@ -59,6 +59,7 @@ from ._camera import Camera
 from ._constants import INTERPOLATIONS, MAX_PIXELS, PROJECTIONS, SHADINGS, SPECULARS
 from ._errors import DiffPhongError, SceneFileError, check_option
 from ._mesh_io import load_mesh
+from ._options import RenderOptions
 from ._scene import Material, PointLights, Scene
 
 _KEYS = {
@@ -79,14 +80,15 @@ class LoadedScene(NamedTuple):
 
     - `scene`: the `Scene` (mesh, camera, lights, ambient).
     - `material`: the file's `[material]`, or `None` if it has none.
-    - `options`: the file's `[render]` keys that are present, as `render` keyword arguments.
+    - `options`: the file's `[render]` as a `RenderOptions` (defaults for keys it leaves out),
+      for `render(scene, material, options)` and `fitting.fit(..., **options.as_dict())`.
     - `path`: the scene file.
     - `mesh_path`: the mesh file it names, resolved against the scene file's folder.
     """
 
     scene: Scene
     material: Material | None
-    options: dict
+    options: RenderOptions
     path: pathlib.Path
     mesh_path: pathlib.Path
 
@@ -284,4 +286,4 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
         options = {key: r.option(t, "render", key, valid) for key, valid in _RENDER_CHOICES.items()}
         options["two_sided"] = r.get(t, "render", "two_sided", _boolean)
         options = {k: v for k, v in options.items() if v is not None}
-    return LoadedScene(scene, material, options, path, mesh_path)
+    return LoadedScene(scene, material, RenderOptions(**options), path, mesh_path)

@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     if loaded.material is None:
         raise dp.DiffPhongError(f"{args.scene}: the demo needs a [material] to render and recover")
     start = time.perf_counter()
-    target = np.asarray(dp.render(loaded.scene, loaded.material, **loaded.options))
+    target = np.asarray(dp.render(loaded.scene, loaded.material, loaded.options))
     print(f"rendered {args.scene.name} ({target.shape[1]}x{target.shape[0]}) in {time.perf_counter() - start:.2f} s")
     truth = get_model(args.model).theta_from_material(loaded.material)
     rng = np.random.default_rng(args.seed)
@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
         runs.append((f"{args.noise:g} noise", target + args.noise * target.max() * rng.standard_normal(target.shape)))
     ok = True
     for label, t in runs:
-        r = fit(t, loaded.scene, model=args.model, solver=args.solver, **loaded.options)
+        r = fit(t, loaded.scene, model=args.model, solver=args.solver, **loaded.options.as_dict())
         ok &= r.success
         print(f"\nfit of the {label} target: {'success' if r.success else 'FAILED ' + r.message}, {r.num_steps} steps,"
               f" {r.compile_seconds:.2f} s compile + {r.run_seconds * 1e3:.1f} ms solve")

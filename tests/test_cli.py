@@ -40,7 +40,7 @@ def test_render_default_exr_matches_render(tmp_path, capsys):
     line = capsys.readouterr().out.strip()
     assert "\n" not in line and str(out) in line and "256x256" in line and line.endswith(" s")
     loaded = load_scene(DEFAULT)
-    expected = np.asarray(dp.render(loaded.scene, loaded.material, **loaded.options))
+    expected = np.asarray(dp.render(loaded.scene, loaded.material, loaded.options))
     image = dp.read_image(out)
     assert image.shape == (256, 256, 3)
     np.testing.assert_allclose(image, expected, rtol=0, atol=1e-6)

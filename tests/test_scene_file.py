@@ -52,7 +52,7 @@ def test_default_scene_values():
     np.testing.assert_allclose(scene.lights.intensity, [[1.0, 0.85, 0.7], [0.25, 0.3, 0.45]])
     np.testing.assert_allclose(scene.ambient, [0.1] * 3)
     assert loaded.material.to_dict() == {"ra": 0.25, "rd": [0.7, 0.45, 0.3], "rs": 0.6, "h": 35.0}
-    assert loaded.options == {"shading": "phong", "specular": "phong", "interpolation": "perspective",
+    assert loaded.options.as_dict() == {"shading": "phong", "specular": "phong", "interpolation": "perspective",
                               "two_sided": False}
     assert loaded.path == dp.DEFAULT_SCENE
     assert loaded.mesh_path.resolve() == (dp.DEFAULT_SCENE.parent / "sphere.obj").resolve()
@@ -65,7 +65,7 @@ def test_cylinder_scene_uses_creases():
     loaded = load_scene(SCENES / "cylinder.toml")
     smooth = dp.load_mesh(DATA / "meshes" / "cylinder.obj")
     assert loaded.scene.mesh.num_vertices > smooth.num_vertices  # split at the cap edges
-    assert loaded.options == {"shading": "gouraud", "specular": "phong"}
+    assert loaded.options == dp.RenderOptions(shading="gouraud", specular="phong")
 
 
 def test_relative_mesh_path_and_optional_parts(tmp_path):
@@ -75,7 +75,7 @@ def test_relative_mesh_path_and_optional_parts(tmp_path):
     path = write_scene(tmp_path / "scenes", mesh='path = "../meshes/ball.obj"\nnormalize = true',
                        light="position = [1.0, 2.0, 3.0]\nintensity = 0.5")
     loaded = load_scene(path)
-    assert loaded.material is None and loaded.options == {}
+    assert loaded.material is None and loaded.options == dp.RenderOptions()
     assert loaded.mesh_path.resolve() == (tmp_path / "meshes" / "ball.obj").resolve()
     np.testing.assert_allclose(loaded.scene.lights.intensity, [[0.5] * 3])
     np.testing.assert_allclose(loaded.scene.ambient, 0.0)
