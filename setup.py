@@ -38,7 +38,7 @@ class OptionalBuildExt(build_ext):
                 ext.extra_compile_args = ["/O2", "/std:c++17", "/fp:precise", "/EHsc"]
             else:
                 # No FMA contraction: the kernel must round exactly as the JAX path does.
-                ext.extra_compile_args = ["-O3", "-std=c++17", "-ffp-contract=off", "-fvisibility=hidden", "-pthread"]
+                ext.extra_compile_args = ["-O3", "-std=c++17", "-ffp-contract=off", "-fno-wrapv", "-fvisibility=hidden", "-pthread"]
                 ext.extra_link_args = ["-pthread"]
             super().build_extension(ext)
         except Exception as e:

@@ -31,13 +31,33 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-// Rows are dealt to threads in bands of this many, round robin: a mesh in the middle of the
-// image then keeps every thread busy, and a thread's rows stay contiguous in memory.
-constexpr int64_t kBandRows = 8;
+// The image is cut into bands of this many full rows. Each face is binned to the bands that
+// its rows meet, in increasing face id; a thread takes one band at a time and draws all of
+// its faces before the next, so the band's depths (a buffer of kBandRows x width) and face
+// ids stay in cache however the mesh orders its faces. Bands own disjoint pixels, so which
+// thread draws one changes nothing in the result.
+constexpr int64_t kBandRows = 16;
+// Pixels of a row tested together, a whole number of SIMD registers of either precision.
+constexpr int kLanes = 8;
 
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#define DIFFPHONG_AVX2 1
+#define DIFFPHONG_INLINE inline __attribute__((always_inline))
+#define DIFFPHONG_RESTRICT __restrict__
+#else
+#define DIFFPHONG_AVX2 0
+#define DIFFPHONG_INLINE inline
+#define DIFFPHONG_RESTRICT
+#endif
+
+// A face ready to draw. Edge k runs from its lexicographically smaller endpoint (ax, ay) by
+// (dx, dy) and is evaluated as sigma * (dx * (py - ay) - dy * (px - ax)) in _raster.py;
+// sigma is +-1, so with sdx = sigma * dx and sdy = sigma * dy the value
+// sdx * (py - ay) - sdy * (px - ax) is bitwise the same up to the sign of a zero, which no
+// test below can see. coef[k] is 1/w (perspective) or w of the vertex that edge k weighs.
 template <typename T>
-struct Triangle {
-  T ax[3], ay[3], dx[3], dy[3], sigma[3], w[3];
+struct Face {
+  T ax[3], ay[3], sdx[3], sdy[3], coef[3];
   bool top_left[3];
   int32_t j0, j1;
 };
@@ -58,34 +78,36 @@ void pixel_range(T lo, T hi, int64_t n, int32_t* first, int32_t* last) {
   *last = std::min<int32_t>(static_cast<int32_t>(b), static_cast<int32_t>(n - 1));
 }
 
-// Edge setup of face f as `_edge_setup`/`_face_boxes`. Returns false where the face covers
-// nothing (culled, degenerate or not finite); then only rows/cols are meaningful (empty).
+// Edge setup of one face as `_edge_setup`/`_face_boxes`. Returns false where the face covers
+// nothing (culled, degenerate or not finite); then the rows [i0, i1] are empty.
 template <typename T>
-bool setup_face(const T* x, const T* y, const T* w, const int32_t* tri, T near, bool cull,
-                int64_t width, int64_t height, Triangle<T>* t, int32_t* i0, int32_t* i1) {
-  T vx[3], vy[3];
+bool setup_face(const T* x, const T* y, const T* w, const int32_t* tri, T near, bool perspective, bool cull,
+                int64_t width, int64_t height, Face<T>* t, int32_t* i0, int32_t* i1) {
+  T vx[3], vy[3], vw[3];
   for (int k = 0; k < 3; ++k) {
     vx[k] = x[tri[k]];
     vy[k] = y[tri[k]];
-    t->w[k] = w[tri[k]];
+    vw[k] = w[tri[k]];
   }
   *i0 = 1;
   *i1 = 0;
   const T area2 = (vx[1] - vx[0]) * (vy[2] - vy[0]) - (vx[2] - vx[0]) * (vy[1] - vy[0]);
-  bool valid = t->w[0] > near && t->w[1] > near && t->w[2] > near && area2 != 0 && std::isfinite(area2);
+  bool valid = vw[0] > near && vw[1] > near && vw[2] > near && area2 != 0 && std::isfinite(area2);
   if (cull) valid = valid && area2 < 0;
   if (!valid) return false;
   const T s = sign(area2);
   for (int k = 0; k < 3; ++k) {
     const int n = (k + 1) % 3;
     const bool swap = vx[n] < vx[k] || (vx[n] == vx[k] && vy[n] < vy[k]);
+    const T sigma = (swap ? T(-1) : T(1)) * s;
     t->ax[k] = swap ? vx[n] : vx[k];
     t->ay[k] = swap ? vy[n] : vy[k];
-    t->dx[k] = swap ? vx[k] - vx[n] : vx[n] - vx[k];
-    t->dy[k] = swap ? vy[k] - vy[n] : vy[n] - vy[k];
-    t->sigma[k] = (swap ? T(-1) : T(1)) * s;
-    const T sdy = t->sigma[k] * t->dy[k], sdx = t->sigma[k] * t->dx[k];
-    t->top_left[k] = sdy > 0 || (sdy == 0 && sdx < 0);
+    t->sdx[k] = sigma * (swap ? vx[k] - vx[n] : vx[n] - vx[k]);
+    t->sdy[k] = sigma * (swap ? vy[k] - vy[n] : vy[n] - vy[k]);
+    t->top_left[k] = t->sdy[k] > 0 || (t->sdy[k] == 0 && t->sdx[k] < 0);
+    // The weight of vertex k is the edge function of the opposite edge, (k + 1) % 3.
+    const T wk = vw[(k + 2) % 3];
+    t->coef[k] = perspective ? T(1) / wk : wk;
   }
   const T xlo = std::min({vx[0], vx[1], vx[2]}), xhi = std::max({vx[0], vx[1], vx[2]});
   const T ylo = std::min({vy[0], vy[1], vy[2]}), yhi = std::max({vy[0], vy[1], vy[2]});
@@ -94,45 +116,107 @@ bool setup_face(const T* x, const T* y, const T* w, const int32_t* tri, T near, 
   return true;
 }
 
-// Row i of face f into the z-buffer. Along a row each edge function is monotone in the
-// column (rounding is monotone), so the covered columns are one run: stop after it.
-template <typename T>
-void raster_row(const Triangle<T>& t, int32_t f, int64_t i, int64_t width, bool perspective, T* zbuf,
-                int32_t* ids) {
+// Row i of one face into a row of depths z and face ids, kLanes pixels at a time (the inner
+// loop is meant to become SIMD code). Per covered pixel, with lam_k the edge functions:
+//   perspective  depth = sum(lam) / sum(lam / w),   orthographic  depth = sum(lam * w) / sum(lam),
+// the depth of _raster.py, 1 / sum((lam / sum(lam)) / w) or sum((lam / sum(lam)) * w), with one
+// division instead of seven; both round to within a few ulps of it, so the nearest face
+// changes only where depths tie within rounding. Lanes outside [j0, j1] are masked; a chunk
+// that would pass the end of the image row is moved back to end there, so that its lanes
+// redo pixels already drawn by this face, which `depth < z` leaves as they are.
+// Along a row each edge function is monotone in the column (so is its rounding), so the
+// covered columns are one run: stop after it.
+template <typename T, bool kPerspective, int L>
+DIFFPHONG_INLINE void draw_row(const Face<T>& t, int32_t face, int64_t i, int32_t width, T* DIFFPHONG_RESTRICT z,
+                               int32_t* DIFFPHONG_RESTRICT ids) {
   const T py = static_cast<T>(i) + T(0.5);
-  T row[3];
-  for (int k = 0; k < 3; ++k) row[k] = t.dx[k] * (py - t.ay[k]);
+  // Locals, so that the compiler knows that the stores below cannot change them.
+  const T ax0 = t.ax[0], ax1 = t.ax[1], ax2 = t.ax[2], sdy0 = t.sdy[0], sdy1 = t.sdy[1], sdy2 = t.sdy[2];
+  const T c0 = t.coef[0], c1 = t.coef[1], c2 = t.coef[2];
+  const T row0 = t.sdx[0] * (py - t.ay[0]), row1 = t.sdx[1] * (py - t.ay[1]), row2 = t.sdx[2] * (py - t.ay[2]);
+  const int tl0 = t.top_left[0], tl1 = t.top_left[1], tl2 = t.top_left[2];
+  const int32_t j0 = t.j0, j1 = t.j1;
   bool seen = false;
-  for (int64_t j = t.j0; j <= t.j1; ++j) {
-    const T px = static_cast<T>(j) + T(0.5);
-    T val[3];
-    bool inside = true;
-    for (int k = 0; k < 3; ++k) {
-      val[k] = t.sigma[k] * (row[k] - t.dy[k] * (px - t.ax[k]));
-      inside = inside && (val[k] > 0 || (val[k] == 0 && t.top_left[k]));
+  for (int32_t c = j0; c <= j1; c += L) {
+    const int32_t s = L > 1 ? std::min(c, width - L) : c;
+    int any = 0;
+    for (int l = 0; l < L; ++l) {
+      const int32_t j = s + l;
+      const T px = static_cast<T>(j) + T(0.5);
+      const T v0 = row0 - sdy0 * (px - ax0), v1 = row1 - sdy1 * (px - ax1), v2 = row2 - sdy2 * (px - ax2);
+      const int inside = (j >= j0) & (j <= j1) & ((v0 > 0) | ((v0 == 0) & tl0)) & ((v1 > 0) | ((v1 == 0) & tl1)) &
+                         ((v2 > 0) | ((v2 == 0) & tl2));
+      const T total = (v1 + v2) + v0;
+      const T sum = (v1 * c1 + v2 * c2) + v0 * c0;
+      const T depth = kPerspective ? total / sum : sum / total;
+      const T old = z[j];
+      // Faces arrive in increasing id, so strict < gives ties to the smaller id.
+      const int win = inside & (depth < old);
+      z[j] = win ? depth : old;
+      ids[j] = win ? face : ids[j];
+      any |= inside;
     }
-    if (!inside) {
-      if (seen) break;
-      continue;
-    }
-    seen = true;
-    // The weight of vertex k is the edge function of the opposite edge, (k + 1) % 3.
-    const T l0 = val[1], l1 = val[2], l2 = val[0];
-    const T total = (l0 + l1) + l2;
-    const T b0 = l0 / total, b1 = l1 / total, b2 = l2 / total;
-    const T depth = perspective ? T(1) / ((b0 / t.w[0] + b1 / t.w[1]) + b2 / t.w[2])
-                                : (b0 * t.w[0] + b1 * t.w[1]) + b2 * t.w[2];
-    // Faces arrive in increasing id, so strict < gives ties to the smaller id.
-    const int64_t p = i * width + j;
-    if (depth < zbuf[p]) {
-      zbuf[p] = depth;
-      ids[p] = f;
+    if (any) {
+      seen = true;
+    } else if (seen) {
+      break;
     }
   }
 }
 
+// The faces binned to one band, in increasing id, drawn into its rows [r0, r1).
+struct BandWork {
+  int64_t r0, r1;
+  int32_t width;
+  const int32_t* rows0;
+  const int32_t* rows1;
+};
+
+template <typename T, bool kPerspective, int L>
+DIFFPHONG_INLINE void draw_band_impl(const BandWork& b, const Face<T>* faces, const int32_t* list, int64_t n,
+                                     T* z, int32_t* ids) {
+  for (int64_t e = 0; e < n; ++e) {
+    const int32_t f = list[e];
+    const int64_t i0 = std::max<int64_t>(b.rows0[f], b.r0), i1 = std::min<int64_t>(b.rows1[f], b.r1 - 1);
+    for (int64_t i = i0; i <= i1; ++i)
+      draw_row<T, kPerspective, L>(faces[f], f, i, b.width, z + (i - b.r0) * b.width, ids + (i - b.r0) * b.width);
+  }
+}
+
+// One copy of the drawing loop per instruction set; the arithmetic, hence the result, is the
+// same in each (no FMA: -ffp-contract=off, and the avx2 target does not enable fma).
+template <typename T, bool kPerspective>
+void draw_band_generic(const BandWork& b, const Face<T>* faces, const int32_t* list, int64_t n, T* z, int32_t* ids) {
+  if (b.width >= kLanes) {
+    draw_band_impl<T, kPerspective, kLanes>(b, faces, list, n, z, ids);
+  } else {
+    draw_band_impl<T, kPerspective, 1>(b, faces, list, n, z, ids);
+  }
+}
+
+#if DIFFPHONG_AVX2
+template <typename T, bool kPerspective>
+__attribute__((target("avx2"))) void draw_band_avx2(const BandWork& b, const Face<T>* faces, const int32_t* list,
+                                                    int64_t n, T* z, int32_t* ids) {
+  if (b.width >= kLanes) {
+    draw_band_impl<T, kPerspective, kLanes>(b, faces, list, n, z, ids);
+  } else {
+    draw_band_impl<T, kPerspective, 1>(b, faces, list, n, z, ids);
+  }
+}
+#endif
+
+template <typename T, bool kPerspective>
+void draw_band(const BandWork& b, const Face<T>* faces, const int32_t* list, int64_t n, T* z, int32_t* ids) {
+#if DIFFPHONG_AVX2
+  static const bool avx2 = __builtin_cpu_supports("avx2");
+  if (avx2) return draw_band_avx2<T, kPerspective>(b, faces, list, n, z, ids);
+#endif
+  draw_band_generic<T, kPerspective>(b, faces, list, n, z, ids);
+}
+
 // Runs work(0) .. work(n - 1) on n threads; a thread that cannot be started runs inline,
-// which changes nothing in the result since each index owns disjoint output.
+// which changes nothing in the result since the work is shared out by index or counter.
 template <typename Fn>
 void parallel(int n, const Fn& work) {
   std::vector<std::thread> pool;
@@ -165,19 +249,26 @@ ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, con
                    int64_t batch, int64_t num_vertices, int64_t num_faces, int64_t height, int64_t width,
                    bool perspective, bool cull, int32_t threads) {
   const int nthreads = choose_threads(threads, height, width, num_faces);
-  std::vector<Triangle<T>> tris;
+  const int64_t num_pixels = height * width;
+  const int64_t num_bands = (height + kBandRows - 1) / kBandRows;
+  std::vector<Face<T>> tris;
   std::vector<int32_t> rows0, rows1;
-  std::vector<T> zbuf;
+  // Thread t sets up faces [F t / n, F (t + 1) / n) and bins them: starts[t] holds the offset
+  // of each band's list in lists[t] (num_bands + 1 entries).
+  std::vector<std::vector<int64_t>> starts(nthreads);
+  std::vector<std::vector<int32_t>> lists(nthreads);
+  std::vector<std::vector<T>> depth(nthreads);
   try {
     tris.resize(num_faces);
     rows0.resize(num_faces);
     rows1.resize(num_faces);
-    zbuf.resize(height * width);
+    for (int t = 0; t < nthreads; ++t) {
+      starts[t].resize(num_bands + 1);
+      depth[t].resize(kBandRows * width);
+    }
   } catch (const std::bad_alloc&) {
     return ffi::Error(ffi::ErrorCode::kResourceExhausted, "diffphong z-buffer: out of memory");
   }
-  const int64_t num_pixels = height * width;
-  const int64_t num_bands = (height + kBandRows - 1) / kBandRows;
   for (int64_t b = 0; b < batch; ++b) {
     const T* xb = x + b * num_vertices;
     const T* yb = y + b * num_vertices;
@@ -185,40 +276,61 @@ ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, con
     const int32_t* fb = faces + b * num_faces * 3;
     int32_t* ids = out + b * num_pixels;
     std::atomic<int64_t> bad_face{-1};
+    std::atomic<bool> no_memory{false};
     parallel(nthreads, [&](int t) {
       const int64_t lo = num_faces * t / nthreads, hi = num_faces * (t + 1) / nthreads;
+      std::vector<int64_t>& start = starts[t];
+      std::fill(start.begin(), start.end(), 0);
       for (int64_t f = lo; f < hi; ++f) {
         const int32_t* tri = fb + 3 * f;
+        rows0[f] = 1;
+        rows1[f] = 0;
         if (tri[0] < 0 || tri[0] >= num_vertices || tri[1] < 0 || tri[1] >= num_vertices || tri[2] < 0 ||
             tri[2] >= num_vertices) {
           bad_face.store(f);
-          rows0[f] = 1;
-          rows1[f] = 0;
           continue;
         }
-        setup_face(xb, yb, wb, tri, near[b], cull, width, height, &tris[f], &rows0[f], &rows1[f]);
+        if (!setup_face(xb, yb, wb, tri, near[b], perspective, cull, width, height, &tris[f], &rows0[f], &rows1[f]))
+          continue;
+        for (int64_t band = rows0[f] / kBandRows; band <= rows1[f] / kBandRows; ++band) ++start[band + 1];
+      }
+      for (int64_t band = 0; band < num_bands; ++band) start[band + 1] += start[band];
+      try {
+        lists[t].resize(start[num_bands]);
+      } catch (const std::bad_alloc&) {
+        no_memory.store(true);
+        return;
+      }
+      std::vector<int64_t> fill(start.begin(), start.end() - 1);
+      for (int64_t f = lo; f < hi; ++f) {
+        if (rows0[f] > rows1[f]) continue;
+        for (int64_t band = rows0[f] / kBandRows; band <= rows1[f] / kBandRows; ++band)
+          lists[t][fill[band]++] = static_cast<int32_t>(f);
       }
     });
     if (bad_face.load() >= 0) {
       return ffi::Error::InvalidArgument("diffphong z-buffer: face " + std::to_string(bad_face.load()) +
                                          " has a vertex index outside 0.." + std::to_string(num_vertices - 1));
     }
+    if (no_memory.load()) return ffi::Error(ffi::ErrorCode::kResourceExhausted, "diffphong z-buffer: out of memory");
+    std::atomic<int64_t> next_band{0};
     parallel(nthreads, [&](int t) {
-      for (int64_t band = t; band < num_bands; band += nthreads) {
-        const int64_t r0 = band * kBandRows, r1 = std::min(height, r0 + kBandRows);
-        std::fill(zbuf.begin() + r0 * width, zbuf.begin() + r1 * width, std::numeric_limits<T>::infinity());
-        std::fill(ids + r0 * width, ids + r1 * width, -1);
-      }
-      for (int64_t f = 0; f < num_faces; ++f) {
-        const int64_t i0 = rows0[f], i1 = rows1[f];
-        if (i0 > i1) continue;
-        // The first of this thread's bands at or after the face's first row.
-        int64_t band = i0 / kBandRows;
-        band += ((t - band) % nthreads + nthreads) % nthreads;
-        for (; band * kBandRows <= i1; band += nthreads) {
-          const int64_t r0 = std::max(i0, band * kBandRows), r1 = std::min(i1, band * kBandRows + kBandRows - 1);
-          for (int64_t i = r0; i <= r1; ++i)
-            raster_row(tris[f], static_cast<int32_t>(f), i, width, perspective, zbuf.data(), ids);
+      T* z = depth[t].data();
+      for (int64_t band = next_band++; band < num_bands; band = next_band++) {
+        const BandWork work{band * kBandRows, std::min(height, band * kBandRows + kBandRows),
+                            static_cast<int32_t>(width), rows0.data(), rows1.data()};
+        const int64_t n = (work.r1 - work.r0) * width;
+        std::fill(z, z + n, std::numeric_limits<T>::infinity());
+        std::fill(ids + work.r0 * width, ids + work.r0 * width + n, -1);
+        // The setup threads' lists in turn: their face ranges are consecutive, so the
+        // faces arrive in increasing id.
+        for (int s = 0; s < nthreads; ++s) {
+          const int64_t from = starts[s][band], to = starts[s][band + 1];
+          if (perspective) {
+            draw_band<T, true>(work, tris.data(), lists[s].data() + from, to - from, z, ids + work.r0 * width);
+          } else {
+            draw_band<T, false>(work, tris.data(), lists[s].data() + from, to - from, z, ids + work.r0 * width);
+          }
         }
       }
     });
@@ -259,6 +371,9 @@ ffi::Error ZBufferImpl(ffi::AnyBuffer x, ffi::AnyBuffer y, ffi::AnyBuffer w, ffi
   }
   if (num_faces > std::numeric_limits<int32_t>::max()) {
     return ffi::Error::InvalidArgument("diffphong z-buffer: too many faces for int32 ids");
+  }
+  if (height > std::numeric_limits<int32_t>::max() || width > std::numeric_limits<int32_t>::max()) {
+    return ffi::Error::InvalidArgument("diffphong z-buffer: the image is too large");
   }
   int32_t* ids = out->typed_data();
   if (dtype == ffi::DataType::F32) {
