@@ -39,6 +39,8 @@ namespace {
 constexpr int64_t kBandRows = 16;
 // Pixels of a row tested together, a whole number of SIMD registers of either precision.
 constexpr int kLanes = 8;
+// How many faces ahead of the one being drawn to prefetch.
+constexpr int64_t kPrefetch = 8;
 
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
 #define DIFFPHONG_AVX2 1
@@ -62,15 +64,9 @@ struct Face {
   int32_t j0, j1;
 };
 
-template <typename T>
-T sign(T v) {
-  if (std::isnan(v)) return v;
-  return v > 0 ? T(1) : (v < 0 ? T(-1) : T(0));
-}
-
 // First and last pixel index whose centre lies in [lo, hi], as `pixel_range` in _raster.py.
 template <typename T>
-void pixel_range(T lo, T hi, int64_t n, int32_t* first, int32_t* last) {
+DIFFPHONG_INLINE void pixel_range(T lo, T hi, int64_t n, int32_t* first, int32_t* last) {
   const T top = static_cast<T>(n);
   const T a = std::ceil(std::min(std::max(lo - T(0.5), T(-1)), top));
   const T b = std::floor(std::min(std::max(hi - T(0.5), T(-1)), top));
@@ -79,41 +75,105 @@ void pixel_range(T lo, T hi, int64_t n, int32_t* first, int32_t* last) {
 }
 
 // Edge setup of one face as `_edge_setup`/`_face_boxes`. Returns false where the face covers
-// nothing (culled, degenerate or not finite); then the rows [i0, i1] are empty.
+// nothing (culled, degenerate or not finite). Conditions are combined with & and |, not
+// && and ||: on a mesh in no particular order they are coin flips, and branches on them
+// mispredict.
 template <typename T>
-bool setup_face(const T* x, const T* y, const T* w, const int32_t* tri, T near, bool perspective, bool cull,
-                int64_t width, int64_t height, Face<T>* t, int32_t* i0, int32_t* i1) {
+DIFFPHONG_INLINE bool setup_face(const T* x, const T* y, const T* w, const int32_t* tri, T near, bool perspective,
+                                 bool cull, int64_t width, int64_t height, Face<T>* t, int32_t* i0, int32_t* i1) {
   T vx[3], vy[3], vw[3];
   for (int k = 0; k < 3; ++k) {
     vx[k] = x[tri[k]];
     vy[k] = y[tri[k]];
     vw[k] = w[tri[k]];
   }
-  *i0 = 1;
-  *i1 = 0;
   const T area2 = (vx[1] - vx[0]) * (vy[2] - vy[0]) - (vx[2] - vx[0]) * (vy[1] - vy[0]);
-  bool valid = vw[0] > near && vw[1] > near && vw[2] > near && area2 != 0 && std::isfinite(area2);
-  if (cull) valid = valid && area2 < 0;
+  const bool valid = (vw[0] > near) & (vw[1] > near) & (vw[2] > near) & (area2 != 0) & std::isfinite(area2) &
+                     ((area2 < 0) | !cull);
   if (!valid) return false;
-  const T s = sign(area2);
+  const T s = area2 > 0 ? T(1) : T(-1);
   for (int k = 0; k < 3; ++k) {
     const int n = (k + 1) % 3;
-    const bool swap = vx[n] < vx[k] || (vx[n] == vx[k] && vy[n] < vy[k]);
-    const T sigma = (swap ? T(-1) : T(1)) * s;
+    const bool swap = (vx[n] < vx[k]) | ((vx[n] == vx[k]) & (vy[n] < vy[k]));
+    const T sigma = swap ? -s : s;
     t->ax[k] = swap ? vx[n] : vx[k];
     t->ay[k] = swap ? vy[n] : vy[k];
     t->sdx[k] = sigma * (swap ? vx[k] - vx[n] : vx[n] - vx[k]);
     t->sdy[k] = sigma * (swap ? vy[k] - vy[n] : vy[n] - vy[k]);
-    t->top_left[k] = t->sdy[k] > 0 || (t->sdy[k] == 0 && t->sdx[k] < 0);
+    t->top_left[k] = (t->sdy[k] > 0) | ((t->sdy[k] == 0) & (t->sdx[k] < 0));
     // The weight of vertex k is the edge function of the opposite edge, (k + 1) % 3.
     const T wk = vw[(k + 2) % 3];
     t->coef[k] = perspective ? T(1) / wk : wk;
   }
-  const T xlo = std::min({vx[0], vx[1], vx[2]}), xhi = std::max({vx[0], vx[1], vx[2]});
-  const T ylo = std::min({vy[0], vy[1], vy[2]}), yhi = std::max({vy[0], vy[1], vy[2]});
+  const T xlo = std::min(std::min(vx[0], vx[1]), vx[2]), xhi = std::max(std::max(vx[0], vx[1]), vx[2]);
+  const T ylo = std::min(std::min(vy[0], vy[1]), vy[2]), yhi = std::max(std::max(vy[0], vy[1]), vy[2]);
   pixel_range(xlo, xhi, width, &t->j0, &t->j1);
   pixel_range(ylo, yhi, height, i0, i1);
   return true;
+}
+
+// The faces [lo, hi) of one batch element: their setup, and in count[band + 1] how many of
+// them meet each band of rows.
+template <typename T>
+struct SetupWork {
+  const T *x, *y, *w;
+  const int32_t* faces;
+  int64_t num_vertices, width, height;
+  T near;
+  bool perspective, cull;
+  Face<T>* tris;
+  int32_t *rows0, *rows1;
+};
+
+// Returns the first face with a vertex index out of range, or -1.
+template <typename T>
+DIFFPHONG_INLINE int64_t setup_range_impl(const SetupWork<T>& s, int64_t lo, int64_t hi, int64_t* count) {
+  int64_t bad = -1;
+  for (int64_t f = lo; f < hi; ++f) {
+    const int32_t* tri = s.faces + 3 * f;
+    s.rows0[f] = 1;
+    s.rows1[f] = 0;
+    const int64_t nv = s.num_vertices;
+    if ((tri[0] < 0) | (tri[0] >= nv) | (tri[1] < 0) | (tri[1] >= nv) | (tri[2] < 0) | (tri[2] >= nv)) {
+      if (bad < 0) bad = f;
+      continue;
+    }
+    if (!setup_face(s.x, s.y, s.w, tri, s.near, s.perspective, s.cull, s.width, s.height, &s.tris[f], &s.rows0[f],
+                    &s.rows1[f]))
+      continue;
+    for (int64_t band = s.rows0[f] / kBandRows; band <= s.rows1[f] / kBandRows; ++band) ++count[band + 1];
+  }
+  return bad;
+}
+
+template <typename T>
+int64_t setup_range_generic(const SetupWork<T>& s, int64_t lo, int64_t hi, int64_t* count) {
+  return setup_range_impl(s, lo, hi, count);
+}
+
+#if DIFFPHONG_AVX2
+template <typename T>
+__attribute__((target("avx2"))) int64_t setup_range_avx2(const SetupWork<T>& s, int64_t lo, int64_t hi,
+                                                         int64_t* count) {
+  return setup_range_impl(s, lo, hi, count);
+}
+#endif
+
+bool have_avx2() {
+#if DIFFPHONG_AVX2
+  static const bool avx2 = __builtin_cpu_supports("avx2");
+  return avx2;
+#else
+  return false;
+#endif
+}
+
+template <typename T>
+int64_t setup_range(const SetupWork<T>& s, int64_t lo, int64_t hi, int64_t* count) {
+#if DIFFPHONG_AVX2
+  if (have_avx2()) return setup_range_avx2(s, lo, hi, count);
+#endif
+  return setup_range_generic(s, lo, hi, count);
 }
 
 // Row i of one face into a row of depths z and face ids, kLanes pixels at a time (the inner
@@ -177,6 +237,16 @@ DIFFPHONG_INLINE void draw_band_impl(const BandWork& b, const Face<T>* faces, co
                                      T* z, int32_t* ids) {
   for (int64_t e = 0; e < n; ++e) {
     const int32_t f = list[e];
+#if DIFFPHONG_AVX2
+    // A band's faces lie anywhere in the mesh's order: fetch them ahead of use.
+    if (e + kPrefetch < n) {
+      const int32_t g = list[e + kPrefetch];
+      __builtin_prefetch(&faces[g]);
+      __builtin_prefetch(reinterpret_cast<const char*>(&faces[g]) + sizeof(Face<T>) - 1);
+      __builtin_prefetch(&b.rows0[g]);
+      __builtin_prefetch(&b.rows1[g]);
+    }
+#endif
     const int64_t i0 = std::max<int64_t>(b.rows0[f], b.r0), i1 = std::min<int64_t>(b.rows1[f], b.r1 - 1);
     for (int64_t i = i0; i <= i1; ++i)
       draw_row<T, kPerspective, L>(faces[f], f, i, b.width, z + (i - b.r0) * b.width, ids + (i - b.r0) * b.width);
@@ -209,8 +279,7 @@ __attribute__((target("avx2"))) void draw_band_avx2(const BandWork& b, const Fac
 template <typename T, bool kPerspective>
 void draw_band(const BandWork& b, const Face<T>* faces, const int32_t* list, int64_t n, T* z, int32_t* ids) {
 #if DIFFPHONG_AVX2
-  static const bool avx2 = __builtin_cpu_supports("avx2");
-  if (avx2) return draw_band_avx2<T, kPerspective>(b, faces, list, n, z, ids);
+  if (have_avx2()) return draw_band_avx2<T, kPerspective>(b, faces, list, n, z, ids);
 #endif
   draw_band_generic<T, kPerspective>(b, faces, list, n, z, ids);
 }
@@ -281,19 +350,10 @@ ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, con
       const int64_t lo = num_faces * t / nthreads, hi = num_faces * (t + 1) / nthreads;
       std::vector<int64_t>& start = starts[t];
       std::fill(start.begin(), start.end(), 0);
-      for (int64_t f = lo; f < hi; ++f) {
-        const int32_t* tri = fb + 3 * f;
-        rows0[f] = 1;
-        rows1[f] = 0;
-        if (tri[0] < 0 || tri[0] >= num_vertices || tri[1] < 0 || tri[1] >= num_vertices || tri[2] < 0 ||
-            tri[2] >= num_vertices) {
-          bad_face.store(f);
-          continue;
-        }
-        if (!setup_face(xb, yb, wb, tri, near[b], perspective, cull, width, height, &tris[f], &rows0[f], &rows1[f]))
-          continue;
-        for (int64_t band = rows0[f] / kBandRows; band <= rows1[f] / kBandRows; ++band) ++start[band + 1];
-      }
+      const SetupWork<T> work{xb, yb, wb, fb, num_vertices, width, height, near[b], perspective, cull,
+                              tris.data(), rows0.data(), rows1.data()};
+      const int64_t bad = setup_range(work, lo, hi, start.data());
+      if (bad >= 0) bad_face.store(bad);
       for (int64_t band = 0; band < num_bands; ++band) start[band + 1] += start[band];
       try {
         lists[t].resize(start[num_bands]);
