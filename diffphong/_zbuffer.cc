@@ -1,8 +1,10 @@
 // The CPU z-buffer behind `rasterize(backend="compiled")`: an XLA FFI handler that maps
 // per-vertex screen coordinates (x, y, w) and faces to the visible face id of every pixel
-// centre. It repeats the arithmetic of the JAX path in `_raster.py` operation for operation,
-// in the vertices' own precision, rounding each one as written: build it with
-// -ffp-contract=off so that no multiply-add becomes an FMA. (XLA does fuse them, so the two
+// centre. Coverage repeats the arithmetic of the JAX path in `_raster.py` operation for
+// operation (edge setup, bounding boxes, the edge functions and the top-left rule), in the
+// vertices' own precision, rounding each one as written: build it with -ffp-contract=off so
+// that no multiply-add becomes an FMA. Depth takes one division where the JAX path takes
+// seven (see draw_row), which moves it by a few ulps. (XLA fuses multiply-adds, so the two
 // paths can differ where rounding decides: a centre within an ulp of an edge, a depth tie.)
 //
 // Inputs (leading batch axes `...` are shared by all, as vmap's "broadcast_all" makes them):
@@ -18,6 +20,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <new>
 #include <string>
@@ -224,6 +227,53 @@ DIFFPHONG_INLINE void draw_row(const Face<T>& t, int32_t face, int64_t i, int32_
   }
 }
 
+// Rows i0..i1 of a face at most C columns wide, R rows x C columns at a time: on a dense mesh
+// most faces cover a few pixels, and a chunk of one row would leave most lanes idle. The
+// same arithmetic and masks as draw_row; the block is copied out of the band and back, and
+// one that would pass the image's right edge or the band's last row is moved back inside,
+// redoing pixels that this face has drawn already. Needs width >= C and r1 - r0 >= R.
+template <typename T, bool kPerspective, int R, int C>
+DIFFPHONG_INLINE void draw_block(const Face<T>& t, int32_t face, int32_t i0, int32_t i1, int32_t r0, int32_t r1,
+                                 int32_t width, T* DIFFPHONG_RESTRICT z, int32_t* DIFFPHONG_RESTRICT ids) {
+  constexpr int L = R * C;
+  const T ax0 = t.ax[0], ax1 = t.ax[1], ax2 = t.ax[2], sdy0 = t.sdy[0], sdy1 = t.sdy[1], sdy2 = t.sdy[2];
+  const T ay0 = t.ay[0], ay1 = t.ay[1], ay2 = t.ay[2], sdx0 = t.sdx[0], sdx1 = t.sdx[1], sdx2 = t.sdx[2];
+  const T c0 = t.coef[0], c1 = t.coef[1], c2 = t.coef[2];
+  const int tl0 = t.top_left[0], tl1 = t.top_left[1], tl2 = t.top_left[2];
+  const int32_t j0 = t.j0, j1 = t.j1;
+  const int32_t s = std::min(j0, width - C);
+  for (int32_t i = i0; i <= i1; i += R) {
+    const int32_t top = std::min(i, r1 - R);
+    T* zb = z + static_cast<int64_t>(top - r0) * width + s;
+    int32_t* ib = ids + static_cast<int64_t>(top - r0) * width + s;
+    T zl[L];
+    int32_t il[L];
+    for (int r = 0; r < R; ++r) {
+      std::memcpy(zl + r * C, zb + static_cast<int64_t>(r) * width, sizeof(T) * C);
+      std::memcpy(il + r * C, ib + static_cast<int64_t>(r) * width, sizeof(int32_t) * C);
+    }
+    for (int l = 0; l < L; ++l) {
+      const int32_t row = top + l / C, j = s + l % C;
+      const T py = static_cast<T>(row) + T(0.5), px = static_cast<T>(j) + T(0.5);
+      const T v0 = sdx0 * (py - ay0) - sdy0 * (px - ax0);
+      const T v1 = sdx1 * (py - ay1) - sdy1 * (px - ax1);
+      const T v2 = sdx2 * (py - ay2) - sdy2 * (px - ax2);
+      const int inside = (j >= j0) & (j <= j1) & (row >= i0) & (row <= i1) & ((v0 > 0) | ((v0 == 0) & tl0)) &
+                         ((v1 > 0) | ((v1 == 0) & tl1)) & ((v2 > 0) | ((v2 == 0) & tl2));
+      const T total = (v1 + v2) + v0;
+      const T sum = (v1 * c1 + v2 * c2) + v0 * c0;
+      const T depth = kPerspective ? total / sum : sum / total;
+      const int win = inside & (depth < zl[l]);
+      zl[l] = win ? depth : zl[l];
+      il[l] = win ? face : il[l];
+    }
+    for (int r = 0; r < R; ++r) {
+      std::memcpy(zb + static_cast<int64_t>(r) * width, zl + r * C, sizeof(T) * C);
+      std::memcpy(ib + static_cast<int64_t>(r) * width, il + r * C, sizeof(int32_t) * C);
+    }
+  }
+}
+
 // The faces binned to one band, in increasing id, drawn into its rows [r0, r1).
 struct BandWork {
   int64_t r0, r1;
@@ -248,6 +298,15 @@ DIFFPHONG_INLINE void draw_band_impl(const BandWork& b, const Face<T>* faces, co
     }
 #endif
     const int64_t i0 = std::max<int64_t>(b.rows0[f], b.r0), i1 = std::min<int64_t>(b.rows1[f], b.r1 - 1);
+    const int32_t cols = faces[f].j1 - faces[f].j0 + 1, rows = static_cast<int32_t>(b.r1 - b.r0);
+    if (L > 1 && cols <= 2 && b.width >= 2 && rows >= 4) {
+      draw_block<T, kPerspective, 4, 2>(faces[f], f, i0, i1, b.r0, b.r1, b.width, z, ids);
+      continue;
+    }
+    if (L > 1 && cols <= 4 && b.width >= 4 && rows >= 2) {
+      draw_block<T, kPerspective, 2, 4>(faces[f], f, i0, i1, b.r0, b.r1, b.width, z, ids);
+      continue;
+    }
     for (int64_t i = i0; i <= i1; ++i)
       draw_row<T, kPerspective, L>(faces[f], f, i, b.width, z + (i - b.r0) * b.width, ids + (i - b.r0) * b.width);
   }

@@ -308,6 +308,23 @@ def test_one_triangle_covering_the_whole_image(projection):
 
 
 @needs_kernel
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+def test_faces_cut_by_the_image_edges_and_bands(dtype, projection):
+    # The kernel draws 16-row bands in blocks of up to 8 pixels, moved back inside the image
+    # at its right and bottom edges: a sphere hanging over both, on a size that is a multiple
+    # of neither, with faces from one to tens of pixels wide.
+    mesh = dp.load_mesh(DATA / "sphere.obj")
+    for width, height, fov_y in ((37, 29, 50.0), (61, 35, 15.0)):
+        cam = dp.Camera((0.7, 1.1, 2.6), (-0.6, 0.6, 0.0), fov_y=fov_y, ortho_height=2.0 * fov_y / 50.0,
+                        width=width, height=height, projection=projection)
+        scene = dp.Scene(_cast(mesh, dtype), _cast(cam, dtype), LIGHTS, 0.1)
+        ids = _ids(scene, "compiled")
+        assert max(ids[:, -1].max(), ids[-1].max()) >= 0 and ids[0, 0] == -1
+        _assert_agrees_with_jax(scene, ids)
+
+
+@needs_kernel
 def test_result_does_not_depend_on_the_thread_count():
     mesh = dp.load_mesh(DATA / "torus.obj")
     scene = _scene(mesh, width=96, height=80)
