@@ -1,10 +1,13 @@
 """Visibility: which triangle covers each pixel centre, with its barycentrics and depth.
 
-Two backends find the face ids with the same rules and the same arithmetic: a C++ kernel
-called through `jax.ffi` (`_zbuffer.cc`, CPU only, built at install) and the pure-JAX path
-below, which runs anywhere. They agree on every pixel except where rounding decides (a pixel
-centre within an ulp of an edge, or two faces' depths within an ulp): XLA fuses multiply-adds
-into FMAs and rewrites the normalisation, the kernel rounds every operation as written. The JAX z-buffer is built by scattering, not by looping over triangles per pixel: every
+Two backends find the face ids with the same rules: a C++ kernel called through `jax.ffi`
+(`_zbuffer.cc`, CPU only, built at install) and the pure-JAX path below, which runs anywhere.
+Coverage (the edge functions and the top-left rule) is computed with the same arithmetic, so
+both are watertight; depth is rounded differently (the kernel divides once per pixel, and XLA
+fuses multiply-adds into FMAs), so they agree on every pixel except where rounding decides (a
+pixel centre within an ulp of an edge, or two faces' depths within an ulp).
+
+The JAX z-buffer is built by scattering, not by looping over triangles per pixel: every
 triangle's pixel-centre bounding box is cut into `K x K` windows; the windows of all
 triangles are enumerated from a prefix sum and processed in fixed-size chunks inside a
 `lax.while_loop`, so shapes are static (jit-able) and the cost grows with the number of
