@@ -312,6 +312,94 @@ def _face_coefficients(camera: Camera, mesh: Mesh) -> tuple[Array, ...]:
     return x[0], y[0], a0, b0, a2, b2, k[0], k[1], k[2]
 
 
+def _affine(coef: tuple[Array, ...], c0: Array, c1: Array, c2: Array) -> tuple[Array, Array, Array]:
+    """`(A, B, C)` with `c0 lam0 + c1 lam1 + c2 lam2 = A + B u + C v` (`_face_coefficients`' `u`, `v`)."""
+    _, _, a0, b0, a2, b2 = coef[:6]
+    d1, d2 = c1 - c0, c2 - c0
+    return c0, -b2 * d1 - b0 * d2, a2 * d1 + a0 * d2
+
+
+def face_interpolant(
+    camera: Camera,
+    mesh: Mesh,
+    corners: tuple[Float[Array, "C F"], Float[Array, "C F"], Float[Array, "C F"]],
+    perspective: bool = True,
+) -> tuple[Array, Array, Float[Array, "3 C F"], Float[Array, "3 F"] | None]:
+    """Per face, attribute interpolation as a function of the pixel centre.
+
+    Screen-space interpolation `sum_k lam_k c_k` is affine in `(u, v)`, the pixel centre
+    relative to vertex 0: `A + B u + C v`. Perspective-correct interpolation
+    `sum_k lam_k k_k c_k / sum_k lam_k k_k` (`k_k = 1 / w_k`) is the ratio of two such
+    functions. Evaluating them needs one 1-D gather per coefficient and pixel, not the
+    fragments' barycentrics, corner indices and corner attributes.
+
+    **Arguments:** `corners`: the attribute values `(C, F)` at each face's vertices 0, 1, 2.
+    `perspective`: perspective-correct (for a perspective camera) or screen-space.
+
+    **Returns:** `(x0, y0, num, den)`: vertex 0's pixel coordinates `(F,)`, the numerator's
+    `(A, B, C)` per channel `(3, C, F)` and the denominator's `(3, F)` (`None`: affine).
+    """
+    coef = _face_coefficients(camera, mesh)
+    x0, y0, k = coef[0], coef[1], coef[6:]
+    if not (perspective and camera.projection == "perspective"):
+        return x0, y0, jnp.stack(_affine(coef, *corners)), None
+    num = _affine(coef, *(c * kk[None] for c, kk in zip(corners, k)))
+    return x0, y0, jnp.stack(num), jnp.stack(_affine(coef, *k))
+
+
+def interpolate_faces(
+    camera: Camera,
+    face_id: Int[Array, "H W"],
+    interpolant: tuple[Array, Array, Float[Array, "3 C F"], Float[Array, "3 F"] | None],
+    divide: bool = True,
+) -> tuple[list[Float[Array, "P"]], Float[Array, "P"] | None]:
+    """`face_interpolant`'s functions at every pixel centre, row-major.
+
+    **Returns:** `(values, den)`: the interpolated attributes, `C` rows `(P,)` (with
+    `divide=False`, the numerators alone), finite but meaningless on the background (face 0
+    stands in there); and the denominator `(P,)`, 1 on the background (`None` for affine
+    interpolants). For perspective interpolation `den` is `1 / w`, `w` the depth of the
+    fragment. Rows, not a `(C, P)` stack: a division ends each one, so XLA computes it once
+    (with its gathers) instead of redoing it in every consumer.
+    """
+    x0, y0, num, den = interpolant
+    fid = face_id.reshape(-1)
+    covered = fid >= 0
+    safe = jnp.maximum(fid, 0)
+
+    def at(row):
+        return row.at[safe].get(mode="promise_in_bounds")
+
+    px, py = pixel_centres(camera, x0.dtype)
+    u, v = px.reshape(-1) - at(x0), py.reshape(-1) - at(y0)
+
+    def affine(a, b, c):
+        return at(a) + at(b) * u + at(c) * v
+
+    values = [affine(*num[:, ch]) for ch in range(num.shape[1])]
+    q = None
+    if den is not None:
+        # Face 0 stands in for the background: keep its denominator's zeros out of gradients.
+        q = jnp.where(covered, affine(*den), 1)
+        if divide:
+            values = [t / q for t in values]
+    return values, q
+
+
+def pixel_rays(camera: Camera, dtype) -> Float[Array, "3 P"]:
+    """Per pixel centre (row-major), the world-space ray `D` of a perspective camera scaled to unit depth.
+
+    The point at depth `w` (along the forward axis) seen at the pixel is `eye + w D`: with
+    `Camera.to_pixels`' conventions, `D = f + x_ndc tan(fov_y / 2) aspect s + y_ndc tan(fov_y / 2) u`.
+    """
+    s, up, f = camera.frame()
+    t = jnp.tan(jnp.deg2rad(camera.fov_y) / 2)
+    px, py = pixel_centres(camera, dtype)
+    x_ndc = (px.reshape(-1) * (2 / camera.width) - 1) * (t * (camera.width / camera.height))
+    y_ndc = (1 - py.reshape(-1) * (2 / camera.height)) * t
+    return jnp.stack([f[i] + x_ndc * s[i] + y_ndc * up[i] for i in range(3)])
+
+
 def _fragments(scene: Scene, face_id: Int[Array, "H W"]) -> Fragments:
     """Differentiable barycentrics and depth of the visible face at each pixel centre.
 

@@ -23,7 +23,7 @@ from ._options import (  # noqa: F401
     RenderOptions,
     resolve_options,
 )
-from ._raster import Fragments, rasterize
+from ._raster import Fragments, _face_id, face_interpolant, interpolate_faces, pixel_rays, rasterize
 from ._scene import Material, PointLights, Scene
 
 
@@ -211,6 +211,60 @@ def shade(
     return image.T.reshape(fragments.face_id.shape + (3,))
 
 
+def _corners(attr: Float[Array, "C V"], faces: Int[Array, "F 3"]) -> tuple[Float[Array, "C F"], ...]:
+    return tuple(jnp.take(attr, faces[:, k], axis=1, mode="clip") for k in range(3))
+
+
+def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, opts: RenderOptions) -> Float[Array, "H W 3"]:
+    """`shade(rasterize(scene), ...)` from the face ids alone, for `render`.
+
+    Gouraud colours and Phong positions and normals are interpolated by `face_interpolant`'s
+    per-face functions of the pixel centre: the same values as through the fragments'
+    barycentrics, up to rounding, at a fraction of the gathers.
+    """
+    m, lights, camera, mesh, faces = material, scene.lights, scene.camera, scene.mesh, scene.mesh.faces
+
+    def colour(terms):
+        return radiance(*terms, lights.intensity, scene.ambient, m.ra, m.rd, m.rs, m.h)
+
+    def interpolate(corners, divide=True):
+        interpolant = face_interpolant(camera, mesh, corners, opts.interpolation == "perspective")
+        return interpolate_faces(camera, face_id, interpolant, divide)
+
+    face = jnp.maximum(face_id, 0).reshape(-1)
+    if opts.shading == "flat":
+        image = jnp.take(colour(face_geometry(scene, opts)), face, axis=1, mode="clip")
+    elif opts.shading == "gouraud":
+        corners = _corners(colour(vertex_geometry(scene, opts)), faces)
+        if opts.two_sided:
+            front, back = front_facing(scene)[None], _corners(colour(vertex_geometry(scene, opts, flip=True)), faces)
+            corners = tuple(jnp.where(front, c, b) for c, b in zip(corners, back))
+        image = jnp.stack(interpolate(corners)[0])
+    else:
+        attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T
+        if opts.interpolation == "perspective" and camera.projection == "perspective":
+            # The perspective-correct position is where the pixel's ray meets the face, at the
+            # fragment's depth w = 1 / den: eye + w D. The normal is renormalised, and den > 0,
+            # so the normal's numerator alone gives it.
+            attr = attr[3:]
+        corners = _corners(attr, faces)
+        if opts.two_sided:
+            # unit(-n) is -unit(n) exactly: flipping the corners is flipping the pixel normal.
+            front = front_facing(scene)[None]
+            corners = tuple(jnp.concatenate([c[:-3], jnp.where(front, c[-3:], -c[-3:])]) for c in corners)
+        if attr.shape[0] == 3:
+            normal, q = interpolate(corners)
+            normal, ray = jnp.stack(normal), pixel_rays(camera, q.dtype)
+            position, view = camera.eye[:, None] + ray / q[None], unit(-ray)
+        else:
+            both = jnp.stack(interpolate(corners)[0])
+            position, normal = both[:3], both[3:]
+            view = view_points(camera, position)
+        image = colour(geometry(position, unit(normal), view, lights.position, opts.specular))
+    image = jnp.where((face_id >= 0).reshape(1, -1), image, 0)
+    return image.T.reshape(face_id.shape + (3,))
+
+
 @eqx.filter_jit
 def render(
     scene: Scene,
@@ -234,5 +288,4 @@ def render(
     static); calls with same-shaped scenes reuse one compilation.
     """
     opts = resolve_options(options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
-    fragments = rasterize(scene, backend=backend, cull_backfaces=cull_backfaces)
-    return shade(fragments, scene, material, opts)
+    return _shade_faces(_face_id(scene, backend, None, cull_backfaces), scene, material, opts)
