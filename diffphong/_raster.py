@@ -327,44 +327,44 @@ def face_interpolant(
 ) -> tuple[Array, Array, Float[Array, "3 C F"], Float[Array, "3 F"] | None]:
     """Per face, attribute interpolation as a function of the pixel centre.
 
-    Screen-space interpolation `sum_k lam_k c_k` is affine in `(u, v)`, the pixel centre
-    relative to vertex 0: `A + B u + C v`. Perspective-correct interpolation
-    `sum_k lam_k k_k c_k / sum_k lam_k k_k` (`k_k = 1 / w_k`) is the ratio of two such
-    functions. Evaluating them needs one 1-D gather per coefficient and pixel, not the
-    fragments' barycentrics, corner indices and corner attributes.
+    With `(u, v)` the pixel centre relative to vertex 0 (`_face_coefficients`), screen-space
+    interpolation `sum_k lam_k c_k` is affine: `c_0 + B u + C v`. Perspective-correct
+    interpolation `sum_k lam_k k_k c_k / sum_k lam_k k_k` (`k_k = 1 / w_k`) is
+    `c_0 + (B u + C v) / (k_0 + B' u + C' v)`, the numerator being
+    `sum_k lam_k k_k (c_k - c_0)`: its rounding scales with the attribute's variation over
+    the face, not with its size. Evaluating these needs one 1-D gather per coefficient and
+    pixel, not the fragments' barycentrics, corner indices and corner attributes.
 
     **Arguments:** `corners`: the attribute values `(C, F)` at each face's vertices 0, 1, 2.
     `perspective`: perspective-correct (for a perspective camera) or screen-space.
 
-    **Returns:** `(x0, y0, num, den)`: vertex 0's pixel coordinates `(F,)`, the numerator's
-    `(A, B, C)` per channel `(3, C, F)` and the denominator's `(3, F)` (`None`: affine).
+    **Returns:** `(x0, y0, num, den)`: vertex 0's pixel coordinates `(F,)`, `(c_0, B, C)`
+    per channel `(3, C, F)` and the denominator's `(k_0, B', C')`, `(3, F)` (`None`: affine).
     """
     coef = _face_coefficients(camera, mesh)
     x0, y0, k = coef[0], coef[1], coef[6:]
+    c0, c1, c2 = corners
     if not (perspective and camera.projection == "perspective"):
-        return x0, y0, jnp.stack(_affine(coef, *corners)), None
-    num = _affine(coef, *(c * kk[None] for c, kk in zip(corners, k)))
-    return x0, y0, jnp.stack(num), jnp.stack(_affine(coef, *k))
+        return x0, y0, jnp.stack(_affine(coef, c0, c1, c2)), None
+    _, b, c = _affine(coef, jnp.zeros_like(c0), (c1 - c0) * k[1], (c2 - c0) * k[2])
+    return x0, y0, jnp.stack([c0, b, c]), jnp.stack(_affine(coef, *k))
 
 
 def interpolate_faces(
     camera: Camera,
     face_id: Int[Array, "H W"],
     interpolant: tuple[Array, Array, Float[Array, "3 C F"], Float[Array, "3 F"] | None],
-    divide: bool = True,
 ) -> tuple[list[Float[Array, "P"]], Float[Array, "P"] | None]:
     """`face_interpolant`'s functions at every pixel centre, row-major.
 
-    **Returns:** `(values, den)`: the interpolated attributes, `C` rows `(P,)` (with
-    `divide=False`, the numerators alone), finite but meaningless on the background (face 0
-    stands in there); and the denominator `(P,)`, 1 on the background (`None` for affine
-    interpolants). For perspective interpolation `den` is `1 / w`, `w` the depth of the
-    fragment. Rows, not a `(C, P)` stack: a division ends each one, so XLA computes it once
-    (with its gathers) instead of redoing it in every consumer.
+    **Returns:** `(values, den)`: the interpolated attributes, `C` rows `(P,)`, finite but
+    meaningless on the background (face 0 stands in there); and the denominator `(P,)`, 1 on
+    the background (`None` for affine interpolants). For perspective interpolation `den` is
+    `1 / w`, `w` the depth of the fragment. Rows, not a `(C, P)` stack: a division ends each
+    one, so XLA computes it once (with its gathers) instead of redoing it in every consumer.
     """
     x0, y0, num, den = interpolant
     fid = face_id.reshape(-1)
-    covered = fid >= 0
     safe = jnp.maximum(fid, 0)
 
     def at(row):
@@ -372,18 +372,11 @@ def interpolate_faces(
 
     px, py = pixel_centres(camera, x0.dtype)
     u, v = px.reshape(-1) - at(x0), py.reshape(-1) - at(y0)
-
-    def affine(a, b, c):
-        return at(a) + at(b) * u + at(c) * v
-
-    values = [affine(*num[:, ch]) for ch in range(num.shape[1])]
-    q = None
-    if den is not None:
-        # Face 0 stands in for the background: keep its denominator's zeros out of gradients.
-        q = jnp.where(covered, affine(*den), 1)
-        if divide:
-            values = [t / q for t in values]
-    return values, q
+    if den is None:
+        return [at(a) + at(b) * u + at(c) * v for a, b, c in num.transpose(1, 0, 2)], None
+    # Face 0 stands in for the background: keep its denominator's zeros out of gradients.
+    q = jnp.where(fid >= 0, at(den[0]) + at(den[1]) * u + at(den[2]) * v, 1)
+    return [at(a) + (at(b) * u + at(c) * v) / q for a, b, c in num.transpose(1, 0, 2)], q
 
 
 def pixel_rays(camera: Camera, dtype) -> Float[Array, "3 P"]:

@@ -227,9 +227,9 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
     def colour(terms):
         return radiance(*terms, lights.intensity, scene.ambient, m.ra, m.rd, m.rs, m.h)
 
-    def interpolate(corners, divide=True):
+    def interpolate(corners):
         interpolant = face_interpolant(camera, mesh, corners, opts.interpolation == "perspective")
-        return interpolate_faces(camera, face_id, interpolant, divide)
+        return interpolate_faces(camera, face_id, interpolant)
 
     face = jnp.maximum(face_id, 0).reshape(-1)
     if opts.shading == "flat":
@@ -244,8 +244,7 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
         attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T
         if opts.interpolation == "perspective" and camera.projection == "perspective":
             # The perspective-correct position is where the pixel's ray meets the face, at the
-            # fragment's depth w = 1 / den: eye + w D. The normal is renormalised, and den > 0,
-            # so the normal's numerator alone gives it.
+            # fragment's depth w = 1 / den: eye + w D, with no per-face data beyond den.
             attr = attr[3:]
         corners = _corners(attr, faces)
         if opts.two_sided:
