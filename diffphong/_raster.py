@@ -314,7 +314,7 @@ def _face_coefficients(camera: Camera, mesh: Mesh) -> tuple[Array, ...]:
 
 def _affine(coef: tuple[Array, ...], c0: Array, c1: Array, c2: Array) -> tuple[Array, Array, Array]:
     """`(A, B, C)` with `c0 lam0 + c1 lam1 + c2 lam2 = A + B u + C v` (`_face_coefficients`' `u`, `v`)."""
-    _, _, a0, b0, a2, b2 = coef[:6]
+    a0, b0, a2, b2 = (t.reshape((1,) * (c0.ndim - 1) + t.shape) for t in coef[2:6])
     d1, d2 = c1 - c0, c2 - c0
     return c0, -b2 * d1 - b0 * d2, a2 * d1 + a0 * d2
 
@@ -346,7 +346,7 @@ def face_interpolant(
     c0, c1, c2 = corners
     if not (perspective and camera.projection == "perspective"):
         return x0, y0, jnp.stack(_affine(coef, c0, c1, c2)), None
-    _, b, c = _affine(coef, jnp.zeros_like(c0), (c1 - c0) * k[1], (c2 - c0) * k[2])
+    _, b, c = _affine(coef, jnp.zeros_like(c0), (c1 - c0) * k[1][None], (c2 - c0) * k[2][None])
     return x0, y0, jnp.stack([c0, b, c]), jnp.stack(_affine(coef, *k))
 
 

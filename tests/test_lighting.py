@@ -111,7 +111,8 @@ def test_render_takes_options_or_keywords_but_not_both_disagreeing():
     np.testing.assert_array_equal(dp.render(scene, mat, opts), by_keywords)
     np.testing.assert_array_equal(dp.render(scene, mat, opts, shading="gouraud"), by_keywords)  # agrees: fine
     frags = dp.rasterize(scene)
-    np.testing.assert_array_equal(dp.shade(frags, scene, mat, opts), by_keywords)
+    # render interpolates from the face ids by per-face formulas, shade from the barycentrics.
+    np.testing.assert_allclose(dp.shade(frags, scene, mat, opts), by_keywords, rtol=1e-12, atol=1e-15)
     np.testing.assert_array_equal(dp.shade(frags, scene, mat, "flat"), dp.render(scene, mat, shading="flat"))
     with pytest.raises(dp.OptionError, match="two_sided"):
         dp.render(scene, mat, opts, two_sided=False)

@@ -328,3 +328,66 @@ def test_ragged_light_and_material_values_raise_project_errors():
         dp.PointLights([[2, 2, 3], [-3, 1, 1]], [[1, 0.9, 0.8], 0.3])
     with pytest.raises(dp.MaterialError, match="rd"):
         dp.Material(0.1, [0.5, [0.2]])
+
+
+def _render_cases():
+    for shading in ("gouraud", "phong"):
+        for interpolation in dp.INTERPOLATIONS:
+            for projection in ("perspective", "orthographic"):
+                yield shading, interpolation, projection
+
+
+def _camera(projection, eye=(0.3, 0.4, 3.2), w=48, h=40):
+    if projection == "orthographic":
+        return dp.Camera.orthographic(eye, (0.0, 0.1, 0.0), ortho_height=2.6, width=w, height=h)
+    return dp.Camera.look_at(eye, (0.0, 0.1, 0.0), fov_y=50.0, width=w, height=h)
+
+
+@pytest.mark.parametrize("shading,interpolation,projection", list(_render_cases()))
+@pytest.mark.parametrize("two_sided", [False, True])
+def test_render_matches_shade_of_rasterize(shading, interpolation, projection, two_sided):
+    # render interpolates from the face ids by per-face formulas; shade from the barycentrics.
+    base = _sphere_scene()
+    scene = dp.Scene(base.mesh, _camera(projection, eye=(0.3, 0.4, 0.5) if two_sided else (0.3, 0.4, 3.2)), base.lights, base.ambient)
+    mat = dp.Material(0.2, (0.5, 0.4, 0.3), 0.4, 30.0)
+    for specular in dp.SPECULARS:
+        opts = dp.RenderOptions(shading, specular, interpolation, two_sided)
+        img = np.asarray(dp.render(scene, mat, opts))
+        ref = np.asarray(dp.shade(dp.rasterize(scene), scene, mat, opts))
+        assert (ref > 0).mean() > 0.2
+        np.testing.assert_allclose(img, ref, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("shading", ["gouraud", "phong"])
+def test_render_float32_is_as_accurate_as_shade(shading):
+    # Against float64 on the same face ids: the per-face formulas round no worse than the barycentrics.
+    scene64 = _sphere_scene(w=96, h=80)
+    mat = dp.Material(0.2, (0.5, 0.4, 0.3), 0.4, 30.0)
+    scene32 = jax.tree.map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, scene64)
+    mat32 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), mat)
+    frags = dp.rasterize(scene32)
+    ref = np.asarray(dp.shade(_fragments(scene64, frags.face_id), scene64, mat, shading=shading))
+    err_render = np.abs(np.asarray(dp.render(scene32, mat32, shading=shading), np.float64) - ref)
+    err_shade = np.abs(np.asarray(dp.shade(frags, scene32, mat32, shading=shading), np.float64) - ref)
+    assert err_render.max() <= 1.1 * err_shade.max() and err_render.mean() <= 1.1 * err_shade.mean()
+
+
+@pytest.mark.parametrize("shading,interpolation,projection", list(_render_cases()))
+def test_render_gradients_vertices_normals_camera_material_lights(shading, interpolation, projection):
+    from diffphong._shading import _shade_faces
+
+    base = _sphere_scene(w=20, h=16)
+    face_id = dp.rasterize(dp.Scene(base.mesh, _camera(projection, w=20, h=16), base.lights, base.ambient)).face_id
+    weights = jax.random.uniform(jax.random.PRNGKey(3), (16, 20, 3))
+    opts = dp.RenderOptions(shading, "phong", interpolation, True)
+
+    def loss(vertices, normals, eye, ra, rd, rs, h, pos, inten):
+        mesh = dp.Mesh.__new__(dp.Mesh)
+        for k, val in (("vertices", vertices), ("faces", base.mesh.faces), ("vertex_normals", normals), ("source_vertex", base.mesh.source_vertex)):
+            object.__setattr__(mesh, k, val)
+        s = dp.Scene(mesh, _camera(projection, eye=eye, w=20, h=16), dp.PointLights(pos, inten), base.ambient)
+        return jnp.sum(weights * _shade_faces(face_id, s, dp.Material(ra, rd, rs, h), opts))
+
+    args = (base.mesh.vertices, base.mesh.vertex_normals, jnp.asarray(base.camera.eye), 0.2, jnp.array([0.5, 0.4, 0.3]), 0.4, 15.0,
+            base.lights.position, base.lights.intensity)
+    check_grads(loss, args, order=1, modes=("fwd", "rev"), eps=1e-6)
