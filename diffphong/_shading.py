@@ -241,17 +241,16 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
             corners = tuple(jnp.where(front, c, b) for c, b in zip(corners, back))
         image = jnp.stack(interpolate(corners)[0])
     else:
-        attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T
-        if opts.interpolation == "perspective" and camera.projection == "perspective":
-            # The perspective-correct position is where the pixel's ray meets the face, at the
-            # fragment's depth w = 1 / den: eye + w D, with no per-face data beyond den.
-            attr = attr[3:]
+        # The perspective-correct position is where the pixel's ray meets the face, at the
+        # fragment's depth w = 1 / den: eye + w D, with no per-face data beyond den.
+        on_ray = opts.interpolation == "perspective" and camera.projection == "perspective"
+        attr = mesh.vertex_normals.T if on_ray else jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T
         corners = _corners(attr, faces)
         if opts.two_sided:
             # unit(-n) is -unit(n) exactly: flipping the corners is flipping the pixel normal.
             front = front_facing(scene)[None]
             corners = tuple(jnp.concatenate([c[:-3], jnp.where(front, c[-3:], -c[-3:])]) for c in corners)
-        if attr.shape[0] == 3:
+        if on_ray:
             normal, q = interpolate(corners)
             normal, ray = jnp.stack(normal), pixel_rays(camera, q.dtype)
             position, view = camera.eye[:, None] + ray / q[None], unit(-ray)
@@ -278,6 +277,9 @@ def render(
     backend: Literal["auto", "compiled", "jax"] = "auto",
 ) -> Float[Array, "H W 3"]:
     """`shade(rasterize(scene), scene, material, options)`: an `(H, W, 3)` linear image.
+
+    The same image up to rounding, computed from the face ids without the fragments:
+    per-face interpolation formulas (`_raster.face_interpolant`) replace the barycentrics.
 
     `options` and the shading keywords are as in `shade` (the older positional order
     `render(scene, material, shading, specular, interpolation, two_sided, cull_backfaces)`
