@@ -315,6 +315,87 @@ def _face_coefficients(camera: Camera, mesh: Mesh) -> tuple[Array, ...]:
     return x[0], y[0], a0, b0, a2, b2, k[0], k[1], k[2]
 
 
+def _affine(coef: tuple[Array, ...], c0: Array, c1: Array, c2: Array) -> tuple[Array, Array, Array]:
+    """`(A, B, C)` with `c0 lam0 + c1 lam1 + c2 lam2 = A + B u + C v` (`_face_coefficients`' `u`, `v`)."""
+    a0, b0, a2, b2 = (t.reshape((1,) * (c0.ndim - 1) + t.shape) for t in coef[2:6])
+    d1, d2 = c1 - c0, c2 - c0
+    return c0, -b2 * d1 - b0 * d2, a2 * d1 + a0 * d2
+
+
+def face_interpolant(
+    camera: Camera,
+    mesh: Mesh,
+    corners: tuple[Float[Array, "C F"], Float[Array, "C F"], Float[Array, "C F"]],
+    perspective: bool = True,
+) -> tuple[Array, Array, Float[Array, "3 C F"], Float[Array, "3 F"] | None]:
+    """Per face, attribute interpolation as a function of the pixel centre.
+
+    With `(u, v)` the pixel centre relative to vertex 0 (`_face_coefficients`), screen-space
+    interpolation `sum_k lam_k c_k` is affine: `c_0 + B u + C v`. Perspective-correct
+    interpolation `sum_k lam_k k_k c_k / sum_k lam_k k_k` (`k_k = 1 / w_k`) is
+    `c_0 + (B u + C v) / (k_0 + B' u + C' v)`, the numerator being
+    `sum_k lam_k k_k (c_k - c_0)`: its rounding scales with the attribute's variation over
+    the face, not with its size. Evaluating these needs one 1-D gather per coefficient and
+    pixel, not the fragments' barycentrics, corner indices and corner attributes.
+
+    **Arguments:** `corners`: the attribute values `(C, F)` at each face's vertices 0, 1, 2.
+    `perspective`: perspective-correct (for a perspective camera) or screen-space.
+
+    **Returns:** `(x0, y0, num, den)`: vertex 0's pixel coordinates `(F,)`, `(c_0, B, C)`
+    per channel `(3, C, F)` and the denominator's `(k_0, B', C')`, `(3, F)` (`None`: affine).
+    """
+    coef = _face_coefficients(camera, mesh)
+    x0, y0, k = coef[0], coef[1], coef[6:]
+    c0, c1, c2 = corners
+    if not (perspective and camera.projection == "perspective"):
+        return x0, y0, jnp.stack(_affine(coef, c0, c1, c2)), None
+    _, b, c = _affine(coef, jnp.zeros_like(c0), (c1 - c0) * k[1][None], (c2 - c0) * k[2][None])
+    return x0, y0, jnp.stack([c0, b, c]), jnp.stack(_affine(coef, *k))
+
+
+def interpolate_faces(
+    camera: Camera,
+    face_id: Int[Array, "H W"],
+    interpolant: tuple[Array, Array, Float[Array, "3 C F"], Float[Array, "3 F"] | None],
+) -> tuple[list[Float[Array, "P"]], Float[Array, "P"] | None]:
+    """`face_interpolant`'s functions at every pixel centre, row-major.
+
+    **Returns:** `(values, den)`: the interpolated attributes, `C` rows `(P,)`, finite but
+    meaningless on the background (face 0 stands in there); and the denominator `(P,)`, 1 on
+    the background (`None` for affine interpolants). For perspective interpolation `den` is
+    `1 / w`, `w` the depth of the fragment. Rows, not a `(C, P)` stack: a division ends each
+    one, so XLA computes it once (with its gathers) instead of redoing it in every consumer.
+    """
+    x0, y0, num, den = interpolant
+    fid = face_id.reshape(-1)
+    safe = jnp.maximum(fid, 0)
+
+    def at(row):
+        return row.at[safe].get(mode="promise_in_bounds")
+
+    px, py = pixel_centres(camera, x0.dtype)
+    u, v = px.reshape(-1) - at(x0), py.reshape(-1) - at(y0)
+    if den is None:
+        return [at(a) + at(b) * u + at(c) * v for a, b, c in num.transpose(1, 0, 2)], None
+    # Face 0 stands in for the background: keep its denominator's zeros out of gradients.
+    q = jnp.where(fid >= 0, at(den[0]) + at(den[1]) * u + at(den[2]) * v, 1)
+    return [at(a) + (at(b) * u + at(c) * v) / q for a, b, c in num.transpose(1, 0, 2)], q
+
+
+def pixel_rays(camera: Camera, dtype) -> Float[Array, "3 P"]:
+    """Per pixel centre (row-major), the world-space ray `D` of a perspective camera scaled to unit depth.
+
+    The point at depth `w` (along the forward axis) seen at the pixel is `eye + w D`: with
+    `Camera.to_pixels`' conventions, `D = f + x_ndc tan(fov_y / 2) aspect s + y_ndc tan(fov_y / 2) u`.
+    """
+    s, up, f = camera.frame()
+    t = jnp.tan(jnp.deg2rad(camera.fov_y) / 2)
+    px, py = pixel_centres(camera, dtype)
+    x_ndc = (px.reshape(-1) * (2 / camera.width) - 1) * (t * (camera.width / camera.height))
+    y_ndc = (1 - py.reshape(-1) * (2 / camera.height)) * t
+    return jnp.stack([f[i] + x_ndc * s[i] + y_ndc * up[i] for i in range(3)])
+
+
 def _fragments(scene: Scene, face_id: Int[Array, "H W"]) -> Fragments:
     """Differentiable barycentrics and depth of the visible face at each pixel centre.
 

@@ -23,7 +23,7 @@ from ._options import (  # noqa: F401
     RenderOptions,
     resolve_options,
 )
-from ._raster import Fragments, rasterize
+from ._raster import Fragments, _face_id, face_interpolant, interpolate_faces, pixel_rays, rasterize
 from ._scene import Material, PointLights, Scene
 
 
@@ -211,6 +211,58 @@ def shade(
     return image.T.reshape(fragments.face_id.shape + (3,))
 
 
+def _corners(attr: Float[Array, "C V"], faces: Int[Array, "F 3"]) -> tuple[Float[Array, "C F"], ...]:
+    return tuple(jnp.take(attr, faces[:, k], axis=1, mode="clip") for k in range(3))
+
+
+def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, opts: RenderOptions) -> Float[Array, "H W 3"]:
+    """`shade(rasterize(scene), ...)` from the face ids alone, for `render`.
+
+    Gouraud colours and Phong positions and normals are interpolated by `face_interpolant`'s
+    per-face functions of the pixel centre: the same values as through the fragments'
+    barycentrics, up to rounding, at a fraction of the gathers.
+    """
+    m, lights, camera, mesh, faces = material, scene.lights, scene.camera, scene.mesh, scene.mesh.faces
+
+    def colour(terms):
+        return radiance(*terms, lights.intensity, scene.ambient, m.ra, m.rd, m.rs, m.h)
+
+    def interpolate(corners):
+        interpolant = face_interpolant(camera, mesh, corners, opts.interpolation == "perspective")
+        return interpolate_faces(camera, face_id, interpolant)
+
+    face = jnp.maximum(face_id, 0).reshape(-1)
+    if opts.shading == "flat":
+        image = jnp.take(colour(face_geometry(scene, opts)), face, axis=1, mode="clip")
+    elif opts.shading == "gouraud":
+        corners = _corners(colour(vertex_geometry(scene, opts)), faces)
+        if opts.two_sided:
+            front, back = front_facing(scene)[None], _corners(colour(vertex_geometry(scene, opts, flip=True)), faces)
+            corners = tuple(jnp.where(front, c, b) for c, b in zip(corners, back))
+        image = jnp.stack(interpolate(corners)[0])
+    else:
+        # The perspective-correct position is where the pixel's ray meets the face, at the
+        # fragment's depth w = 1 / den: eye + w D, with no per-face data beyond den.
+        on_ray = opts.interpolation == "perspective" and camera.projection == "perspective"
+        attr = mesh.vertex_normals.T if on_ray else jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T
+        corners = _corners(attr, faces)
+        if opts.two_sided:
+            # unit(-n) is -unit(n) exactly: flipping the corners is flipping the pixel normal.
+            front = front_facing(scene)[None]
+            corners = tuple(jnp.concatenate([c[:-3], jnp.where(front, c[-3:], -c[-3:])]) for c in corners)
+        if on_ray:
+            normal, q = interpolate(corners)
+            normal, ray = jnp.stack(normal), pixel_rays(camera, q.dtype)
+            position, view = camera.eye[:, None] + ray / q[None], unit(-ray)
+        else:
+            both = jnp.stack(interpolate(corners)[0])
+            position, normal = both[:3], both[3:]
+            view = view_points(camera, position)
+        image = colour(geometry(position, unit(normal), view, lights.position, opts.specular))
+    image = jnp.where((face_id >= 0).reshape(1, -1), image, 0)
+    return image.T.reshape(face_id.shape + (3,))
+
+
 @eqx.filter_jit
 def render(
     scene: Scene,
@@ -226,6 +278,9 @@ def render(
 ) -> Float[Array, "H W 3"]:
     """`shade(rasterize(scene), scene, material, options)`: an `(H, W, 3)` linear image.
 
+    The same image up to rounding, computed from the face ids without the fragments:
+    per-face interpolation formulas (`_raster.face_interpolant`) replace the barycentrics.
+
     `options` and the shading keywords are as in `shade` (the older positional order
     `render(scene, material, shading, specular, interpolation, two_sided, cull_backfaces)`
     still works); `cull_backfaces` and `backend` (`"auto"`, `"compiled"` or `"jax"`) are passed
@@ -234,5 +289,4 @@ def render(
     static); calls with same-shaped scenes reuse one compilation.
     """
     opts = resolve_options(options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
-    fragments = rasterize(scene, backend=backend, cull_backfaces=cull_backfaces)
-    return shade(fragments, scene, material, opts)
+    return _shade_faces(_face_id(scene, backend, None, cull_backfaces), scene, material, opts)
