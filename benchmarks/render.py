@@ -69,6 +69,7 @@ def run(level: Level, rows: list[dict], notes: list[str]) -> str | None:
 
     from .gl import GLRenderer, GLUnavailable
 
+    visibility = {b: jax.jit(lambda s, b=b: rasterize(s, backend=b).face_id) for b in ("compiled", "jax")}
     # The floor: read the face ids once and write an (H, W, 3) float32 image once.
     floor = jax.jit(lambda face_id: jnp.where(jnp.broadcast_to((face_id >= 0)[..., None], (*face_id.shape, 3)),
                                               jnp.float32(0.5), jnp.float32(0)))
@@ -91,8 +92,9 @@ def run(level: Level, rows: list[dict], notes: list[str]) -> str | None:
             base = dict(bench="render", scene=name, faces=mesh.num_faces, size=size, pixels=size * size, dtype="float32")
             face_id = np.asarray(rasterize(scene).face_id)
             for backend in ("compiled", "jax"):
-                fn = lambda: rasterize(scene, backend=backend).face_id.block_until_ready()  # noqa: B023
-                rows.append(dict(base, method=METHOD[backend], shading="raster only", coverage=float(np.mean(face_id >= 0)),
+                # Visibility alone: under the outer jit XLA drops the fragments nobody reads.
+                fn = lambda: visibility[backend](scene).block_until_ready()  # noqa: B023
+                rows.append(dict(base, method=METHOD[backend], shading="visibility", coverage=float(np.mean(face_id >= 0)),
                                  **measure(fn, level.repeats, level.budget_s)))
             rows.append(dict(base, bench="backends", method="compiled vs jax",
                              mismatched_pixels=int(np.sum(face_id != np.asarray(rasterize(scene, backend="jax").face_id)))))

@@ -155,11 +155,11 @@ def _ratio_goal(label: str, cases, bound: float, rows) -> tuple[str, str, str]:
                 f"median {np.median([q for q, _, _ in cases]):.2f}x")
     if met == len(cases):
         return label, measured, "met"
-    raster = _one(rows, bench="render", method="diffphong", shading="raster only", scene=r["scene"], size=r["size"])
+    raster = _one(rows, bench="render", method="diffphong", shading="visibility", scene=r["scene"], size=r["size"])
     floor = _one(rows, bench="render", method="floor", scene=r["scene"], size=r["size"])
     why = f"not met: worst {worst / bound:.1f}x over the bound"
     if raster and floor:
-        why += (f"; there ours {_s(r['median_s'])} = raster {_s(raster['median_s'])} + shading "
+        why += (f"; there ours {_s(r['median_s'])} = visibility {_s(raster['median_s'])} + the rest "
                 f"{_s(r['median_s'] - raster['median_s'])}, vs GL {_s(gl['median_s'])} (image-write floor {_s(floor['median_s'])})")
     return label, measured, why
 
@@ -175,15 +175,15 @@ def _render_tables(rows) -> list[str]:
     if not render:
         return []
     shadings = [s for s in ("flat", "gouraud", "phong") if _sel(render, shading=s)]
-    header = ["scene", "triangles", "size", "floor", "ours: raster", "raster (jax path)"]
+    header = ["scene", "triangles", "size", "floor", "ours: visibility", "visibility (jax path)"]
     for sh in shadings:
         header += [f"ours {sh}", f"GL {sh}" + (" (GLSL)" if sh == "phong" else ""), "ratio"]
     header += ["gouraud (jax path)"]
     body = []
-    for r in _sel(render, method="diffphong", shading="raster only"):
+    for r in _sel(render, method="diffphong", shading="visibility"):
         key = dict(scene=r["scene"], size=r["size"])
         line = [r["scene"], f"{r['faces']:,}", f"{r['size']}²", _ms(_one(render, method="floor", **key)), _ms(r),
-                _ms(_one(render, method="diffphong (jax path)", shading="raster only", **key))]
+                _ms(_one(render, method="diffphong (jax path)", shading="visibility", **key))]
         for sh in shadings:
             o = _one(render, method="diffphong", shading=sh, **key)
             g = _one(render, method="opengl-llvmpipe", shading=sh, **key)
@@ -193,7 +193,7 @@ def _render_tables(rows) -> list[str]:
     out = ["## Render", "", "Times in ms: median (min–max) after a warm-up call; float32; 2 coloured point lights. "
            "Ours: `render`/`rasterize` with the default backend (the compiled C++ z-buffer on the CPU); "
            "jax path: `backend=\"jax\"` (the scatter z-buffer kept for GPU/TPU and for installs without a compiler). "
-           "Floor: reading the face ids and writing the (H, W, 3) float32 image once. "
+           "Visibility: the face ids alone (the z-buffer). Floor: reading the face ids and writing the (H, W, 3) float32 image once. "
            "Ratio = ours / OpenGL (llvmpipe; GL flat is GL_FLAT, the provoking vertex's colour, not our centroid model).", ""]
     out += _table(header, body)
     comp = [r["compile_s"] for r in render if r["method"].startswith("diffphong")]
@@ -315,7 +315,7 @@ def charts(rows, out: pathlib.Path) -> bool:
         size = max(r["size"] for r in render) if 512 not in {r["size"] for r in render} else 512
         fig, ax = plt.subplots(**kw)
         for method, style in (("diffphong", "-o"), ("opengl-llvmpipe", "--s")):
-            for i, shading in enumerate(("raster only", "flat", "gouraud", "phong")):
+            for i, shading in enumerate(("visibility", "flat", "gouraud", "phong")):
                 pts = sorted((r["faces"], r["median_s"]) for r in _sel(render, method=method, shading=shading, size=size))
                 if pts:
                     label = ("ours " if method == "diffphong" else "GL ") + shading
