@@ -1,9 +1,11 @@
 """`fit`: recover a Phong material from target images with an optimistix least-squares solve."""
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import partial
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -14,7 +16,7 @@ import diffphong as dp
 from diffphong._errors import check_option
 
 from ._linear import grid_start, solve_linear
-from ._model import MODELS, from_physical, get_model, predict, specular_sum, to_physical
+from ._model import MODELS, Model, from_physical, get_model, predict, specular_sum, to_physical
 from ._problem import FitError, Problem, build_problem
 from ._result import FitResult, diagnose
 
@@ -60,6 +62,55 @@ def _solver(cfg: _Config, atol, verbose):
     return optx.BFGS(**kw)
 
 
+class _StopAtBounds(optx.AbstractLeastSquaresSolver):
+    """A Gauss-Newton-family solver that also stops when the fit has settled in physical units.
+
+    optimistix tests convergence on the unconstrained `y`, but a parameter whose optimum is
+    its bound (rs = 0, h = 1) sits at `y = -inf`: `y` keeps moving by O(1) per step while
+    the parameter has long stopped mattering, and the solve runs to `max_steps`. This adds
+    one rule: after an accepted step, stop when every parameter either moved by less than
+    `atol + rtol |theta|` or is within `bound_tol` of its bound and still moving towards
+    it. `_solve` then puts such parameters exactly on the bound and checks the result.
+    """
+
+    inner: optx.AbstractLeastSquaresSolver
+    physical: Callable = eqx.field(static=True)
+    num_linear: int = eqx.field(static=True)
+    has_h: bool = eqx.field(static=True)
+    specular: tuple = eqx.field(static=True)  # indices of the rs coefficients
+    bound_tol: float
+    rtol: float
+    atol: float
+    norm: Callable = eqx.field(static=True, default=optx.max_norm)
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        return self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
+
+    def step(self, fn, y, args, options, state, tags):
+        y_new, new_state, aux = self.inner.step(fn, y, args, options, state, tags)
+        old, new = self.physical(y), self.physical(y_new)
+        n = self.num_linear
+        scale = jnp.max(new[:n])
+        at_bound = (new[:n] <= self.bound_tol * scale) & (new[:n] <= old[:n])
+        # Linear coefficients need only settle roughly: the finish solves them exactly (NNLS).
+        settled = jnp.abs(new[:n] - old[:n]) <= self.bound_tol * scale
+        if self.has_h:
+            h_at_bound = (new[-1] - 1 <= self.bound_tol) & (new[-1] <= old[-1])
+            # h has no effect once every specular coefficient is at 0.
+            no_effect = jnp.all(at_bound[jnp.asarray(self.specular)])
+            h_settled = jnp.abs(new[-1] - old[-1]) <= self.atol + self.rtol * new[-1]
+            at_bound = jnp.append(at_bound, h_at_bound)
+            settled = jnp.append(settled, h_settled | no_effect)
+        stop = jnp.any(y_new != y) & jnp.any(at_bound) & jnp.all(settled | at_bound)
+        return y_new, eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | stop), aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return self.inner.terminate(fn, y, args, options, state, tags)
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return self.inner.postprocess(fn, y, aux, args, options, state, tags, result)
+
+
 def _print_step(step, loss, theta, names):
     values = ", ".join(f"{n}={v:.6g}" for n, v in zip(names, np.asarray(theta)))
     print(f"step {int(step):4d}  loss {float(loss):.6e}  {values}", flush=True)
@@ -89,27 +140,76 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config):
         jax.debug.callback(partial(_print_step, names=model.names), step, loss, theta_of(y))
 
     solver = _solver(cfg, atol, verbose if cfg.verbose else False)
+    bound_tol = _bound_tol(target.dtype)
+    if cfg.solver != "bfgs":  # BFGS is a minimiser with its own state; its steps are not Gauss-Newton's
+        spec = tuple(i for i, name in enumerate(model.names) if name.startswith("rs"))
+        solver = _StopAtBounds(solver, theta_of, model.num_linear, model.has_h, spec, bound_tol, cfg.rtol, atol)
     options = {} if cfg.solver == "bfgs" else {"jac": "fwd"}
     if varpro and not model.has_h:
         y, result, steps = y0, jnp.asarray(0), jnp.asarray(0)
     else:
         sol = optx.least_squares(residual, solver, y0, options=options, max_steps=cfg.max_steps, throw=False)
         y, result, steps = sol.value, sol.result._value, sol.stats["num_steps"]
-    theta = theta_of(y)
 
     def physical_residual(th):
         return (sqrt_w * (predict(model, terms, th) - target)).reshape(-1)
 
+    def loss_of(th):
+        return 0.5 * jnp.sum(_robust(physical_residual(th), cfg.loss, scale) ** 2)
+
+    theta = _finish_at_bounds(theta_of(y), model, terms, target, weight, loss_of, bound_tol)
+
     jac = jax.jacfwd(physical_residual)(theta)
     r = physical_residual(theta)
-    loss = 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
+    loss = loss_of(theta)
+    rss_diffuse = jnp.zeros((), theta.dtype)
     if model.has_h:
+        # The best fit without a specular term (every rs = 0): the rs ~ 0 rule compares with it.
+        _, rss_diffuse = solve_linear(_without_specular(model), terms, target, weight, theta[-1])
         spec = specular_sum(terms, theta[-1])
         peak = jnp.max(jnp.where(weight > 0, spec, 0)) / jnp.maximum(jnp.max(jnp.where(weight > 0, terms.diffuse, 0)), 1e-300)
     else:
         peak = jnp.zeros((), theta.dtype)
     return dict(theta=theta, result=result, steps=steps, jtj=jac.T @ jac, grad=jac.T @ r, rss=jnp.sum(r * r),
-                loss=loss, peak=peak)
+                loss=loss, peak=peak, rss_diffuse=rss_diffuse)
+
+
+def _without_specular(model: Model) -> Model:
+    """`model` with every rs coefficient fixed at 0 (its NNLS then never uses the specular column)."""
+    names = tuple(n for n in model.linear_names if not n.startswith("rs"))
+    tie = tuple(-1 if row >= 6 else col for row, col in enumerate(model.tie))
+    return Model(name=model.name + "-without-specular", linear_names=names, tie=tie, has_h=False)
+
+
+def _bound_tol(dtype) -> float:
+    """How close to a bound (relative to the largest coefficient, or h - 1) counts as on it."""
+    # Loose on purpose: near a bound the softplus makes each step shrink the distance by only a
+    # few per cent (h - 1 from 1e-3 to 1e-5 takes ~100 steps), and the finish is exact anyway.
+    return 1e-3
+
+
+def _finish_at_bounds(theta, model, terms, target, weight, loss_of, bound_tol):
+    """Put parameters the solve left next to a bound exactly on it, when that lowers the loss.
+
+    The linear coefficients at a fixed h are an exact NNLS problem, so the candidates are
+    the NNLS solution at the solve's h (any coefficient near 0) and at h = 1 (h near 1); the
+    best of them and the solve's own answer is kept. `diagnose` then checks it is a minimum.
+    """
+    n = model.num_linear
+    h = theta[-1] if model.has_h else jnp.ones((), theta.dtype)
+    x, _ = solve_linear(model, terms, target, weight, h)
+    near_zero = jnp.any(theta[:n] <= bound_tol * jnp.max(theta[:n]))
+    best, best_loss = theta, loss_of(theta)
+    candidates = [(jnp.concatenate([x, theta[n:]]), near_zero)]
+    if model.has_h:
+        one = jnp.ones((), theta.dtype)
+        x1, _ = solve_linear(model, terms, target, weight, one)
+        candidates.append((jnp.concatenate([x1, one[None]]), h - 1 <= bound_tol))
+    for cand, eligible in candidates:
+        cand_loss = loss_of(cand)
+        take = eligible & jnp.all(jnp.isfinite(cand)) & (cand_loss < best_loss)
+        best, best_loss = jnp.where(take, cand, best), jnp.where(take, cand_loss, best_loss)
+    return best
 
 
 _COMPILED: dict = {}

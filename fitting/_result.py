@@ -21,6 +21,7 @@ from ._model import Model, predict
 
 NO_HIGHLIGHT = 1e-4  # peak specular / peak diffuse below this: no highlight in view
 MAX_VIF = 1e8
+Z95 = 1.959963984540054  # two-sided 95% normal quantile
 H_DIVERGED = 1e4  # beyond the documented range 1..1000: a solve that ran off, not an answer
 
 
@@ -145,26 +146,30 @@ class FitResult:
         return "\n".join(lines)
 
 
-def _unidentifiable(names, theta, jtj, rss, m, peak, model: Model) -> dict:
-    """Reasons, by parameter name, for those the data do not pin down."""
+def _unidentifiable(names, theta, jtj, rss, m, peak, model: Model, rss_diffuse=np.inf) -> tuple[dict, list[int]]:
+    """Reasons, by parameter name, for those the data do not pin down, and the parameters of
+    the one covariance that `diagnose` reports (and the rs ~ 0 rule reads).
+
+    The rs ~ 0 rule: h has no effect when every rs coefficient is 0; when each one's 95%
+    interval from that covariance (h included, as a nuisance) reaches 0; or when the specular
+    term lowers the RSS by less than BIC's price of its parameters (`(n_rs + 1) ln m` in units
+    of `s^2`), i.e. the image holds no evidence of a highlight: a noise-only "highlight" can
+    fit a few pixels with a large h and an rs whose interval misses 0. h then stays in the
+    covariance, so that the reported rs intervals are those the rule read; its own standard
+    error is reported infinite.
+    """
     reasons: dict = {}
     k = len(names)
     spec = [i for i, n in enumerate(names) if n.startswith("rs")]
     if model.has_h and peak < NO_HIGHLIGHT:
         for i in spec + [k - 1]:
             reasons[names[i]] = "no highlight in view"
+    if model.has_h and "h" not in reasons and np.all(theta[spec] <= 1e-9 * max(np.max(theta[:-1]), 1e-300)):
+        reasons["h"] = "rs ~ 0: h has no effect (rs = 0)"
     d = np.sqrt(np.maximum(np.diag(jtj), 0))
     for i in range(k):
         if names[i] not in reasons and d[i] <= 1e-12 * max(d.max(), 1e-300):
             reasons[names[i]] = "no effect on the image"
-    if model.has_h and "h" not in reasons:
-        rs = theta[spec]
-        cov = _covariance(jtj, rss, m, [i for i in range(k - 1) if names[i] not in reasons])
-        se = np.sqrt(np.maximum(np.diag(cov), 0)) if cov is not None else None
-        idx = [i for i in range(k - 1) if names[i] not in reasons]
-        rs_se = {i: se[idx.index(i)] for i in spec if i in idx} if se is not None else {}
-        if np.all(rs <= 1e-9 * max(np.max(theta[:-1]), 1e-300)) or all(theta[i] < 1.96 * rs_se.get(i, 0.0) for i in spec):
-            reasons["h"] = "rs ~ 0: h has no effect"
     while True:
         keep = [i for i in range(k) if names[i] not in reasons]
         if len(keep) < 2:
@@ -188,16 +193,31 @@ def _unidentifiable(names, theta, jtj, rss, m, peak, model: Model) -> dict:
         a, b = names[keep[worst]], names[keep[other]]
         reasons[a] = f"confounded with {b} (|correlation| {c[other]:.6f})"
         reasons[b] = f"confounded with {a} (|correlation| {c[other]:.6f})"
-    return reasons
+    keep = [i for i in range(k) if names[i] not in reasons]
+    if model.has_h and (k - 1) in keep and all(i in keep for i in spec):
+        cov = _covariance(jtj, rss, m, keep)
+        if cov is not None:
+            se = np.sqrt(np.maximum(np.diag(cov), 0))
+            s2 = rss / max(m - k, 1)
+            if all(theta[i] < Z95 * se[keep.index(i)] for i in spec):
+                reasons["h"] = "rs ~ 0: h has no effect (the 95% interval of rs includes 0)"
+            elif s2 > 0 and (rss_diffuse - rss) / s2 < (len(spec) + 1) * np.log(m):
+                reasons["h"] = (f"rs ~ 0: h has no effect (the specular term lowers the RSS by"
+                                f" {(rss_diffuse - rss) / s2:.3g} s^2, less than BIC's {(len(spec) + 1) * np.log(m):.3g})")
+    return reasons, keep
 
 
 def _covariance(jtj, rss, m, keep):
+    """`s^2 (J^T J)^-1` over `keep`, inverted with unit-normalised columns (a column can be tiny: h's when rs ~ 0)."""
     if not keep:
         return None
     sub = jtj[np.ix_(keep, keep)]
+    d = np.sqrt(np.diag(sub))
+    if not np.all(d > 0):
+        return None
     s2 = rss / max(m - len(keep), 1)
     try:
-        return s2 * np.linalg.inv(sub)
+        return s2 * np.linalg.inv(sub / np.outer(d, d)) / np.outer(d, d)
     except np.linalg.LinAlgError:
         return None
 
@@ -243,17 +263,18 @@ def _warnings(theta, model: Model, problem, rss: float, m: int) -> tuple[str, ..
     return ()
 
 
-def stationarity(out, model: Model, problem) -> str:
+def stationarity(out, model: Model, problem, ignore=()) -> str:
     """Why the solution is not a (KKT) minimum, or "" if it is.
 
     At a minimum of `0.5 |r|^2` the residual is orthogonal to every Jacobian column, except
     for a parameter held at its bound (a coefficient at 0, h at 1) by a gradient pointing out
     of the feasible set. Solvers can stall where this fails, most often at h = 1 or h huge,
     where the softplus flattens the loss. The test is scale-free: the cosine between the
-    residual and each column.
+    residual and each column. Parameters in `ignore` (those the image does not pin down, e.g.
+    h when rs ~ 0) are not tested: the loss along them is flat within the noise.
     """
     theta = np.asarray(out["theta"], np.float64)
-    if model.has_h and theta[-1] > H_DIVERGED:
+    if model.has_h and theta[-1] > H_DIVERGED and (len(theta) - 1) not in ignore:
         return (f"h diverged to {theta[-1]:.3g}: the specular term vanished from the model (a flat valley,"
                 " not a minimum); start closer (init=) or use several starts (starts=)")
     dtype = np.asarray(problem.target).dtype
@@ -276,6 +297,7 @@ def stationarity(out, model: Model, problem) -> str:
     step = np.linalg.lstsq(jtj / np.outer(safe, safe), g / safe, rcond=1e-10)[0] / safe
     size = np.maximum(np.abs(theta), 1e-3 * max(np.abs(theta[:n]).max(), 1e-300))
     bad = (cos > tol) & ~(lower & (g > 0)) & (np.abs(step) > step_tol * size)
+    bad &= ~np.isin(np.arange(len(theta)), list(ignore))
     if not bad.any():
         return ""
     i = int(np.argmax(np.where(bad, cos, -1)))
@@ -292,21 +314,27 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     rss, m = float(out["rss"]), problem.num_residuals
     finite = bool(np.all(np.isfinite(theta)))
     success = int(out["result"]) == 0 and finite
+    if finite:
+        reasons, cov_keep = _unidentifiable(names, theta, jtj, rss, m, float(out["peak"]), model,
+                                             float(out.get("rss_diffuse", np.inf)))
+    else:
+        reasons, cov_keep = {n: "fit failed" for n in names}, []
     if not finite:
         message = (message + "; " if message else "") + "the solve produced non-finite parameters"
     elif success:
-        stalled = stationarity(out, model, problem)
+        stalled = stationarity(out, model, problem, ignore=[i for i in range(k) if names[i] in reasons])
         success, message = not stalled, stalled or message
-    reasons = _unidentifiable(names, theta, jtj, rss, m, float(out["peak"]), model) if finite else {n: "fit failed" for n in names}
-    keep = [i for i in range(k) if names[i] not in reasons]
-    cov = _covariance(jtj, rss, m, keep)
+    cov = _covariance(jtj, rss, m, cov_keep)
+    keep = [i for i in cov_keep if names[i] not in reasons]
     stderr = np.full(k, np.inf)
     corr = np.full((k, k), np.nan)
     if cov is not None:
         se = np.sqrt(np.maximum(np.diag(cov), 0))
-        stderr[keep] = se
         with np.errstate(invalid="ignore", divide="ignore"):
-            corr[np.ix_(keep, keep)] = cov / np.outer(se, se)
+            c = cov / np.outer(se, se)
+        pos = [cov_keep.index(i) for i in keep]
+        stderr[keep] = se[pos]
+        corr[np.ix_(keep, keep)] = c[np.ix_(pos, pos)]
     np.fill_diagonal(corr, 1.0)
     d = np.sqrt(np.maximum(np.diag(jtj), 0))
     with np.errstate(invalid="ignore", divide="ignore"):
