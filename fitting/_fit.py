@@ -171,7 +171,8 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config):
     else:
         peak = jnp.zeros((), theta.dtype)
     return dict(theta=theta, result=result, steps=steps, jtj=jac.T @ jac, grad=jac.T @ r, rss=jnp.sum(r * r),
-                loss=loss, peak=peak, rss_diffuse=rss_diffuse)
+                loss=loss, peak=peak, rss_diffuse=rss_diffuse,
+                fitted=predict(model, terms, theta))
 
 
 def _without_specular(model: Model) -> Model:

@@ -10,14 +10,14 @@ without it rather than through a pseudo-inverse.
 """
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
-import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
 
-from ._model import Model, predict
+from ._model import Model
+from ._verdict import misfit_message, verdict
 
 NO_HIGHLIGHT = 1e-4  # peak specular / peak diffuse below this: no highlight in view
 MAX_VIF = 1e8
@@ -36,10 +36,14 @@ class FitResult:
     `condition_number` (of the column-normalised Jacobian), `identifiable` (name -> bool),
     `reasons` (name -> why not), `masked_saturated`, `masked_nonfinite` (pixel counts),
     `model`, `solver`, `options`, `compile_seconds`, `run_seconds`, `setup_seconds`.
+    Goodness of fit (`fitting._verdict`): `explained` (False: the model does not explain the
+    target, and `success` is False; None: too few pixels to judge), `noise_sigma` (the noise
+    estimated from the target), `noise_ratio` (rmse / noise_sigma), `structure` (about 1 when
+    the residuals are the noise), `outliers`.
     `images()` and `residual_images()` give the fitted and residual images per target.
     """
 
-    material: dp.Material
+    material: dp.Material | None
     params: dict
     stderr: dict
     success: bool
@@ -60,12 +64,19 @@ class FitResult:
     compile_seconds: float
     run_seconds: float
     setup_seconds: float
-    _model: Model = field(repr=False, compare=False)
-    _problem: object = field(repr=False, compare=False)
     starts: int = 1
     starts_agreed: int = 1
     candidates: tuple = ()  # model selection: one dict per candidate (see fitting._select)
     warnings: tuple = ()
+    explained: bool | None = None
+    noise_sigma: float = float("nan")
+    noise_ratio: float = float("nan")
+    structure: float = float("nan")
+    outliers: int = 0
+    # For images(): the targets, their counted pixels and the fitted values there. Not the
+    # problem's terms: a result that comes back from a worker carries no more than this.
+    _views: tuple = field(default=(), repr=False, compare=False)
+    _fitted: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -73,52 +84,38 @@ class FitResult:
 
     def images(self) -> list[np.ndarray]:
         """The fitted model image `(H, W, 3)` of each target (0 outside the fitted pixels)."""
-        theta = jnp.asarray([self.params[n] for n in self.names], self._problem.target.dtype)
-        rows = np.asarray(predict(self._model, self._problem.terms, theta))
+        if self._fitted is None:
+            raise ValueError("this result has no fitted image (the fit did not run)")
         out, start = [], 0
-        for v in self._problem.views:
-            img = np.zeros(v.target.shape, rows.dtype).reshape(-1, 3)
-            img[v.pixels] = rows[start : start + v.pixels.size]
+        for v in self._views:
+            img = np.zeros(v.target.shape, self._fitted.dtype).reshape(-1, 3)
+            img[v.pixels] = self._fitted[start : start + v.pixels.size]
             start += v.pixels.size
             out.append(img.reshape(v.target.shape))
         return out
 
     def residual_images(self) -> list[np.ndarray]:
         """`fitted - target` per target, NaN where a pixel did not count."""
-        out = []
-        for img, v in zip(self.images(), self._problem.views):
-            res = np.full(v.target.shape, np.nan).reshape(-1, 3)
-            w = v.weight > 0
-            res[v.pixels] = np.where(w, img.reshape(-1, 3)[v.pixels] - v.target.reshape(-1, 3)[v.pixels], np.nan)
-            out.append(res.reshape(v.target.shape))
-        return out
+        return _residual_images(self._fitted, self._views)
 
     def to_dict(self) -> dict:
-        """Plain JSON-able values (infinities and NaN as None)."""
+        """Plain JSON-able values (infinities and NaN as None): every public field, and `names`."""
 
         def clean(x):
+            if isinstance(x, dp.Material):
+                return clean(x.to_dict())
             if isinstance(x, dict):
                 return {k: clean(v) for k, v in x.items()}
             if isinstance(x, (list, tuple, np.ndarray)):
                 return [clean(v) for v in np.asarray(x, dtype=object).tolist()] if np.ndim(x) else clean(np.asarray(x).item())
             if isinstance(x, (float, np.floating)):
                 return float(x) if np.isfinite(x) else None
-            if isinstance(x, np.integer):
-                return int(x)
+            if isinstance(x, (np.integer, np.bool_)):
+                return x.item()
             return x
 
-        return clean(
-            dict(
-                material=self.material.to_dict(), params=self.params, stderr=self.stderr, success=self.success,
-                message=self.message, num_steps=self.num_steps, loss=self.loss, rmse=self.rmse,
-                num_residuals=self.num_residuals, correlation=self.correlation, names=list(self.names),
-                condition_number=self.condition_number, identifiable=self.identifiable, reasons=self.reasons,
-                masked_saturated=self.masked_saturated, masked_nonfinite=self.masked_nonfinite, model=self.model,
-                solver=self.solver, options=self.options, compile_seconds=self.compile_seconds,
-                run_seconds=self.run_seconds, setup_seconds=self.setup_seconds, starts=self.starts,
-                starts_agreed=self.starts_agreed, candidates=list(self.candidates), warnings=list(self.warnings),
-            )
-        )
+        out = {f.name: getattr(self, f.name) for f in fields(self) if not f.name.startswith("_")}
+        return clean({**out, "names": list(self.names)})
 
     def to_json(self, indent: int = 2) -> str:
         return json.dumps(self.to_dict(), indent=indent)
@@ -132,6 +129,9 @@ class FitResult:
             err = self.stderr[n]
             e = f"+/- {err:.3g}" if np.isfinite(err) else "not identifiable: " + self.reasons.get(n, "")
             lines.append(f"  {n:>6} = {self.params[n]:.6g}  {e}")
+        if np.isfinite(self.structure):
+            lines.append(f"  residuals: structure {self.structure:.3g} (about 1 for noise), rmse"
+                         f" {self.noise_ratio:.3g} x the noise {self.noise_sigma:.3g} estimated from the target")
         if self.starts > 1:
             lines.append(f"  {self.starts_agreed} of {self.starts} starts reached this solution")
         if self.candidates:
@@ -140,10 +140,24 @@ class FitResult:
                 mark = " <- chosen" if c["chosen"] else ("" if c["success"] else " (fit failed: not eligible)")
                 lines.append(f"  {c['label']:>36} {c['k']:3d} {c['rss']:11.4e} {c['bic']:12.2f}{mark}")
         for w in self.warnings:
-            lines.append(f"  warning: {w}")
+            if w != self.message:
+                lines.append(f"  warning: {w}")
         if self.masked_saturated or self.masked_nonfinite:
             lines.append(f"  masked: {self.masked_saturated} saturated, {self.masked_nonfinite} non-finite pixel(s)")
         return "\n".join(lines)
+
+
+def _residual_images(fitted, views) -> list[np.ndarray]:
+    """`fitted - target` `(H, W, 3)` per view from the fitted rows, NaN where a value does not count."""
+    out, start = [], 0
+    for v in views:
+        res = np.full(v.target.shape, np.nan).reshape(-1, 3)
+        n = v.pixels.size
+        r = fitted[start : start + n] - v.target.reshape(-1, 3)[v.pixels]
+        res[v.pixels] = np.where(v.weight > 0, r, np.nan)
+        start += n
+        out.append(res.reshape(v.target.shape))
+    return out
 
 
 def _unidentifiable(names, theta, jtj, rss, m, peak, model: Model, rss_diffuse=np.inf) -> tuple[dict, list[int]]:
@@ -220,47 +234,6 @@ def _covariance(jtj, rss, m, keep):
         return s2 * np.linalg.inv(sub / np.outer(d, d)) / np.outer(d, d)
     except np.linalg.LinAlgError:
         return None
-
-
-def _residual_correlation(rows: np.ndarray, problem) -> float:
-    """Lag-1 autocorrelation of the residuals between horizontal neighbours, over all views.
-
-    Independent noise gives about 0; a model that cannot explain the image (Gouraud where the
-    highlight falls between vertices, the wrong specular form) leaves smooth, correlated
-    residuals near 1.
-    """
-    num = den = 0.0
-    start = 0
-    for v in problem.views:
-        h, w = v.target.shape[:2]
-        res = np.full((h * w, 3), np.nan)
-        n = v.pixels.size
-        r = rows[start : start + n] * problem.scale - v.target.reshape(-1, 3)[v.pixels]
-        res[v.pixels] = np.where(v.weight > 0, r, np.nan)
-        start += n
-        res = res.reshape(h, w, 3)
-        a, b = res[:, :-1], res[:, 1:]
-        both = np.isfinite(a) & np.isfinite(b)
-        num += float(np.sum(np.where(both, a * b, 0)))
-        den += 0.5 * float(np.sum(np.where(both, a * a + b * b, 0)))
-    return num / den if den > 0 else 0.0
-
-
-def _warnings(theta, model: Model, problem, rss: float, m: int) -> tuple[str, ...]:
-    scale = float(np.max(np.abs(np.asarray(problem.target))))
-    rmse = np.sqrt(rss / max(m, 1))
-    if not rmse > 1e-9 * scale:
-        return ()
-    rows = np.asarray(predict(model, problem.terms, jnp.asarray(theta, problem.target.dtype)), np.float64)
-    rho = _residual_correlation(rows, problem)
-    if rho > 0.5:
-        return (
-            f"the residuals are spatially correlated (lag-1 autocorrelation {rho:.2f}): the model does not"
-            " explain the image, so the model error, not the noise, dominates the parameters' error;"
-            " check the shading mode (gouraud vs phong: try shading='auto'), the specular form"
-            " (specular='auto') and the geometry",
-        )
-    return ()
 
 
 def stationarity(out, model: Model, problem, ignore=()) -> str:
@@ -340,7 +313,18 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     with np.errstate(invalid="ignore", divide="ignore"):
         sv = np.linalg.svd(jtj / np.outer(d, d), compute_uv=False) if np.all(d > 0) and finite else np.array([1.0, 0.0])
     cond = float(np.sqrt(sv[0] / sv[-1])) if sv[-1] > 0 else float("inf")
-    warnings = _warnings(theta, model, problem, rss, m) if finite else ()
+    fitted, stats = None, {}
+    if finite:
+        rows = np.asarray(out["fitted"], np.float64)
+        fitted = rows[: sum(v.pixels.size for v in problem.views)] * problem.scale
+        stats = verdict(_residual_images(fitted, problem.views),
+                        peak=problem.scale * float(np.max(np.abs(np.asarray(problem.target)))),
+                        eps=float(np.finfo(np.asarray(problem.target).dtype).eps), robust=cfg.get("loss", "l2") != "l2")
+    warnings: tuple = ()
+    if stats.get("explained") is False:
+        warnings = (misfit_message(stats, cfg["model"], cfg),)
+        if success:
+            success, message = False, warnings[0]
     # Everything above is in the units of the solve (target / scale): scale back.
     n = model.num_linear
     unit = np.concatenate([np.full(n, problem.scale), np.ones(k - n)])
@@ -372,9 +356,10 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         compile_seconds=compile_seconds,
         run_seconds=run_seconds,
         setup_seconds=setup_seconds,
-        _model=model,
-        _problem=problem,
         warnings=warnings,
+        **{k: v for k, v in stats.items()},
+        _views=tuple(replace(v, scene=None) for v in problem.views),
+        _fitted=fitted,
     )
 
 
@@ -385,6 +370,6 @@ def failure(message: str, options: dict) -> FitResult:
         rmse=float("nan"), num_residuals=0, correlation=np.zeros((0, 0)), condition_number=float("nan"),
         identifiable={}, reasons={}, masked_saturated=0, masked_nonfinite=0, model=str(options.get("model", "gray")),
         solver=str(options.get("solver", "lm")), options={}, compile_seconds=0.0, run_seconds=0.0,
-        setup_seconds=0.0, _model=None, _problem=None,
+        setup_seconds=0.0,
     )
 

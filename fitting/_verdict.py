@@ -1,0 +1,124 @@
+"""Does the model explain the target? Residuals against the noise the target itself shows.
+
+**Noise.** `sigma` is estimated from the pixels themselves (Immerkaer 1996), not from the
+fit's RSS: the response of the 3x3 mask `N = [1 -2 1]^T [1 -2 1]` at every pixel whose 3x3
+neighbourhood counts. `N` cancels every image that is at most linear in the row or in the
+column direction (smooth shading, smooth model error), while white noise of deviation sigma
+gives a response of deviation `6 sigma`; the median absolute response, robust to the few
+pixels at highlights and edges, gives `sigma = 1.4826 median|N * x| / 6`. It is applied to
+the target less the fitted image: a sphere's own curvature at its rim reads through `N` as
+noise of ~3e-4 of the peak at 40x40 pixels, the residual's does not, and `N` removes the smooth
+error a wrong model leaves, so sigma is the target's noise either way. Signal left in the
+response can only raise sigma, which makes the verdict more lenient, never harsher.
+
+**Structure.** A model that does not explain the image leaves smooth residuals; noise leaves
+independent ones. Averaging the residuals over each pixel's counted 3x3 neighbourhood keeps
+the first and divides the variance of the second by the number averaged, `n_j`, so
+
+    structure = mean_j( n_j mean_{3x3}(e)_j^2 ) / sigma^2
+
+is about 1 when the residuals are the noise, and `1 + 9 b^2 / sigma^2` for a smooth bias `b`.
+`noise_ratio = rmse / sigma` (about 1 when the residuals are the noise) is reported beside it.
+
+**Verdict.** The model does not explain the target when `structure > STRUCTURE_MAX` (= 2: on
+the catalog at 0.1-5% noise it never exceeded 1.06, its spread under noise being about
+`3 / sqrt(m)` for `m` values; a smooth error of a third of the noise over the whole image
+reaches it, a local one (a highlight's wrong shape) must be larger). `sigma` is floored at rounding level
+(`ROUNDING` ulps of the target's peak), so an exact fit in float32 is not flagged for its
+rounding. With a robust loss, residuals beyond `OUTLIER` sigma are left out (the loss already
+treats them as outliers) and counted. Calibrated by `benchmarks/verdict_calibration.py`.
+
+**Limits.** The noise must be roughly independent between neighbouring pixels: demosaiced,
+compressed or blurred photographs have correlated noise, which reads as structure. Fewer than
+`MIN_PIXELS` usable neighbourhoods: no verdict (`structure` is NaN, nothing is flagged).
+"""
+
+import numpy as np
+
+STRUCTURE_MAX = 2.0
+ROUNDING = 64
+OUTLIER = 5.0
+MIN_PIXELS = 50
+_MASK = np.outer([1.0, -2.0, 1.0], [1.0, -2.0, 1.0])
+
+
+def _box(a: np.ndarray):
+    """3x3 sums of `a` (H, W, C) with zeros outside: `(H, W, C)`."""
+    p = np.pad(a, ((1, 1), (1, 1), (0, 0)))
+    h, w = a.shape[:2]
+    return sum(p[i : i + h, j : j + w] for i in range(3) for j in range(3))
+
+
+def noise_sigma(images: list[np.ndarray], counted: list[np.ndarray]) -> tuple[float, int]:
+    """Robust noise deviation of images, and how many mask responses it used.
+
+    **Arguments:** `images`: `(H, W, 3)`; `counted`: `(H, W, 3)` bool, the values that count. **Returns:** `(sigma, n)`; sigma is NaN when `n == 0`.
+    """
+    responses = []
+    for img, ok in zip(images, counted):
+        x = np.where(ok, img, 0.0).astype(np.float64)
+        p = np.pad(x, ((1, 1), (1, 1), (0, 0)))
+        h, w = x.shape[:2]
+        r = sum(_MASK[i, j] * p[i : i + h, j : j + w] for i in range(3) for j in range(3))
+        full = _box(ok.astype(np.float64)) == 9
+        responses.append(r[full])
+    r = np.concatenate(responses) if responses else np.zeros(0)
+    if r.size == 0:
+        return float("nan"), 0
+    return 1.4826 * float(np.median(np.abs(r))) / 6.0, int(r.size)
+
+
+def structure(residuals: list[np.ndarray], sigma: float, outlier: float | None) -> tuple[float, int]:
+    """`mean(n_j box_mean(e)_j^2) / sigma^2` over counted values, and the outliers left out.
+
+    **Arguments:** `residuals`: `(H, W, 3)`, NaN where a value does not count; `outlier`:
+    leave out residuals beyond `outlier * sigma` (None: keep all).
+    """
+    num, count, dropped = 0.0, 0, 0
+    for e in residuals:
+        ok = np.isfinite(e)
+        if outlier is not None:
+            far = ok & (np.abs(np.where(ok, e, 0)) > outlier * sigma)
+            dropped += int(far.sum())
+            ok &= ~far
+        x = np.where(ok, e, 0.0)
+        n = _box(ok.astype(np.float64))
+        s = _box(x)
+        num += float(np.sum(np.where(ok, s * s / np.maximum(n, 1), 0)))
+        count += int(ok.sum())
+    return (num / count / sigma**2 if count else float("nan")), dropped
+
+
+def verdict(residuals, *, peak: float, eps: float, robust: bool) -> dict:
+    """The goodness-of-fit statistics and whether the model explains the target.
+
+    **Returns:** a dict: `noise_sigma` (from the target, floored at rounding), `noise_ratio`
+    (rmse / noise_sigma), `structure`, `outliers` (left out, robust losses only),
+    `explained` (True, False, or None when there are too few pixels to judge).
+    """
+    sigma, n = noise_sigma(residuals, [np.isfinite(e) for e in residuals])
+    floor = ROUNDING * eps * peak
+    if n < MIN_PIXELS or not np.isfinite(sigma):
+        return dict(noise_sigma=float("nan"), noise_ratio=float("nan"), structure=float("nan"), outliers=0,
+                    explained=None)
+    sigma = max(sigma, floor)
+    values = np.concatenate([e[np.isfinite(e)] for e in residuals])
+    rmse = float(np.sqrt(np.mean(values**2))) if values.size else float("nan")
+    stat, dropped = structure(residuals, sigma, OUTLIER if robust else None)
+    return dict(noise_sigma=sigma, noise_ratio=rmse / sigma, structure=stat, outliers=dropped,
+                explained=bool(stat <= STRUCTURE_MAX))
+
+
+def misfit_message(stats: dict, model: str, options: dict) -> str:
+    """What to say, and what to try, when the model does not explain the target."""
+    tries = []
+    if model != "rgb":
+        tries.append("model='auto' (coloured highlights or materials need model='rgb')")
+    if options.get("shading") != "auto":
+        tries.append("shading='auto' (a Gouraud-shaded target needs shading='gouraud')")
+    if options.get("specular") != "auto":
+        tries.append("specular='auto' (Phong vs Blinn highlights)")
+    tries.append("check the scene: camera, lights, mesh and ambient must be those of the target")
+    return (f"the model does not explain the target: its residuals are spatially structured"
+            f" (structure {stats['structure']:.3g} > {STRUCTURE_MAX:g}; rmse {stats['noise_ratio']:.3g} x the noise"
+            f" {stats['noise_sigma']:.3g} estimated from the target); try " + "; ".join(tries))
