@@ -247,7 +247,7 @@ def fit(
     specular: str = "phong",
     interpolation: str = "perspective",
     two_sided: bool = False,
-    model: str = "gray",
+    model: str = "auto",
     solver: str = "lm",
     init=None,
     mask=None,
@@ -278,8 +278,9 @@ def fit(
       files are decoded to linear and their pixels at the top code value are masked).
     - `scenes`: one `diffphong.Scene`, or one per target (views/lightings fitted jointly).
     - `shading`, `specular`, `interpolation`, `two_sided`: as `diffphong.shade`.
-    - `model`: `"gray"` (ra, rd, rs, h), `"rgb"` (RGB ra, rd, rs; h), `"diffuse"`
-      (ra, rd) or `"rgb-white-specular"` (RGB ra, rd; scalar rs, h).
+    - `model`: `"auto"` (the default: the ladder below, chosen by BIC; about four times
+      the cost of one model), `"gray"` (ra, rd, rs, h), `"rgb"` (RGB ra, rd, rs; h),
+      `"diffuse"` (ra, rd) or `"rgb-white-specular"` (RGB ra, rd; scalar rs, h).
     - `solver`: `"lm"`, `"dogleg"`, `"gauss-newton"`, `"bfgs"` or `"varpro"` (variable
       projection: exact NNLS for the linear coefficients, LM on h alone).
     - `init`: a `diffphong.Material` (or dict) to start from; default: the NNLS solution
@@ -297,7 +298,9 @@ def fit(
       the starts reached it.
 
     `model="auto"` (and `shading="auto"`, `specular="auto"`) chooses by BIC among the
-    candidates, see `fitting._select`.
+    candidates, see `fitting._select`. A fit whose residuals the model does not explain
+    (spatially structured beyond the noise estimated from the target: `fitting._verdict`)
+    returns `success=False`, `explained=False` and a message naming what to try.
 
     **Returns:** a `FitResult`.
     """
@@ -399,7 +402,7 @@ def fit_problem(
     result = diagnose(
         out, mdl, problem, cfg=dict(model=mdl.name, solver=solver, loss=loss, **(labels or {})),
         compile_seconds=compile_seconds, run_seconds=run_seconds, setup_seconds=setup_seconds,
-        message=_message(int(out["result"])),
+        message=_message(int(out["result"])), rtol=float(rtol),
     )
     result = replace(result, starts=starts, starts_agreed=agreed)
     if throw and not result.success:

@@ -153,7 +153,8 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
     # that targets of any magnitude (1e-100 or 1e150) meet the same well-scaled problem; the
     # linear coefficients scale back exactly.
     scale = float(2.0 ** np.round(np.log2(np.max(np.abs(used)))))
-    values = values / scale
+    # Values that do not count (a NaN/Inf channel beside finite ones) are zeroed, not scaled.
+    values = np.where(wcat > 0, values, 0) / scale
     n = int(wcat.shape[0])
     rows = _bucket(n)
     pad = ((0, rows - n), (0, 0))

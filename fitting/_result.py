@@ -279,7 +279,7 @@ def stationarity(out, model: Model, problem, ignore=()) -> str:
             f" (cosine {cos[i]:.2g} between residual and its Jacobian column); try another start (init= or starts=)")
 
 
-def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, setup_seconds, message) -> FitResult:
+def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, setup_seconds, message, rtol=0.0) -> FitResult:
     names = model.names
     k = len(names)
     theta = np.asarray(out["theta"], np.float64)
@@ -319,7 +319,7 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         fitted = rows[: sum(v.pixels.size for v in problem.views)] * problem.scale
         stats = verdict(_residual_images(fitted, problem.views),
                         peak=problem.scale * float(np.max(np.abs(np.asarray(problem.target)))),
-                        eps=float(np.finfo(np.asarray(problem.target).dtype).eps), robust=cfg.get("loss", "l2") != "l2")
+                        eps=max(float(np.finfo(np.asarray(problem.target).dtype).eps), rtol), robust=cfg.get("loss", "l2") != "l2")
     warnings: tuple = ()
     if stats.get("explained") is False:
         warnings = (misfit_message(stats, cfg["model"], cfg),)

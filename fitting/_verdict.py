@@ -23,10 +23,11 @@ is about 1 when the residuals are the noise, and `1 + 9 b^2 / sigma^2` for a smo
 **Verdict.** The model does not explain the target when `structure > STRUCTURE_MAX` (= 2: on
 the catalog at 0.1-5% noise it never exceeded 1.06, its spread under noise being about
 `3 / sqrt(m)` for `m` values; a smooth error of a third of the noise over the whole image
-reaches it, a local one (a highlight's wrong shape) must be larger). `sigma` is floored at rounding level
-(`ROUNDING` ulps of the target's peak), so an exact fit in float32 is not flagged for its
-rounding. With a robust loss, residuals beyond `OUTLIER` sigma are left out (the loss already
-treats them as outliers) and counted. Calibrated by `benchmarks/verdict_calibration.py`.
+reaches it, a local one (a highlight's wrong shape) must be larger). `sigma` is floored at
+rounding level (`ROUNDING` ulps of the target's peak, or the solver's `rtol` of it if
+larger), so an exact fit is not flagged for its rounding, nor for stopping within the
+solver's tolerance. With a robust loss, residuals beyond `OUTLIER` sigma are left out (the
+loss already treats them as outliers) and counted. Calibrated by `benchmarks/verdict_calibration.py`.
 
 **Limits.** The noise must be roughly independent between neighbouring pixels: demosaiced,
 compressed or blurred photographs have correlated noise, which reads as structure. Fewer than
@@ -96,8 +97,10 @@ def verdict(residuals, *, peak: float, eps: float, robust: bool) -> dict:
     (rmse / noise_sigma), `structure`, `outliers` (left out, robust losses only),
     `explained` (True, False, or None when there are too few pixels to judge).
     """
+    # In units of the peak: targets of 1e150 must not overflow the squares.
+    residuals = [e / peak for e in residuals]
     sigma, n = noise_sigma(residuals, [np.isfinite(e) for e in residuals])
-    floor = ROUNDING * eps * peak
+    floor = ROUNDING * eps
     if n < MIN_PIXELS or not np.isfinite(sigma):
         return dict(noise_sigma=float("nan"), noise_ratio=float("nan"), structure=float("nan"), outliers=0,
                     explained=None)
@@ -105,7 +108,7 @@ def verdict(residuals, *, peak: float, eps: float, robust: bool) -> dict:
     values = np.concatenate([e[np.isfinite(e)] for e in residuals])
     rmse = float(np.sqrt(np.mean(values**2))) if values.size else float("nan")
     stat, dropped = structure(residuals, sigma, OUTLIER if robust else None)
-    return dict(noise_sigma=sigma, noise_ratio=rmse / sigma, structure=stat, outliers=dropped,
+    return dict(noise_sigma=sigma * peak, noise_ratio=rmse / sigma, structure=stat, outliers=dropped,
                 explained=bool(stat <= STRUCTURE_MAX))
 
 

@@ -76,7 +76,7 @@ def test_bad_image(corpus, good, tmp_path, capfd, bad):
     assert_names(str(info.value), bad)
     for target in (str(path), path):
         with pytest.raises(dp.ImageError) as info:
-            fitting.fit(target, good.scene)
+            fitting.fit(target, good.scene, model="gray")
         assert_names(str(info.value), bad)
 
     out = tmp_path / "fit.json"
@@ -130,7 +130,7 @@ def test_odd_images_are_read_as_rgb_and_fitted(corpus, good, odd):
     else:
         np.testing.assert_allclose(info.image[..., 0], gray, rtol=1e-3 if info.bits == 16 else 1e-6)
 
-    result = fitting.fit(str(corpus / odd.name), good.scene)
+    result = fitting.fit(str(corpus / odd.name), good.scene, model="gray")
     assert result.success, result.message
     rtol = 1e-5 if info.bits == 32 else 1e-2  # float32 EXR, or 8/16-bit codes and half floats
     for name, value in TRUTH.items():

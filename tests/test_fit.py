@@ -34,9 +34,9 @@ PAIRS = [(c, s) for c in CATALOG for s in ("lm", "varpro")] + [
 def test_noise_free_recovery_from_the_default_start(case, solver):
     scene, truth, target = _problem(case)
     r = fitting.fit(target, scene, shading=case.shading, specular=case.specular, model=case.model, solver=solver)
-    assert r.success, r.message
+    assert r.success and r.explained, r.message
     errors = relative_errors(r.params, case_truth(case))
-    assert max(errors.values()) <= 1e-6, errors
+    assert max(errors.values()) <= 1e-10, errors
 
 
 @pytest.mark.parametrize("shading", dp.SHADINGS)
@@ -72,18 +72,29 @@ def test_one_percent_noise_truth_within_three_stderr(model):
     assert r.rmse == pytest.approx(sigma, rel=0.1)
 
 
-def test_intervals_are_calibrated_over_fifty_trials():
-    scene, truth, target = _problem(SPHERE)
+def _calibrated(z: np.ndarray) -> bool:
+    """Two-sided check of 95% intervals from the z-scores `(estimate - truth) / stderr`.
+
+    Coverage within [0.93, 0.97] and the rms z-score within [0.9, 1.1]: with 800 z-scores
+    the first's spread is ~0.008 and the second's ~0.025, and standard errors scaled by 0.8
+    (coverage 0.88, rms z 1.25) or 1.25 (0.99, 0.8) fail both.
+    """
+    coverage = float(np.mean(np.abs(z) <= 1.959964))
+    rms = float(np.sqrt(np.mean(z**2)))
+    return 0.93 <= coverage <= 0.97 and 0.9 <= rms <= 1.1
+
+
+def test_intervals_are_calibrated_over_two_hundred_fits():
+    case = Case("sphere.obj", "phong", "phong", "gray", "two-coloured", size=24)
+    scene, truth, target = _problem(case)
     sigma = 0.01 * float(np.max(target))
     t = get_model("gray").theta_from_material(truth)
-    hits, total = 0, 0
-    for seed in range(50):
-        r = fitting.fit(_noisy(target, sigma, 100 + seed), scene)
-        assert r.success
-        for name, value in zip(r.names, t):
-            hits += abs(r.params[name] - value) <= 1.96 * r.stderr[name]
-            total += 1
-    assert hits / total >= 0.85, hits / total
+    results = fitting.fit_many([(_noisy(target, sigma, 1000 + seed), scene) for seed in range(200)], model="gray")
+    assert all(r.success and all(r.identifiable.values()) for r in results)
+    z = np.array([[(r.params[n] - v) / r.stderr[n] for n, v in zip(r.names, t)] for r in results]).ravel()
+    assert _calibrated(z), (np.mean(np.abs(z) <= 1.959964), np.sqrt(np.mean(z**2)))
+    # The check has teeth: the same fits with standard errors 20% too small or 25% too large fail it.
+    assert not _calibrated(z / 0.8) and not _calibrated(z / 1.25)
 
 
 def _plane_scene(eye, size=40):
@@ -107,11 +118,11 @@ def test_joint_views_pin_down_what_one_view_cannot():
     side = _plane_scene((0.0, -3.0, 0.6))  # grazing: the mirror direction misses this camera
     top = _plane_scene((0.3, 0.4, 3.0))  # this one sees the highlight
     t_side, t_top = dp.render(side, truth), dp.render(top, truth)
-    alone = fitting.fit(t_side, side)
+    alone = fitting.fit(t_side, side, model="gray")
     assert not alone.identifiable["h"] and "highlight" in alone.reasons["h"]
     assert not alone.identifiable["rs"]
     assert alone.stderr["h"] == np.inf
-    joint = fitting.fit([t_side, t_top], [side, top])
+    joint = fitting.fit([t_side, t_top], [side, top], model="gray")
     assert joint.success and all(joint.identifiable.values())
     errors = relative_errors(joint.params, dict(ra=0.3, rd=0.5, rs=0.6, h=30.0))
     assert max(errors.values()) <= 1e-6, errors
@@ -119,12 +130,28 @@ def test_joint_views_pin_down_what_one_view_cannot():
 
 def test_rs_zero_flags_h_not_identifiable():
     scene, _, _ = _problem(SPHERE)
-    target = dp.render(scene, dp.Material(0.3, 0.6, 0.0, 20.0))
-    r = fitting.fit(_noisy(target, 0.002, 3), scene)
-    assert not r.identifiable["h"]
-    assert r.reasons["h"].startswith("rs ~ 0")
-    assert r.stderr["h"] == np.inf
-    assert r.params["rs"] - 1.96 * r.stderr["rs"] <= 0  # rs's interval includes 0
+    target = np.asarray(dp.render(scene, dp.Material(0.3, 0.6, 0.0, 20.0)))
+    results = fitting.fit_many([(_noisy(target, 0.01 * target.max(), s), scene) for s in range(30)], model="gray")
+    for r in results:
+        assert r.success and r.explained, r.message
+        assert not r.identifiable["h"] and r.reasons["h"].startswith("rs ~ 0: h has no effect (")
+        assert r.stderr["h"] == np.inf
+        assert r.num_steps < 256  # a finite stopping rule: no wandering in h until max_steps
+        assert 1 <= r.params["h"] <= 1e4
+        # One covariance: the rule read the reported intervals (or rs sits exactly at 0).
+        assert r.params["rs"] - 1.96 * r.stderr["rs"] <= 0 or "BIC" in r.reasons["h"] or r.params["rs"] == 0
+        assert max(abs(r.params["ra"] - 0.3) / 0.3, abs(r.params["rd"] - 0.6) / 0.6) < 0.05
+    reasons = {r.reasons["h"].split("(")[1].split()[0] for r in results}
+    assert len(reasons) >= 2, reasons  # more than one branch of the rule was exercised
+
+
+def test_truth_at_the_bound_h_1_is_recovered():
+    scene, _, _ = _problem(SPHERE)
+    truth = dict(ra=0.3, rd=0.6, rs=0.4, h=1.0)
+    r = fitting.fit(np.asarray(dp.render(scene, dp.Material(**truth))), scene, model="gray")
+    assert r.success and r.explained, r.message
+    assert max(relative_errors(r.params, truth).values()) <= 1e-6
+    assert r.num_steps < 256
 
 
 def test_confounded_ambient_and_diffuse_are_flagged():
@@ -148,7 +175,7 @@ def test_saturated_ldr_target_is_recovered_with_the_automatic_mask(tmp_path):
     target = np.asarray(dp.render(bright, truth))
     assert target.max() > 1.0
     path = dp.write_image(tmp_path / "target.png", target, bits=16)
-    r = fitting.fit(path, bright)
+    r = fitting.fit(path, bright, model="gray")
     assert r.masked_saturated > 0
     assert r.success
     errors = relative_errors(r.params, dict(ra=0.3, rd=0.7, rs=0.8, h=20.0))
@@ -162,7 +189,7 @@ def test_nonfinite_target_pixels_are_masked_and_counted():
     for i, j in covered[:5]:
         t[i, j, 1] = np.nan
     t[tuple(covered[6])] = np.inf
-    r = fitting.fit(t, scene)
+    r = fitting.fit(t, scene, model="gray")
     assert r.masked_nonfinite == 6
     assert max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-6
 
@@ -178,20 +205,31 @@ def test_second_fit_does_not_retrace(monkeypatch):
     monkeypatch.setattr(fit_module, "_solve", counting)
     monkeypatch.setattr(fit_module, "_COMPILED", {})
     scene, truth, target = _problem(SPHERE)
-    first = fitting.fit(target, scene)
-    second = fitting.fit(np.asarray(target) * 0.9, scene)
+    first = fitting.fit(target, scene, model="gray")
+    second = fitting.fit(np.asarray(target) * 0.9, scene, model="gray")
     assert len(calls) == 1
     assert first.compile_seconds > 0 and second.compile_seconds == 0.0
     assert second.params["rd"] == pytest.approx(0.9 * first.params["rd"], rel=1e-6)
 
 
-def test_float32_fit():
-    scene, truth, target = _problem(SPHERE)
+# Measured (sphere, 40x40, two lights, noise-free): max relative error 1.3e-4 at h = 1, 10,
+# 100, 1000 (the default start's grid holds these h exactly; the float32 normal equations of
+# the linear part then limit it), 1e-7..5e-7 at h = 1.5, 3, 30; at h = 300 the solve stalls and
+# says so (success=False).
+@pytest.mark.parametrize("h", [1.0, 3.0, 30.0, 300.0, 1000.0])
+def test_float32_fit(h):
+    scene, _, _ = _problem(SPHERE)
     to32 = lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
     scene32 = jax.tree.map(to32, scene)
-    r = fitting.fit(np.asarray(target, np.float32), scene32)
-    assert r.success
-    assert max(relative_errors(r.params, case_truth(SPHERE)).values()) < 1e-3
+    truth = dict(ra=0.25, rd=0.6, rs=0.45, h=h)
+    target = np.asarray(dp.render(scene32, jax.tree.map(to32, dp.Material(**truth))))
+    r = fitting.fit(target, scene32, model="gray")
+    error = max(relative_errors(r.params, truth).values())
+    if h == 300.0:
+        assert not r.success and "stopped away from a minimum" in r.message  # a failure, never a wrong success
+    else:
+        assert r.success and r.explained, r.message
+        assert error < 3e-4, error
 
 
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
@@ -202,47 +240,59 @@ def test_robust_losses_resist_outliers(loss):
     rng = np.random.default_rng(5)
     for i, j in covered[rng.choice(len(covered), len(covered) // 20, replace=False)]:
         t[i, j] = 3.0  # specks far brighter than anything the material makes
-    l2 = max(relative_errors(fitting.fit(t, scene).params, case_truth(SPHERE)).values())
-    robust = max(relative_errors(fitting.fit(t, scene, loss=loss).params, case_truth(SPHERE)).values())
+    l2 = max(relative_errors(fitting.fit(t, scene, model="gray").params, case_truth(SPHERE)).values())
+    robust = max(relative_errors(fitting.fit(t, scene, loss=loss, model="gray").params, case_truth(SPHERE)).values())
     assert robust < 0.05 and robust < l2 / 20
 
 
 def test_throw_and_failure_reporting():
     scene, truth, target = _problem(SPHERE)
-    r = fitting.fit(target, scene, max_steps=1, init=dp.Material(0.01, 0.01, 0.01, 500.0))
+    r = fitting.fit(target, scene, max_steps=1, init=dp.Material(0.01, 0.01, 0.01, 500.0), model="gray")
     assert not r.success and "maximum number of steps" in r.message
     with pytest.raises(fitting.FitError, match="maximum number of steps"):
-        fitting.fit(target, scene, max_steps=1, init=dp.Material(0.01, 0.01, 0.01, 500.0), throw=True)
+        fitting.fit(target, scene, max_steps=1, init=dp.Material(0.01, 0.01, 0.01, 500.0), throw=True, model="gray")
 
 
 def test_verbose_prints_one_line_per_step(capsys):
     scene, truth, target = _problem(SPHERE)
-    r = fitting.fit(target, scene, verbose=True, solver="dogleg")
+    r = fitting.fit(target, scene, verbose=True, solver="dogleg", model="gray")
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("step")]
     assert len(lines) >= r.num_steps >= 1
     assert "h=" in lines[-1] and "loss" in lines[-1]
 
 
 def test_result_to_json_and_images():
+    import dataclasses
     import json
+    import pickle
 
     scene, truth, target = _problem(SPHERE)
-    r = fitting.fit(target, scene)
+    r = fitting.fit(target, scene, model="gray")
     d = json.loads(r.to_json())
+    public = {f.name for f in dataclasses.fields(r) if not f.name.startswith("_")}
+    assert set(d) == public | {"names"}  # every field, from the dataclass itself
     assert d["success"] and d["names"] == ["ra", "rd", "rs", "h"] and d["material"]["h"] == pytest.approx(25.0)
+    assert d["explained"] is True and d["structure"] is not None and d["noise_sigma"] > 0
     (res,) = r.residual_images()
     assert np.nanmax(np.abs(res)) < 1e-9
     assert np.isnan(res[0, 0, 0])  # background does not count
-    assert "h =" in r.summary() or "h" in r.summary()
+    assert "h = 25" in r.summary() and "structure" in r.summary()
+    # What comes back from a worker: the fitted values and the pixels that counted, not the terms.
+    back = pickle.loads(pickle.dumps(r))
+    np.testing.assert_array_equal(back.images()[0], r.images()[0])
+    assert len(pickle.dumps(r)) < 4 * np.asarray(target).nbytes
 
 
 def test_gouraud_model_is_predicted_at_pixels_exactly():
+    from fitting._problem import build_problem
+
     case = Case("sphere.obj", "gouraud", "phong", "gray", "one-white")
     scene, truth, target = _problem(case)
-    r = fitting.fit(target, scene, shading="gouraud", init=truth, max_steps=2)
+    p = build_problem(target, scene, shading="gouraud", specular="phong", interpolation="perspective",
+                      two_sided=False, mask=None, weights=None)
     theta = jnp.asarray(get_model("gray").theta_from_material(truth))
-    rows = predict(get_model("gray"), r._problem.terms, theta)[: r._problem.views[0].pixels.size]
-    np.testing.assert_allclose(rows, np.asarray(target).reshape(-1, 3)[r._problem.views[0].pixels], rtol=1e-12)
+    rows = predict(get_model("gray"), p.terms, theta)[: p.views[0].pixels.size]
+    np.testing.assert_allclose(rows, np.asarray(target).reshape(-1, 3)[p.views[0].pixels], rtol=1e-12)
 
 
 @pytest.mark.parametrize(
@@ -267,16 +317,16 @@ def test_bad_fit_arguments(kwargs, match):
 def test_bad_targets_and_scenes():
     scene, truth, target = _problem(SPHERE)
     with pytest.raises(fitting.FitError, match="40x40"):
-        fitting.fit(np.zeros((30, 40, 3)) + 0.5, scene)
+        fitting.fit(np.zeros((30, 40, 3)) + 0.5, scene, model="gray")
     with pytest.raises(fitting.FitError, match="2 target"):
-        fitting.fit([target, target], [scene, scene, scene])
+        fitting.fit([target, target], [scene, scene, scene], model="gray")
     with pytest.raises(fitting.FitError, match="zero"):
-        fitting.fit(np.zeros((40, 40, 3)), scene)
+        fitting.fit(np.zeros((40, 40, 3)), scene, model="gray")
     with pytest.raises(fitting.FitError, match="constant"):
-        fitting.fit(np.full((40, 40, 3), 0.5), scene)
+        fitting.fit(np.full((40, 40, 3), 0.5), scene, model="gray")
     away = dp.Scene(scene.mesh, dp.Camera.look_at((0, 0, 3), (0, 0, 6), width=40, height=40), scene.lights, scene.ambient)
     with pytest.raises(fitting.FitError, match="covers no pixel"):
-        fitting.fit(target, away)
+        fitting.fit(target, away, model="gray")
 
 
 def test_reparametrisation_is_stable_and_inverts_exactly():
@@ -289,5 +339,33 @@ def test_reparametrisation_is_stable_and_inverts_exactly():
     np.testing.assert_allclose(to_physical(model, y)[1:], theta[1:], rtol=1e-12)
     assert float(softplus_inverse(999.0)) == pytest.approx(999.0, rel=1e-15)
     scene, truth, target = _problem(SPHERE)
-    r = fitting.fit(target, scene, init=dp.Material(0.5, 0.5, 0.5, 1000.0))
+    r = fitting.fit(target, scene, init=dp.Material(0.5, 0.5, 0.5, 1000.0), model="gray")
     assert r.success and max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-6
+
+
+def test_default_model_is_auto():
+    scene, truth, target = _problem(SPHERE)
+    r = fitting.fit(target, scene)
+    assert r.options["selected_by"] == "BIC" and len(r.candidates) == 4 and r.model == "gray"
+    assert r.success and max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-10
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.01])
+def test_misfits_are_flagged(noise):
+    """The key misfits of benchmarks/verdict_calibration.py: success=False, what to try, and the statistic."""
+    rgb = Case("sphere.obj", "phong", "phong", "rgb", "two-coloured")
+    scene, truth, target = _problem(rgb)
+    t = _noisy(target, noise * float(np.max(target)), 0)
+    gray = fitting.fit(t, scene, model="gray")
+    assert not gray.success and gray.explained is False and "model='auto'" in gray.message
+    assert gray.structure > 10 * 2.0 and gray.to_dict()["explained"] is False
+    right = fitting.fit(t, scene, model="rgb")
+    assert right.success and right.explained and right.structure < 1.2
+    pos = np.asarray(scene.lights.position).copy()
+    pos[0] += 0.5  # the fit's scene has its key light 0.5 away from the target's
+    moved = dp.Scene(scene.mesh, scene.camera, dp.PointLights(pos, scene.lights.intensity), scene.ambient)
+    wrong = fitting.fit(_noisy(dp.render(moved, truth), noise * float(np.max(target)), 0), scene, model="rgb")
+    assert not wrong.success and "check the scene" in wrong.message
+    if noise == 0.0:  # at 1% noise on 40x40 pixels this misfit is within the statistic's reach only noise-free
+        blinn = fitting.fit(t, scene, model="rgb", specular="blinn")
+        assert not blinn.success and "specular='auto'" in blinn.message

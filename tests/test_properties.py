@@ -293,7 +293,7 @@ def test_refitting_a_render_recovers_the_material(sphere_scene, ra, rd, rs, log_
     target = np.asarray(dp.render(sphere_scene, dp.Material(**truth)))
     highlight = np.asarray(dp.render(sphere_scene, dp.Material(0.0, 0.0, truth["rs"], truth["h"])))
     assert highlight.max() > 0.05 * target.max()  # the highlight is in view
-    result = fitting.fit(target, sphere_scene)
+    result = fitting.fit(target, sphere_scene, model="gray")
     assert result.success, result.message
     for name, value in truth.items():
         assert abs(result.params[name] - value) < 1e-5 * value, (name, result.params, truth)
@@ -321,7 +321,7 @@ def _hostile(scene, kind, exponent, seed):
 def _fit_or_refuse(target, scene):
     """The fit's result, or None where it refused the target with a `FitError`."""
     try:
-        return fitting.fit(target, scene)
+        return fitting.fit(target, scene, model="gray")
     except fitting.FitError:
         return None
 
@@ -353,7 +353,7 @@ def test_refitting_a_dark_render_recovers_the_material(sphere_scene):
 
 def test_fit_does_not_claim_success_far_from_the_minimum(sphere_scene):
     target = _hostile(sphere_scene, "some-inf", -100, 0)
-    result = fitting.fit(target, sphere_scene)
+    result = fitting.fit(target, sphere_scene, model="gray")
     truth = dict(ra=0.2e-100, rd=0.6e-100, rs=0.4e-100)
     wrong = any(abs(result.params[n] - v) > 1e-3 * v for n, v in truth.items())
     assert not (result.success and wrong), (result.params, result.message)

@@ -4,6 +4,7 @@ import pytest
 import diffphong as dp
 import fitting
 from fitting._select import LADDER, bic, choose
+from fitting._verdict import STRUCTURE_MAX
 
 from helpers import DATA
 
@@ -92,7 +93,7 @@ def test_specular_form_is_selected(truth_form):
     rng = np.random.default_rng(11)
     scene = _random_scene(rng, mesh)
     target = _noisy(dp.render(scene, dp.Material(0.2, 0.5, 0.6, 40.0), specular=truth_form), rng, 0.005)
-    r = fitting.fit(target, scene, specular="auto")
+    r = fitting.fit(target, scene, specular="auto", model="gray")
     assert r.options["specular"] == truth_form
     assert len(r.candidates) == 2
 
@@ -103,8 +104,9 @@ def test_gouraud_mismatch_is_reported_and_auto_shading_fixes_it():
     ico = trimesh.creation.icosphere(subdivisions=1)  # 80 faces: the highlight falls between vertices
     scene = _random_scene(np.random.default_rng(3), dp.Mesh(ico.vertices, ico.faces))
     target = np.asarray(dp.render(scene, dp.Material(0.2, 0.6, 0.5, 30.0), shading="phong"))
-    wrong = fitting.fit(target, scene, shading="gouraud")
-    assert wrong.warnings and "shading" in wrong.warnings[0]
-    right = fitting.fit(target, scene, shading="auto")
-    assert right.options["shading"] == "phong" and not right.warnings
+    wrong = fitting.fit(target, scene, shading="gouraud", model="gray")
+    assert wrong.explained is False and not wrong.success and "shading='auto'" in wrong.message
+    assert wrong.structure > 10 * STRUCTURE_MAX
+    right = fitting.fit(target, scene, shading="auto", model="gray")
+    assert right.options["shading"] == "phong" and right.explained and right.success and not right.warnings
     assert right.params["h"] == pytest.approx(30.0, rel=1e-6)

@@ -39,7 +39,7 @@ def test_no_wrong_answer_is_reported_as_a_success_from_far_starts(sphere, solver
     for target, tol in ((clean, 1e-4), (noisy, 0.1)):
         for rs in (0.01, 3.0):
             for h in (1.0, 1000.0):
-                r = fitting.fit(target, scene, solver=solver, init=dict(ra=0.5, rd=0.5, rs=rs, h=h))
+                r = fitting.fit(target, scene, solver=solver, init=dict(ra=0.5, rd=0.5, rs=rs, h=h), model="gray")
                 if r.success:
                     assert _err(r.params, TRUTH) < tol, (solver, rs, h, r.params)
                 else:
@@ -53,10 +53,10 @@ def test_stalled_at_the_bound_h_1_is_reported():
     t = np.asarray(dp.render(scene, dp.Material(**TRUTH)))
     noisy = t + 0.01 * t.max() * rng.standard_normal(t.shape)
     far = dict(ra=0.5, rd=0.5, rs=0.01, h=30.0)  # Gauss-Newton's first step throws h onto its bound
-    r = fitting.fit(noisy, scene, solver="gauss-newton", init=far)
+    r = fitting.fit(noisy, scene, solver="gauss-newton", init=far, model="gray")
     assert r.params["h"] < 1.001
     assert not r.success and "stopped away from a minimum" in r.message and "along h" in r.message
-    r2 = fitting.fit(noisy, scene, solver="gauss-newton", init=far, starts=12, seed=3)
+    r2 = fitting.fit(noisy, scene, solver="gauss-newton", init=far, starts=12, seed=3, model="gray")
     assert r2.success and r2.starts_agreed >= 1  # multi-start is the way out
 
 
@@ -69,5 +69,5 @@ def test_float32_recovers_h_across_its_range(sphere, h):
     scene = jax.tree.map(to32, _scene(sphere, 48))
     truth = dict(TRUTH, h=h)
     target = np.asarray(dp.render(scene, jax.tree.map(to32, dp.Material(**truth))))
-    r = fitting.fit(target, scene)
+    r = fitting.fit(target, scene, model="gray")
     assert r.success and _err(r.params, truth) < 2e-3
