@@ -23,7 +23,7 @@ from ._options import (  # noqa: F401
     RenderOptions,
     resolve_options,
 )
-from ._raster import Fragments, _face_id, face_interpolant, interpolate_faces, pixel_rays, rasterize
+from ._raster import Fragments, _face_id, face_interpolant, interpolate_faces, pixel_rays
 from ._scene import Material, PointLights, Scene
 
 
