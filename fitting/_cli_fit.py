@@ -26,8 +26,9 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--specular", choices=SPECULARS + ("auto",), help="default: the scene file's, else phong")
     parser.add_argument("--interpolation", choices=INTERPOLATIONS)
     parser.add_argument("--two-sided", action="store_true", default=None)
-    parser.add_argument("--model", choices=MODELS + ("auto",), default="gray",
-                        help="material model; auto: the ladder diffuse, gray, rgb-white-specular, rgb by BIC")
+    parser.add_argument("--model", choices=MODELS + ("auto",), default="auto",
+                        help="material model (default auto: the ladder diffuse, gray, rgb-white-specular, rgb, "
+                        "chosen by BIC: no more parameters than the image supports)")
     parser.add_argument("--solver", choices=SOLVERS, default="lm")
     parser.add_argument("--loss", choices=LOSSES, default="l2")
     parser.add_argument("--mask", type=pathlib.Path, action="append", help="mask image(s): pixels > 0 count")
