@@ -1,0 +1,60 @@
+"""`StopAtBounds`: an optimistix solver wrapper that stops once the fit has settled at a bound.
+
+Its own module, imported where a solve is traced: importing optimistix costs ~0.2 s, which a
+process that loads the solve as a stored program (`diffphong.program_cache`) never pays.
+"""
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax.numpy as jnp
+import optimistix as optx
+
+
+class StopAtBounds(optx.AbstractLeastSquaresSolver):
+    """A Gauss-Newton-family solver that also stops when the fit has settled in physical units.
+
+    optimistix tests convergence on the unconstrained `y`, but a parameter whose optimum is
+    its bound (rs = 0, h = 1) sits at `y = -inf`: `y` keeps moving by O(1) per step while
+    the parameter has long stopped mattering, and the solve runs to `max_steps`. This adds
+    one rule: after an accepted step, stop when every parameter either moved by less than
+    `atol + rtol |theta|` or is within `bound_tol` of its bound and still moving towards
+    it. `_solve` then puts such parameters exactly on the bound and checks the result.
+    """
+
+    inner: optx.AbstractLeastSquaresSolver
+    physical: Callable = eqx.field(static=True)
+    num_linear: int = eqx.field(static=True)
+    has_h: bool = eqx.field(static=True)
+    specular: tuple = eqx.field(static=True)  # indices of the rs coefficients
+    bound_tol: float
+    rtol: float
+    atol: float
+    norm: Callable = eqx.field(static=True, default=optx.max_norm)
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        return self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
+
+    def step(self, fn, y, args, options, state, tags):
+        y_new, new_state, aux = self.inner.step(fn, y, args, options, state, tags)
+        old, new = self.physical(y), self.physical(y_new)
+        n = self.num_linear
+        scale = jnp.max(new[:n])
+        at_bound = (new[:n] <= self.bound_tol * scale) & (new[:n] <= old[:n])
+        # Linear coefficients need only settle roughly: the finish solves them exactly (NNLS).
+        settled = jnp.abs(new[:n] - old[:n]) <= self.bound_tol * scale
+        if self.has_h:
+            h_at_bound = (new[-1] - 1 <= self.bound_tol) & (new[-1] <= old[-1])
+            # h has no effect once every specular coefficient is at 0.
+            no_effect = jnp.all(at_bound[jnp.asarray(self.specular)])
+            h_settled = jnp.abs(new[-1] - old[-1]) <= self.atol + self.rtol * new[-1]
+            at_bound = jnp.append(at_bound, h_at_bound)
+            settled = jnp.append(settled, h_settled | no_effect)
+        stop = jnp.any(y_new != y) & jnp.any(at_bound) & jnp.all(settled | at_bound)
+        return y_new, eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | stop), aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return self.inner.terminate(fn, y, args, options, state, tags)
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return self.inner.postprocess(fn, y, aux, args, options, state, tags, result)
