@@ -151,7 +151,7 @@ def bench_fit(old_model, old_problem, repeats, fit_repeats, size=256, dtype=np.f
         runs = {k: [] for k in fits}
         for _ in range(fit_repeats):
             for label, fit in fits.items():  # interleaved, so that load from other processes hits both alike
-                runs[label].append(fit(tgt, scene))
+                runs[label].append(fit(tgt, scene, model="gray"))
         for key, label in (("run_seconds", "solve (LM)"), ("setup_seconds", "setup (raster + terms)")):
             tb, ta = (float(np.median([getattr(r, key) for r in runs[k][1:]])) for k in ("before", "after"))
             print(f"{'fit ' + name + ': ' + label:40s} {tb * 1e3:8.3f} {ta * 1e3:8.3f} {tb / ta:6.2f}")

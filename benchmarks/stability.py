@@ -58,7 +58,7 @@ def basin(quick: bool, rows: list, report: list, charts):
                 for i, y in enumerate(ys):
                     for j, x in enumerate(xs):
                         init = dict(ra=0.5, rd=0.5, rs=x, h=y) if grid_name == "rs x h" else dict(ra=x, rd=y, rs=0.5, h=10.0)
-                        r = fitting.fit(target, scene, solver=solver, init=init)
+                        r = fitting.fit(target, scene, solver=solver, init=init, model="gray")
                         e = _err(r.params, TRUTH) if r.success else np.inf
                         status[i, j] = 0 if e < 1e-4 else (1 if r.success else 2)
                         rows.append(dict(study="basin", mesh=mesh_name, grid=grid_name, solver=solver, x=x, y=y,
@@ -73,7 +73,7 @@ def basin(quick: bool, rows: list, report: list, charts):
         eye = 3.0 * np.array([np.cos(phi) * np.sin(theta), np.sin(phi), np.cos(phi) * np.cos(theta)])
         scene = _scene(sphere, 32, eye=eye, lights=([eye + rng.normal(0, 1.2, 3), eye + rng.normal(0, 1.2, 3)], [1.0, 0.4]))
         truth = dict(ra=rng.uniform(0.1, 0.4), rd=rng.uniform(0.3, 0.8), rs=rng.uniform(0.2, 0.8), h=float(np.exp(rng.uniform(0, np.log(200)))))
-        r = fitting.fit(np.asarray(dp.render(scene, dp.Material(**truth))), scene)
+        r = fitting.fit(np.asarray(dp.render(scene, dp.Material(**truth))), scene, model="gray")
         ok += r.success and _err(r.params, truth) < 1e-6
     report.append("## 1. Basin of convergence\n\nShare of a grid of starts (log-spaced, ra, rd = 0.5 for the rs x h grid; "
                   "rs = 0.5, h = 10 for the ra x rd grid) that converged to the truth (1e-4), stopped at a wrong "
@@ -103,7 +103,7 @@ def gouraud_bias(quick: bool, rows: list, report: list, charts):
         target = np.asarray(dp.render(scene, dp.Material(**truth), shading="phong"))
         cells = []
         for shading in ("gouraud", "phong"):
-            r = fitting.fit(target, scene, shading=shading)
+            r = fitting.fit(target, scene, shading=shading, model="gray")
             e = abs(r.params["h"] - truth["h"]) / truth["h"]
             series[shading].append(max(e, 1e-16))
             cells += [f"{e:.2e}", "yes" if r.warnings else "no"]
@@ -132,7 +132,7 @@ def precision(quick: bool, rows: list, report: list, charts):
         for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
             scene = jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, _scene(mesh, 48))
             target = np.asarray(dp.render(scene, jax.tree.map(lambda x: x.astype(dtype), dp.Material(**truth))))
-            r = fitting.fit(target, scene)
+            r = fitting.fit(target, scene, model="gray")
             e = _err(r.params, truth) if r.success else np.inf
             series[name].append(max(e, 1e-17))
             cells.append(f"{e:.1e}" + ("" if r.success else " (failed)"))
@@ -160,7 +160,7 @@ def noise(quick: bool, rows: list, report: list, charts):
     for level in levels:
         errors, hits, total = [], 0, 0
         for _ in range(trials):
-            r = fitting.fit(target + level * target.max() * rng.standard_normal(target.shape), scene)
+            r = fitting.fit(target + level * target.max() * rng.standard_normal(target.shape), scene, model="gray")
             errors.append(_err(r.params, TRUTH))
             for k, v in TRUTH.items():
                 hits += abs(r.params[k] - v) <= 1.96 * r.stderr[k]
@@ -187,8 +187,8 @@ def saturation(quick: bool, rows: list, report: list, charts):
         for scale in [0.8, 1.2, 1.6, 2.4]:
             scene = dp.Scene(base.mesh, base.camera, dp.PointLights(base.lights.position, base.lights.intensity * scale), base.ambient)
             path = dp.write_image(pathlib.Path(tmp) / f"t{scale}.png", np.asarray(dp.render(scene, dp.Material(**TRUTH))))
-            masked = fitting.fit(path, scene)
-            plain = fitting.fit(dp.read_image(path).astype(np.float64), scene)
+            masked = fitting.fit(path, scene, model="gray")
+            plain = fitting.fit(dp.read_image(path).astype(np.float64), scene, model="gray")
             e1, e2 = _err(masked.params, TRUTH), _err(plain.params, TRUTH)
             rows.append(dict(study="saturation", scale=scale, saturated=masked.masked_saturated, masked=e1, unmasked=e2))
             lines.append(f"| {scale} | {masked.masked_saturated} | {e1:.2e} | {e2:.2e} |")
@@ -208,9 +208,9 @@ def mismatch(quick: bool, rows: list, report: list, charts):
     for truth_form in ("phong", "blinn"):
         t = np.asarray(dp.render(scene, dp.Material(**TRUTH), specular=truth_form))
         t = t + 0.01 * t.max() * rng.standard_normal(t.shape)
-        auto = fitting.fit(t, scene, specular="auto").options["specular"]
+        auto = fitting.fit(t, scene, specular="auto", model="gray").options["specular"]
         for form in ("phong", "blinn"):
-            r = fitting.fit(t, scene, specular=form)
+            r = fitting.fit(t, scene, specular=form, model="gray")
             es, eh = (abs(r.params[k] - TRUTH[k]) / TRUTH[k] for k in ("rs", "h"))
             rows.append(dict(study="mismatch", target=truth_form, fitted=form, rs_error=es, h_error=eh, auto=auto))
             lines.append(f"| {truth_form} | {form} | {es:.2e} | {eh:.2e} | {'yes' if r.warnings else 'no'} | {auto} |")
@@ -235,10 +235,10 @@ def identifiability(quick: bool, rows: list, report: list, charts):
         return f"{r.params[k]:.3g} ± {r.stderr[k]:.2g}" if r.identifiable[k] else f"{r.params[k]:.3g}: *{r.reasons[k]}*"
 
     t = np.asarray(dp.render(scene, dp.Material(0.25, 0.6, 0.0, 25.0)))
-    cases = [("rs = 0, 1% noise", fitting.fit(t + 0.01 * t.max() * rng.standard_normal(t.shape), scene))]
+    cases = [("rs = 0, 1% noise", fitting.fit(t + 0.01 * t.max() * rng.standard_normal(t.shape), scene, model="gray"))]
     behind = _scene(mesh, 48, lights=([[0.0, 0.5, -3.0]], [1.0]))
     t = np.asarray(dp.render(behind, dp.Material(**TRUTH)))
-    cases.append(("light behind: no highlight", fitting.fit(t + 0.002 * rng.standard_normal(t.shape), behind)))
+    cases.append(("light behind: no highlight", fitting.fit(t + 0.002 * rng.standard_normal(t.shape), behind, model="gray")))
     v = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
     plane = dp.Scene(dp.Mesh(v, np.array([[0, 1, 2], [0, 2, 3]])),
                      dp.Camera.orthographic((0, 0, 3), (0, 0, 0), ortho_height=3.0, width=24, height=24),
@@ -310,7 +310,36 @@ def _charts(charts, out: pathlib.Path):
         plt.close(fig)
 
 
-STUDIES = (basin, identifiability, gouraud_bias, precision, noise, saturation, mismatch)
+def wrong_model(quick, rows, report, charts):
+    """What a fit says when the model is wrong: the verdict's false alarms and its misfit flags."""
+    from . import verdict_calibration as vc
+
+    seeds = 1 if quick else 2
+    found: list[dict] = []
+    vc.false_alarms(seeds, found)
+    vc.misfits(seeds, found)
+    rows += found
+    exact = [r for r in found if r["case"] == "exact model (catalog)"]
+    wrong = [r for r in found if r["case"] != "exact model (catalog)"]
+    lines = ["## What a fit says when the model is wrong", "",
+             "Every fit gets a verdict (`fitting._verdict`): the noise sigma is estimated robustly from the residual "
+             "image (median absolute response of a 3x3 second-difference mask) and `structure` = mean over pixels of "
+             "(the squared 3x3 local mean of the residuals) / sigma^2, about 1 for independent noise. Above 2 the fit "
+             "is `success=False`, `explained=False`, and the message names what to try. "
+             f"Seeds per noisy case: {seeds} (`python -m benchmarks.verdict_calibration --seeds N` for more).", "",
+             "False alarms on exact-model targets (the test catalog, each fitted with its own model):", "",
+             "| dtype | noise | fits | flagged | largest structure |", "|---|---|---|---|---|"]
+    lines += [f"| {r['dtype']} | {r['noise']:g} | {r['fits']} | {r['flagged']} | {r['structure_max']:.3g} |" for r in exact]
+    lines += ["", "Misfits (each must be flagged):", "",
+              "| misfit | dtype | noise | fits | flagged | smallest structure |", "|---|---|---|---|---|---|"]
+    lines += [f"| {r['case']} | {r['dtype']} | {r['noise']:g} | {r['fits']} | {r['flagged']} | {r['structure_min']:.3g} |"
+              for r in wrong]
+    missed = sorted({r["case"] + f" at noise {r['noise']:g}" for r in wrong if r["flagged"] < r["fits"]})
+    lines += ["", "Missed: " + ("; ".join(missed) if missed else "none") + ".", ""]
+    report += lines
+
+
+STUDIES = (basin, identifiability, gouraud_bias, precision, noise, saturation, mismatch, wrong_model)
 
 
 def run(out: pathlib.Path, quick: bool) -> pathlib.Path:

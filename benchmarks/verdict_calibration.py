@@ -47,7 +47,8 @@ def fit(target, scene, dtype, **kw):
     return fitting.fit(np.asarray(target, dtype), scene, **kw)
 
 
-def false_alarms(seeds: int):
+def false_alarms(seeds: int, out: list | None = None):
+    """Print (and append to `out`) the false-alarm rate on the catalog per dtype and noise level."""
     print("1. exact-model targets (the catalog): flagged = explained is False")
     print(f"{'dtype':>8} {'noise':>6} {'fits':>5} {'flagged':>8} {'max structure':>14} {'median':>8}")
     for dtype in (np.float64, np.float32):
@@ -66,13 +67,17 @@ def false_alarms(seeds: int):
                     flagged += r.explained is False
                     stats.append(r.structure)
             print(f"{np.dtype(dtype).name:>8} {level:6.3f} {n:5d} {flagged:8d} {np.nanmax(stats):14.3g} {np.nanmedian(stats):8.3g}")
+            if out is not None:
+                out.append(dict(study="verdict", case="exact model (catalog)", dtype=np.dtype(dtype).name, noise=level,
+                                fits=n, flagged=flagged, structure_max=float(np.nanmax(stats))))
 
 
 def _sphere_case():
     return next(c for c in CATALOG if c.mesh == "sphere.obj" and c.shading == "phong")
 
 
-def misfits(seeds: int):
+def misfits(seeds: int, out: list | None = None):
+    """Print (and append to `out`) how often each misfit is flagged, noise-free and at 1%."""
     print("\n2. misfits: flagged = explained is False (success is then False)")
     print(f"{'misfit':>44} {'dtype':>8} {'noise':>6} {'fits':>5} {'flagged':>8} {'min structure':>14}")
     rows = []
@@ -124,6 +129,9 @@ def misfits(seeds: int):
                             missed.append(f"  missed: {label}, {np.dtype(dtype).name}, noise {level}, seed {seed}:"
                                           f" structure {r.structure:.3g}, rmse {r.noise_ratio:.3g} x noise {r.noise_sigma:.3g}")
                 print(f"{label:>44} {np.dtype(dtype).name:>8} {level:6.3f} {n:5d} {flagged:8d} {np.nanmin(stats):14.3g}")
+                if out is not None:
+                    out.append(dict(study="verdict", case=label, dtype=np.dtype(dtype).name, noise=level, fits=n,
+                                    flagged=flagged, structure_min=float(np.nanmin(stats))))
     print("\n".join(missed))
 
 

@@ -41,6 +41,32 @@ def _subsets(n: int) -> np.ndarray:
     return np.array(list(itertools.product([False, True], repeat=n)), dtype=bool)
 
 
+def spd_solve(a, b):
+    """`x` with `a x = b` for a batch of small symmetric positive definite `a` `(..., n, n)`, `b` `(..., n)`.
+
+    Cholesky written out for the `n <= 10` of a material model, in plain JAX. Not LAPACK: jaxlib
+    0.10's batched CPU LAPACK kernels split a batch over the intra-op thread pool and wait for
+    it, and two of them in flight at once can take every thread of a 2-core pool and deadlock
+    (seen here: two concurrent batched LU solves of these NNLS systems hung a fit forever). A
+    matrix that is not positive definite to rounding gives a non-finite `x`, which `nnls`
+    treats as infeasible.
+    """
+    n = a.shape[-1]
+    low = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = jnp.sqrt(a[..., j, j] - sum(low[j][k] * low[j][k] for k in range(j)))
+        low[j][j] = d
+        for i in range(j + 1, n):
+            low[i][j] = (a[..., i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / d
+    y = []
+    for i in range(n):
+        y.append((b[..., i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
+    return jnp.stack(x, axis=-1)
+
+
 def nnls(gram, rhs, const):
     """Exact NNLS from normal equations. **Returns:** `(x, rss)`."""
     n = rhs.shape[0]
@@ -51,7 +77,7 @@ def nnls(gram, rhs, const):
     both = free[:, :, None] & free[:, None, :]
     g = jnp.where(both, gram[None] + jnp.diag(ridge)[None], 0) + jnp.where(free, 0, 1)[:, :, None] * jnp.eye(n, dtype=gram.dtype)[None]
     r = jnp.where(free, rhs[None], 0)
-    x = jnp.linalg.solve(g, r[..., None])[..., 0]
+    x = spd_solve(g, r)
     rss = const - 2 * x @ rhs + jnp.einsum("si,ij,sj->s", x, gram, x)
     feasible = jnp.all(x >= 0, axis=1) & jnp.all(jnp.isfinite(x), axis=1)
     best = jnp.argmin(jnp.where(feasible, rss, jnp.inf))

@@ -2,6 +2,9 @@
 
 import csv
 import math
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -9,10 +12,15 @@ import pytest
 from benchmarks.render import CHECK_TOLERANCE, interior
 
 
-def test_smoke_run_writes_finite_numbers(tmp_path):
-    from benchmarks.__main__ import main
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-    assert main(["all", "--smoke", "--out", str(tmp_path)]) == 0
+
+def test_smoke_run_writes_finite_numbers(tmp_path):
+    # In a child process: Mesa's llvmpipe and XLA each bring their own LLVM, and after the OpenGL
+    # peer has run, a later XLA compilation in the same process can crash.
+    run = subprocess.run([sys.executable, "-m", "benchmarks", "all", "--smoke", "--out", str(tmp_path)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=900, check=False)
+    assert run.returncode == 0, run.stderr[-3000:]
     with open(tmp_path / "benchmarks.csv") as f:
         rows = list(csv.DictReader(f))
     benches = {r["bench"] for r in rows}
@@ -47,28 +55,48 @@ def test_numpy_peer_is_the_same_image_model(model, shading):
     assert np.max(np.abs(residual(x0))) > 1e-2
 
 
-def _gl():
-    from benchmarks.gl import GLRenderer, GLUnavailable
+_GL_CHILD = """
+import sys, numpy as np, trimesh, jax
+jax.config.update("jax_enable_x64", True)
+import diffphong as dp
+from benchmarks.gl import GLRenderer, GLUnavailable
+from benchmarks.render import MATERIAL, scene_at
+try:
+    gl = GLRenderer()
+except GLUnavailable as e:
+    print(f"unavailable: {e}")
+    sys.exit(0)
+tm = trimesh.creation.icosphere(subdivisions=3)
+scene = scene_at(dp.Mesh(tm.vertices, tm.faces), 96, np.float64)
+for shading in ("gouraud", "phong"):
+    np.save(f"{sys.argv[1]}/{shading}.npy", gl.render(scene, dp.Material(*MATERIAL), shading))
+"""
 
-    try:
-        return GLRenderer()
-    except GLUnavailable as e:
-        pytest.skip(f"OpenGL unavailable: {e}")
+
+@pytest.fixture(scope="module")
+def opengl_images(tmp_path_factory):
+    """OpenGL's images of the test scene, rendered in a child process (see the smoke run's comment)."""
+    folder = tmp_path_factory.mktemp("gl")
+    run = subprocess.run([sys.executable, "-c", _GL_CHILD, str(folder)], cwd=ROOT, capture_output=True, text=True,
+                         timeout=600, check=False)
+    assert run.returncode == 0, run.stderr[-3000:]
+    if run.stdout.startswith("unavailable"):
+        pytest.skip(f"OpenGL {run.stdout.strip()}")
+    return {shading: np.load(folder / f"{shading}.npy") for shading in ("gouraud", "phong")}
 
 
 @pytest.mark.parametrize("shading, specular", [("gouraud", "blinn"), ("phong", "phong")])
-def test_opengl_agrees_on_interior_pixels(shading, specular):
+def test_opengl_agrees_on_interior_pixels(shading, specular, opengl_images):
     import trimesh
 
     import diffphong as dp
     from benchmarks.render import MATERIAL, scene_at
 
-    gl = _gl()
     tm = trimesh.creation.icosphere(subdivisions=3)
     scene = scene_at(dp.Mesh(tm.vertices, tm.faces), 96, np.float64)
     material = dp.Material(*MATERIAL)
     ours = np.asarray(dp.render(scene, material, shading=shading, specular=specular))
-    theirs = gl.render(scene, material, shading)
+    theirs = opengl_images[shading]
     face_id = np.asarray(dp.rasterize(scene).face_id)
     inner = interior(face_id)
     assert inner.sum() > 500

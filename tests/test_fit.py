@@ -391,3 +391,16 @@ def test_misfits_are_flagged(noise):
     if noise == 0.0:  # at 1% noise on 40x40 pixels this misfit is within the statistic's reach only noise-free
         blinn = fitting.fit(t, scene, model="rgb", specular="blinn")
         assert not blinn.success and "specular='auto'" in blinn.message
+
+
+@pytest.mark.parametrize("n", [1, 2, 4, 10])
+def test_spd_solve_matches_numpy(n):
+    from fitting._linear import spd_solve
+
+    rng = np.random.default_rng(n)
+    m = rng.standard_normal((20, 3 * n, n))
+    a, b = np.einsum("bki,bkj->bij", m, m), rng.standard_normal((20, n))
+    x = np.asarray(jax.jit(spd_solve)(a, b))
+    np.testing.assert_allclose(x, np.linalg.solve(a, b[..., None])[..., 0], rtol=1e-11, atol=1e-13)
+    # Not positive definite: no finite answer, so NNLS counts the subset infeasible.
+    assert not np.all(np.isfinite(np.asarray(spd_solve(-a[:1], b[:1]))))
