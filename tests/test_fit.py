@@ -234,10 +234,9 @@ def test_second_fit_does_not_retrace(monkeypatch):
     assert second.params["rd"] == pytest.approx(0.9 * first.params["rd"], rel=1e-6)
 
 
-# Measured (sphere, 40x40, two lights, noise-free): max relative error 1.3e-4 at h = 1, 10,
-# 100, 1000 (the default start's grid holds these h exactly; the float32 normal equations of
-# the linear part then limit it), 1e-7..5e-7 at h = 1.5, 3, 30; at h = 300 the solve stalls and
-# says so (success=False).
+# Measured (sphere, 40x40, two lights, noise-free, float32): max relative error 1.2e-4 at h = 1,
+# 9e-5..1.1e-4 at h = 10, 100, 1000 (the start grid holds these h exactly; the float32 normal
+# equations of the linear part then limit it), 5e-5 at h = 300, 8e-7..2e-6 at h = 3, 30.
 @pytest.mark.parametrize("h", [1.0, 3.0, 30.0, 300.0, 1000.0])
 def test_float32_fit(h):
     scene, _, _ = _problem(SPHERE)
@@ -247,11 +246,8 @@ def test_float32_fit(h):
     target = np.asarray(dp.render(scene32, jax.tree.map(to32, dp.Material(**truth))))
     r = fitting.fit(target, scene32, model="gray")
     error = max(relative_errors(r.params, truth).values())
-    if h == 300.0:
-        assert not r.success and "stopped away from a minimum" in r.message  # a failure, never a wrong success
-    else:
-        assert r.success and r.explained, r.message
-        assert error < 3e-4, error
+    assert r.success and r.explained, r.message
+    assert error < 3e-4, error
 
 
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
