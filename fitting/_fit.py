@@ -1,14 +1,18 @@
 """`fit`: recover a Phong material from target images with an optimistix least-squares solve."""
 
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import partial
+from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
+import optimistix as optx
 
 import diffphong as dp
 from diffphong import exported
@@ -27,7 +31,7 @@ H_GRID = np.geomspace(1.0, 1000.0, 25)
 @dataclass(frozen=True)
 class _Config:
     model: str
-    solver: str
+    solver: Any  # a name from SOLVERS, or an optimistix solver (a hashable eqx.Module) used as given
     loss: str
     rtol: float
     max_steps: int
@@ -47,12 +51,54 @@ def _robust(r, loss: str, scale):
     return r * factor
 
 
-def _solver(cfg: _Config, atol, verbose):
-    # optimistix and lineax are imported where a solve is traced: a process that loads the
-    # solve as a stored program (diffphong._programs) never needs them (~0.2 s of imports).
-    import lineax as lx
-    import optimistix as optx
+class Solved(eqx.Module):
+    """What the compiled solve returns (physical parameters, in the units of the solve: target / scale).
 
+    **Attributes:** `theta` `(k,)`; `result` (an `optimistix.RESULTS` item); `steps` (int);
+    `jtj` `(k, k)` and `grad` `(k,)` (`J^T J`, `J^T r` of the weighted residuals at `theta`);
+    `rss`, `loss` (`0.5 sum rho(r)`); `peak` (peak specular / peak diffuse term, 0 without h);
+    `rss_diffuse` (the best RSS with every rs = 0, 0 without h); `fitted` `(P, 3)`.
+    """
+
+    theta: jax.Array
+    result: optx.RESULTS
+    steps: jax.Array
+    jtj: jax.Array
+    grad: jax.Array
+    rss: jax.Array
+    loss: jax.Array
+    peak: jax.Array
+    rss_diffuse: jax.Array
+    fitted: jax.Array
+
+
+def converged(out: Solved) -> bool:
+    """Whether optimistix reported success (its public comparison, on host values)."""
+    return bool(out.result == optx.RESULTS.successful)
+
+
+def solver_name(solver) -> str:
+    return solver if isinstance(solver, str) else type(solver).__name__
+
+
+def _check_solver(solver):
+    """A name from SOLVERS, or an optimistix least-squares solver or minimiser instance."""
+    if isinstance(solver, str):
+        return dp.check_option("solver", solver, SOLVERS)
+    if not isinstance(solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
+        raise dp.OptionError(f"unknown solver {solver!r}; valid: {', '.join(map(repr, SOLVERS))},"
+                             " or an optimistix least-squares solver or minimiser (e.g. optx.LevenbergMarquardt(...))")
+    try:
+        hash(solver)  # it keys the compile cache
+    except TypeError:
+        raise dp.OptionError(f"solver {type(solver).__name__}: its fields must be Python numbers, not arrays"
+                             " (the solver is part of the compiled program's key)") from None
+    return solver
+
+
+def _solver(cfg: _Config, atol, verbose):
+    if not isinstance(cfg.solver, str):
+        return cfg.solver
     kw = dict(rtol=cfg.rtol, atol=atol, verbose=verbose)
     # Steps solve with the normal equations: J^T J is k x k (k <= 10) and costs one pass over
     # the m residuals, where a QR or SVD of the m x k Jacobian costs 15-30 times more. SVD of
@@ -120,10 +166,8 @@ def _print_step(step, loss, theta, names):
     print(f"step {int(step):4d}  loss {float(loss):.6e}  {values}", flush=True)
 
 
-def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config):
-    """One jit-compiled solve. Returns arrays only (an optimistix Solution does not leave jit)."""
-    import optimistix as optx
-
+def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
+    """One jit-compiled solve."""
     model = get_model(cfg.model)
     sqrt_w = jnp.sqrt(weight)
     varpro = cfg.solver == "varpro"
@@ -147,15 +191,16 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config):
 
     solver = _solver(cfg, atol, verbose if cfg.verbose else False)
     bound_tol = _bound_tol(target.dtype)
-    if cfg.solver != "bfgs":  # BFGS is a minimiser with its own state; its steps are not Gauss-Newton's
+    # Minimisers (BFGS) keep their own state; the bound rule reads Gauss-Newton's.
+    if isinstance(solver, optx.AbstractGaussNewton):
         spec = tuple(i for i, name in enumerate(model.names) if name.startswith("rs"))
         solver = _StopAtBounds(solver, theta_of, model.num_linear, model.has_h, spec, bound_tol, cfg.rtol, atol)
-    options = {} if cfg.solver == "bfgs" else {"jac": "fwd"}
+    options = {"jac": "fwd"} if isinstance(solver, optx.AbstractLeastSquaresSolver) else {}
     if varpro and not model.has_h:
-        y, result, steps = y0, jnp.asarray(0), jnp.asarray(0)
+        y, result, steps = y0, optx.RESULTS.successful, jnp.asarray(0)
     else:
         sol = optx.least_squares(residual, solver, y0, options=options, max_steps=cfg.max_steps, throw=False)
-        y, result, steps = sol.value, sol.result._value, sol.stats["num_steps"]
+        y, result, steps = sol.value, sol.result, sol.stats["num_steps"]
 
     def physical_residual(th):
         return (sqrt_w * (predict(model, terms, th) - target)).reshape(-1)
@@ -177,9 +222,8 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config):
         peak = jnp.max(jnp.where(counted, spec, 0)) / jnp.maximum(jnp.max(jnp.where(counted, terms.diffuse, 0)), 1e-300)
     else:
         peak = jnp.zeros((), theta.dtype)
-    return dict(theta=theta, result=result, steps=steps, jtj=jac.T @ jac, grad=jac.T @ r, rss=jnp.sum(r * r),
-                loss=loss, peak=peak, rss_diffuse=rss_diffuse,
-                fitted=predict(model, terms, theta))
+    return Solved(theta=theta, result=result, steps=jnp.asarray(steps), jtj=jac.T @ jac, grad=jac.T @ r,
+                  rss=jnp.sum(r * r), loss=loss, peak=peak, rss_diffuse=rss_diffuse, fitted=predict(model, terms, theta))
 
 
 def _without_specular(model: Model) -> Model:
@@ -220,7 +264,27 @@ def _finish_at_bounds(theta, model, terms, target, weight, loss_of, bound_tol):
     return best
 
 
-_COMPILED: dict = {}
+class _LRU(OrderedDict):
+    """A dict that keeps only its `maxsize` most recently used entries."""
+
+    def __init__(self, maxsize: int):
+        super().__init__()
+        self.maxsize = maxsize
+
+    def __getitem__(self, key):
+        value = super().__getitem__(key)
+        self.move_to_end(key)
+        return value
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        self.move_to_end(key)
+        while len(self) > self.maxsize:
+            self.popitem(last=False)
+
+
+# A compiled solve holds its executable (a few MB): a long session of varied fits must not keep them all.
+_COMPILED = _LRU(32)
 
 
 def _compiled(cfg: _Config, args):
@@ -255,13 +319,14 @@ def _check_init(init, model) -> np.ndarray:
 def fit(
     targets,
     scenes,
+    options: dp.RenderOptions | None = None,
     *,
-    shading: str = "phong",
-    specular: str = "phong",
-    interpolation: str = "perspective",
-    two_sided: bool = False,
+    shading: str | None = None,
+    specular: str | None = None,
+    interpolation: str | None = None,
+    two_sided: bool | None = None,
     model: str = "auto",
-    solver: str = "lm",
+    solver="lm",
     init=None,
     mask=None,
     weights=None,
@@ -290,12 +355,24 @@ def fit(
       arrays of sRGB code values, or paths read with `diffphong.read_image_info` (LDR
       files are decoded to linear and their pixels at the top code value are masked).
     - `scenes`: one `diffphong.Scene`, or one per target (views/lightings fitted jointly).
-    - `shading`, `specular`, `interpolation`, `two_sided`: as `diffphong.shade`.
-    - `model`: `"auto"` (the default: the ladder below, chosen by BIC; about four times
-      the cost of one model), `"gray"` (ra, rd, rs, h), `"rgb"` (RGB ra, rd, rs; h),
+    - `options`: a `diffphong.RenderOptions` (shading, specular, interpolation, two_sided),
+      e.g. the one `diffphong.load_scene` returns; default `RenderOptions()`.
+    - `shading`, `specular`, `interpolation`, `two_sided`: the same options as keywords,
+      as `diffphong.shade`. Beside `options`, a keyword that disagrees with it raises
+      `OptionError` naming it; `shading="auto"` and `specular="auto"` (choose by BIC, below)
+      are the exception: they replace that one field of `options`.
+    - `model`: `"auto"` (the default: the ladder below, chosen by BIC; at most about twice
+      the cost of one `"rgb"` fit), `"gray"` (ra, rd, rs, h), `"rgb"` (RGB ra, rd, rs; h),
       `"diffuse"` (ra, rd) or `"rgb-white-specular"` (RGB ra, rd; scalar rs, h).
     - `solver`: `"lm"`, `"dogleg"`, `"gauss-newton"`, `"bfgs"` or `"varpro"` (variable
-      projection: exact NNLS for the linear coefficients, LM on h alone).
+      projection: exact NNLS for the linear coefficients, LM on h alone); or an optimistix
+      least-squares solver or minimiser instance (e.g.
+      `optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10)`), used as given: its own `rtol`,
+      `atol` and `verbose` hold (so `rtol=`, `atol=`, `verbose=` raise `OptionError`
+      beside it), with the fitter's stop-at-bounds rule added to Gauss-Newton-family
+      solvers. The solve sees the target divided by a power of two near its peak, so
+      `atol` is relative to a peak of about 1. Its fields must be Python numbers (it keys
+      the compile cache).
     - `init`: a `diffphong.Material` (or dict) to start from; default: the NNLS solution
       at the best h of a log grid from 1 to 1000.
     - `mask`, `weights`: per pixel `(H, W)` or `(H, W, 3)` (one, or a list per target);
@@ -317,39 +394,66 @@ def fit(
 
     **Returns:** a `FitResult`.
     """
+    shading, specular, interpolation, two_sided = _render_options(
+        options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
     dp.check_option("model", model, MODELS + ("auto",))
-    dp.check_option("solver", solver, SOLVERS)
+    solver = _check_solver(solver)
     dp.check_option("loss", loss, LOSSES)
-    dp.check_option("shading", shading, dp.SHADINGS + ("auto",))
-    dp.check_option("specular", specular, dp.SPECULARS + ("auto",))
-    dp.check_option("interpolation", interpolation, dp.INTERPOLATIONS)
+    if not isinstance(solver, str):
+        for name, value in (("rtol", rtol), ("atol", atol), ("verbose", verbose or None)):
+            if value is not None:
+                raise dp.OptionError(f"{name}={value!r} beside a solver instance: set it on the solver"
+                                     f" ({type(solver).__name__}), which is used as given")
     if solver == "varpro" and loss != "l2":
         raise FitError("solver 'varpro' solves the linear part in the least-squares sense: use loss='l2'")
     if not (isinstance(max_steps, int) and max_steps > 0):
         raise FitError(f"max_steps must be a positive integer, got {max_steps!r}")
     if not (isinstance(starts, int) and starts >= 1):
         raise FitError(f"starts must be a positive integer, got {starts!r}")
-    options = dict(solver=solver, init=init, loss=loss, loss_scale=loss_scale, max_steps=max_steps, rtol=rtol,
-                   atol=atol, verbose=verbose, throw=throw, starts=starts, seed=seed)
+    fit_options = dict(solver=solver, init=init, loss=loss, loss_scale=loss_scale, max_steps=max_steps, rtol=rtol,
+                       atol=atol, verbose=verbose, throw=throw, starts=starts, seed=seed)
     geometry = dict(interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights)
     if "auto" in (model, shading, specular):
         from ._select import select
 
-        return select(targets, scenes, model=model, shading=shading, specular=specular, geometry=geometry, options=options)
+        return select(targets, scenes, model=model, shading=shading, specular=specular, geometry=geometry,
+                      options=fit_options)
     t0 = time.perf_counter()
     problem = build_problem(targets, scenes, shading=shading, specular=specular, **geometry)
     return fit_problem(problem, model, setup_seconds=time.perf_counter() - t0,
                        labels=dict(shading=shading, specular=specular, interpolation=interpolation,
-                                   two_sided=two_sided), **options)
+                                   two_sided=two_sided), **fit_options)
 
 
-def _message(index: int) -> str:
-    """optimistix's result in words: its first sentence (lineax's advice that follows is for solver authors)."""
-    if index == 0:
-        return ""  # success has no message; and optimistix need not be imported for it
-    import optimistix as optx
+def _render_options(options, **keywords) -> tuple:
+    """`(shading, specular, interpolation, two_sided)` from `options` and the keywords (`None`: not given).
 
-    text = " ".join(optx.RESULTS._index_to_message[index].split())
+    As `diffphong`'s rule for `render`: a keyword that disagrees with `options` raises
+    `OptionError` naming it. `"auto"` (shading, specular) is the fitter's own value, which a
+    `RenderOptions` cannot hold: it replaces that field.
+    """
+    for name, valid in (("shading", dp.SHADINGS + ("auto",)), ("specular", dp.SPECULARS + ("auto",)),
+                        ("interpolation", dp.INTERPOLATIONS)):
+        if keywords[name] is not None:
+            dp.check_option(name, keywords[name], valid)
+    auto = {k: v for k, v in keywords.items() if k in ("shading", "specular") and v == "auto"}
+    given = {k: v for k, v in keywords.items() if v is not None and k not in auto}
+    if options is None:
+        options = dp.RenderOptions()
+    elif not isinstance(options, dp.RenderOptions):
+        raise dp.OptionError(f"options must be a diffphong.RenderOptions, got {type(options).__name__}")
+    else:
+        for name, value in given.items():
+            if getattr(options, name) != value:
+                raise dp.OptionError(f"{name}={value!r} conflicts with options.{name}={getattr(options, name)!r};"
+                                     " give one or the other")
+    resolved = {**options.replace(**given).as_dict(), **auto}  # replace() validates two_sided too
+    return resolved["shading"], resolved["specular"], resolved["interpolation"], resolved["two_sided"]
+
+
+def _message(out: Solved) -> str:
+    """optimistix's result in words (`optx.RESULTS[item]`, public): its first sentence (lineax's advice that follows is for solver authors)."""
+    text = " ".join(optx.RESULTS[out.result].split())
     return text.split(". ")[0].rstrip(".") + "." if text else ""
 
 
@@ -370,20 +474,28 @@ def _agree(a: np.ndarray, b: np.ndarray, tol: float = 1e-4) -> bool:
 def fit_problem(
     problem: Problem, model: str, *, solver="lm", init=None, loss="l2", loss_scale=None, max_steps=256,
     rtol=None, atol=None, verbose=False, throw=False, starts=1, seed=0, setup_seconds=0.0, labels=None,
+    start_h=None,
 ) -> FitResult:
-    """Fit one material model to an already built `Problem` (what `fit` and model selection share)."""
+    """Fit one material model to an already built `Problem` (what `fit` and model selection share).
+
+    `start_h` (model selection's ladder): without `init`, start from the exact NNLS solution
+    at this h instead of the start grid (e.g. the h of the rung below).
+    """
     mdl = get_model(model)
     dtype = problem.target.dtype
     # optimistix stops when every residual and parameter changed by less than
     # atol + rtol |value|. An exact fit's residuals stall at rounding level (eps |b|), so the
     # default atol sits just above it: larger, and a start that is already good on the
     # bright pixels stops before a faint highlight has pinned down rs and h.
-    rtol = (1e-10 if dtype == jnp.float64 else 1e-6) if rtol is None else rtol
     terms, target, weight = problem.terms, problem.target, problem.weight
+    if not isinstance(solver, str):  # used as given: its own tolerances (the bound rule reads them too)
+        rtol, atol = float(getattr(solver, "rtol", 0.0)), float(getattr(solver, "atol", 0.0))
+    rtol = (1e-10 if dtype == jnp.float64 else 1e-6) if rtol is None else rtol
     if atol is None:
         atol = 100 * float(jnp.finfo(dtype).eps) * float(np.max(np.sqrt(np.asarray(weight)) * np.abs(np.asarray(target))))
     if init is None:
-        theta0 = np.asarray(_start(mdl.name, terms, target, weight))
+        h = None if start_h is None or not mdl.has_h else jax.device_put(np.asarray(start_h, dtype))
+        theta0 = np.asarray(_start(mdl.name, terms, target, weight, h))
     else:
         theta0 = _check_init(init, mdl)
         theta0[: mdl.num_linear] /= problem.scale  # the solve sees target / scale
@@ -413,13 +525,14 @@ def fit_problem(
         t1 = time.perf_counter()
         outs.append(jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args))))
         run_seconds += time.perf_counter() - t1
-    good = [o for o in outs if int(o["result"]) == 0 and np.all(np.isfinite(o["theta"]))] or outs
-    out = min(good, key=lambda o: float(o["loss"]) if np.isfinite(o["loss"]) else np.inf)
-    agreed = sum(int(o["result"]) == 0 and _agree(o["theta"], out["theta"]) for o in outs)
+    ok = [converged(o) for o in outs]
+    good = [o for o, c in zip(outs, ok) if c and np.all(np.isfinite(o.theta))] or outs
+    out = min(good, key=lambda o: float(o.loss) if np.isfinite(o.loss) else np.inf)
+    agreed = sum(c and _agree(o.theta, out.theta) for o, c in zip(outs, ok))
     result = diagnose(
-        out, mdl, problem, cfg=dict(model=mdl.name, solver=solver, loss=loss, **(labels or {})),
+        out, mdl, problem, cfg=dict(model=mdl.name, solver=solver_name(solver), loss=loss, **(labels or {})),
         compile_seconds=compile_seconds, run_seconds=run_seconds, setup_seconds=setup_seconds,
-        message=_message(int(out["result"])), rtol=float(rtol),
+        converged=converged(out), message=_message(out), rtol=float(rtol),
     )
     result = replace(result, starts=starts, starts_agreed=agreed)
     if throw and not result.success:
@@ -427,14 +540,23 @@ def fit_problem(
     return result
 
 
-def _start(model_name: str, terms, target, weight):
-    """The default start (`_grid_start`): batched in fit_many, a stored program for the command line."""
-    args = (terms, target, weight)
+def _start(model_name: str, terms, target, weight, h=None):
+    """The default start (`_grid_start`), or the NNLS solution at a given `h` (`_linear_start`):
+    batched in fit_many, a stored program for the command line."""
+    name, fun, args = "grid_start", partial(_grid_start, model_name), (terms, target, weight)
+    if h is not None:
+        name, fun, args = "linear_start", partial(_linear_start, model_name), (terms, target, weight, h)
     if _batch.active():
-        return _batch.batched("grid_start", model_name, partial(_grid_start, model_name), args)
-    return exported("grid_start", partial(_grid_start, model_name), args, static=model_name)(*args)
+        return _batch.batched(name, model_name, fun, args)
+    return exported(name, fun, args, static=model_name)(*args)
 
 
 @partial(jax.jit, static_argnums=0)
 def _grid_start(model_name, terms, target, weight):
     return grid_start(get_model(model_name), terms, target, weight, H_GRID)
+
+
+@partial(jax.jit, static_argnums=0)
+def _linear_start(model_name, terms, target, weight, h):
+    x, _ = solve_linear(get_model(model_name), terms, target, weight, h)
+    return jnp.concatenate([x, h[None]])

@@ -246,17 +246,17 @@ def stationarity(out, model: Model, problem, ignore=()) -> str:
     residual and each column. Parameters in `ignore` (those the image does not pin down, e.g.
     h when rs ~ 0) are not tested: the loss along them is flat within the noise.
     """
-    theta = np.asarray(out["theta"], np.float64)
+    theta = np.asarray(out.theta, np.float64)
     if model.has_h and theta[-1] > H_DIVERGED and (len(theta) - 1) not in ignore:
         return (f"h diverged to {theta[-1]:.3g}: the specular term vanished from the model (a flat valley,"
                 " not a minimum); start closer (init=) or use several starts (starts=)")
     dtype = np.asarray(problem.target).dtype
-    rss = float(out["rss"])
+    rss = float(out.rss)
     scale = float(np.max(np.abs(np.asarray(problem.target))))
     if not np.sqrt(rss / max(problem.num_residuals, 1)) > 1e3 * np.finfo(dtype).eps * scale:
         return ""  # an exact fit: the residual is rounding noise
-    g = np.asarray(out["grad"], np.float64)
-    jtj = np.asarray(out["jtj"], np.float64)
+    g = np.asarray(out.grad, np.float64)
+    jtj = np.asarray(out.jtj, np.float64)
     d = np.sqrt(np.maximum(np.diag(jtj), 0))
     cos = np.where(d > 0, np.abs(g) / np.maximum(d * np.sqrt(rss), 1e-300), 0)
     n = model.num_linear
@@ -279,17 +279,19 @@ def stationarity(out, model: Model, problem, ignore=()) -> str:
             f" (cosine {cos[i]:.2g} between residual and its Jacobian column); try another start (init= or starts=)")
 
 
-def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, setup_seconds, message, rtol=0.0) -> FitResult:
+def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, setup_seconds, converged, message,
+             rtol=0.0) -> FitResult:
+    """The `FitResult` of a solve's output `out` (`fitting._fit.Solved`, host values); `converged`: optimistix's verdict."""
     names = model.names
     k = len(names)
-    theta = np.asarray(out["theta"], np.float64)
-    jtj = np.asarray(out["jtj"], np.float64)
-    rss, m = float(out["rss"]), problem.num_residuals
+    theta = np.asarray(out.theta, np.float64)
+    jtj = np.asarray(out.jtj, np.float64)
+    rss, m = float(out.rss), problem.num_residuals
     finite = bool(np.all(np.isfinite(theta)))
-    success = int(out["result"]) == 0 and finite
+    success = converged and finite
     if finite:
-        reasons, cov_keep = _unidentifiable(names, theta, jtj, rss, m, float(out["peak"]), model,
-                                             float(out.get("rss_diffuse", np.inf)))
+        reasons, cov_keep = _unidentifiable(names, theta, jtj, rss, m, float(out.peak), model,
+                                             float(out.rss_diffuse))
     else:
         reasons, cov_keep = {n: "fit failed" for n in names}, []
     if not finite:
@@ -315,7 +317,7 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     cond = float(np.sqrt(sv[0] / sv[-1])) if sv[-1] > 0 else float("inf")
     fitted, stats = None, {}
     if finite:
-        rows = np.asarray(out["fitted"], np.float64)
+        rows = np.asarray(out.fitted, np.float64)
         fitted = rows[: sum(v.pixels.size for v in problem.views)] * problem.scale
         stats = verdict(_residual_images(fitted, problem.views),
                         peak=problem.scale * float(np.max(np.abs(np.asarray(problem.target)))),
@@ -331,7 +333,7 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     theta, stderr = theta * unit, stderr * unit
     rmse = float(np.sqrt(rss / max(m, 1)) * problem.scale)
     with np.errstate(over="ignore"):  # a loss of 1e200-sized targets leaves float64: inf
-        loss = float(np.float64(out["loss"]) * np.float64(problem.scale) ** 2)
+        loss = float(np.float64(out.loss) * np.float64(problem.scale) ** 2)
     material = model.material(np.where(np.isfinite(theta), np.maximum(theta, 0), 0)) if finite else None
     views = problem.views
     return FitResult(
@@ -340,7 +342,7 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         stderr={n: float(v) for n, v in zip(names, stderr)},
         success=success,
         message=message,
-        num_steps=int(out["steps"]),
+        num_steps=int(out.steps),
         loss=loss,
         rmse=rmse,
         num_residuals=m,

@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 import diffphong as dp
@@ -221,8 +222,9 @@ def test_second_fit_does_not_retrace(monkeypatch):
     original = fit_module._solve
 
     def counting(*args, **kwargs):
-        calls.append(1)
-        return original(*args, **kwargs)
+        out = original(*args, **kwargs)
+        calls.append(out)
+        return out
 
     monkeypatch.setattr(fit_module, "_solve", counting)
     monkeypatch.setattr(fit_module, "_COMPILED", {})
@@ -230,6 +232,8 @@ def test_second_fit_does_not_retrace(monkeypatch):
     first = fitting.fit(target, scene, model="gray")
     second = fitting.fit(np.asarray(target) * 0.9, scene, model="gray")
     assert len(calls) == 1
+    # The solve's output is a Module whose result is optimistix's own RESULTS item.
+    assert isinstance(calls[0], fit_module.Solved) and isinstance(calls[0].result, optx.RESULTS)
     assert first.compile_seconds > 0 and second.compile_seconds == 0.0
     assert second.params["rd"] == pytest.approx(0.9 * first.params["rd"], rel=1e-6)
 
@@ -391,3 +395,43 @@ def test_misfits_are_flagged(noise):
     if noise == 0.0:  # at 1% noise on 40x40 pixels this misfit is within the statistic's reach only noise-free
         blinn = fitting.fit(t, scene, model="rgb", specular="blinn")
         assert not blinn.success and "specular='auto'" in blinn.message
+
+
+def test_solver_instance_is_used_as_given():
+    scene, truth, target = _problem(SPHERE)
+    given = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
+    r = fitting.fit(target, scene, model="gray", solver=given)
+    assert r.success and r.solver == "LevenbergMarquardt"
+    assert max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-8
+    with pytest.raises(dp.OptionError, match="'lm', 'dogleg'"):
+        fitting.fit(target, scene, model="gray", solver=object())
+    with pytest.raises(dp.OptionError, match="rtol"):
+        fitting.fit(target, scene, model="gray", solver=given, rtol=1e-6)
+
+
+def test_render_options_value_and_conflicting_keywords():
+    from fitting._fit import _render_options
+
+    scene, truth, target = _problem(SPHERE)
+    options = dp.RenderOptions(specular="phong")
+    a = fitting.fit(target, scene, options, model="gray")
+    b = fitting.fit(target, scene, model="gray", specular="phong")
+    assert a.params == b.params and a.options["specular"] == "phong"
+    with pytest.raises(dp.OptionError, match="shading='gouraud' conflicts with options.shading='phong'"):
+        fitting.fit(target, scene, options, shading="gouraud")
+    with pytest.raises(dp.OptionError, match="options must be"):
+        fitting.fit(target, scene, "phong")
+    # "auto" (the fitter's own value) replaces that field; agreeing keywords are fine.
+    assert _render_options(options, shading="auto", specular="phong", interpolation=None, two_sided=None) == (
+        "auto", "phong", "perspective", False)
+    with pytest.raises(dp.OptionError, match="unknown shading 'glossy'; valid: .*'auto'"):
+        _render_options(None, shading="glossy", specular=None, interpolation=None, two_sided=None)
+
+
+def test_compiled_solves_are_kept_in_a_bounded_cache():
+    assert isinstance(fit_module._COMPILED, fit_module._LRU) and fit_module._COMPILED.maxsize >= 16
+    cache = fit_module._LRU(2)
+    cache["a"], cache["b"] = 1, 2
+    assert cache["a"] == 1  # used: now the most recent
+    cache["c"] = 3
+    assert list(cache) == ["a", "c"]
