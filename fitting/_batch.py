@@ -15,6 +15,7 @@ state once its own condition is false) and fails alone: a bad problem raises `Fi
 any batch, a diverging one carries its own result code.
 """
 
+import contextlib
 import contextvars
 import time
 from dataclasses import dataclass, field, replace
@@ -77,6 +78,19 @@ def shared(key, compute):
     if key not in state.shared:
         state.shared[key] = compute()
     return state.shared[key]
+
+
+@contextlib.contextmanager
+def sharing():
+    """Outside `run_batched`, share `shared` results (a scene's rasterization and terms) within the block."""
+    if _STATE.get() is not None:  # inside run_batched: already shared
+        yield
+        return
+    token = _STATE.set(_Replay(shared={}, defer=False))
+    try:
+        yield
+    finally:
+        _STATE.reset(token)
 
 
 def _avals(args) -> tuple:

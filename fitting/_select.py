@@ -12,6 +12,13 @@ BIC (a difference below 2 is "not worth more than a bare mention") and choose th
 fewest parameters; remaining ties go to the smaller BIC. The table of candidates (label, k,
 RSS, BIC, chosen) is in `FitResult.candidates` and in `summary()`.
 
+**Cost:** the candidates of one (shading, specular) share one problem (rasterization and
+terms, built once), and each rung with h above gray starts from the exact NNLS solution of
+its own linear coefficients at the h the rung below found (rgb-white-specular at gray's,
+rgb at rgb-white-specular's), so only diffuse and gray run the start grid; `init=` or a
+failed rung below falls back to the usual start. The whole ladder then costs under twice one
+`model="rgb"` fit (benchmarks/auto_cost.py).
+
 **Limits:** BIC assumes independent residuals. Correlated noise (demosaicing, compression,
 blur) makes m overstate the information and BIC then over-selects; and the specular-free
 model sits on the boundary rs = 0 of the gray model, where the usual asymptotics do not hold
@@ -23,11 +30,14 @@ from dataclasses import replace
 
 import numpy as np
 
+from ._batch import sharing
 from ._fit import fit_problem
 from ._model import get_model
 from ._problem import build_problem
+from ._result import H_DIVERGED
 
 LADDER = ("diffuse", "gray", "rgb-white-specular", "rgb")
+WARM = ("gray", "rgb-white-specular")  # rungs whose h starts the next one
 BIC_TIE = 2.0
 
 
@@ -54,21 +64,26 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
     speculars = ("phong", "blinn") if specular == "auto" else (specular,)
     throw = options.pop("throw")
     candidates, results = [], []
-    for sh in shadings:
-        for sp in speculars:
-            problem = build_problem(targets, scenes, shading=sh, specular=sp, **geometry)
-            for name in models:
-                if name == "diffuse" and sp != speculars[0]:
-                    continue  # no specular term: the specular form makes no difference
-                labels = dict(shading=sh, specular=sp, interpolation=geometry["interpolation"],
-                              two_sided=geometry["two_sided"])
-                r = fit_problem(problem, name, labels=labels, throw=False, **options)
-                k = get_model(name).num_params
-                rss = r.rmse**2 * r.num_residuals
-                label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
-                candidates.append(dict(label=label, model=name, shading=sh, specular=sp, k=k, rss=rss,
-                                       bic=_bic_of(r.rmse, r.num_residuals, k), success=r.success, chosen=False))
-                results.append(r)
+    with sharing():  # one rasterization (and terms per option set) for all the candidates
+        for sh in shadings:
+            for sp in speculars:
+                problem = build_problem(targets, scenes, shading=sh, specular=sp, **geometry)
+                below = None  # the rung below's h: its neighbour starts there (no start grid)
+                for name in models:
+                    if name == "diffuse" and sp != speculars[0]:
+                        continue  # no specular term: the specular form makes no difference
+                    labels = dict(shading=sh, specular=sp, interpolation=geometry["interpolation"],
+                                  two_sided=geometry["two_sided"])
+                    r = fit_problem(problem, name, labels=labels, throw=False, start_h=below, **options)
+                    # Its h, if the image pinned it down (the verdict may still say the model is too simple).
+                    if name in WARM and r.identifiable.get("h") and 1 <= r.params["h"] <= H_DIVERGED:
+                        below = r.params["h"]
+                    k = get_model(name).num_params
+                    rss = r.rmse**2 * r.num_residuals
+                    label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
+                    candidates.append(dict(label=label, model=name, shading=sh, specular=sp, k=k, rss=rss,
+                                           bic=_bic_of(r.rmse, r.num_residuals, k), success=r.success, chosen=False))
+                    results.append(r)
     chosen = choose(candidates)
     candidates[chosen]["chosen"] = True
     result = replace(results[chosen], candidates=tuple(candidates))
