@@ -120,7 +120,10 @@ class _StopAtBounds(optx.AbstractLeastSquaresSolver):
     the parameter has long stopped mattering, and the solve runs to `max_steps`. This adds
     one rule: after an accepted step, stop when every parameter either moved by less than
     `atol + rtol |theta|` or is within `bound_tol` of its bound and still moving towards
-    it. `_solve` then puts such parameters exactly on the bound and checks the result.
+    it. While a coefficient creeps to its bound, h counts as settled at `sqrt(rtol)`
+    relative (it drifts with the creeping coefficient); `_solve` then puts such parameters
+    exactly on the bound, `_polish` settles the others with them held there, and
+    `diagnose` checks the result.
     """
 
     inner: optx.AbstractLeastSquaresSolver
@@ -148,7 +151,12 @@ class _StopAtBounds(optx.AbstractLeastSquaresSolver):
             h_at_bound = (new[-1] - 1 <= self.bound_tol) & (new[-1] <= old[-1])
             # h has no effect once every specular coefficient is at 0.
             no_effect = jnp.all(at_bound[jnp.asarray(self.specular)])
-            h_settled = jnp.abs(new[-1] - old[-1]) <= self.atol + self.rtol * new[-1]
+            # Beside a coefficient still creeping to its bound, h drifts by a little each step
+            # for as long as it creeps (softplus: a few per cent a step); `_polish` then
+            # settles h with that coefficient held on the bound.
+            creeping = jnp.any(at_bound)
+            h_tol = self.atol + jnp.where(creeping, jnp.sqrt(self.rtol), self.rtol) * new[-1]
+            h_settled = jnp.abs(new[-1] - old[-1]) <= h_tol
             at_bound = jnp.append(at_bound, h_at_bound)
             settled = jnp.append(settled, h_settled | no_effect)
         stop = jnp.any(y_new != y) & jnp.any(at_bound) & jnp.all(settled | at_bound)
@@ -209,6 +217,7 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
         return 0.5 * jnp.sum(_robust(physical_residual(th), cfg.loss, scale) ** 2)
 
     theta = _finish_at_bounds(theta_of(y), model, terms, target, weight, loss_of, bound_tol)
+    theta = _polish(theta, model, lambda th: _robust(physical_residual(th), cfg.loss, scale), loss_of)
 
     jac = jax.jacfwd(physical_residual)(theta)
     r = physical_residual(theta)
@@ -238,6 +247,30 @@ def _bound_tol(dtype) -> float:
     # Loose on purpose: near a bound the softplus makes each step shrink the distance by only a
     # few per cent (h - 1 from 1e-3 to 1e-5 takes ~100 steps), and the finish is exact anyway.
     return 1e-3
+
+
+def _polish(theta, model, residual_of, loss_of, steps: int = 3):
+    """Gauss-Newton steps on the parameters off their bounds, those exactly on one held there.
+
+    Only where `_finish_at_bounds` put a parameter on its bound (else `theta` is returned):
+    the solve stopped while it crept there, so the others may still be a little off. A step
+    is kept only if it stays feasible and lowers the loss.
+    """
+    n = model.num_linear
+    held = jnp.concatenate([theta[:n] == 0, theta[n:] == 1])
+    best, best_loss = theta, loss_of(theta)
+    for _ in range(steps):
+        jac = jnp.where(held[None, :], 0, jax.jacfwd(residual_of)(best))
+        d = jnp.sqrt(jnp.sum(jac * jac, axis=0))
+        safe = jnp.where(d > 0, d, 1)
+        # Unit-normalised columns, and the held (or empty) ones as identity rows: a zero step there.
+        g = (jac.T @ jac) / jnp.outer(safe, safe) + jnp.diag(jnp.where(d > 0, 0, 1).astype(theta.dtype))
+        step = jnp.linalg.solve(g, (jac.T @ residual_of(best)) / safe) / safe
+        cand = best - jnp.where(held, 0, step)
+        cand_loss = loss_of(cand)
+        ok = jnp.all(jnp.isfinite(cand)) & jnp.all(cand[:n] >= 0) & jnp.all(cand[n:] >= 1) & (cand_loss < best_loss)
+        best, best_loss = jnp.where(ok, cand, best), jnp.where(ok, cand_loss, best_loss)
+    return jnp.where(jnp.any(held), best, theta)
 
 
 def _finish_at_bounds(theta, model, terms, target, weight, loss_of, bound_tol):

@@ -16,8 +16,9 @@ RSS, BIC, chosen) is in `FitResult.candidates` and in `summary()`.
 terms, built once), and each rung with h above gray starts from the exact NNLS solution of
 its own linear coefficients at the h the rung below found (rgb-white-specular at gray's,
 rgb at rgb-white-specular's), so only diffuse and gray run the start grid; `init=` or a
-failed rung below falls back to the usual start. The whole ladder then costs under twice one
-`model="rgb"` fit (benchmarks/auto_cost.py).
+rung below whose h the image does not pin down falls back to the usual start. The whole
+ladder then cost 1.6-1.7 times one `model="rgb"` fit at 256² on the default scene, noise-free
+and at 1% noise (benchmarks/auto_cost.py).
 
 **Limits:** BIC assumes independent residuals. Correlated noise (demosaicing, compression,
 blur) makes m overstate the information and BIC then over-selects; and the specular-free
