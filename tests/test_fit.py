@@ -369,11 +369,16 @@ def test_reparametrisation_is_stable_and_inverts_exactly():
     assert r.success and max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-6
 
 
-def test_default_model_is_auto():
+def test_default_model_is_auto(monkeypatch):
+    grids = []
+    original = fit_module._grid_start
+    monkeypatch.setattr(fit_module, "_grid_start", lambda name, *a: grids.append(name) or original(name, *a))
     scene, truth, target = _problem(SPHERE)
     r = fitting.fit(target, scene)
     assert r.options["selected_by"] == "BIC" and len(r.candidates) == 4 and r.model == "gray"
     assert r.success and max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-10
+    # The rungs above gray start from the rung below's h: only diffuse and gray run the start grid.
+    assert grids == ["diffuse", "gray"]
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.01])
