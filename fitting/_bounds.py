@@ -19,7 +19,10 @@ class StopAtBounds(optx.AbstractLeastSquaresSolver):
     the parameter has long stopped mattering, and the solve runs to `max_steps`. This adds
     one rule: after an accepted step, stop when every parameter either moved by less than
     `atol + rtol |theta|` or is within `bound_tol` of its bound and still moving towards
-    it. `_solve` then puts such parameters exactly on the bound and checks the result.
+    it. While a coefficient creeps to its bound, h counts as settled at `sqrt(rtol)`
+    relative (it drifts with the creeping coefficient); `_solve` then puts such parameters
+    exactly on the bound, `_polish` settles the others with them held there, and
+    `diagnose` checks the result.
     """
 
     inner: optx.AbstractLeastSquaresSolver
@@ -47,7 +50,12 @@ class StopAtBounds(optx.AbstractLeastSquaresSolver):
             h_at_bound = (new[-1] - 1 <= self.bound_tol) & (new[-1] <= old[-1])
             # h has no effect once every specular coefficient is at 0.
             no_effect = jnp.all(at_bound[jnp.asarray(self.specular)])
-            h_settled = jnp.abs(new[-1] - old[-1]) <= self.atol + self.rtol * new[-1]
+            # Beside a coefficient still creeping to its bound, h drifts by a little each step
+            # for as long as it creeps (softplus: a few per cent a step); `_polish` then
+            # settles h with that coefficient held on the bound.
+            creeping = jnp.any(at_bound)
+            h_tol = self.atol + jnp.where(creeping, jnp.sqrt(self.rtol), self.rtol) * new[-1]
+            h_settled = jnp.abs(new[-1] - old[-1]) <= h_tol
             at_bound = jnp.append(at_bound, h_at_bound)
             settled = jnp.append(settled, h_settled | no_effect)
         stop = jnp.any(y_new != y) & jnp.any(at_bound) & jnp.all(settled | at_bound)
