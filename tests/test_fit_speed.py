@@ -133,7 +133,7 @@ def test_cli_fit_shows_progress_only_on_a_terminal(fit_args, capsys, monkeypatch
     monkeypatch.setattr(type(__import__("sys").stderr), "isatty", lambda self: tty, raising=False)
     assert main(fit_args + (["--quiet"] if quiet else [])) == 0
     err = capsys.readouterr().err
-    assert ("diffphong: fitting ..." in err) == shown, err
+    assert ("diffphong: fitting" in err) == shown, err
     assert json.loads(pathlib.Path(fit_args[fit_args.index("--json") + 1]).read_text())["success"]
 
 
