@@ -1,6 +1,7 @@
 """The package's shape: what the wheel holds, no import side effects, dependencies one way."""
 
 import ast
+import os
 import pathlib
 import subprocess
 import sys
@@ -12,6 +13,11 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("diffphong", "fitting")
 
 
+def _clean_env() -> dict:
+    """This environment without JAX's or diffphong's own settings, for a child process."""
+    return {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "DIFFPHONG_"))}
+
+
 def test_importing_the_packages_leaves_jax_config_unchanged():
     code = (
         "import jax; before = dict(jax.config.values)\n"
@@ -19,7 +25,7 @@ def test_importing_the_packages_leaves_jax_config_unchanged():
         "after = dict(jax.config.values)\n"
         "print(sorted(k for k in set(before) | set(after) if before.get(k) != after.get(k)))\n"
     )
-    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith(("JAX_", "DIFFPHONG_"))}
+    env = _clean_env()
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True,
                             env=env, cwd=ROOT)
     assert result.stdout.strip() == "[]"
@@ -32,7 +38,7 @@ def test_enable_compilation_cache_sets_the_two_documented_values(tmp_path):
         "print(diffphong.enable_compilation_cache(sys.argv[1]))\n"
         "print(sorted(k for k in before if before[k] != jax.config.values[k]))\n"
     )
-    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith(("JAX_", "DIFFPHONG_"))}
+    env = _clean_env()
     folder = tmp_path / "cache"
     result = subprocess.run([sys.executable, "-c", code, str(folder)], capture_output=True, text=True, timeout=120,
                             check=True, env=env, cwd=ROOT)
