@@ -1,14 +1,29 @@
+import os
 import pathlib
+import shutil
+import tempfile
 
 import jax
 import pytest
 
-import diffphong
+from diffphong import _cache
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
-# As the command line does: a warm persistent cache cuts the suite's time by a third.
-diffphong.enable_compilation_cache()
+# No persistent compilation cache in the test process: with every compilation serialised
+# (min compile time 0), XLA segfaulted in `executable.serialize()` after ~400 tests in one
+# process, and CI's clone starts cold, so the cache saved nothing there. The command line's
+# child processes still use one, private to this session (and to each xdist worker), so that
+# concurrent workers never read a cache entry another is writing and the user's own
+# ~/.cache/diffphong is left alone.
+os.environ["DIFFPHONG_CACHE_DIR"] = _CHILD_CACHE = tempfile.mkdtemp(prefix="diffphong-test-cache-")
+# The command line called in this process (`_cli.main`) would turn the cache on here too.
+_cache.enable_compilation_cache = lambda path=None: None
+
+
+def pytest_sessionfinish(session, exitstatus):
+    shutil.rmtree(_CHILD_CACHE, ignore_errors=True)
+
 
 SHARED_MESHES = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 
