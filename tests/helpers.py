@@ -145,6 +145,20 @@ def case_truth(case: Case) -> dict:
     return MATERIALS[case.model]
 
 
+def case_problem(case: Case):
+    """`(scene, truth, target)`: the case's scene, its true material and the render of it;
+    skips the test where the case's mesh is absent."""
+    import diffphong as dp
+    import pytest
+
+    mesh = load_case_mesh(case)
+    if mesh is None:
+        pytest.skip(f"{case.mesh} not present")
+    scene = case_scene(case, mesh)
+    truth = dp.Material(**case_truth(case))
+    return scene, truth, dp.render(scene, truth, shading=case.shading, specular=case.specular)
+
+
 def relative_errors(params: dict, truth: dict) -> dict:
     """Per-parameter relative error of a fit's `params` against a material dict."""
     out = {}

@@ -9,70 +9,9 @@ import fitting
 from fitting import _fit as fit_module
 from fitting._model import get_model, predict
 
-from helpers import CATALOG, Case, case_scene, case_truth, load_case_mesh, relative_errors
+from helpers import Case, case_problem, case_truth, relative_errors
 
 SPHERE = Case("sphere.obj", "phong", "phong", "gray", "two-coloured")
-
-
-def _problem(case: Case):
-    mesh = load_case_mesh(case)
-    if mesh is None:
-        pytest.skip(f"{case.mesh} not present")
-    scene = case_scene(case, mesh)
-    truth = dp.Material(**case_truth(case))
-    return scene, truth, dp.render(scene, truth, shading=case.shading, specular=case.specular)
-
-
-# Every case with the default solver and varpro, the other solvers on a covering subset (each
-# shading, specular form, model and light set still meets every solver): every compilation
-# costs a second or two of the suite's budget.
-PAIRS = [(c, s) for c in CATALOG for s in ("lm", "varpro")] + [
-    (CATALOG[i], s) for i in (0, 1, 2, 6) for s in ("dogleg", "gauss-newton", "bfgs")
-]
-
-
-@pytest.mark.parametrize("case, solver", PAIRS, ids=lambda x: x.id if isinstance(x, Case) else x)
-def test_noise_free_recovery_from_the_default_start(case, solver):
-    scene, truth, target = _problem(case)
-    r = fitting.fit(target, scene, shading=case.shading, specular=case.specular, model=case.model, solver=solver)
-    assert r.success and r.explained, r.message
-    errors = relative_errors(r.params, case_truth(case))
-    assert max(errors.values()) <= 1e-10, errors
-
-
-@pytest.mark.parametrize("shading", dp.SHADINGS)
-@pytest.mark.parametrize("two_sided", [False, True])
-def test_precomputed_terms_reproduce_the_renderer(shading, two_sided):
-    case = Case("torus.obj", shading, "blinn", "rgb", "three-mixed")
-    scene, truth, _ = _problem(case)
-    eye = (0.2, 2.5, 1.5)  # sees the inside of the torus, where faces turn away
-    scene = case_scene(case, scene.mesh, eye=eye)
-    target = dp.render(scene, truth, shading=shading, specular="blinn", two_sided=two_sided)
-    r = fitting.fit(target, scene, shading=shading, specular="blinn", model="rgb", two_sided=two_sided, max_steps=1, init=truth)
-    (image,) = r.images()
-    np.testing.assert_allclose(image, np.asarray(target), rtol=1e-12, atol=1e-13)
-
-
-@pytest.mark.parametrize("shading", dp.SHADINGS)
-@pytest.mark.parametrize("specular", dp.SPECULARS)
-@pytest.mark.parametrize("interpolation", dp.INTERPOLATIONS)
-@pytest.mark.parametrize("two_sided", [False, True])
-def test_terms_and_predict_reproduce_the_renderer_for_every_option(shading, specular, interpolation, two_sided):
-    from fitting._terms import shading_terms
-
-    case = Case("torus.obj", shading, specular, "rgb", "three-mixed")
-    mesh = load_case_mesh(case)
-    if mesh is None:
-        pytest.skip(f"{case.mesh} not present")
-    scene = case_scene(case, mesh, eye=(0.2, 2.5, 1.5))  # sees faces turned away
-    truth = dp.Material(**case_truth(case))
-    options = dp.RenderOptions(shading, specular, interpolation, two_sided)
-    frags = dp.rasterize(scene)
-    pixels = np.flatnonzero(np.asarray(frags.mask))
-    model = get_model("rgb")
-    rows = predict(model, shading_terms(frags, scene, pixels, options), jnp.asarray(model.theta_from_material(truth)))
-    image = np.asarray(dp.render(scene, truth, options)).reshape(-1, 3)[pixels]
-    np.testing.assert_allclose(rows, image, rtol=1e-12, atol=1e-13)
 
 
 def _noisy(target, sigma, seed):
@@ -84,7 +23,7 @@ def _noisy(target, sigma, seed):
 @pytest.mark.parametrize("model", ["gray", "rgb"])
 def test_one_percent_noise_truth_within_three_stderr(model):
     case = Case("sphere.obj", "phong", "phong", model, "two-coloured", size=48)
-    scene, truth, target = _problem(case)
+    scene, truth, target = case_problem(case)
     sigma = 0.01 * float(np.max(target))
     r = fitting.fit(_noisy(target, sigma, 0), scene, model=model)
     assert r.success
@@ -109,7 +48,7 @@ def _calibrated(z: np.ndarray) -> bool:
 
 def test_intervals_are_calibrated_over_two_hundred_fits():
     case = Case("sphere.obj", "phong", "phong", "gray", "two-coloured", size=24)
-    scene, truth, target = _problem(case)
+    scene, truth, target = case_problem(case)
     sigma = 0.01 * float(np.max(target))
     t = get_model("gray").theta_from_material(truth)
     results = fitting.fit_many([(_noisy(target, sigma, 1000 + seed), scene) for seed in range(200)], model="gray")
@@ -152,7 +91,7 @@ def test_joint_views_pin_down_what_one_view_cannot():
 
 
 def test_rs_zero_flags_h_not_identifiable():
-    scene, _, _ = _problem(SPHERE)
+    scene, _, _ = case_problem(SPHERE)
     target = np.asarray(dp.render(scene, dp.Material(0.3, 0.6, 0.0, 20.0)))
     results = fitting.fit_many([(_noisy(target, 0.01 * target.max(), s), scene) for s in range(30)], model="gray")
     for r in results:
@@ -169,7 +108,7 @@ def test_rs_zero_flags_h_not_identifiable():
 
 
 def test_truth_at_the_bound_h_1_is_recovered():
-    scene, _, _ = _problem(SPHERE)
+    scene, _, _ = case_problem(SPHERE)
     truth = dict(ra=0.3, rd=0.6, rs=0.4, h=1.0)
     r = fitting.fit(np.asarray(dp.render(scene, dp.Material(**truth))), scene, model="gray")
     assert r.success and r.explained, r.message
@@ -192,7 +131,7 @@ def test_confounded_ambient_and_diffuse_are_flagged():
 
 
 def test_saturated_ldr_target_is_recovered_with_the_automatic_mask(tmp_path):
-    scene, _, _ = _problem(SPHERE)
+    scene, _, _ = case_problem(SPHERE)
     truth = dp.Material(0.3, 0.7, 0.8, 20.0)
     bright = dp.Scene(scene.mesh, scene.camera, dp.PointLights(scene.lights.position, scene.lights.intensity * 1.3), scene.ambient)
     target = np.asarray(dp.render(bright, truth))
@@ -206,7 +145,7 @@ def test_saturated_ldr_target_is_recovered_with_the_automatic_mask(tmp_path):
 
 
 def test_nonfinite_target_pixels_are_masked_and_counted():
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     t = np.array(target)
     covered = np.argwhere(np.asarray(dp.rasterize(scene).mask))
     for i, j in covered[:5]:
@@ -228,7 +167,7 @@ def test_second_fit_does_not_retrace(monkeypatch):
 
     monkeypatch.setattr(fit_module, "_solve", counting)
     monkeypatch.setattr(fit_module, "_COMPILED", {})
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     first = fitting.fit(target, scene, model="gray")
     second = fitting.fit(np.asarray(target) * 0.9, scene, model="gray")
     assert len(calls) == 1
@@ -243,7 +182,7 @@ def test_second_fit_does_not_retrace(monkeypatch):
 # equations of the linear part then limit it), 5e-5 at h = 300, 8e-7..2e-6 at h = 3, 30.
 @pytest.mark.parametrize("h", [1.0, 3.0, 30.0, 300.0, 1000.0])
 def test_float32_fit(h):
-    scene, _, _ = _problem(SPHERE)
+    scene, _, _ = case_problem(SPHERE)
     to32 = lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
     scene32 = jax.tree.map(to32, scene)
     truth = dict(ra=0.25, rd=0.6, rs=0.45, h=h)
@@ -256,7 +195,7 @@ def test_float32_fit(h):
 
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_robust_losses_resist_outliers(loss):
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     t = _noisy(target, 0.002, 1)
     covered = np.argwhere(np.asarray(dp.rasterize(scene).mask))
     rng = np.random.default_rng(5)
@@ -268,7 +207,7 @@ def test_robust_losses_resist_outliers(loss):
 
 
 def test_throw_and_failure_reporting():
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     r = fitting.fit(target, scene, max_steps=1, init=dp.Material(0.01, 0.01, 0.01, 500.0), model="gray")
     assert not r.success and "maximum number of steps" in r.message
     with pytest.raises(fitting.FitError, match="maximum number of steps"):
@@ -276,7 +215,7 @@ def test_throw_and_failure_reporting():
 
 
 def test_verbose_prints_one_line_per_step(capsys):
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     r = fitting.fit(target, scene, verbose=True, solver="dogleg", model="gray")
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("step")]
     assert len(lines) >= r.num_steps >= 1
@@ -288,7 +227,7 @@ def test_result_to_json_and_images():
     import json
     import pickle
 
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     r = fitting.fit(target, scene, model="gray")
     d = json.loads(r.to_json())
     public = {f.name for f in dataclasses.fields(r) if not f.name.startswith("_")}
@@ -309,7 +248,7 @@ def test_gouraud_model_is_predicted_at_pixels_exactly():
     from fitting._problem import build_problem
 
     case = Case("sphere.obj", "gouraud", "phong", "gray", "one-white")
-    scene, truth, target = _problem(case)
+    scene, truth, target = case_problem(case)
     p = build_problem(target, scene, shading="gouraud", specular="phong", interpolation="perspective",
                       two_sided=False, mask=None, weights=None)
     theta = jnp.asarray(get_model("gray").theta_from_material(truth))
@@ -331,13 +270,13 @@ def test_gouraud_model_is_predicted_at_pixels_exactly():
     ],
 )
 def test_bad_fit_arguments(kwargs, match):
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     with pytest.raises(dp.DiffPhongError, match=match):
         fitting.fit(target, scene, **kwargs)
 
 
 def test_bad_targets_and_scenes():
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     with pytest.raises(fitting.FitError, match="40x40"):
         fitting.fit(np.zeros((30, 40, 3)) + 0.5, scene, model="gray")
     with pytest.raises(fitting.FitError, match="2 target"):
@@ -360,7 +299,7 @@ def test_reparametrisation_is_stable_and_inverts_exactly():
     assert np.all(np.isfinite(np.asarray(y)))
     np.testing.assert_allclose(to_physical(model, y)[1:], theta[1:], rtol=1e-12)
     assert float(softplus_inverse(999.0)) == pytest.approx(999.0, rel=1e-15)
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     r = fitting.fit(target, scene, init=dp.Material(0.5, 0.5, 0.5, 1000.0), model="gray")
     assert r.success and max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-6
 
@@ -369,7 +308,7 @@ def test_default_model_is_auto(monkeypatch):
     grids = []
     original = fit_module._grid_start
     monkeypatch.setattr(fit_module, "_grid_start", lambda name, *a: grids.append(name) or original(name, *a))
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     r = fitting.fit(target, scene)
     assert r.options["selected_by"] == "BIC" and len(r.candidates) == 4 and r.model == "gray"
     assert r.success and max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-10
@@ -381,7 +320,7 @@ def test_default_model_is_auto(monkeypatch):
 def test_misfits_are_flagged(noise):
     """The key misfits of benchmarks/verdict_calibration.py: success=False, what to try, and the statistic."""
     rgb = Case("sphere.obj", "phong", "phong", "rgb", "two-coloured")
-    scene, truth, target = _problem(rgb)
+    scene, truth, target = case_problem(rgb)
     t = _noisy(target, noise * float(np.max(target)), 0)
     gray = fitting.fit(t, scene, model="gray")
     assert not gray.success and gray.explained is False and "model='auto'" in gray.message
@@ -412,7 +351,7 @@ def test_spd_solve_matches_numpy(n):
 
 
 def test_solver_instance_is_used_as_given():
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     given = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
     r = fitting.fit(target, scene, model="gray", solver=given)
     assert r.success and r.solver == "LevenbergMarquardt"
@@ -426,7 +365,7 @@ def test_solver_instance_is_used_as_given():
 def test_render_options_value_and_conflicting_keywords():
     from fitting._fit import _render_options
 
-    scene, truth, target = _problem(SPHERE)
+    scene, truth, target = case_problem(SPHERE)
     options = dp.RenderOptions(specular="phong")
     a = fitting.fit(target, scene, options, model="gray")
     b = fitting.fit(target, scene, model="gray", specular="phong")
