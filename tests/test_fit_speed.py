@@ -47,15 +47,18 @@ def test_fit_many_matches_one_by_one_fits_and_fails_alone(scene, batch):
     targets = _targets(scene, 0.01)
     zero = np.zeros((24, 24, 3))
     problems = [(targets[0], scene), (zero, scene), (targets[1], scene), (targets[2], scene)]
-    results = fitting.fit_many(problems, batch=batch)
-    alone = [fitting.fit(t, scene) for t in targets]
+    # The serial batch is a loop of fit calls: one model is enough there; vmap batches the
+    # default model="auto" ladder, rung by rung.
+    kw = dict(model="gray") if batch == "serial" else {}
+    results = fitting.fit_many(problems, batch=batch, **kw)
+    alone = [fitting.fit(t, scene, **kw) for t in targets]
     for r, a in zip([results[0], results[2], results[3]], alone):
         if batch == "serial":
             _assert_same(r, a)  # the same programs on the same inputs
         else:
             _assert_same(r, a, se=1e-6)
     assert not results[1].success and "zero on every pixel" in results[1].message
-    assert fitting.fit_many([(zero, scene)], batch=batch)[0].message == results[1].message
+    assert fitting.fit_many([(zero, scene)], batch=batch, **kw)[0].message == results[1].message
 
 
 def test_fit_many_batches_rgb_like_fit(scene):
