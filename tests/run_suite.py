@@ -35,22 +35,30 @@ def files() -> list[pathlib.Path]:
     return sorted(found, key=lambda p: (rank.get(p.name, len(HEAVY)), p.name))
 
 
-def run_file(path: pathlib.Path, extra: list[str]) -> tuple[pathlib.Path, int, float, str]:
+def run_file(path: pathlib.Path, extra: list[str], timeout: float) -> tuple[pathlib.Path, int, float, str]:
     start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra, str(path)],
-                          cwd=HERE.parent, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, check=False)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra, str(path)],
+                              cwd=HERE.parent, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              check=False, timeout=timeout)
+    except subprocess.TimeoutExpired as e:  # the child is killed; what it printed so far is kept
+        out = e.stdout.decode(errors="replace") if isinstance(e.stdout, bytes) else (e.stdout or "")
+        return path, 124, time.perf_counter() - start, f"{out}\nkilled after {timeout:.0f} s (--timeout)"
     return path, proc.returncode, time.perf_counter() - start, proc.stdout
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("-j", "--jobs", type=int, default=min(2, os.cpu_count() or 1), help="processes at a time")
+    parser.add_argument("--timeout", type=float, default=1200.0, help="seconds one file may take (default 1200)")
     args, extra = parser.parse_known_args(argv)
     if args.jobs < 1:
         parser.error(f"--jobs must be at least 1, got {args.jobs}")
+    if not args.timeout > 0:
+        parser.error(f"--timeout must be positive, got {args.timeout}")
     start, failed = time.perf_counter(), []
     with cf.ThreadPoolExecutor(args.jobs) as pool:
-        for future in cf.as_completed([pool.submit(run_file, p, extra) for p in files()]):
+        for future in cf.as_completed([pool.submit(run_file, p, extra, args.timeout) for p in files()]):
             path, code, seconds, output = future.result()
             last = output.strip().splitlines()[-1] if output.strip() else "(no output)"
             print(f"{path.name:28s} {seconds:6.1f} s  {last}", flush=True)
