@@ -10,12 +10,11 @@ from diffphong import _cache
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
-# No persistent compilation cache in the test process: with every compilation serialised
-# (min compile time 0), XLA segfaulted in `executable.serialize()` after ~400 tests in one
-# process, and CI's clone starts cold, so the cache saved nothing there. The command line's
-# child processes still use one, private to this session (and to each xdist worker), so that
-# concurrent workers never read a cache entry another is writing and the user's own
-# ~/.cache/diffphong is left alone.
+# No persistent compilation cache in the test process: CI's clone starts cold, so it saved
+# little, and it serialised every compilation (min compile time 0), one more place where a
+# long process crashed inside XLA (see run_suite.py). The command line's child processes
+# still use one, private to this test process, so that two test processes never read an
+# entry the other is writing and the user's own ~/.cache/diffphong is left alone.
 os.environ["DIFFPHONG_CACHE_DIR"] = _CHILD_CACHE = tempfile.mkdtemp(prefix="diffphong-test-cache-")
 # The command line called in this process (`_cli.main`) would turn the cache on here too.
 _cache.enable_compilation_cache = lambda path=None: None
