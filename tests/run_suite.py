@@ -24,7 +24,7 @@ import sys
 import time
 
 HERE = pathlib.Path(__file__).resolve().parent
-# Seconds of test time per file in one run on 2 cores (2026-12-16), largest first.
+# Files in order of their measured test time (one run on 2 cores, 2026-12-16), largest first.
 HEAVY = ["test_catalog.py", "test_render.py", "test_raster_backends.py", "test_fit_speed.py", "test_fit.py",
          "test_select.py", "test_properties.py", "test_stability.py", "test_cli_fit.py"]
 
@@ -56,9 +56,9 @@ def main(argv=None) -> int:
         parser.error(f"--jobs must be at least 1, got {args.jobs}")
     if not args.timeout > 0:
         parser.error(f"--timeout must be positive, got {args.timeout}")
-    start, failed = time.perf_counter(), []
+    start, failed, paths = time.perf_counter(), [], files()
     with cf.ThreadPoolExecutor(args.jobs) as pool:
-        for future in cf.as_completed([pool.submit(run_file, p, extra, args.timeout) for p in files()]):
+        for future in cf.as_completed([pool.submit(run_file, p, extra, args.timeout) for p in paths]):
             path, code, seconds, output = future.result()
             last = output.strip().splitlines()[-1] if output.strip() else "(no output)"
             print(f"{path.name:28s} {seconds:6.1f} s  {last}", flush=True)
@@ -67,8 +67,8 @@ def main(argv=None) -> int:
     for path, code, output in failed:
         print(f"\n===== {path.name}: exit status {code} =====\n{output}")
     total = time.perf_counter() - start
-    print(f"\n{len(failed)} of {len(files())} test files failed; {total:.0f} s in all" if failed
-          else f"\nall {len(files())} test files passed in {total:.0f} s")
+    print(f"\n{len(failed)} of {len(paths)} test files failed; {total:.0f} s in all" if failed
+          else f"\nall {len(paths)} test files passed in {total:.0f} s")
     return 1 if failed else 0
 
 

@@ -1,6 +1,6 @@
 """Recovery over the catalog of meshes, shadings, specular forms, models and light sets, and
-the fitter's precomputed terms against the renderer (split from test_fit.py so that the
-suite's two workers share the load)."""
+the fitter's precomputed terms against the renderer (split from test_fit.py so that
+run_suite.py's two processes share the load)."""
 
 import jax.numpy as jnp
 import numpy as np
