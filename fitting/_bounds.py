@@ -11,6 +11,31 @@ import jax.numpy as jnp
 import optimistix as optx
 
 
+def settled_at_bounds(old, new, n: int, has_h: bool, specular: tuple, bound_tol, rtol, atol):
+    """Whether a step from physical `old` to `new` leaves the fit settled with some parameter at its bound.
+
+    Every parameter either moved by less than `atol + rtol |theta|` or is within `bound_tol`
+    of its bound and still moving towards it, and at least one is at its bound.
+    """
+    scale = jnp.max(new[:n])
+    at_bound = (new[:n] <= bound_tol * scale) & (new[:n] <= old[:n])
+    # Linear coefficients need only settle roughly: the finish solves them exactly (NNLS).
+    settled = jnp.abs(new[:n] - old[:n]) <= bound_tol * scale
+    if has_h:
+        h_at_bound = (new[-1] - 1 <= bound_tol) & (new[-1] <= old[-1])
+        # h has no effect once every specular coefficient is at 0.
+        no_effect = jnp.all(at_bound[jnp.asarray(specular)])
+        # Beside a coefficient still creeping to its bound, h drifts by a little each step
+        # for as long as it creeps (softplus: a few per cent a step); `_polish` then
+        # settles h with that coefficient held on the bound.
+        creeping = jnp.any(at_bound)
+        h_tol = atol + jnp.where(creeping, jnp.sqrt(rtol), rtol) * new[-1]
+        h_settled = jnp.abs(new[-1] - old[-1]) <= h_tol
+        at_bound = jnp.append(at_bound, h_at_bound)
+        settled = jnp.append(settled, h_settled | no_effect)
+    return jnp.any(at_bound) & jnp.all(settled | at_bound)
+
+
 class StopAtBounds(optx.AbstractLeastSquaresSolver):
     """A Gauss-Newton-family solver that also stops when the fit has settled in physical units.
 
@@ -40,25 +65,8 @@ class StopAtBounds(optx.AbstractLeastSquaresSolver):
 
     def step(self, fn, y, args, options, state, tags):
         y_new, new_state, aux = self.inner.step(fn, y, args, options, state, tags)
-        old, new = self.physical(y), self.physical(y_new)
-        n = self.num_linear
-        scale = jnp.max(new[:n])
-        at_bound = (new[:n] <= self.bound_tol * scale) & (new[:n] <= old[:n])
-        # Linear coefficients need only settle roughly: the finish solves them exactly (NNLS).
-        settled = jnp.abs(new[:n] - old[:n]) <= self.bound_tol * scale
-        if self.has_h:
-            h_at_bound = (new[-1] - 1 <= self.bound_tol) & (new[-1] <= old[-1])
-            # h has no effect once every specular coefficient is at 0.
-            no_effect = jnp.all(at_bound[jnp.asarray(self.specular)])
-            # Beside a coefficient still creeping to its bound, h drifts by a little each step
-            # for as long as it creeps (softplus: a few per cent a step); `_polish` then
-            # settles h with that coefficient held on the bound.
-            creeping = jnp.any(at_bound)
-            h_tol = self.atol + jnp.where(creeping, jnp.sqrt(self.rtol), self.rtol) * new[-1]
-            h_settled = jnp.abs(new[-1] - old[-1]) <= h_tol
-            at_bound = jnp.append(at_bound, h_at_bound)
-            settled = jnp.append(settled, h_settled | no_effect)
-        stop = jnp.any(y_new != y) & jnp.any(at_bound) & jnp.all(settled | at_bound)
+        stop = jnp.any(y_new != y) & settled_at_bounds(self.physical(y), self.physical(y_new), self.num_linear,
+                                                       self.has_h, self.specular, self.bound_tol, self.rtol, self.atol)
         return y_new, eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | stop), aux
 
     def terminate(self, fn, y, args, options, state, tags):

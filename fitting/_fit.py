@@ -17,10 +17,13 @@ import diffphong as dp
 from diffphong import exported
 
 from . import _batch
-from ._linear import grid_start, solve_linear
+from ._bounds import StopAtBounds
+from ._closed_form import ClosedFormLM, evaluate, normal_in_y
+from ._linear import grid_start, solve_linear, solve_linear_at, spd_solve
 from ._model import MODELS, Model, from_physical, get_model, predict, specular_sum, to_physical
 from ._problem import FitError, Problem, build_problem
 from ._result import FitResult, diagnose
+from ._terms import log_base
 
 SOLVERS = ("lm", "dogleg", "gauss-newton", "bfgs", "varpro")
 LOSSES = ("l2", "huber", "cauchy")
@@ -102,7 +105,7 @@ def _solver(cfg: _Config, atol, verbose):
     # Steps solve with the normal equations: J^T J is k x k (k <= 10) and costs one pass over
     # the m residuals, where a QR or SVD of the m x k Jacobian costs 15-30 times more. SVD of
     # the small matrix keeps rank-deficient steps (h has no effect when rs = 0) finite.
-    if cfg.solver in ("lm", "varpro"):
+    if cfg.solver == "varpro":  # "lm" is fitting._closed_form.ClosedFormLM (_solve)
         return optx.LevenbergMarquardt(**kw, linear_solver=lx.Normal(lx.Cholesky()))
     if cfg.solver == "dogleg":
         return optx.Dogleg(**kw, linear_solver=lx.Normal(lx.SVD()))
@@ -139,19 +142,27 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
         y = kw.get("y", ("", y0))[1]
         jax.debug.callback(partial(_print_step, names=model.names), step, loss, theta_of(y))
 
-    solver = _solver(cfg, atol, verbose if cfg.verbose else False)
     bound_tol = _bound_tol(target.dtype)
+    spec_idx = tuple(i for i, name in enumerate(model.names) if name.startswith("rs"))
+    logb = log_base(terms)
+    if cfg.solver == "lm":
+        # The default: LM on the normal equations in closed form, one pass over the pixels a step.
+        robust = None if cfg.loss == "l2" else (lambda r, s: _robust(r, cfg.loss, s))
+        solver = ClosedFormLM(rtol=cfg.rtol, atol=atol, normal=normal_in_y(model, robust),
+                              physical=partial(to_physical, model), bounds=(model.num_linear, model.has_h, spec_idx, bound_tol),
+                              verbose=_lm_verbose(model) if cfg.verbose else None)
+    else:
+        solver = _solver(cfg, atol, verbose if cfg.verbose else False)
     # Minimisers (BFGS) keep their own state; the bound rule reads Gauss-Newton's.
     if isinstance(solver, optx.AbstractGaussNewton):
-        spec = tuple(i for i, name in enumerate(model.names) if name.startswith("rs"))
-        from ._bounds import StopAtBounds
-
-        solver = StopAtBounds(solver, theta_of, model.num_linear, model.has_h, spec, bound_tol, cfg.rtol, atol)
-    options = {"jac": "fwd"} if isinstance(solver, optx.AbstractLeastSquaresSolver) else {}
+        solver = StopAtBounds(solver, theta_of, model.num_linear, model.has_h, spec_idx, bound_tol, cfg.rtol, atol)
+    options = {"jac": "fwd"} if isinstance(solver, optx.AbstractGaussNewton | StopAtBounds) else {}
     if varpro and not model.has_h:
         y, result, steps = y0, optx.RESULTS.successful, jnp.asarray(0)
     else:
-        sol = optx.least_squares(residual, solver, y0, options=options, max_steps=cfg.max_steps, throw=False)
+        args = (terms, logb, target, sqrt_w, scale)
+        sol = optx.least_squares(lambda y, _: residual(y, None), solver, y0, args, options=options,
+                                 max_steps=cfg.max_steps, throw=False)
         y, result, steps = sol.value, sol.result, sol.stats["num_steps"]
 
     def physical_residual(th):
@@ -160,30 +171,31 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
     def loss_of(th):
         return 0.5 * jnp.sum(_robust(physical_residual(th), cfg.loss, scale) ** 2)
 
-    theta = _finish_at_bounds(theta_of(y), model, terms, target, weight, loss_of, bound_tol)
-    theta = _polish(theta, model, lambda th: _robust(physical_residual(th), cfg.loss, scale), loss_of)
+    theta = theta_of(y)
+    candidates = _linear_candidates(model, terms, target, weight, theta[-1] if model.has_h else jnp.ones((), theta.dtype))
+    theta = _finish_at_bounds(theta, model, candidates, loss_of, bound_tol)
+    robust = None if cfg.loss == "l2" else (lambda r: _robust(r, cfg.loss, scale))
+    theta = _polish(theta, model, lambda th: evaluate(model, terms, logb, target, sqrt_w, th, robust)[1:3], loss_of)
 
-    jac = jax.jacfwd(physical_residual)(theta)
-    r = physical_residual(theta)
-    loss = loss_of(theta)
+    # Everything the diagnostics read, from one closed-form pass at the answer.
+    r, jtj, grad, image, spec = evaluate(model, terms, logb, target, sqrt_w, theta)
+    loss = 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
     rss_diffuse = jnp.zeros((), theta.dtype)
     if model.has_h:
-        # The best fit without a specular term (every rs = 0): the rs ~ 0 rule compares with it.
-        _, rss_diffuse = solve_linear(_without_specular(model), terms, target, weight, theta[-1])
-        spec = specular_sum(terms, theta[-1])
+        rss_diffuse = candidates[1][2]  # the best fit without a specular term: the rs ~ 0 rule compares with it
         counted = weight.T > 0  # terms are channels-first, (3, P)
         peak = jnp.max(jnp.where(counted, spec, 0)) / jnp.maximum(jnp.max(jnp.where(counted, terms.diffuse, 0)), 1e-300)
     else:
         peak = jnp.zeros((), theta.dtype)
-    return Solved(theta=theta, result=result, steps=jnp.asarray(steps), jtj=jac.T @ jac, grad=jac.T @ r,
-                  rss=jnp.sum(r * r), loss=loss, peak=peak, rss_diffuse=rss_diffuse, fitted=predict(model, terms, theta))
+    return Solved(theta=theta, result=result, steps=jnp.asarray(steps), jtj=jtj, grad=grad,
+                  rss=jnp.sum(r * r), loss=loss, peak=peak, rss_diffuse=rss_diffuse, fitted=image.T)
 
 
-def _without_specular(model: Model) -> Model:
-    """`model` with every rs coefficient fixed at 0 (its NNLS then never uses the specular column)."""
-    names = tuple(n for n in model.linear_names if not n.startswith("rs"))
-    tie = tuple(-1 if row >= 6 else col for row, col in enumerate(model.tie))
-    return Model(name=model.name + "-without-specular", linear_names=names, tie=tie, has_h=False)
+def _lm_verbose(model: Model):
+    def verbose(step, y, loss):
+        jax.debug.callback(partial(_print_step, names=model.names), step, loss, to_physical(model, y))
+
+    return verbose
 
 
 def _bound_tol(dtype) -> float:
@@ -193,31 +205,50 @@ def _bound_tol(dtype) -> float:
     return 1e-3
 
 
-def _polish(theta, model, residual_of, loss_of, steps: int = 3):
+def _polish(theta, model, normal_of, loss_of, steps: int = 3):
     """Gauss-Newton steps on the parameters off their bounds, those exactly on one held there.
 
     Only where `_finish_at_bounds` put a parameter on its bound (else `theta` is returned):
     the solve stopped while it crept there, so the others may still be a little off. A step
-    is kept only if it stays feasible and lowers the loss.
+    is kept only if it stays feasible and lowers the loss. `normal_of(theta)` gives the
+    `(J^T J, J^T r)` of the (robust) residuals.
     """
     n = model.num_linear
     held = jnp.concatenate([theta[:n] == 0, theta[n:] == 1])
-    best, best_loss = theta, loss_of(theta)
-    for _ in range(steps):
-        jac = jnp.where(held[None, :], 0, jax.jacfwd(residual_of)(best))
-        d = jnp.sqrt(jnp.sum(jac * jac, axis=0))
+
+    def step(_, carry):
+        best, best_loss = carry
+        gram, grad = normal_of(best)
+        gram = jnp.where(held[:, None] | held[None, :], 0, gram)
+        d = jnp.sqrt(jnp.diagonal(gram))
         safe = jnp.where(d > 0, d, 1)
         # Unit-normalised columns, and the held (or empty) ones as identity rows: a zero step there.
-        g = (jac.T @ jac) / jnp.outer(safe, safe) + jnp.diag(jnp.where(d > 0, 0, 1).astype(theta.dtype))
-        step = jnp.linalg.solve(g, (jac.T @ residual_of(best)) / safe) / safe
-        cand = best - jnp.where(held, 0, step)
+        g = gram / jnp.outer(safe, safe) + jnp.diag(jnp.where(d > 0, 0, 1).astype(theta.dtype))
+        delta = spd_solve(g, jnp.where(held, 0, grad) / safe) / safe
+        cand = best - jnp.where(held, 0, delta)
         cand_loss = loss_of(cand)
         ok = jnp.all(jnp.isfinite(cand)) & jnp.all(cand[:n] >= 0) & jnp.all(cand[n:] >= 1) & (cand_loss < best_loss)
-        best, best_loss = jnp.where(ok, cand, best), jnp.where(ok, cand_loss, best_loss)
-    return jnp.where(jnp.any(held), best, theta)
+        return jnp.where(ok, cand, best), jnp.where(ok, cand_loss, best_loss)
+
+    polished = lambda th: jax.lax.fori_loop(0, steps, step, (th, loss_of(th)))[0]  # noqa: E731
+    return jax.lax.cond(jnp.any(held), polished, lambda th: th, theta)
 
 
-def _finish_at_bounds(theta, model, terms, target, weight, loss_of, bound_tol):
+def _linear_candidates(model: Model, terms, target, weight, h):
+    """The exact NNLS answers `_finish_at_bounds` and the rs ~ 0 rule need, in one `lax.map`.
+
+    At the solve's `h`; at h = 1; and with every rs = 0 (that fit has no h, so its RSS is
+    the best fit without a specular term at any h). **Returns:** `(xs (3, n), rss (3,))`.
+    """
+    n = model.num_linear
+    one = jnp.ones((), h.dtype)
+    everything = np.ones(n, bool)
+    diffuse = np.array([not name.startswith("rs") for name in model.linear_names])
+    return solve_linear_at(model, terms, target, weight, jnp.stack([h, one, one]),
+                           jnp.asarray(np.stack([everything, everything, diffuse])))
+
+
+def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol):
     """Put parameters the solve left next to a bound exactly on it, when that lowers the loss.
 
     The linear coefficients at a fixed h are an exact NNLS problem, so the candidates are
@@ -225,16 +256,14 @@ def _finish_at_bounds(theta, model, terms, target, weight, loss_of, bound_tol):
     best of them and the solve's own answer is kept. `diagnose` then checks it is a minimum.
     """
     n = model.num_linear
-    h = theta[-1] if model.has_h else jnp.ones((), theta.dtype)
-    x, _ = solve_linear(model, terms, target, weight, h)
+    xs, _ = candidates
     near_zero = jnp.any(theta[:n] <= bound_tol * jnp.max(theta[:n]))
     best, best_loss = theta, loss_of(theta)
-    candidates = [(jnp.concatenate([x, theta[n:]]), near_zero)]
+    options = [(jnp.concatenate([xs[0], theta[n:]]), near_zero)]
     if model.has_h:
-        one = jnp.ones((), theta.dtype)
-        x1, _ = solve_linear(model, terms, target, weight, one)
-        candidates.append((jnp.concatenate([x1, one[None]]), h - 1 <= bound_tol))
-    for cand, eligible in candidates:
+        one = jnp.ones((1,), theta.dtype)
+        options.append((jnp.concatenate([xs[1], one]), theta[-1] - 1 <= bound_tol))
+    for cand, eligible in options:
         cand_loss = loss_of(cand)
         take = eligible & jnp.all(jnp.isfinite(cand)) & (cand_loss < best_loss)
         best, best_loss = jnp.where(take, cand, best), jnp.where(take, cand_loss, best_loss)

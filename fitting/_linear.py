@@ -14,27 +14,90 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffphong._lighting import light_sum
+
 from ._model import Model, specular_sum
-from ._terms import Terms
+from ._terms import Terms, log_base
 
 
-def _columns(model: Model, terms: Terms, h) -> jax.Array:
-    """Per-channel model columns `(3, 3, P)`: [(ambient, diffuse, specular), channel, p]."""
-    spec = specular_sum(terms, h) if model.has_h else jnp.zeros_like(terms.ambient)
-    return jnp.stack([terms.ambient, terms.diffuse, spec])
+def products(cols: list, r) -> tuple[jax.Array, jax.Array]:
+    """Per channel, every `sum_p cols_k cols_l` and `sum_p cols_k r`: `(3, K, K)`, `(3, K)`.
+
+    One variadic reduction over the pixels, so XLA reads each column once for all the
+    products (an einsum or a matmul of these skinny shapes runs 2-3 times slower on CPU).
+    """
+    k = len(cols)
+    pairs = [(i, j) for i in range(k) for j in range(i, k)]
+    products = [cols[i] * cols[j] for i, j in pairs] + [x * r for x in cols]
+    sums = _sum_last(tuple(products))
+    gram = [[None] * k for _ in range(k)]
+    for (i, j), total in zip(pairs, sums):
+        gram[i][j] = gram[j][i] = total
+    return jnp.stack([jnp.stack(row, -1) for row in gram], -2), jnp.stack(sums[len(pairs):], -1)
 
 
-def normal_equations(model: Model, terms: Terms, target, weight, h):
-    """`(G, g, c)`: `G = A^T W A` `(n, n)`, `g = A^T W b` `(n,)`, `c = b^T W b`; `target`, `weight` `(P, 3)`."""
-    cols = _columns(model, terms, h)
-    gram9 = jnp.einsum("pc,kcp,lcp->ckl", weight, cols, cols)  # block c of the 9x9 Gram
-    rhs9 = jnp.einsum("pc,kcp,pc->ck", weight, cols, target)
-    # Reorder the per-channel blocks to the coefficient order (ra_rgb, rd_rgb, rs_rgb).
-    eye = jnp.eye(3, dtype=gram9.dtype)
-    gram = jnp.einsum("ckl,cd->kcld", gram9, eye).reshape(9, 9)
-    rhs = rhs9.T.reshape(9)
-    t = jnp.asarray(model.tie_matrix(np.float64), gram.dtype)
-    return t.T @ gram @ t, t.T @ rhs, jnp.sum(weight * target * target)
+@jax.custom_jvp
+def _sum_last(arrays: tuple) -> tuple:
+    """Each array summed over its last axis, in one variadic reduction (one pass over them all)."""
+    zeros = [jnp.zeros((), a.dtype) for a in arrays]
+    return tuple(jax.lax.reduce(list(arrays), zeros, lambda a, b: [x + y for x, y in zip(a, b)], (arrays[0].ndim - 1,)))
+
+
+@_sum_last.defjvp
+def _sum_last_jvp(primals, tangents):
+    # Linear: the tangent is the sum of the tangents. Plain sums there, which JAX can also
+    # transpose (a variadic reduction with its own computation has no derivative rules).
+    return _sum_last(*primals), tuple(jnp.sum(t, axis=-1) for t in tangents[0])
+
+
+def _tie_with_h(model: Model) -> np.ndarray:
+    """The tie matrix extended by h: `(10, n + 1)` (9 per-channel coefficients, then h); `(9, n)` without h."""
+    t = model.tie_matrix(np.float64)
+    if not model.has_h:
+        return t
+    out = np.zeros((10, t.shape[1] + 1))
+    out[:9, :-1], out[9, -1] = t, 1
+    return out
+
+
+def assemble(model: Model, gram_c, grad_c):
+    """Per-channel products of the columns (ambient, diffuse[, specular[, h]]) -> the model's `(G, g)`.
+
+    `gram_c` `(3, K, K)`, `grad_c` `(3, K)` (`products`); with `K = 4` the fourth column is
+    the h derivative, shared by every channel, and `G`, `g` gain h's row (`(n + 1, n + 1)`).
+    """
+    k = gram_c.shape[-1]
+    if k < 3:  # no specular column: its coefficients are tied to nothing
+        gram_c = jnp.pad(gram_c, ((0, 0), (0, 3 - k), (0, 3 - k)))
+        grad_c = jnp.pad(grad_c, ((0, 0), (0, 3 - k)))
+    eye = jnp.eye(3, dtype=gram_c.dtype)
+    # Slots: (kind, channel) for the 9 coefficients, kind-major as the tie matrix; then h.
+    gram = jnp.einsum("ckl,cd->kcld", gram_c[:, :3, :3], eye).reshape(9, 9)
+    grad = grad_c[:, :3].T.reshape(9)
+    if k == 4:
+        cross = gram_c[:, :3, 3].T.reshape(9, 1)
+        gram = jnp.block([[gram, cross], [cross.T, jnp.sum(gram_c[:, 3, 3]).reshape(1, 1)]])
+        grad = jnp.append(grad, jnp.sum(grad_c[:, 3]))
+    t = jnp.asarray(_tie_with_h(model) if k == 4 else model.tie_matrix(np.float64), gram.dtype)
+    return t.T @ gram @ t, t.T @ grad
+
+
+def normal_equations(model: Model, terms: Terms, target, weight, h, log_base=None):
+    """`(G, g, c)`: `G = A^T W A` `(n, n)`, `g = A^T W b` `(n,)`, `c = b^T W b`; `target`, `weight` `(P, 3)`.
+
+    `log_base`: `fitting._terms.log_base(terms)`, computed once for many `h` (one exponential
+    a term, not a power).
+    """
+    sqrt_w = jnp.sqrt(weight.T)
+    if not model.has_h:
+        spec = []
+    elif log_base is None:
+        spec = [specular_sum(terms, h)]
+    else:
+        spec = [light_sum(terms.coef, jnp.where(log_base.positive, jnp.exp(h * log_base.log), 0))]
+    kinds = [terms.ambient, terms.diffuse] + spec
+    gram, rhs = assemble(model, *products([x * sqrt_w for x in kinds], target.T * sqrt_w))
+    return gram, rhs, jnp.sum(weight * target * target)
 
 
 def _subsets(n: int) -> np.ndarray:
@@ -44,13 +107,20 @@ def _subsets(n: int) -> np.ndarray:
 def spd_solve(a, b):
     """`x` with `a x = b` for a batch of small symmetric positive definite `a` `(..., n, n)`, `b` `(..., n)`.
 
-    Cholesky written out for the `n <= 10` of a material model, in plain JAX. Not LAPACK: jaxlib
-    0.10's batched CPU LAPACK kernels split a batch over the intra-op thread pool and wait for
-    it, and two of them in flight at once can take every thread of a 2-core pool and deadlock
-    (seen here: two concurrent batched LU solves of these NNLS systems hung a fit forever). A
-    matrix that is not positive definite to rounding gives a non-finite `x`, which `nnls`
-    treats as infeasible.
+    Cholesky and the two triangular solves written out in plain JAX: unrolled up to n = 4
+    (a few dozen ops), and one column (or row) per iteration of a `fori_loop` beyond (the
+    n = 10 of an RGB model unrolled is ~1,000 HLO ops and 1.5 s of XLA compilation per
+    copy). Not LAPACK: jaxlib 0.10's batched CPU LAPACK kernels split a batch over the
+    intra-op thread pool and wait for it, and two of them in flight at once can take every
+    thread of a 2-core pool and deadlock (seen here: two concurrent batched LU solves of
+    these NNLS systems hung a fit forever). No reduction runs over the short axis (the
+    rolled sums are dots). A matrix that is not positive definite to rounding gives a
+    non-finite `x`, which `nnls` treats as infeasible.
     """
+    return _spd_solve_unrolled(a, b) if a.shape[-1] <= 4 else _spd_solve_rolled(a, b)
+
+
+def _spd_solve_unrolled(a, b):
     n = a.shape[-1]
     low = [[None] * n for _ in range(n)]
     for j in range(n):
@@ -67,8 +137,33 @@ def spd_solve(a, b):
     return jnp.stack(x, axis=-1)
 
 
-def nnls(gram, rhs, const):
-    """Exact NNLS from normal equations. **Returns:** `(x, rss)`."""
+def _spd_solve_rolled(a, b):
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    n = a.shape[-1]
+    idx = jnp.arange(n)
+    dot = lambda m, v: jnp.einsum("...ik,...k->...i", m, v)  # noqa: E731
+
+    def column(j, low):  # column j of the factor; columns >= j are still zero
+        s = a[..., :, j] - dot(low, low[..., j, :])
+        d = jnp.sqrt(s[..., j])[..., None]
+        return low.at[..., :, j].set(jnp.where(idx > j, s / d, jnp.where(idx == j, d, 0)))
+
+    low = jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
+    diag = jnp.diagonal(low, axis1=-2, axis2=-1)
+
+    def forward(i, y):  # y_i = (b_i - sum_k<i L_ik y_k) / L_ii; y_k = 0 for k >= i
+        return y.at[..., i].set((b[..., i] - dot(low, y)[..., i]) / diag[..., i])
+
+    def backward(k, x):  # x_i = (y_i - sum_k>i L_ki x_k) / L_ii, i = n-1 .. 0
+        i = n - 1 - k
+        return x.at[..., i].set((y[..., i] - dot(jnp.swapaxes(low, -1, -2), x)[..., i]) / diag[..., i])
+
+    y = jax.lax.fori_loop(0, n, forward, jnp.zeros_like(b))
+    return jax.lax.fori_loop(0, n, backward, jnp.zeros_like(b))
+
+
+def nnls(gram, rhs, const, allowed=None):
+    """Exact NNLS from normal equations, over the variables `allowed` (a bool mask; default all). **Returns:** `(x, rss)`."""
     n = rhs.shape[0]
     free = jnp.asarray(_subsets(n))  # (2^n, n)
     scale = jnp.maximum(jnp.diagonal(gram), jnp.finfo(gram.dtype).tiny)
@@ -80,13 +175,20 @@ def nnls(gram, rhs, const):
     x = spd_solve(g, r)
     rss = const - 2 * x @ rhs + jnp.einsum("si,ij,sj->s", x, gram, x)
     feasible = jnp.all(x >= 0, axis=1) & jnp.all(jnp.isfinite(x), axis=1)
+    if allowed is not None:
+        feasible = feasible & ~jnp.any(free & ~allowed[None], axis=1)
     best = jnp.argmin(jnp.where(feasible, rss, jnp.inf))
     return x[best], rss[best]
 
 
-def solve_linear(model: Model, terms: Terms, target, weight, h):
-    """The best non-negative linear coefficients `x(h)` `(n,)` and the residual sum of squares."""
-    return nnls(*normal_equations(model, terms, target, weight, h))
+def solve_linear(model: Model, terms: Terms, target, weight, h, allowed=None):
+    """The best non-negative linear coefficients `x(h)` `(n,)` (only `allowed` ones nonzero) and the residual sum of squares."""
+    return nnls(*normal_equations(model, terms, target, weight, h), allowed)
+
+
+def solve_linear_at(model: Model, terms: Terms, target, weight, hs, allowed):
+    """`solve_linear` at each `hs[i]` over `allowed[i]`: `(xs, rss)`, one compiled copy for them all (`lax.map`)."""
+    return jax.lax.map(lambda a: solve_linear(model, terms, target, weight, a[0], a[1]), (hs, allowed))
 
 
 def grid_start(model: Model, terms: Terms, target, weight, grid: np.ndarray):
@@ -95,6 +197,7 @@ def grid_start(model: Model, terms: Terms, target, weight, grid: np.ndarray):
         x, _ = solve_linear(model, terms, target, weight, jnp.asarray(1.0, target.dtype))
         return x
     hs = jnp.asarray(grid, target.dtype)
-    xs, rss = jax.lax.map(lambda h: solve_linear(model, terms, target, weight, h), hs)
+    logs = log_base(terms)
+    xs, rss = jax.lax.map(lambda h: nnls(*normal_equations(model, terms, target, weight, h, logs)), hs)
     best = jnp.argmin(rss)
     return jnp.concatenate([xs[best], hs[best][None]])

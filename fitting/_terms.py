@@ -15,6 +15,7 @@ the model image combines them with `_lighting.combine`: one formula for both.
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -45,6 +46,18 @@ class Terms(eqx.Module):
 
     def astype(self, dtype) -> "Terms":
         return Terms(*(x.astype(dtype) for x in (self.ambient, self.diffuse, self.coef, self.base)))
+
+
+class LogBase(eqx.Module):
+    """`L = ln B` where `B > 0` (else 0) and the mask `B > 0`: `(J, P)`, computed once per solve."""
+
+    log: jax.Array
+    positive: jax.Array
+
+
+def log_base(terms: Terms) -> LogBase:
+    positive = terms.base > 0
+    return LogBase(jnp.log(jnp.where(positive, terms.base, 1)), positive)
 
 
 def _terms(n_dot_l, base, coef, ambient) -> Terms:

@@ -40,14 +40,20 @@ STRUCTURE_MAX = 2.0
 ROUNDING = 64
 OUTLIER = 5.0
 MIN_PIXELS = 50
-_MASK = np.outer([1.0, -2.0, 1.0], [1.0, -2.0, 1.0])
+_TAPS = (1.0, -2.0, 1.0)
+
+
+def _separable(a: np.ndarray, taps) -> np.ndarray:
+    """The 3x3 correlation of `a` (H, W, C), zeros outside, with the mask `outer(taps, taps)`: rows, then columns."""
+    p = np.pad(a, ((1, 1), (1, 1), (0, 0)))
+    h, w = a.shape[:2]
+    rows = taps[0] * p[:, 0:w] + taps[1] * p[:, 1 : w + 1] + taps[2] * p[:, 2 : w + 2]
+    return taps[0] * rows[0:h] + taps[1] * rows[1 : h + 1] + taps[2] * rows[2 : h + 2]
 
 
 def _box(a: np.ndarray):
     """3x3 sums of `a` (H, W, C) with zeros outside: `(H, W, C)`."""
-    p = np.pad(a, ((1, 1), (1, 1), (0, 0)))
-    h, w = a.shape[:2]
-    return sum(p[i : i + h, j : j + w] for i in range(3) for j in range(3))
+    return _separable(a, (1.0, 1.0, 1.0))
 
 
 def noise_sigma(images: list[np.ndarray], counted: list[np.ndarray]) -> tuple[float, int]:
@@ -58,9 +64,7 @@ def noise_sigma(images: list[np.ndarray], counted: list[np.ndarray]) -> tuple[fl
     responses = []
     for img, ok in zip(images, counted):
         x = np.where(ok, img, 0.0).astype(np.float64)
-        p = np.pad(x, ((1, 1), (1, 1), (0, 0)))
-        h, w = x.shape[:2]
-        r = sum(_MASK[i, j] * p[i : i + h, j : j + w] for i in range(3) for j in range(3))
+        r = _separable(x, _TAPS)  # the mask N = outer(_TAPS, _TAPS)
         full = _box(ok.astype(np.float64)) == 9
         responses.append(r[full])
     r = np.concatenate(responses) if responses else np.zeros(0)

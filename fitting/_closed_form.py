@@ -1,0 +1,188 @@
+"""The fit's residual and Gauss-Newton normal equations in one closed-form pass, and the LM solver on them.
+
+The model image is linear in the coefficients (ra, rd, rs) and has one nonlinear parameter:
+
+    I_cp = A_cp ra_c + D_cp rd_c + rs_c S_cp(h),   S_cp(h) = sum_j C_jcp exp(h L_jp),   L = ln B
+
+so its Jacobian columns are A, D, S and rs dS/dh = rs sum_j C_j L_j exp(h L_j): with `L`
+computed once per solve, one exponential per term and pixel gives the residual and every
+column. `normal_equations` contracts them straight into `J^T J` and `J^T r` (k x k and k,
+k <= 10) without materialising the m x k Jacobian, and `ClosedFormLM` is a
+Levenberg-Marquardt solver for optimistix that steps on those normal equations: one pass
+over the pixels per iteration, where optimistix's own LM linearises the residual, builds
+the damped operator and materialises its normal matrix through lineax (about six passes).
+"""
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from diffphong._lighting import light_sum
+
+from ._bounds import settled_at_bounds
+from ._linear import assemble, products, spd_solve
+from ._model import Model, softplus
+from ._terms import LogBase, Terms
+
+
+def evaluate(model: Model, terms: Terms, logb: LogBase, target, sqrt_w, theta, robust: Callable | None = None):
+    """The residual and its normal equations at physical parameters `theta`, in one pass.
+
+    **Arguments:** `target`, `sqrt_w`: `(P, 3)`; `robust`: an element-wise map of the
+    weighted residuals (the robust loss, `None` for least squares).
+
+    **Returns:** `(r, gram, grad, image, spec)`: the (robust) weighted residuals `(3, P)`
+    (channels first), `J^T J` `(k, k)` and `J^T r` `(k,)` with `J = dr/dtheta`, the model
+    image `(3, P)` and `S(h)` `(3, P)` (zeros without h).
+    """
+    n = model.num_linear
+    c = model.coefficients(theta[:n])  # rows ra, rd, rs; columns RGB
+    if model.has_h:
+        power = jnp.where(logb.positive, jnp.exp(theta[-1] * logb.log), 0)
+        spec = light_sum(terms.coef, power)
+        kinds = [terms.ambient, terms.diffuse, spec, light_sum(terms.coef, power * logb.log) * c[2][:, None]]
+    else:
+        spec = jnp.zeros_like(terms.diffuse)
+        kinds = [terms.ambient, terms.diffuse]
+    image = terms.ambient * c[0][:, None] + terms.diffuse * c[1][:, None] + spec * c[2][:, None]
+    w = sqrt_w.T
+    r = w * (image - target.T)
+    if robust is not None:
+        r, slope = jax.jvp(robust, (r,), (jnp.ones_like(r),))  # element-wise: the diagonal of its derivative
+        w = w * slope
+    gram, grad = assemble(model, *products([x * w for x in kinds], r))  # the Jacobian's per-channel columns
+    return r, gram, grad, image, spec
+
+
+class _State(eqx.Module):
+    residual: jax.Array  # at the current (accepted) y
+    gram: jax.Array
+    grad: jax.Array
+    loss: jax.Array
+    damping: jax.Array  # Marquardt's mu: the step solves (G + mu diag G) d = -g
+    growth: jax.Array  # Nielsen's nu: mu's factor on the next rejection
+    steps: jax.Array
+    terminate: jax.Array
+    result: optx.RESULTS
+
+
+class ClosedFormLM(optx.AbstractLeastSquaresSolver):
+    """Levenberg-Marquardt on normal equations a function gives in closed form.
+
+    `normal(y, args) -> (residual, J^T J, J^T r)` (the residual a pytree, as `fn`'s). Each
+    step solves `(J^T J + mu D) d = -J^T r` with `D` the diagonal of `J^T J` (Marquardt's
+    scaling, floored so a column with no effect gets a tiny damping, not none) by a written-
+    out Cholesky, evaluates the trial point once, and accepts it when the loss falls by at
+    least 1e-4 of the decrease the quadratic model predicts; mu follows Nielsen's rule (x
+    max(1/3, 1 - (2 rho - 1)^3) on acceptance, x nu with nu doubling on rejection).
+
+    It stops as optimistix's Gauss-Newton solvers do: after an accepted step, when every
+    `y` and every residual changed by less than `atol + rtol |value|` (`optimistix.max_norm`);
+    also when the undamped Gauss-Newton step from the current point is that small in `y`
+    (stationary), when the loss that step could gain is below 16 ulps of the loss (with
+    noise, the gradient's own rounding keeps the step above the tolerance), or when mu passes
+    1e16 (no step lowers the loss). All of these report success: `fitting._result.diagnose`
+    then checks the answer is a minimum (KKT). With `physical` given (`y -> theta`),
+    `fitting._bounds`' rule stops it once the parameters settle at a bound (rs = 0, h = 1).
+    """
+
+    rtol: float
+    atol: float
+    normal: Callable = eqx.field(static=True)
+    physical: Callable | None = eqx.field(static=True, default=None)
+    bounds: Any = eqx.field(static=True, default=None)  # (num_linear, has_h, specular indices, bound_tol)
+    verbose: Callable | None = eqx.field(static=True, default=None)
+    damping: float = 1e-3
+    norm: Callable = eqx.field(static=True, default=optx.max_norm)
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        # No evaluation here: the first step evaluates at y itself (a zero step from an infinite
+        # loss, always accepted), so the compiled loop holds one copy of `normal`, not two.
+        k = y.shape[0]
+        r = jax.eval_shape(self.normal, y, args)[0]
+        return _State(residual=jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), r), gram=jnp.eye(k, dtype=y.dtype),
+                      grad=jnp.zeros(k, y.dtype), loss=jnp.asarray(jnp.inf, y.dtype),
+                      damping=jnp.asarray(self.damping, y.dtype), growth=jnp.asarray(2.0, y.dtype),
+                      steps=jnp.array(0), terminate=jnp.array(False), result=optx.RESULTS.successful)
+
+    def _scaled(self, value):
+        return self.atol + self.rtol * jnp.abs(value)
+
+    def step(self, fn, y, args, options, state: _State, tags):
+        first = state.steps == 0
+        d = jnp.diagonal(state.gram)
+        floor = jnp.maximum(jnp.max(d), jnp.finfo(y.dtype).tiny) * jnp.finfo(y.dtype).eps
+        # The damped step and the undamped (Gauss-Newton) one, in one batched solve.
+        systems = jnp.stack([state.gram + state.damping * jnp.diag(jnp.maximum(d, floor)), state.gram + jnp.diag(jnp.full_like(d, floor))])
+        delta, newton = spd_solve(systems, jnp.stack([-state.grad, -state.grad]))
+        delta = jnp.where(first, 0, delta)
+        finite = jnp.all(jnp.isfinite(delta))
+        y_trial = y + jnp.where(finite, delta, 0)
+        r, gram, grad = self.normal(y_trial, args)
+        loss = _loss(r)
+        predicted = -(state.grad @ delta + 0.5 * delta @ state.gram @ delta)
+        ratio = (state.loss - loss) / jnp.where(predicted > 0, predicted, jnp.inf)
+        accept = first | (finite & jnp.isfinite(loss) & (loss < state.loss) & (ratio > 1e-4))
+        y_small = self.norm(jnp.abs(y_trial - y) / self._scaled(y)) < 1
+        f_small = self.norm(jax.tree.map(lambda a, b: jnp.abs(a - b) / self._scaled(b), r, state.residual)) < 1
+        # Stationary: the undamped step from y is within the tolerance (also where the loss is at its
+        # rounding floor and no step can lower it).
+        # Or the most the undamped step could gain is below the loss's own rounding: a gradient at
+        # its rounding floor (sums over many noisy residuals) keeps that step above the tolerance.
+        gain = -0.5 * (state.grad @ newton)
+        flat = gain <= 16 * jnp.finfo(y.dtype).eps * state.loss
+        stationary = ~first & ((self.norm(jnp.abs(newton) / self._scaled(y)) < 1) | flat)
+        terminate = (~first & accept & y_small & f_small) | stationary
+        if self.physical is not None:
+            num_linear, has_h, specular, bound_tol = self.bounds
+            stop = settled_at_bounds(self.physical(y), self.physical(y_trial), num_linear, has_h, specular, bound_tol,
+                                     self.rtol, self.atol)
+            terminate = terminate | (~first & accept & stop)
+        factor = jnp.maximum(1 / 3, 1 - (2 * ratio - 1) ** 3)
+        damping = jnp.where(first, state.damping, jnp.where(accept, state.damping * factor, state.damping * state.growth))
+        growth = jnp.where(accept, 2.0, 2 * state.growth).astype(y.dtype)
+        # Damped past use (a step 1e-16 of the Gauss-Newton one still raises the loss): no step
+        # lowers the loss beyond rounding here, so stop; `diagnose` checks it is a minimum (KKT).
+        stuck = damping > 1e16
+        if self.verbose is not None:
+            self.verbose(state.steps, y, state.loss)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)  # noqa: E731
+        new_state = _State(
+            residual=keep(r, state.residual), gram=keep(gram, state.gram), grad=keep(grad, state.grad),
+            loss=keep(loss, state.loss), damping=damping, growth=growth, steps=state.steps + 1, terminate=terminate | stuck,
+            result=optx.RESULTS.successful,
+        )
+        return keep(y_trial, y), new_state, None
+
+    def terminate(self, fn, y, args, options, state: _State, tags):
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
+
+
+def _loss(r) -> jax.Array:
+    return 0.5 * sum(jnp.sum(x * x) for x in jax.tree.leaves(r))
+
+
+def normal_in_y(model: Model, robust: Callable | None = None):
+    """`normal(y, args)` for `ClosedFormLM` in the softplus coordinates of `fitting._model`.
+
+    `args = (terms, logb, target, sqrt_w, scale)`; `robust(r, scale)` maps the weighted
+    residuals element-wise (`None`: least squares).
+    """
+
+    def normal(y, args):
+        terms, logb, target, sqrt_w, scale = args
+        theta = softplus(y)
+        theta = theta.at[-1].add(1.0) if model.has_h else theta
+        rho = None if robust is None else (lambda r: robust(r, scale))
+        r, gram, grad, _, _ = evaluate(model, terms, logb, target, sqrt_w, theta, rho)
+        slope = jax.nn.sigmoid(y)  # d theta / d y
+        return r, gram * jnp.outer(slope, slope), grad * slope
+
+    return normal
