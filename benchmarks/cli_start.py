@@ -91,6 +91,34 @@ def _median(runs: list[dict], key: str) -> float:
     return statistics.median(r[key] for r in runs)
 
 
+def measure(runs: int = 5, size: int = 256, model: str = "rgb") -> dict:
+    """`{"bare": s, "empty": split, "warm": split}`: medians of `runs` fresh processes each (split: `wall` and its parts)."""
+    with tempfile.TemporaryDirectory() as name:
+        tmp = pathlib.Path(name)
+        cache = tmp / "cache"
+        env = {**os.environ, "DIFFPHONG_CACHE_DIR": str(cache), "PYTHONPATH": str(REPO)}
+        env.pop("DIFFPHONG_COMPILATION_CACHE", None)
+        target = tmp / "target.exr"
+        scene = REPO / "diffphong" / "data" / "default.toml"
+        dims = ["--width", str(size), "--height", str(size)]
+        subprocess.run([sys.executable, "-m", "diffphong", "render", str(scene), "-o", str(target), *dims],
+                       env={**env, "DIFFPHONG_COMPILATION_CACHE": "0"}, check=True, stdout=subprocess.DEVNULL, cwd=REPO)
+        fit_argv = ["fit", str(target), "--scene", str(scene), "--model", model, "--json", str(tmp / "o.json"),
+                    "--force"]
+        if size != 256:
+            raise SystemExit("--size other than the scene's 256 needs a scene file of that size")
+        bare = [_timed([sys.executable, "-c", "import jax"], env) for _ in range(runs)]
+        empty, warm = [], []
+        for _ in range(runs):
+            shutil.rmtree(cache, ignore_errors=True)
+            empty.append(_fit_run(fit_argv, env, tmp))
+        for _ in range(runs):
+            warm.append(_fit_run(fit_argv, env, tmp))
+    keys = ["wall", "import", *EVENTS, "rest"]
+    return dict(bare=statistics.median(bare), **{label: {k: _median(rs, k) for k in keys}
+                                                  for label, rs in (("empty", empty), ("warm", warm))})
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.cli_start", description=__doc__.split("\n")[0])
     parser.add_argument("--runs", type=int, default=5, help="fresh processes per case (default 5)")
@@ -100,36 +128,16 @@ def main(argv: list[str] | None = None) -> int:
     args, rest = parser.parse_known_args(argv)
     if args.child:
         return child(rest[1:] if rest[:1] == ["--"] else rest, args.child)
-    with tempfile.TemporaryDirectory() as name:
-        tmp = pathlib.Path(name)
-        cache = tmp / "cache"
-        env = {**os.environ, "DIFFPHONG_CACHE_DIR": str(cache), "PYTHONPATH": str(REPO)}
-        env.pop("DIFFPHONG_COMPILATION_CACHE", None)
-        target = tmp / "target.exr"
-        scene = REPO / "diffphong" / "data" / "default.toml"
-        size = ["--width", str(args.size), "--height", str(args.size)]
-        subprocess.run([sys.executable, "-m", "diffphong", "render", str(scene), "-o", str(target), *size],
-                       env={**env, "DIFFPHONG_COMPILATION_CACHE": "0"}, check=True, stdout=subprocess.DEVNULL, cwd=REPO)
-        fit_argv = ["fit", str(target), "--scene", str(scene), "--model", args.model, "--json", str(tmp / "o.json"),
-                    "--force"]
-        if args.size != 256:
-            raise SystemExit("--size other than the scene's 256 needs a scene file of that size")
-        bare = [_timed([sys.executable, "-c", "import jax"], env) for _ in range(args.runs)]
-        empty, warm = [], []
-        for _ in range(args.runs):
-            shutil.rmtree(cache, ignore_errors=True)
-            empty.append(_fit_run(fit_argv, env, tmp))
-        for _ in range(args.runs):
-            warm.append(_fit_run(fit_argv, env, tmp))
-        base = statistics.median(bare)
-        print(f"diffphong fit (model {args.model}, {args.size}x{args.size}) in a fresh process, medians of {args.runs}")
-        print(f"python -c 'import jax': {base:.2f} s")
-        keys = ["import", *EVENTS, "rest"]
-        print(f"{'cache':>6} {'wall':>7} {'ratio':>6} {'goal':>5}  " + " ".join(f"{k:>7}" for k in keys))
-        for label, runs, goal in (("empty", empty, 4.0), ("warm", warm, 2.0)):
-            wall = _median(runs, "wall")
-            print(f"{label:>6} {wall:6.2f}s {wall / base:5.2f}x {goal:4.1f}x  "
-                  + " ".join(f"{_median(runs, k):6.2f}s" for k in keys))
+    result = measure(args.runs, args.size, args.model)
+    base = result["bare"]
+    print(f"diffphong fit (model {args.model}, {args.size}x{args.size}) in a fresh process, medians of {args.runs}")
+    print(f"python -c 'import jax': {base:.2f} s")
+    keys = ["import", *EVENTS, "rest"]
+    print(f"{'cache':>6} {'wall':>7} {'ratio':>6} {'goal':>5}  " + " ".join(f"{k:>7}" for k in keys))
+    for label, goal in (("empty", 4.0), ("warm", 2.0)):
+        split = result[label]
+        print(f"{label:>6} {split['wall']:6.2f}s {split['wall'] / base:5.2f}x {goal:4.1f}x  "
+              + " ".join(f"{split[k]:6.2f}s" for k in keys))
     return 0
 
 

@@ -54,6 +54,24 @@ def _max_difference(a, b) -> float:
     return worst
 
 
+def measure(size: int, counts: list[int], model: str, modes: list[str], repeats: int) -> list[dict]:
+    """Per count: `fit` (seconds of N `fit` calls), each mode's seconds, and `diff_<mode>` (largest relative parameter difference)."""
+    import fitting
+
+    scene, targets = _problems(size, max(counts))
+    rows = []
+    for n in counts:
+        batch = targets[:n]
+        base, reference = _timed(lambda: [fitting.fit(t, scene, model=model) for t in batch], repeats)
+        row = dict(count=n, fit=base)
+        for mode in modes:
+            seconds, results = _timed(lambda: fitting.fit_many([(t, scene) for t in batch], model=model, batch=mode),
+                                      repeats)
+            row[mode], row["diff_" + mode] = seconds, _max_difference(results, reference)
+        rows.append(row)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.fit_many_throughput", description=__doc__.split("\n")[0])
     parser.add_argument("--size", type=int, default=128)
@@ -65,23 +83,15 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import fitting
-
     counts = [int(c) for c in args.counts.split(",")]
-    scene, targets = _problems(args.size, max(counts))
+    modes = args.modes.split(",")
     print(f"fit_many throughput: bundled scene at {args.size}x{args.size}, model {args.model}, 1% noise, "
           f"float64, medians of {args.repeats} after a warm-up; fits/second (ratio to one-by-one fit calls)")
-    modes = args.modes.split(",")
     print(f"{'count':>6} {'fit x N':>9} " + " ".join(f"{m:>18}" for m in modes) + "  max |rel diff| of params")
-    for n in counts:
-        batch = targets[:n]
-        base, reference = _timed(lambda: [fitting.fit(t, scene, model=args.model) for t in batch], args.repeats)
-        cells, diffs = [], []
-        for mode in modes:
-            seconds, results = _timed(lambda: fitting.fit_many([(t, scene) for t in batch], model=args.model,
-                                                               batch=mode), args.repeats)
-            cells.append(f"{n / seconds:8.1f} ({base / seconds:4.2f}x)")
-            diffs.append(f"{mode} {_max_difference(results, reference):.1e}")
+    for row in measure(args.size, counts, args.model, modes, args.repeats):
+        n, base = row["count"], row["fit"]
+        cells = [f"{n / row[m]:8.1f} ({base / row[m]:4.2f}x)" for m in modes]
+        diffs = [f"{m} {row['diff_' + m]:.1e}" for m in modes]
         print(f"{n:6d} {n / base:9.1f} " + " ".join(f"{c:>18}" for c in cells) + "  " + ", ".join(diffs))
     return 0
 

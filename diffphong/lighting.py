@@ -7,14 +7,15 @@ has one definition in the project.
 - `face_geometry`, `vertex_geometry`, `point_geometry`: the material-independent terms
   `(n_dot_l, base)` of flat, Gouraud and Phong shading; `pixel_samples` the pixels' corner
   gathers; `front_facing` which faces face the camera.
-- `diffuse_sum`, `specular_sum`, `specular_sum_and_derivative`, `combine`: the terms combined
-  with the light intensities and the material; `radiance` the whole model; `safe_pow`.
+- `light_sum`, `diffuse_sum`, `specular_sum`, `specular_sum_and_derivative`, `combine`: the
+  terms combined with the light intensities and the material; `radiance` the whole model; `safe_pow`.
 """
 
 from ._lighting import (
     combine as combine,
     diffuse_sum as diffuse_sum,
     geometry as geometry,
+    light_sum as light_sum,
     radiance as radiance,
     safe_pow as safe_pow,
     specular_sum as specular_sum,

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from diffphong._lighting import light_sum
+from diffphong.lighting import light_sum
 
 from ._bounds import settled_at_bounds
 from ._linear import assemble, products, spd_solve

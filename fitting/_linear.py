@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffphong._lighting import light_sum
+from diffphong.lighting import light_sum
 
 from ._model import Model, specular_sum
 from ._terms import Terms, log_base
@@ -191,11 +191,33 @@ def solve_linear_at(model: Model, terms: Terms, target, weight, hs, allowed):
     return jax.lax.map(lambda a: solve_linear(model, terms, target, weight, a[0], a[1]), (hs, allowed))
 
 
+GRID_ROWS = 4096
+
+
+def start_sample(terms: Terms, target, weight, rows: int = GRID_ROWS):
+    """The pixels the start grid scores, for problems of more than `2 rows` pixels: every k-th
+    pixel (about `rows` of them) and up to `rows / 4` highlight pixels (specular base >= 0.95,
+    which decide h). The start only has to land in the optimum's basin; the solve then uses
+    every pixel. **Returns:** `(terms, target, weight)` at those pixels (all of them if few).
+    """
+    p = terms.rows
+    if p <= 2 * rows:
+        return terms, target, weight
+    strided = jnp.arange(0, p, p // rows)
+    bright = (jnp.max(terms.base, axis=0) >= 0.95) & (jnp.max(weight, axis=1) > 0)
+    extra = rows // 4
+    highlight = jnp.nonzero(bright, size=extra, fill_value=0)[0]  # O(P), where top_k sorts
+    used = jnp.concatenate([jnp.ones(strided.shape, bool), jnp.arange(extra) < jnp.sum(bright)])
+    pixels = jnp.concatenate([strided, highlight])
+    return terms.take(pixels), target[pixels], weight[pixels] * used[:, None]
+
+
 def grid_start(model: Model, terms: Terms, target, weight, grid: np.ndarray):
-    """The data-driven default start: the NNLS solution at the best `h` of a log grid."""
+    """The data-driven default start: the NNLS solution at the best `h` of a log grid, scored on `start_sample`."""
     if not model.has_h:
         x, _ = solve_linear(model, terms, target, weight, jnp.asarray(1.0, target.dtype))
         return x
+    terms, target, weight = start_sample(terms, target, weight)
     hs = jnp.asarray(grid, target.dtype)
     logs = log_base(terms)
     xs, rss = jax.lax.map(lambda h: nnls(*normal_equations(model, terms, target, weight, h, logs)), hs)

@@ -1,0 +1,200 @@
+"""The fit's speed goals (issue 10), each measured side by side in one run.
+
+    python -m benchmarks.fit_goals [--quick] [--out docs/fit-goals.md]
+
+- **Whole call**: a warm `fitting.fit(target, scene, shading="phong", model="gray")` (the
+  default solver and start) on the bundled sphere at 256², noise-free, against
+  `scipy.optimize.least_squares` (trf, 2-point differences) on the numpy model of the same
+  image with the rasterisation and terms precomputed for it (`benchmarks.fit.numpy_model`),
+  from the fit benchmark's start. Beside them, the same call with optimistix's own
+  `LevenbergMarquardt` (the default solver before the closed-form one) as the solver.
+- **Iteration**: one step of the default solver (`fitting._closed_form.ClosedFormLM.step`,
+  jitted alone) against one evaluation of the model image (`fitting._model.predict`).
+- **fit_many**: fits per second of `fitting.fit_many(..., batch="vmap")` against as many
+  `fit` calls one after another (`benchmarks.fit_many_throughput`).
+- **Command line**: `diffphong fit` in a fresh process against `python -c "import jax"`
+  (`benchmarks.cli_start`).
+- **Memory**: peak resident memory of a fresh process fitting a 1024² rgb target.
+
+Times are medians of repeats in this process; the machine is shared, so compare ratios.
+"""
+
+import argparse
+import pathlib
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def _median_time(call, repeats: int) -> float:
+    call()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def whole_fit(repeats: int) -> dict:
+    import lineax as lx
+    import optimistix as optx
+    from scipy.optimize import least_squares
+
+    import fitting
+
+    from .fit import Problem, numpy_model, rel_error
+
+    p = Problem("sphere", 256, "gray", "phong", "float64")
+    kw = dict(shading="phong", model="gray")
+    fitting.fit(p.target, p.scene, **kw)  # compiles
+    calls, solves, result = [], [], None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        result = fitting.fit(p.target, p.scene, **kw)
+        calls.append(time.perf_counter() - t)
+        solves.append(result.run_seconds)
+    residual, x0, lower = numpy_model(p)
+
+    def scipy_solve():
+        return least_squares(residual, x0, jac="2-point", method="trf", bounds=(lower, np.inf), ftol=1e-15, xtol=1e-15,
+                             gtol=1e-15)
+
+    scipy_s = _median_time(scipy_solve, max(repeats // 2, 3))
+    optx_lm = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-13, linear_solver=lx.Normal(lx.Cholesky()))
+    optx_result = fitting.fit(p.target, p.scene, solver=optx_lm, **kw)
+    optx_s = _median_time(lambda: fitting.fit(p.target, p.scene, solver=optx_lm, **kw), repeats)
+    return dict(call=statistics.median(calls), solve=statistics.median(solves), steps=result.num_steps,
+                error=rel_error(result.params, p.truth), success=result.success, scipy=scipy_s,
+                scipy_error=rel_error(scipy_solve().x, p.truth), optx=optx_s, optx_error=rel_error(optx_result.params, p.truth),
+                optx_steps=optx_result.num_steps)
+
+
+def iteration(repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from fitting._closed_form import ClosedFormLM, normal_in_y
+    from fitting._model import from_physical, get_model, predict
+    from fitting._problem import build_problem
+    from fitting._terms import log_base
+
+    from .fit import Problem
+
+    p = Problem("sphere", 256, "gray", "phong", "float64")
+    problem = build_problem(p.target, p.scene, shading="phong", specular="phong", interpolation="perspective",
+                            two_sided=False, mask=None, weights=None)
+    model = get_model("gray")
+    theta = jnp.asarray([0.3, 0.5, 0.4, 20.0])
+    y = from_physical(model, theta)
+    args = (problem.terms, log_base(problem.terms), problem.target, jnp.sqrt(problem.weight), jnp.asarray(0.01))
+    solver = ClosedFormLM(rtol=1e-10, atol=1e-14, normal=normal_in_y(model))
+    state = solver.init(None, y, args, {}, None, None, frozenset())
+    step = jax.jit(lambda y, state, args: solver.step(None, y, args, {}, state, frozenset())[:2])
+    state = jax.block_until_ready(step(y, state, args)[1])  # past the first (zero) step
+    image = jax.jit(lambda terms, theta: predict(model, terms, theta))
+    step_s = _median_time(lambda: jax.block_until_ready(step(y, state, args)), repeats)
+    image_s = _median_time(lambda: jax.block_until_ready(image(problem.terms, theta)), repeats)
+    return dict(step=step_s, image=image_s, rows=problem.terms.rows)
+
+
+def memory() -> dict:
+    import diffphong as dp
+
+    from .fit import TRUTH, _child, default_scene, material
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = pathlib.Path(tmp) / "1024.npy"
+        np.save(path, np.asarray(dp.render(default_scene(1024), material(TRUTH["rgb"]), shading="phong")))
+        return _child(path, 1024, "rgb", None)
+
+
+def _verdict(ok: bool, note: str = "") -> str:
+    return "met" if ok else "not met" + (f" ({note})" if note else "")
+
+
+def report(w: dict, it: dict, many: list[dict], cli: dict, mem: dict, seconds: float) -> str:
+    ms = lambda s: f"{1e3 * s:.1f} ms"  # noqa: E731
+    q = w["scipy"] / w["call"]
+    q_solve = w["scipy"] / w["solve"]
+    per = it["step"] / it["image"]
+    by_count = {r["count"]: r for r in many}
+    goals = [
+        ("Whole warm `fitting.fit` at 256² (gray, phong) >= 20x faster than scipy, both to 1e-6",
+         f"{ms(w['call'])} (error {w['error']:.1e}) vs scipy {ms(w['scipy'])} (error {w['scipy_error']:.1e}): {q:.1f}x",
+         _verdict(q >= 20 and w["error"] <= 1e-6 and w["scipy_error"] <= 1e-6, f"{q:.1f}x of 20x")),
+        ("(reported) the solve alone against scipy", f"{ms(w['solve'])} ({w['steps']} steps): {q_solve:.1f}x", "-"),
+        ("One iteration <= 2 model-image evaluations",
+         f"step {ms(it['step'])} vs image {ms(it['image'])} ({it['rows']} rows): {per:.2f}", _verdict(per <= 2, f"{per:.1f}")),
+    ]
+    if 32 in by_count:
+        r = by_count[32]
+        ratio = r["fit"] / r["vmap"]
+        goals.append(("`fit_many` of 32 targets at 128² in process >= 5x the throughput of 32 `fit` calls",
+                      f"{32 / r['vmap']:.1f} vs {32 / r['fit']:.1f} fits/s: {ratio:.1f}x", _verdict(ratio >= 5, f"{ratio:.1f}x")))
+    bare = cli["bare"]
+    for label, goal in (("warm", 2.0), ("empty", 4.0)):
+        wall = cli[label]["wall"]
+        goals.append((f"`diffphong fit ... --model rgb` in a fresh process, {label} cache, <= {goal:g}x `python -c 'import jax'`",
+                      f"{wall:.2f} s vs {bare:.2f} s: {wall / bare:.1f}x", _verdict(wall / bare <= goal, f"{wall / bare:.1f}x")))
+    peak = mem["rss_peak_kb"] / 1024
+    goals.append(("Peak memory of a 1024² rgb fit reported (stretch: under 500 MiB)",
+                  f"{peak:.0f} MiB (of which {mem['rss_before_kb'] / 1024:.0f} MiB before the fit); fit call {mem['fit_s']:.1f} s",
+                  "reported; stretch " + ("met" if peak < 500 else "not met")))
+    lines = ["# Fit speed: issue 10's goals", "",
+             f"Generated by `python -m benchmarks.fit_goals` ({seconds / 60:.1f} min); every number below was measured"
+             " in that one run, on this machine (2 cores, shared: compare ratios).", "",
+             "| goal | measured | verdict |", "|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in goals]
+    lines += ["", "## Whole call", "",
+              "| method | time | steps | error |", "|---|---|---|---|",
+              f"| `fitting.fit` (closed-form LM, grid start), whole call | {ms(w['call'])} | {w['steps']} | {w['error']:.1e} |",
+              f"| of which the solve | {ms(w['solve'])} | | |",
+              f"| `fitting.fit` with optimistix's `LevenbergMarquardt`, whole call | {ms(w['optx'])} | {w['optx_steps']} | {w['optx_error']:.1e} |",
+              f"| scipy `least_squares` (trf), solve alone | {ms(w['scipy'])} | | {w['scipy_error']:.1e} |",
+              "", "## fit_many in process (128², gray, 1% noise)", "",
+              "| problems | `fit` x N, fits/s | `fit_many` vmap, fits/s | ratio | max rel. difference |", "|---|---|---|---|---|"]
+    lines += [f"| {r['count']} | {r['count'] / r['fit']:.1f} | {r['count'] / r['vmap']:.1f} | {r['fit'] / r['vmap']:.1f}x |"
+              f" {r['diff_vmap']:.1e} |" for r in many]
+    lines += ["", "## Command line in a fresh process (256², rgb)", "",
+              f"`python -c 'import jax'`: {bare:.2f} s. Split measured inside the process (trace, lower, compile from"
+              " `jax.monitoring`).", "",
+              "| cache | wall | ratio | import | trace | lower | compile | rest |", "|---|---|---|---|---|---|---|---|"]
+    for label in ("empty", "warm"):
+        c = cli[label]
+        lines.append(f"| {label} | {c['wall']:.2f} s | {c['wall'] / bare:.1f}x | " + " | ".join(
+            f"{c[k]:.2f} s" for k in ("import", "trace", "lower", "compile", "rest")) + " |")
+    lines += ["", "## Reproduce", "", "    python -m benchmarks.fit_goals --out docs/fit-goals.md", ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.fit_goals", description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats and problems (about two minutes)")
+    parser.add_argument("--out", type=pathlib.Path, help="write the markdown page here (default: print it)")
+    args = parser.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from . import cli_start, fit_many_throughput
+
+    start = time.perf_counter()
+    repeats = 3 if args.quick else 9
+    w = whole_fit(repeats)
+    it = iteration(5 if args.quick else 21)
+    many = fit_many_throughput.measure(128, [1, 8, 32] if args.quick else [1, 8, 32, 128], "gray", ["vmap"],
+                                       1 if args.quick else 3)
+    cli = cli_start.measure(1 if args.quick else 3)
+    mem = memory()
+    text = report(w, it, many, cli, mem, time.perf_counter() - start)
+    if args.out:
+        args.out.write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
