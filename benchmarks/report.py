@@ -380,9 +380,9 @@ WHY = {
         "also waste samples in their K x K windows. Shading then evaluates (H, W, M, 3) arrays with "
         "reductions over the last axis, the layout measured 3-6x slower than structure-of-arrays here."),
     "At 256², our fastest solver to 1e-6 >= 20x": (
-        "Each optimistix step costs several model evaluations: the forward-mode Jacobian is materialised "
-        "through lineax and J^T J formed from it. A hand-written normal-equation step would cost about one "
-        "evaluation, but the solvers are optimistix's by design."),
+        "A step of the default solver (fitting._closed_form.ClosedFormLM) costs about one image evaluation, "
+        "but each solve also pays fixed costs: the exact NNLS finish at the bounds and the closed-form pass "
+        "the diagnostics read (python -m benchmarks.fit_goals splits the whole call)."),
     "Cold first fit": (
         "About 2.6 s are the setup's compilations (rasterize with its while_loop, the per-pixel terms, the "
         "start grid) and 1.75 s the solve's; importing jax and the package adds about 2.8 s."),

@@ -25,7 +25,7 @@ from diffphong.lighting import light_sum
 
 from ._bounds import settled_at_bounds
 from ._linear import assemble, products, spd_solve
-from ._model import Model, softplus
+from ._model import Model, softplus, softplus_inverse
 from ._terms import LogBase, Terms
 
 
@@ -96,7 +96,7 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
     physical: Callable | None = eqx.field(static=True, default=None)
     bounds: Any = eqx.field(static=True, default=None)  # (num_linear, has_h, specular indices, bound_tol)
     verbose: Callable | None = eqx.field(static=True, default=None)
-    damping: float = 1e-3
+    damping: float = 1.0  # mu's start: half the Gauss-Newton step
     norm: Callable = eqx.field(static=True, default=optx.max_norm)
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
@@ -117,9 +117,9 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
         d = jnp.diagonal(state.gram)
         floor = jnp.maximum(jnp.max(d), jnp.finfo(y.dtype).tiny) * jnp.finfo(y.dtype).eps
         # The damped step and the undamped (Gauss-Newton) one, in one batched solve.
-        systems = jnp.stack([state.gram + state.damping * jnp.diag(jnp.maximum(d, floor)), state.gram + jnp.diag(jnp.full_like(d, floor))])
+        systems = jnp.stack([state.gram + state.damping * jnp.diag(jnp.maximum(d, floor)), state.gram + jnp.diag(jnp.finfo(y.dtype).eps * d + jnp.finfo(y.dtype).tiny)])
         delta, newton = spd_solve(systems, jnp.stack([-state.grad, -state.grad]))
-        delta = jnp.where(first, 0, delta)
+        delta = jnp.where(first, 0, _at_most_a_tenth(y, delta))
         finite = jnp.all(jnp.isfinite(delta))
         y_trial = y + jnp.where(finite, delta, 0)
         r, gram, grad = self.normal(y_trial, args)
@@ -136,7 +136,8 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
         gain = -0.5 * (state.grad @ newton)
         flat = gain <= 16 * jnp.finfo(y.dtype).eps * state.loss
         stationary = ~first & ((self.norm(jnp.abs(newton) / self._scaled(y)) < 1) | flat)
-        terminate = (~first & accept & y_small & f_small) | stationary
+        # The optimistix rule, for steps not shrunk by heavy damping (that makes any step small).
+        terminate = (~first & accept & y_small & f_small & (state.damping <= 1)) | stationary
         if self.physical is not None:
             num_linear, has_h, specular, bound_tol = self.bounds
             stop = settled_at_bounds(self.physical(y), self.physical(y_trial), num_linear, has_h, specular, bound_tol,
@@ -163,6 +164,19 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return y, aux, {}
+
+
+def _at_most_a_tenth(y, delta):
+    """`delta` with each falling coordinate clipped so that no parameter `softplus(y)` drops below a
+    tenth of its value in one step.
+
+    The softplus is flat far below 0: a Gauss-Newton step that sends a parameter there (h from
+    1000 straight to its bound when the highlight is misplaced) leaves it without a gradient
+    to come back. Each coordinate is clipped alone (scaling the whole step would stall the
+    others while one coefficient falls to its bound); a clipped component keeps its sign, so a
+    damped step stays a descent direction, and the trial is judged on the step taken.
+    """
+    return jnp.maximum(delta, softplus_inverse(softplus(y) / 10) - y)
 
 
 def _loss(r) -> jax.Array:

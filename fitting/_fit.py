@@ -25,7 +25,7 @@ from ._problem import FitError, Problem, build_problem
 from ._result import FitResult, diagnose
 from ._terms import log_base
 
-SOLVERS = ("lm", "dogleg", "gauss-newton", "bfgs", "varpro")
+SOLVERS = ("lm", "closed-form-lm", "dogleg", "gauss-newton", "bfgs", "varpro")
 LOSSES = ("l2", "huber", "cauchy")
 H_GRID = np.geomspace(1.0, 1000.0, 25)
 
@@ -105,7 +105,7 @@ def _solver(cfg: _Config, atol, verbose):
     # Steps solve with the normal equations: J^T J is k x k (k <= 10) and costs one pass over
     # the m residuals, where a QR or SVD of the m x k Jacobian costs 15-30 times more. SVD of
     # the small matrix keeps rank-deficient steps (h has no effect when rs = 0) finite.
-    if cfg.solver == "varpro":  # "lm" is fitting._closed_form.ClosedFormLM (_solve)
+    if cfg.solver in ("lm", "varpro"):  # "closed-form-lm" is fitting._closed_form.ClosedFormLM (_solve)
         return optx.LevenbergMarquardt(**kw, linear_solver=lx.Normal(lx.Cholesky()))
     if cfg.solver == "dogleg":
         return optx.Dogleg(**kw, linear_solver=lx.Normal(lx.SVD()))
@@ -145,8 +145,8 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
     bound_tol = _bound_tol(target.dtype)
     spec_idx = tuple(i for i, name in enumerate(model.names) if name.startswith("rs"))
     logb = log_base(terms)
-    if cfg.solver == "lm":
-        # The default: LM on the normal equations in closed form, one pass over the pixels a step.
+    if cfg.solver == "closed-form-lm":
+        # LM on the normal equations in closed form, one pass over the pixels a step.
         robust = None if cfg.loss == "l2" else (lambda r, s: _robust(r, cfg.loss, s))
         solver = ClosedFormLM(rtol=cfg.rtol, atol=atol, normal=normal_in_y(model, robust),
                               physical=partial(to_physical, model), bounds=(model.num_linear, model.has_h, spec_idx, bound_tol),
@@ -370,7 +370,10 @@ def fit(
     - `model`: `"auto"` (the default: the ladder below, chosen by BIC; at most about twice
       the cost of one `"rgb"` fit), `"gray"` (ra, rd, rs, h), `"rgb"` (RGB ra, rd, rs; h),
       `"diffuse"` (ra, rd) or `"rgb-white-specular"` (RGB ra, rd; scalar rs, h).
-    - `solver`: `"lm"`, `"dogleg"`, `"gauss-newton"`, `"bfgs"` or `"varpro"` (variable
+    - `solver`: `"lm"` (optimistix's Levenberg-Marquardt), `"closed-form-lm"`
+      (`fitting._closed_form.ClosedFormLM`: one pass over the pixels a step, about 2x faster,
+      but it converges from fewer far starts, see docs/stability.md), `"dogleg"`,
+      `"gauss-newton"`, `"bfgs"` or `"varpro"` (variable
       projection: exact NNLS for the linear coefficients, LM on h alone); or an optimistix
       least-squares solver or minimiser instance (e.g.
       `optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10)`), used as given: its own `rtol`,
