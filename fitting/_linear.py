@@ -14,10 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from diffphong.lighting import light_sum
-
 from ._model import Model, specular_sum
-from ._terms import Terms, log_base
+from ._terms import Terms
 
 
 def products(cols: list, r) -> tuple[jax.Array, jax.Array]:
@@ -82,22 +80,28 @@ def assemble(model: Model, gram_c, grad_c):
     return t.T @ gram @ t, t.T @ grad
 
 
-def normal_equations(model: Model, terms: Terms, target, weight, h, log_base=None):
+def _columns(model: Model, terms: Terms, h) -> jax.Array:
+    """Per-channel model columns `(3, 3, P)`: [(ambient, diffuse, specular), channel, p]."""
+    spec = specular_sum(terms, h) if model.has_h else jnp.zeros_like(terms.ambient)
+    return jnp.stack([terms.ambient, terms.diffuse, spec])
+
+
+def normal_equations(model: Model, terms: Terms, target, weight, h):
     """`(G, g, c)`: `G = A^T W A` `(n, n)`, `g = A^T W b` `(n,)`, `c = b^T W b`; `target`, `weight` `(P, 3)`.
 
-    `log_base`: `fitting._terms.log_base(terms)`, computed once for many `h` (one exponential
-    a term, not a power).
+    Einsums, not `products`: the start's NNLS answer then rounds as it always has. The
+    variadic sums are 2.6x faster here, but in float32 their different rounding gave a start
+    from which optimistix's LM stops at once (tests/test_fit.py::test_float32_fit[300.0]).
     """
-    sqrt_w = jnp.sqrt(weight.T)
-    if not model.has_h:
-        spec = []
-    elif log_base is None:
-        spec = [specular_sum(terms, h)]
-    else:
-        spec = [light_sum(terms.coef, jnp.where(log_base.positive, jnp.exp(h * log_base.log), 0))]
-    kinds = [terms.ambient, terms.diffuse] + spec
-    gram, rhs = assemble(model, *products([x * sqrt_w for x in kinds], target.T * sqrt_w))
-    return gram, rhs, jnp.sum(weight * target * target)
+    cols = _columns(model, terms, h)
+    gram9 = jnp.einsum("pc,kcp,lcp->ckl", weight, cols, cols)  # block c of the 9x9 Gram
+    rhs9 = jnp.einsum("pc,kcp,pc->ck", weight, cols, target)
+    # Reorder the per-channel blocks to the coefficient order (ra_rgb, rd_rgb, rs_rgb).
+    eye = jnp.eye(3, dtype=gram9.dtype)
+    gram = jnp.einsum("ckl,cd->kcld", gram9, eye).reshape(9, 9)
+    rhs = rhs9.T.reshape(9)
+    t = jnp.asarray(model.tie_matrix(np.float64), gram.dtype)
+    return t.T @ gram @ t, t.T @ rhs, jnp.sum(weight * target * target)
 
 
 def _subsets(n: int) -> np.ndarray:
@@ -219,7 +223,6 @@ def grid_start(model: Model, terms: Terms, target, weight, grid: np.ndarray):
         return x
     terms, target, weight = start_sample(terms, target, weight)
     hs = jnp.asarray(grid, target.dtype)
-    logs = log_base(terms)
-    xs, rss = jax.lax.map(lambda h: nnls(*normal_equations(model, terms, target, weight, h, logs)), hs)
+    xs, rss = jax.lax.map(lambda h: solve_linear(model, terms, target, weight, h), hs)
     best = jnp.argmin(rss)
     return jnp.concatenate([xs[best], hs[best][None]])

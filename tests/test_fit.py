@@ -356,7 +356,7 @@ def test_solver_instance_is_used_as_given():
     r = fitting.fit(target, scene, model="gray", solver=given)
     assert r.success and r.solver == "LevenbergMarquardt"
     assert max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-8
-    with pytest.raises(dp.OptionError, match="'lm', 'dogleg'"):
+    with pytest.raises(dp.OptionError, match="'lm', 'closed-form-lm', 'dogleg'"):
         fitting.fit(target, scene, model="gray", solver=object())
     with pytest.raises(dp.OptionError, match="rtol"):
         fitting.fit(target, scene, model="gray", solver=given, rtol=1e-6)
