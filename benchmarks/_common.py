@@ -52,7 +52,7 @@ class Level:
 LEVELS = {
     "full": Level(
         "full", 10, 2.0, (3, 5, 7, "bunny"), (128, 256, 512, 1024), ("flat", "gouraud", "phong"),
-        256, ("lm", "dogleg", "gauss-newton", "bfgs", "varpro"), (1, 2, 4, 8, 16, 32, 64, 128),
+        256, ("lm", "optimistix-lm", "dogleg", "gauss-newton", "bfgs", "varpro"), (1, 2, 4, 8, 16, 32, 64, 128),
         (64, 128, 256, 512), (64, 256), ("sphere", "spot"), ("gray", "rgb"), ("phong", "gouraud"),
         ("float64", "float32"), 20.0, True, 256,
     ),

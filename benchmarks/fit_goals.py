@@ -7,7 +7,7 @@
   `scipy.optimize.least_squares` (trf, 2-point differences) on the numpy model of the same
   image with the rasterisation and terms precomputed for it (`benchmarks.fit.numpy_model`),
   from the fit benchmark's start; the call is timed with the default `solver="lm"`
-  (optimistix's) and with `solver="closed-form-lm"`.
+  (`fitting._closed_form.ClosedFormLM`) and with `solver="optimistix-lm"`.
 - **Iteration**: one step of the default solver (`fitting._closed_form.ClosedFormLM.step`,
   jitted alone) against one evaluation of the model image (`fitting._model.predict`).
 - **fit_many**: fits per second of `fitting.fit_many(..., batch="vmap")` against as many
@@ -48,7 +48,7 @@ def whole_fit(repeats: int) -> dict:
 
     p = Problem("sphere", 256, "gray", "phong", "float64")
     out = {}
-    for name, solver in (("", "lm"), ("closed_", "closed-form-lm")):
+    for name, solver in (("", "lm"), ("optx_", "optimistix-lm")):
         kw = dict(shading="phong", model="gray", solver=solver)
         fitting.fit(p.target, p.scene, **kw)  # compiles
         calls, solves, result = [], [], None
@@ -116,17 +116,16 @@ def report(w: dict, it: dict, many: list[dict], cli: dict, mem: dict, seconds: f
     ms = lambda s: f"{1e3 * s:.1f} ms"  # noqa: E731
     per = it["step"] / it["image"]
     by_count = {r["count"]: r for r in many}
-    best = min(w["call"], w["closed_call"])
-    q = w["scipy"] / best
+    q = w["scipy"] / w["call"]
     goals = [
         ("Whole warm `fitting.fit` at 256² (gray, phong) >= 20x faster than scipy, both to 1e-6",
-         f"default lm {ms(w['call'])} (error {w['error']:.1e}), closed-form-lm {ms(w['closed_call'])} (error"
-         f" {w['closed_error']:.1e}) vs scipy {ms(w['scipy'])} (error {w['scipy_error']:.1e}): {q:.1f}x",
-         _verdict(q >= 20 and min(w["error"], w["closed_error"]) <= 1e-6 and w["scipy_error"] <= 1e-6, f"{q:.1f}x of 20x")),
+         f"default lm {ms(w['call'])} (error {w['error']:.1e}) vs scipy {ms(w['scipy'])} (error"
+         f" {w['scipy_error']:.1e}): {q:.1f}x; optimistix-lm {ms(w['optx_call'])}: {w['scipy'] / w['optx_call']:.1f}x",
+         _verdict(q >= 20 and w["error"] <= 1e-6 and w["scipy_error"] <= 1e-6, f"{q:.1f}x of 20x")),
         ("(reported) the solve alone against scipy",
-         f"lm {ms(w['solve'])} ({w['steps']} steps): {w['scipy'] / w['solve']:.1f}x; closed-form-lm"
-         f" {ms(w['closed_solve'])} ({w['closed_steps']} steps): {w['scipy'] / w['closed_solve']:.1f}x", "-"),
-        ("One iteration (closed-form-lm) <= 2 model-image evaluations",
+         f"lm {ms(w['solve'])} ({w['steps']} steps): {w['scipy'] / w['solve']:.1f}x; optimistix-lm"
+         f" {ms(w['optx_solve'])} ({w['optx_steps']} steps): {w['scipy'] / w['optx_solve']:.1f}x", "-"),
+        ("One iteration (default lm) <= 2 model-image evaluations",
          f"step {ms(it['step'])} vs image {ms(it['image'])} ({it['rows']} rows): {per:.2f}", _verdict(per <= 2, f"{per:.1f}")),
     ]
     if 32 in by_count:
@@ -150,10 +149,10 @@ def report(w: dict, it: dict, many: list[dict], cli: dict, mem: dict, seconds: f
     lines += [f"| {a} | {b} | {c} |" for a, b, c in goals]
     lines += ["", "## Whole call", "",
               "| method | time | steps | error |", "|---|---|---|---|",
-              f"| `fitting.fit` (default `lm`, optimistix), whole call | {ms(w['call'])} | {w['steps']} | {w['error']:.1e} |",
+              f"| `fitting.fit` (default `lm`), whole call | {ms(w['call'])} | {w['steps']} | {w['error']:.1e} |",
               f"| of which the solve | {ms(w['solve'])} | | |",
-              f"| `fitting.fit(solver='closed-form-lm')`, whole call | {ms(w['closed_call'])} | {w['closed_steps']} | {w['closed_error']:.1e} |",
-              f"| of which the solve | {ms(w['closed_solve'])} | | |",
+              f"| `fitting.fit(solver='optimistix-lm')`, whole call | {ms(w['optx_call'])} | {w['optx_steps']} | {w['optx_error']:.1e} |",
+              f"| of which the solve | {ms(w['optx_solve'])} | | |",
               f"| scipy `least_squares` (trf), solve alone | {ms(w['scipy'])} | | {w['scipy_error']:.1e} |",
               "", "## fit_many in process (128², gray, 1% noise)", "",
               "| problems | `fit` x N, fits/s | `fit_many` vmap, fits/s | ratio | max rel. difference |", "|---|---|---|---|---|"]

@@ -9,7 +9,7 @@ from .fit import TARGETS, first_below
 from .render import CHECK_TOLERANCE, PHONG_TOLERANCE
 
 CHARTS = ("render-triangles.png", "render-pixels.png", "fit-front.png", "fit-sizes.png")
-COLOURS = {"lm": "C0", "dogleg": "C1", "gauss-newton": "C2", "bfgs": "C3", "varpro": "C4", "scipy-trf": "C7", "adam": "C5"}
+COLOURS = {"lm": "C0", "optimistix-lm": "C6", "dogleg": "C1", "gauss-newton": "C2", "bfgs": "C3", "varpro": "C4", "scipy-trf": "C7", "adam": "C5"}
 
 
 def _sel(rows, **kw):

@@ -16,7 +16,7 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "meshes"
 TRUTH = dict(ra=0.25, rd=0.6, rs=0.45, h=25.0)
-SOLVERS = ("lm", "closed-form-lm", "dogleg", "gauss-newton", "bfgs", "varpro")
+SOLVERS = ("lm", "optimistix-lm", "dogleg", "gauss-newton", "bfgs", "varpro")
 
 
 def _scene(mesh, size, eye=(0.6, 1.0, 2.8), lights=None):

@@ -19,13 +19,13 @@ from diffphong import exported
 from . import _batch
 from ._bounds import StopAtBounds
 from ._closed_form import ClosedFormLM, evaluate, normal_in_y
-from ._linear import grid_start, solve_linear, solve_linear_at, spd_solve
+from ._linear import grid_start, nnls, normal_equations, solve_linear, spd_solve
 from ._model import MODELS, Model, from_physical, get_model, predict, specular_sum, to_physical
 from ._problem import FitError, Problem, build_problem
 from ._result import FitResult, diagnose
 from ._terms import log_base
 
-SOLVERS = ("lm", "closed-form-lm", "dogleg", "gauss-newton", "bfgs", "varpro")
+SOLVERS = ("lm", "optimistix-lm", "dogleg", "gauss-newton", "bfgs", "varpro")
 LOSSES = ("l2", "huber", "cauchy")
 H_GRID = np.geomspace(1.0, 1000.0, 25)
 
@@ -105,7 +105,7 @@ def _solver(cfg: _Config, atol, verbose):
     # Steps solve with the normal equations: J^T J is k x k (k <= 10) and costs one pass over
     # the m residuals, where a QR or SVD of the m x k Jacobian costs 15-30 times more. SVD of
     # the small matrix keeps rank-deficient steps (h has no effect when rs = 0) finite.
-    if cfg.solver in ("lm", "varpro"):  # "closed-form-lm" is fitting._closed_form.ClosedFormLM (_solve)
+    if cfg.solver in ("optimistix-lm", "varpro"):  # "lm" is fitting._closed_form.ClosedFormLM (_solve)
         return optx.LevenbergMarquardt(**kw, linear_solver=lx.Normal(lx.Cholesky()))
     if cfg.solver == "dogleg":
         return optx.Dogleg(**kw, linear_solver=lx.Normal(lx.SVD()))
@@ -145,7 +145,7 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
     bound_tol = _bound_tol(target.dtype)
     spec_idx = tuple(i for i, name in enumerate(model.names) if name.startswith("rs"))
     logb = log_base(terms)
-    if cfg.solver == "closed-form-lm":
+    if cfg.solver == "lm":
         # LM on the normal equations in closed form, one pass over the pixels a step.
         robust = None if cfg.loss == "l2" else (lambda r, s: _robust(r, cfg.loss, s))
         solver = ClosedFormLM(rtol=cfg.rtol, atol=atol, normal=normal_in_y(model, robust),
@@ -241,11 +241,12 @@ def _linear_candidates(model: Model, terms, target, weight, h):
     the best fit without a specular term at any h). **Returns:** `(xs (3, n), rss (3,))`.
     """
     n = model.num_linear
-    one = jnp.ones((), h.dtype)
     everything = np.ones(n, bool)
     diffuse = np.array([not name.startswith("rs") for name in model.linear_names])
-    return solve_linear_at(model, terms, target, weight, jnp.stack([h, one, one]),
-                           jnp.asarray(np.stack([everything, everything, diffuse])))
+    # Two passes over the pixels (at h and at 1); the fit without rs reuses the first (it has no h).
+    gram, rhs, const = jax.lax.map(lambda a: normal_equations(model, terms, target, weight, a), jnp.stack([h, jnp.ones_like(h)]))
+    pick = jnp.asarray([0, 1, 0])
+    return jax.lax.map(lambda a: nnls(*a), (gram[pick], rhs[pick], const[pick], jnp.asarray(np.stack([everything, everything, diffuse]))))
 
 
 def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol):
@@ -370,10 +371,10 @@ def fit(
     - `model`: `"auto"` (the default: the ladder below, chosen by BIC; at most about twice
       the cost of one `"rgb"` fit), `"gray"` (ra, rd, rs, h), `"rgb"` (RGB ra, rd, rs; h),
       `"diffuse"` (ra, rd) or `"rgb-white-specular"` (RGB ra, rd; scalar rs, h).
-    - `solver`: `"lm"` (optimistix's Levenberg-Marquardt), `"closed-form-lm"`
-      (`fitting._closed_form.ClosedFormLM`: one pass over the pixels a step, about 2x faster,
-      but it converges from fewer far starts, see docs/stability.md), `"dogleg"`,
-      `"gauss-newton"`, `"bfgs"` or `"varpro"` (variable
+    - `solver`: `"lm"` (`fitting._closed_form.ClosedFormLM`, an optimistix solver: a
+      Levenberg-Marquardt on `J^T J`, `J^T r` in closed form, one pass over the pixels a
+      step), `"optimistix-lm"` (`optimistix.LevenbergMarquardt`, forward-mode Jacobians),
+      `"dogleg"`, `"gauss-newton"`, `"bfgs"` or `"varpro"` (variable
       projection: exact NNLS for the linear coefficients, LM on h alone); or an optimistix
       least-squares solver or minimiser instance (e.g.
       `optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10)`), used as given: its own `rtol`,
@@ -508,11 +509,13 @@ def fit_problem(
     else:
         theta0 = _check_init(init, mdl)
         theta0[: mdl.num_linear] /= problem.scale  # the solve sees target / scale
-    if loss_scale is None:
+    if loss_scale is not None and not loss_scale > 0:
+        raise FitError(f"loss_scale must be positive, got {loss_scale}")
+    if loss == "l2":
+        loss_scale = 1.0  # unused: least squares has no scale
+    elif loss_scale is None:
         counted = np.abs(np.asarray(target)[np.asarray(weight) > 0])
         loss_scale = max(0.01 * float(np.percentile(counted, 99)), 1e-12)
-    elif not loss_scale > 0:
-        raise FitError(f"loss_scale must be positive, got {loss_scale}")
     else:
         loss_scale = loss_scale / problem.scale
     rng = np.random.default_rng(seed)
@@ -525,7 +528,7 @@ def fit_problem(
         floor = 1e-6 * max(float(np.max(theta[: mdl.num_linear])), 1e-12)
         theta = np.concatenate([np.maximum(theta[: mdl.num_linear], floor), np.maximum(theta[mdl.num_linear :], 1.05)])
         # One program, not a dozen eager ops (each is a compilation in a fresh process).
-        y0 = np.asarray(exported("start", partial(from_physical, mdl), (theta,), static=mdl)(theta))
+        y0 = np.asarray(exported("start", partial(_solver_coordinates, mdl.name), (theta,), static=mdl)(theta))
         if solver == "varpro":
             y0 = y0[-1:] if mdl.has_h else np.zeros((1,), dtype)
         args = (terms, target, weight, *(jax.device_put(np.asarray(x, dtype)) for x in (y0, loss_scale, atol)))
@@ -569,3 +572,8 @@ def _grid_start(model_name, terms, target, weight):
 def _linear_start(model_name, terms, target, weight, h):
     x, _ = solve_linear(get_model(model_name), terms, target, weight, h)
     return jnp.concatenate([x, h[None]])
+
+
+@partial(jax.jit, static_argnums=0)
+def _solver_coordinates(model_name, theta):
+    return from_physical(get_model(model_name), theta)

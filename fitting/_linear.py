@@ -89,19 +89,12 @@ def _columns(model: Model, terms: Terms, h) -> jax.Array:
 def normal_equations(model: Model, terms: Terms, target, weight, h):
     """`(G, g, c)`: `G = A^T W A` `(n, n)`, `g = A^T W b` `(n,)`, `c = b^T W b`; `target`, `weight` `(P, 3)`.
 
-    Einsums, not `products`: the start's NNLS answer then rounds as it always has. The
-    variadic sums are 2.6x faster here, but in float32 their different rounding gave a start
-    from which optimistix's LM stops at once (tests/test_fit.py::test_float32_fit[300.0]).
+    One variadic pass over the pixels (`products`), 2.6x faster here than the einsums.
     """
-    cols = _columns(model, terms, h)
-    gram9 = jnp.einsum("pc,kcp,lcp->ckl", weight, cols, cols)  # block c of the 9x9 Gram
-    rhs9 = jnp.einsum("pc,kcp,pc->ck", weight, cols, target)
-    # Reorder the per-channel blocks to the coefficient order (ra_rgb, rd_rgb, rs_rgb).
-    eye = jnp.eye(3, dtype=gram9.dtype)
-    gram = jnp.einsum("ckl,cd->kcld", gram9, eye).reshape(9, 9)
-    rhs = rhs9.T.reshape(9)
-    t = jnp.asarray(model.tie_matrix(np.float64), gram.dtype)
-    return t.T @ gram @ t, t.T @ rhs, jnp.sum(weight * target * target)
+    sqrt_w = jnp.sqrt(weight).T
+    cols = _columns(model, terms, h)[: 3 if model.has_h else 2]
+    gram, rhs = assemble(model, *products([c * sqrt_w for c in cols], sqrt_w * target.T))
+    return gram, rhs, jnp.sum(weight * target * target)
 
 
 def _subsets(n: int) -> np.ndarray:
@@ -188,11 +181,6 @@ def nnls(gram, rhs, const, allowed=None):
 def solve_linear(model: Model, terms: Terms, target, weight, h, allowed=None):
     """The best non-negative linear coefficients `x(h)` `(n,)` (only `allowed` ones nonzero) and the residual sum of squares."""
     return nnls(*normal_equations(model, terms, target, weight, h), allowed)
-
-
-def solve_linear_at(model: Model, terms: Terms, target, weight, hs, allowed):
-    """`solve_linear` at each `hs[i]` over `allowed[i]`: `(xs, rss)`, one compiled copy for them all (`lax.map`)."""
-    return jax.lax.map(lambda a: solve_linear(model, terms, target, weight, a[0], a[1]), (hs, allowed))
 
 
 GRID_ROWS = 4096

@@ -59,7 +59,7 @@ class Model:
 
     def material(self, theta: np.ndarray) -> dp.Material:
         theta = np.asarray(theta, np.float64)
-        c = np.asarray(self.coefficients(jnp.asarray(theta[: self.num_linear])))
+        c = (self.tie_matrix(np.float64) @ theta[: self.num_linear]).reshape(3, 3)  # as `coefficients`, on the host
         h = theta[-1] if self.has_h else 1.0
         return dp.Material(ra=_squeeze(c[0]), rd=_squeeze(c[1]), rs=_squeeze(c[2]), h=max(float(h), 1.0))
 

@@ -13,7 +13,7 @@ import diffphong as dp
 from diffphong import exported
 
 from ._batch import recorded, shared
-from ._terms import Terms, concatenate, shading_terms
+from ._terms import Terms, select_rows, shading_terms
 
 
 class FitError(dp.DiffPhongError):
@@ -127,7 +127,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     wts = _per_view(weights, len(targets), "weights", shapes)
     dtype = jnp.result_type(*(s.mesh.vertices.dtype for s in scenes), *(s.camera.eye.dtype for s in scenes))
     options = dp.RenderOptions(shading, specular, interpolation, two_sided)
-    views, terms = [], []
+    views, fragments = [], []
     for i, ((img, sat), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
         # `shared`: once per scene object for all the fits of a batched fit_many (fitting._batch).
         frags, covered = shared(("rasterize", id(scene)), lambda: exported("rasterize", _rasterize, (scene,))(scene))
@@ -142,11 +142,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
         pixels = np.flatnonzero(np.any(weight > 0, axis=-1).reshape(-1))
         if pixels.size == 0:
             raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
-        key = (shading, specular, interpolation, two_sided)
-        terms_all = exported("terms", partial(_terms_all, options=options), (frags, scene), static=key)
-        # Pixels are picked on the host: no eager gathers.
-        all_terms = shared(("terms", id(scene), key), lambda: jax.tree.map(np.asarray, terms_all(frags, scene)))
-        terms.append(all_terms.take(pixels))
+        fragments.append(frags)
         views.append(
             View(
                 scene=scene,
@@ -173,8 +169,12 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     n = int(wcat.shape[0])
     rows = _bucket(n)
     pad = ((0, rows - n), (0, 0))
-    stack = partial(_stack, rows=rows, dtype=dtype)
-    stacked = exported("stack", stack, (terms,), static=(rows, str(dtype)))(terms)
+    # The terms at the counted pixels only, gathered on the device: the image's other pixels are
+    # never shaded, and nothing per pixel comes to the host and back.
+    local, view_of = _row_layout(views, rows)
+    args = (tuple(fragments), tuple(scenes), local, view_of)
+    terms_at = partial(_terms_at, options=options, dtype=jnp.dtype(dtype))
+    stacked = exported("terms", terms_at, args, static=(options, str(dtype)))(*args)
     return Problem(
         views=tuple(views),
         terms=stacked,
@@ -186,18 +186,40 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     )
 
 
+@jax.jit
 def _rasterize(scene):
     """Fragments and coverage in one program (`Fragments.mask` alone would be an eager op)."""
     frags = dp.rasterize(scene)
     return frags, frags.mask
 
 
-def _stack(terms: list[Terms], rows: int, dtype) -> Terms:
-    """The views' terms stacked and padded to `rows`, in `dtype`: one program instead of many eager ops."""
-    return jax.tree.map(lambda x: x.astype(dtype), concatenate(terms, rows))
+def _row_layout(views, rows: int):
+    """Each row's pixel in its view's image and its view (-1 on the padding past the last view).
+
+    Padding rows point at the first counted pixel (a covered one), so every row is shaded at a
+    real fragment; `_terms_at` zeroes them.
+    """
+    local = np.full(rows, views[0].pixels[0], np.int32)
+    view_of = np.full(rows, -1, np.int32)
+    start = 0
+    for v, view in enumerate(views):
+        local[start : start + view.pixels.size] = view.pixels
+        view_of[start : start + view.pixels.size] = v
+        start += view.pixels.size
+    return local, view_of
 
 
 @eqx.filter_jit
-def _terms_all(frags, scene, options: dp.RenderOptions) -> Terms:
-    pixels = jnp.arange(scene.camera.width * scene.camera.height)
-    return shading_terms(frags, scene, pixels, options)
+def _terms_at(fragments, scenes, local, view_of, options: dp.RenderOptions, dtype) -> Terms:
+    """The views' terms stacked row by row (`_row_layout`), zero on the padding, in `dtype`.
+
+    Every view is shaded at all rows (each at its own pixels, elsewhere at its first one) and
+    the rows of other views discarded: one program for any number of views, whose shapes are
+    the bucketed row count's.
+    """
+    out = None
+    for v, (frags, scene) in enumerate(zip(fragments, scenes)):
+        mine = view_of == v
+        t = shading_terms(frags, scene, jnp.where(mine, local, local[jnp.argmax(mine)]), options)
+        out = t if out is None else select_rows(mine, t, out)
+    return jax.tree.map(lambda x: jnp.where(view_of >= 0, x, 0).astype(dtype), out)

@@ -98,21 +98,12 @@ def shading_terms(fragments: dp.Fragments, scene: dp.Scene, pixels, options: dp.
     return _terms(jnp.concatenate(n_dot_l), jnp.concatenate(base), jnp.concatenate(coef), scene.ambient)
 
 
-def concatenate(terms: list[Terms], rows: int) -> Terms:
-    """Stack the terms of several views along the pixels, padding `J` with zero terms and `P` to `rows`."""
-    j = max(t.base.shape[0] for t in terms)
+def select_rows(which, a: Terms, b: Terms) -> Terms:
+    """`a`'s rows where `which` `(P,)`, else `b`'s; the one with fewer terms `J` padded with zero terms."""
+    j = max(a.base.shape[0], b.base.shape[0])
 
-    def pad(x, extra_j):
-        widths = [(0, 0)] * x.ndim
-        widths[0] = (0, extra_j)
-        return jnp.pad(x, widths)
+    def pad(x):
+        return jnp.pad(x, [(0, j - x.shape[0])] + [(0, 0)] * (x.ndim - 1))
 
-    out = Terms(
-        ambient=jnp.concatenate([t.ambient for t in terms], axis=-1),
-        diffuse=jnp.concatenate([t.diffuse for t in terms], axis=-1),
-        coef=jnp.concatenate([pad(t.coef, j - t.base.shape[0]) for t in terms], axis=-1),
-        base=jnp.concatenate([pad(t.base, j - t.base.shape[0]) for t in terms], axis=-1),
-    )
-    extra = rows - out.rows
-    return Terms(*(jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, extra)]) for x in (out.ambient, out.diffuse, out.coef, out.base)))
-
+    a, b = (Terms(t.ambient, t.diffuse, pad(t.coef), pad(t.base)) for t in (a, b))
+    return jax.tree.map(lambda x, y: jnp.where(which, x, y), a, b)

@@ -40,20 +40,35 @@ STRUCTURE_MAX = 2.0
 ROUNDING = 64
 OUTLIER = 5.0
 MIN_PIXELS = 50
-_TAPS = (1.0, -2.0, 1.0)
 
 
-def _separable(a: np.ndarray, taps) -> np.ndarray:
-    """The 3x3 correlation of `a` (H, W, C), zeros outside, with the mask `outer(taps, taps)`: rows, then columns."""
-    p = np.pad(a, ((1, 1), (1, 1), (0, 0)))
-    h, w = a.shape[:2]
-    rows = taps[0] * p[:, 0:w] + taps[1] * p[:, 1 : w + 1] + taps[2] * p[:, 2 : w + 2]
-    return taps[0] * rows[0:h] + taps[1] * rows[1 : h + 1] + taps[2] * rows[2 : h + 2]
+def _pad(a: np.ndarray) -> np.ndarray:
+    out = np.zeros((a.shape[0] + 2, a.shape[1] + 2) + a.shape[2:], a.dtype)
+    out[1:-1, 1:-1] = a
+    return out
+
+
+def _second_difference(a: np.ndarray) -> np.ndarray:
+    """The 3x3 correlation of `a` (H, W, C), zeros outside, with N = outer((1, -2, 1), (1, -2, 1)): rows, then columns."""
+    p = _pad(a)
+    rows = p[:, :-2] - 2 * p[:, 1:-1] + p[:, 2:]
+    return rows[:-2] - 2 * rows[1:-1] + rows[2:]
+
+
+def _crop(e: np.ndarray) -> np.ndarray:
+    """`e` (H, W, C) cut to the bounding box of its finite values (all of it when there are none)."""
+    finite = np.isfinite(e).any(axis=-1)
+    rows, cols = np.flatnonzero(finite.any(axis=1)), np.flatnonzero(finite.any(axis=0))
+    if rows.size == 0:
+        return e
+    return e[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
 
 
 def _box(a: np.ndarray):
     """3x3 sums of `a` (H, W, C) with zeros outside: `(H, W, C)`."""
-    return _separable(a, (1.0, 1.0, 1.0))
+    p = _pad(a)
+    rows = p[:, :-2] + p[:, 1:-1] + p[:, 2:]
+    return rows[:-2] + rows[1:-1] + rows[2:]
 
 
 def noise_sigma(images: list[np.ndarray], counted: list[np.ndarray]) -> tuple[float, int]:
@@ -64,8 +79,8 @@ def noise_sigma(images: list[np.ndarray], counted: list[np.ndarray]) -> tuple[fl
     responses = []
     for img, ok in zip(images, counted):
         x = np.where(ok, img, 0.0).astype(np.float64)
-        r = _separable(x, _TAPS)  # the mask N = outer(_TAPS, _TAPS)
-        full = _box(ok.astype(np.float64)) == 9
+        r = _second_difference(x)  # the mask N
+        full = _box(ok.astype(np.float32)) == 9  # counts up to 9: exact
         responses.append(r[full])
     r = np.concatenate(responses) if responses else np.zeros(0)
     if r.size == 0:
@@ -87,7 +102,7 @@ def structure(residuals: list[np.ndarray], sigma: float, outlier: float | None) 
             dropped += int(far.sum())
             ok &= ~far
         x = np.where(ok, e, 0.0)
-        n = _box(ok.astype(np.float64))
+        n = _box(ok.astype(np.float32))
         s = _box(x)
         num += float(np.sum(np.where(ok, s * s / np.maximum(n, 1), 0)))
         count += int(ok.sum())
@@ -101,8 +116,9 @@ def verdict(residuals, *, peak: float, eps: float, robust: bool) -> dict:
     (rmse / noise_sigma), `structure`, `outliers` (left out, robust losses only),
     `explained` (True, False, or None when there are too few pixels to judge).
     """
-    # In units of the peak: targets of 1e150 must not overflow the squares.
-    residuals = [e / peak for e in residuals]
+    # In units of the peak: targets of 1e150 must not overflow the squares. Cropped to the
+    # counted values' bounding box: the filters see zeros outside either way.
+    residuals = [_crop(e) / peak for e in residuals]
     sigma, n = noise_sigma(residuals, [np.isfinite(e) for e in residuals])
     floor = ROUNDING * eps
     if n < MIN_PIXELS or not np.isfinite(sigma):

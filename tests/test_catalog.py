@@ -19,7 +19,7 @@ from helpers import CATALOG, Case, case_problem, case_scene, case_truth, load_ca
 # and light set meets at least two solvers besides LM. A fit's compilations cost 5-10 s of
 # the suite's time, a varpro one up to 25 s.
 PAIRS = [(c, "lm") for c in CATALOG] + [
-    (CATALOG[i], s) for s, cases in (("closed-form-lm", (1, 2)), ("dogleg", (0, 1)), ("gauss-newton", (1, 2)), ("bfgs", (0, 2)), ("varpro", (0, 1)))
+    (CATALOG[i], s) for s, cases in (("optimistix-lm", (1, 2)), ("dogleg", (0, 1)), ("gauss-newton", (1, 2)), ("bfgs", (0, 2)), ("varpro", (0, 1)))
     for i in cases
 ]
 

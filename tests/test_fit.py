@@ -177,9 +177,10 @@ def test_second_fit_does_not_retrace(monkeypatch):
     assert second.params["rd"] == pytest.approx(0.9 * first.params["rd"], rel=1e-6)
 
 
-# Measured (sphere, 40x40, two lights, noise-free, float32): max relative error 1.2e-4 at h = 1,
-# 9e-5..1.1e-4 at h = 10, 100, 1000 (the start grid holds these h exactly; the float32 normal
-# equations of the linear part then limit it), 5e-5 at h = 300, 8e-7..2e-6 at h = 3, 30.
+# Measured (sphere, 40x40, two lights, noise-free, float32, default solver): max relative error
+# 3.6e-7 at h = 1 and 3, 2.2e-6 at h = 30, 5.3e-5 at h = 300, 1.1e-4 at h = 1000 (the start grid
+# holds h = 1000 exactly and the solve stops at once: the float32 normal equations of the
+# linear part then limit it).
 @pytest.mark.parametrize("h", [1.0, 3.0, 30.0, 300.0, 1000.0])
 def test_float32_fit(h):
     scene, _, _ = case_problem(SPHERE)
@@ -356,7 +357,7 @@ def test_solver_instance_is_used_as_given():
     r = fitting.fit(target, scene, model="gray", solver=given)
     assert r.success and r.solver == "LevenbergMarquardt"
     assert max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-8
-    with pytest.raises(dp.OptionError, match="'lm', 'closed-form-lm', 'dogleg'"):
+    with pytest.raises(dp.OptionError, match="'lm', 'optimistix-lm', 'dogleg'"):
         fitting.fit(target, scene, model="gray", solver=object())
     with pytest.raises(dp.OptionError, match="rtol"):
         fitting.fit(target, scene, model="gray", solver=given, rtol=1e-6)
