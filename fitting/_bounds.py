@@ -1,7 +1,7 @@
-"""`StopAtBounds`: an optimistix solver wrapper that stops once the fit has settled at a bound.
+"""The rule that stops a solve once the fit has settled at a bound (rs = 0, h = 1).
 
-Its own module, imported where a solve is traced: importing optimistix costs ~0.2 s, which a
-process that loads the solve as a stored program (`diffphong.program_cache`) never pays.
+`settled_at_bounds` is the rule, which `fitting._closed_form.ClosedFormLM` applies itself;
+`StopAtBounds` adds it to optimistix's Gauss-Newton-family solvers.
 """
 
 from collections.abc import Callable

@@ -96,7 +96,7 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
     physical: Callable | None = eqx.field(static=True, default=None)
     bounds: Any = eqx.field(static=True, default=None)  # (num_linear, has_h, specular indices, bound_tol)
     verbose: Callable | None = eqx.field(static=True, default=None)
-    damping: float = 1.0  # mu's start: half the Gauss-Newton step
+    damping: float = 1e-4  # mu's start: about the Gauss-Newton step (the default start is close; far starts raise it)
     norm: Callable = eqx.field(static=True, default=optx.max_norm)
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):

@@ -7,6 +7,11 @@ fitted to the same pixels and scored by
 
     BIC = m ln(RSS / m) + k ln m        (m = number of residuals that count)
 
+with the root-mean-square residual floored at the rounding level the verdict uses
+(`fitting._verdict.ROUNDING` ulps of the peak): below it, residuals differ by rounding alone,
+and on a noise-free target every model at least as rich as the truth fits to that floor, so
+it is a tie and the fewest parameters win.
+
 **The rule:** among the candidates whose fit succeeded, take those within 2 of the smallest
 BIC (a difference below 2 is "not worth more than a bare mention") and choose the one with the
 fewest parameters; remaining ties go to the smaller BIC. The table of candidates (label, k,
@@ -36,6 +41,7 @@ from ._fit import fit_problem
 from ._model import get_model
 from ._problem import build_problem
 from ._result import H_DIVERGED
+from ._verdict import ROUNDING
 
 LADDER = ("diffuse", "gray", "rgb-white-specular", "rgb")
 WARM = ("gray", "rgb-white-specular")  # rungs whose h starts the next one
@@ -69,6 +75,8 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
         for sh in shadings:
             for sp in speculars:
                 problem = build_problem(targets, scenes, shading=sh, specular=sp, **geometry)
+                target = np.asarray(problem.target)
+                floor = ROUNDING * float(np.finfo(target.dtype).eps) * problem.scale * float(np.max(np.abs(target)))
                 below = None  # the rung below's h: its neighbour starts there (no start grid)
                 for name in models:
                     if name == "diffuse" and sp != speculars[0]:
@@ -83,7 +91,7 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                     rss = r.rmse**2 * r.num_residuals
                     label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
                     candidates.append(dict(label=label, model=name, shading=sh, specular=sp, k=k, rss=rss,
-                                           bic=_bic_of(r.rmse, r.num_residuals, k), success=r.success, chosen=False))
+                                           bic=_bic_of(max(r.rmse, floor), r.num_residuals, k), success=r.success, chosen=False))
                     results.append(r)
     chosen = choose(candidates)
     candidates[chosen]["chosen"] = True

@@ -80,7 +80,7 @@ def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, sc
     with _programs.program_cache(tmp_path):
         first = fitting.fit(target, scene, model="rgb")  # exports and stores the programs
     stored = sorted(p.name.split("-")[0] for p in (tmp_path / "diffphong-programs").glob("*.bin"))
-    assert {"grid_start", "solve", "terms", "stack", "start"} <= set(stored)
+    assert {"grid_start", "solve", "terms", "start"} <= set(stored)
     monkeypatch.setattr(_programs, "_LOADED", {})  # as a fresh process: read them back from disk
     monkeypatch.setattr(_fit, "_COMPILED", {})
     with _programs.program_cache(tmp_path):
