@@ -47,6 +47,16 @@ class Problem:
     def rows(self) -> int:
         return int(self.target.shape[0])
 
+    @property
+    def precision(self) -> float:
+        """The machine epsilon of the coarsest of the solve's dtype and the targets' own floats.
+
+        A float32 image (an EXR) fitted in float64 is known to ~1e-7 of its values: residuals
+        below that are its rounding, not misfit.
+        """
+        dtypes = [self.target.dtype] + [v.target.dtype for v in self.views if np.issubdtype(v.target.dtype, np.floating)]
+        return float(max(np.finfo(d).eps for d in dtypes))
+
 
 def _load_target(t, index: int):
     """`(image (H, W, 3) float, saturated (H, W) bool)` from a path or an array."""

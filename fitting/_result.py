@@ -321,7 +321,7 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         fitted = rows[: sum(v.pixels.size for v in problem.views)] * problem.scale
         stats = verdict(_residual_images(fitted, problem.views),
                         peak=problem.scale * float(np.max(np.abs(np.asarray(problem.target)))),
-                        eps=max(float(np.finfo(np.asarray(problem.target).dtype).eps), rtol), robust=cfg.get("loss", "l2") != "l2")
+                        eps=max(problem.precision, rtol), robust=cfg.get("loss", "l2") != "l2")
     warnings: tuple = ()
     if stats.get("explained") is False:
         warnings = (misfit_message(stats, cfg["model"], cfg),)

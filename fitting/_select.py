@@ -8,7 +8,8 @@ fitted to the same pixels and scored by
     BIC = m ln(RSS / m) + k ln m        (m = number of residuals that count)
 
 with the root-mean-square residual floored at the rounding level the verdict uses
-(`fitting._verdict.ROUNDING` ulps of the peak): below it, residuals differ by rounding alone,
+(`fitting._verdict.ROUNDING` ulps of the peak, in the coarser of the solve's and the
+target's own precision): below it, residuals differ by rounding alone,
 and on a noise-free target every model at least as rich as the truth fits to that floor, so
 it is a tie and the fewest parameters win.
 
@@ -76,7 +77,7 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
             for sp in speculars:
                 problem = build_problem(targets, scenes, shading=sh, specular=sp, **geometry)
                 target = np.asarray(problem.target)
-                floor = ROUNDING * float(np.finfo(target.dtype).eps) * problem.scale * float(np.max(np.abs(target)))
+                floor = ROUNDING * problem.precision * problem.scale * float(np.max(np.abs(target)))
                 below = None  # the rung below's h: its neighbour starts there (no start grid)
                 for name in models:
                     if name == "diffuse" and sp != speculars[0]:

@@ -24,7 +24,8 @@ is about 1 when the residuals are the noise, and `1 + 9 b^2 / sigma^2` for a smo
 the catalog at 0.1-5% noise it never exceeded 1.06, its spread under noise being about
 `3 / sqrt(m)` for `m` values; a smooth error of a third of the noise over the whole image
 reaches it, a local one (a highlight's wrong shape) must be larger). `sigma` is floored at
-rounding level (`ROUNDING` ulps of the target's peak, or the solver's `rtol` of it if
+rounding level (`ROUNDING` ulps of the target's peak in the coarser of the solve's and the target's own
+float precision, or the solver's `rtol` of it if
 larger), so an exact fit is not flagged for its rounding, nor for stopping within the
 solver's tolerance. With a robust loss, residuals beyond `OUTLIER` sigma are left out (the
 loss already treats them as outliers) and counted. Calibrated by `benchmarks/verdict_calibration.py`.

@@ -194,6 +194,21 @@ def test_float32_fit(h):
     assert error < 3e-4, error
 
 
+def test_float32_target_fitted_in_float64_is_explained():
+    """A float32 render (as an EXR file holds one) fitted with the float64 scene: the render's
+    rounding is structured (23.6 > 2 when the same values are passed as float64), but below the
+    float32 target's own precision, so it is not reported as misfit."""
+    scene, _, _ = case_problem(SPHERE)
+    to32 = lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
+    truth = dict(ra=0.25, rd=0.6, rs=0.45, h=35.0)
+    target = np.asarray(dp.render(jax.tree.map(to32, scene), jax.tree.map(to32, dp.Material(**truth))))
+    assert target.dtype == np.float32
+    r = fitting.fit(target, scene, model="gray")
+    assert r.success and r.explained, r.message
+    assert max(relative_errors(r.params, truth).values()) < 2e-5  # measured 5.2e-6
+    assert not fitting.fit(target.astype(np.float64), scene, model="gray").explained
+
+
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_robust_losses_resist_outliers(loss):
     scene, truth, target = case_problem(SPHERE)

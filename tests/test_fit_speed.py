@@ -154,3 +154,35 @@ def test_progress_line_waits_and_is_cleared():
 
         time.sleep(0.3)
     assert "work ... " in stream.getvalue() and stream.getvalue().endswith("\r")
+
+
+@pytest.mark.parametrize("case", [Case("sphere.obj", "phong", "phong", "gray", "two-coloured", size=160),
+                                  Case("sphere.obj", "gouraud", "blinn", "rgb", "two-coloured", size=160)],
+                         ids=lambda c: c.id)
+def test_sampled_start_reaches_the_optimum_of_the_all_pixel_start(case):
+    """Above 8,192 pixels the start grid scores a sample (`fitting._linear.start_sample`): the fit
+    from it must reach the optimum of a fit started where the grid scored every pixel."""
+    import jax.numpy as jnp
+
+    from fitting._fit import H_GRID
+    from fitting._linear import GRID_ROWS, solve_linear
+    from fitting._model import get_model
+    from fitting._problem import build_problem
+
+    from helpers import case_problem, case_truth, relative_errors
+
+    scene, _, target = case_problem(case)
+    kw = dict(shading=case.shading, specular=case.specular)
+    problem = build_problem(target, scene, interpolation="perspective", two_sided=False, mask=None, weights=None, **kw)
+    assert problem.rows > 2 * GRID_ROWS  # the sample is in use (fitting._linear.start_sample)
+    model = get_model(case.model)
+    # The old start: NNLS at each h of the grid, scored on every pixel.
+    fits = [solve_linear(model, problem.terms, problem.target, problem.weight, jnp.asarray(h)) for h in H_GRID]
+    best = int(np.argmin([float(rss) for _, rss in fits]))
+    theta = np.concatenate([np.asarray(fits[best][0]) * problem.scale, [H_GRID[best]]])
+    full = fitting.fit(target, scene, model=case.model, init=model.material(theta), **kw)
+    sampled = fitting.fit(target, scene, model=case.model, **kw)
+    assert full.success and sampled.success
+    for name, value in full.params.items():
+        assert abs(sampled.params[name] - value) <= 1e-10 * abs(value), (name, sampled.params[name], value)
+    assert max(relative_errors(sampled.params, case_truth(case)).values()) < 1e-10
