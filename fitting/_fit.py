@@ -9,16 +9,12 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 import diffphong as dp
 from diffphong import exported
 
 from . import _batch
-from ._bounds import StopAtBounds
-from ._closed_form import ClosedFormLM, evaluate, normal_in_y
 from ._linear import grid_start, nnls, normal_equations, solve_linear, spd_solve
 from ._model import MODELS, Model, from_physical, get_model, predict, specular_sum, to_physical
 from ._problem import FitError, Problem, build_problem
@@ -56,14 +52,15 @@ def _robust(r, loss: str, scale):
 class Solved(eqx.Module):
     """What the compiled solve returns (physical parameters, in the units of the solve: target / scale).
 
-    **Attributes:** `theta` `(k,)`; `result` (an `optimistix.RESULTS` item); `steps` (int);
+    **Attributes:** `theta` `(k,)`; `result` (int: the index in `RESULT_NAMES` of optimistix's
+    `RESULTS` item, -1 for one not named there); `steps` (int);
     `jtj` `(k, k)` and `grad` `(k,)` (`J^T J`, `J^T r` of the weighted residuals at `theta`);
     `rss`, `loss` (`0.5 sum rho(r)`); `peak` (peak specular / peak diffuse term, 0 without h);
     `rss_diffuse` (the best RSS with every rs = 0, 0 without h); `fitted` `(P, 3)`.
     """
 
     theta: jax.Array
-    result: optx.RESULTS
+    result: jax.Array
     steps: jax.Array
     jtj: jax.Array
     grad: jax.Array
@@ -74,9 +71,24 @@ class Solved(eqx.Module):
     fitted: jax.Array
 
 
+# optimistix's RESULTS items by name. The solve returns the index of its item here, so that a
+# process running a stored solve (the command line) reads the outcome without importing
+# optimistix (half a second); its message is looked up only for a failure (`_message`).
+RESULT_NAMES = ("successful", "max_steps_reached", "singular", "breakdown", "stagnation", "conlim", "nonfinite_input",
+                "nonlinear_max_steps_reached", "nonlinear_divergence", "nonfinite")
+
+
+def _result_code(result) -> jax.Array:
+    """The index in `RESULT_NAMES` of an optimistix RESULTS item (traced), -1 if it is none of them."""
+    import optimistix as optx
+
+    hits = jnp.stack([result == getattr(optx.RESULTS, name) for name in RESULT_NAMES])
+    return jnp.where(jnp.any(hits), jnp.argmax(hits), -1).astype(jnp.int32)
+
+
 def converged(out: Solved) -> bool:
-    """Whether optimistix reported success (its public comparison, on host values)."""
-    return bool(out.result == optx.RESULTS.successful)
+    """Whether optimistix reported success."""
+    return int(out.result) == 0
 
 
 def solver_name(solver) -> str:
@@ -87,6 +99,8 @@ def _check_solver(solver):
     """A name from SOLVERS, or an optimistix least-squares solver or minimiser instance."""
     if isinstance(solver, str):
         return dp.check_option("solver", solver, SOLVERS)
+    import optimistix as optx
+
     if not isinstance(solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
         raise dp.OptionError(f"unknown solver {solver!r}; valid: {', '.join(map(repr, SOLVERS))},"
                              " or an optimistix least-squares solver or minimiser (e.g. optx.LevenbergMarquardt(...))")
@@ -99,6 +113,9 @@ def _check_solver(solver):
 
 
 def _solver(cfg: _Config, atol, verbose):
+    import lineax as lx
+    import optimistix as optx
+
     if not isinstance(cfg.solver, str):
         return cfg.solver
     kw = dict(rtol=cfg.rtol, atol=atol, verbose=verbose)
@@ -121,6 +138,11 @@ def _print_step(step, loss, theta, names):
 
 def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
     """One jit-compiled solve."""
+    import optimistix as optx
+
+    from ._bounds import StopAtBounds
+    from ._closed_form import ClosedFormLM, evaluate, normal_in_y
+
     model = get_model(cfg.model)
     sqrt_w = jnp.sqrt(weight)
     varpro = cfg.solver == "varpro"
@@ -187,7 +209,7 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
         peak = jnp.max(jnp.where(counted, spec, 0)) / jnp.maximum(jnp.max(jnp.where(counted, terms.diffuse, 0)), 1e-300)
     else:
         peak = jnp.zeros((), theta.dtype)
-    return Solved(theta=theta, result=result, steps=jnp.asarray(steps), jtj=jtj, grad=grad,
+    return Solved(theta=theta, result=_result_code(result), steps=jnp.asarray(steps), jtj=jtj, grad=grad,
                   rss=jnp.sum(r * r), loss=loss, peak=peak, rss_diffuse=rss_diffuse, fitted=image.T)
 
 
@@ -463,7 +485,14 @@ def _render_options(options, **keywords) -> tuple:
 
 def _message(out: Solved) -> str:
     """optimistix's result in words (`optx.RESULTS[item]`, public): its first sentence (lineax's advice that follows is for solver authors)."""
-    text = " ".join(optx.RESULTS[out.result].split())
+    code = int(out.result)
+    if code == 0:
+        return ""
+    if code < 0:
+        return "The solve failed with an optimistix result this version does not name."
+    import optimistix as optx
+
+    text = " ".join(optx.RESULTS[getattr(optx.RESULTS, RESULT_NAMES[code])].split())
     return text.split(". ")[0].rstrip(".") + "." if text else ""
 
 

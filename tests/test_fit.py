@@ -171,8 +171,8 @@ def test_second_fit_does_not_retrace(monkeypatch):
     first = fitting.fit(target, scene, model="gray")
     second = fitting.fit(np.asarray(target) * 0.9, scene, model="gray")
     assert len(calls) == 1
-    # The solve's output is a Module whose result is optimistix's own RESULTS item.
-    assert isinstance(calls[0], fit_module.Solved) and isinstance(calls[0].result, optx.RESULTS)
+    # The solve's output is a Module whose result is the index of optimistix's RESULTS item.
+    assert isinstance(calls[0], fit_module.Solved) and calls[0].result.dtype == jnp.int32
     assert first.compile_seconds > 0 and second.compile_seconds == 0.0
     assert second.params["rd"] == pytest.approx(0.9 * first.params["rd"], rel=1e-6)
 

@@ -69,6 +69,16 @@ def _modules() -> dict[str, pathlib.Path]:
     return {".".join(p.relative_to(ROOT).with_suffix("").parts): p for pkg in PACKAGES for p in (ROOT / pkg).glob("*.py")}
 
 
+def test_importing_the_fitter_leaves_optimistix_unloaded():
+    """optimistix and lineax (half a second of import) load only where a solve is traced: a
+    command line running stored programs never pays for them (fitting._fit.RESULT_NAMES)."""
+    code = ("import sys, fitting, fitting._cli_fit, fitting._cli_demo, fitting._many, fitting._select\n"
+            "print(sorted(m for m in ('optimistix', 'lineax') if m in sys.modules))\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True,
+                            env=_clean_env(), cwd=ROOT)
+    assert result.stdout.strip() == "[]"
+
+
 def test_the_renderer_never_imports_the_fitter():
     offenders = [name for name, path in _modules().items()
                  if name.startswith("diffphong.") and not name.startswith("diffphong._cli")
