@@ -257,7 +257,7 @@ def _polish(theta, model, normal_of, loss_of, steps: int = 3):
 
 
 def _linear_candidates(model: Model, terms, target, weight, h):
-    """The exact NNLS answers `_finish_at_bounds` and the rs ~ 0 rule need, in one `lax.map`.
+    """The exact NNLS answers `_finish_at_bounds` and the rs ~ 0 rule need: two passes over the pixels, one `lax.map` of NNLS.
 
     At the solve's `h`; at h = 1; and with every rs = 0 (that fit has no h, so its RSS is
     the best fit without a specular term at any h). **Returns:** `(xs (3, n), rss (3,))`.

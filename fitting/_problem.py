@@ -48,6 +48,11 @@ class Problem:
         return int(self.target.shape[0])
 
     @property
+    def peak(self) -> float:
+        """The largest counted target value, in the targets' units (`target` is divided by `scale`)."""
+        return self.scale * float(np.max(np.abs(np.asarray(self.target))))
+
+    @property
     def precision(self) -> float:
         """The machine epsilon of the coarsest of the solve's dtype and the targets' own floats.
 

@@ -320,7 +320,7 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         rows = np.asarray(out.fitted, np.float64)
         fitted = rows[: sum(v.pixels.size for v in problem.views)] * problem.scale
         stats = verdict(_residual_images(fitted, problem.views),
-                        peak=problem.scale * float(np.max(np.abs(np.asarray(problem.target)))),
+                        peak=problem.peak,
                         eps=max(problem.precision, rtol), robust=cfg.get("loss", "l2") != "l2")
     warnings: tuple = ()
     if stats.get("explained") is False:

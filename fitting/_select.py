@@ -76,8 +76,7 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
         for sh in shadings:
             for sp in speculars:
                 problem = build_problem(targets, scenes, shading=sh, specular=sp, **geometry)
-                target = np.asarray(problem.target)
-                floor = ROUNDING * problem.precision * problem.scale * float(np.max(np.abs(target)))
+                floor = ROUNDING * problem.precision * problem.peak  # the verdict's rounding floor
                 below = None  # the rung below's h: its neighbour starts there (no start grid)
                 for name in models:
                     if name == "diffuse" and sp != speculars[0]:
