@@ -52,7 +52,12 @@ from ._shading import (
 
 from . import lighting as lighting
 from ._cache import enable_compilation_cache as enable_compilation_cache
-from ._programs import exported as exported, program_cache as program_cache
+from ._programs import (
+    compiler_options as compiler_options,
+    exported as exported,
+    jit as jit,
+    program_cache as program_cache,
+)
 from ._constants import MAX_PIXELS as MAX_PIXELS
 from ._version import __version__ as __version__
 

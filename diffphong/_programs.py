@@ -17,6 +17,7 @@ the platform, the versions of JAX and the packages around it, and a hash of the 
 
 import contextlib
 import contextvars
+import functools
 import hashlib
 import os
 import pathlib
@@ -33,6 +34,11 @@ _LOADED: dict = {}  # key -> jitted program, per process
 _VERSIONED = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy")
 FORMAT = 1  # bump when the stored layout changes
 
+# XLA's CPU fusion emitters (jaxlib 0.10's default) compile the fitter's programs 1.4-2x slower
+# and run them slower too (the 256² solve: 2.9 -> 1.7 s to compile, 15 -> 8 ms to run), so
+# diffphong's fitting programs are compiled with the older loop emitters; see `compiler_options`.
+CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
 
 def program_dir() -> pathlib.Path | None:
     """The folder of stored programs (and parsed meshes), or `None` outside `program_cache`."""
@@ -47,6 +53,66 @@ def program_cache(folder: str | os.PathLike | None):
         yield
     finally:
         _FOLDER.reset(token)
+
+
+@functools.cache
+def _options_for(platform: str) -> tuple:
+    if platform != "cpu":
+        return ()
+    try:  # an XLA that no longer knows the option rejects it: compile with its defaults then
+        jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).lower(np.zeros((), np.float32)).compile()
+    except Exception:  # noqa: BLE001
+        return ()
+    return tuple(CPU_OPTIONS.items())
+
+
+def compiler_options() -> dict | None:
+    """The XLA options diffphong's fitting programs compile with on the default backend (`None`: XLA's defaults).
+
+    On the CPU, `CPU_OPTIONS` where this XLA accepts them. They change how XLA generates code,
+    not what it computes beyond rounding. Only programs built with `jit` (and the fitter's own
+    compiles) use them; importing diffphong sets no XLA flag of the process.
+    """
+    options = _options_for(jax.default_backend())
+    return dict(options) if options else None
+
+
+def jit(fun=None, *, filter: bool = False, **kwargs):
+    """`jax.jit(fun, **kwargs)` (or `equinox.filter_jit` with `filter=True`) with `compiler_options()`.
+
+    Usable as `@jit` or `@jit(static_argnums=0)`. The jitted function is made on first use,
+    so that decorating at import time starts no backend; inside another trace it is inlined
+    as any jit.
+    """
+    if fun is None:
+        return functools.partial(jit, filter=filter, **kwargs)
+    return _Jit(fun, filter, kwargs)
+
+
+class _Jit:
+    def __init__(self, fun, filter: bool, kwargs: dict):
+        self._fun, self._filter, self._kwargs, self._jitted = fun, filter, kwargs, {}
+        functools.update_wrapper(self, fun)
+
+    def _get(self, top_level: bool = True):
+        # JAX takes compiler options only on a top-level jit: called inside another trace (its
+        # arguments are tracers) this is a plain jit, compiled with the outer program's options.
+        if top_level not in self._jitted:
+            options = dict(compiler_options=compiler_options()) if top_level else {}
+            if self._filter:
+                import equinox as eqx
+
+                self._jitted[top_level] = eqx.filter_jit(self._fun, **options, **self._kwargs)
+            else:
+                self._jitted[top_level] = jax.jit(self._fun, **options, **self._kwargs)
+        return self._jitted[top_level]
+
+    def __call__(self, *args, **kwargs):
+        nested = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
+        return self._get(not nested)(*args, **kwargs)
+
+    def lower(self, *args, **kwargs):
+        return self._get().lower(*args, **kwargs)
 
 
 @lru_cache(maxsize=None)
@@ -157,7 +223,7 @@ def exported(name: str, fun, args: tuple, *, static=None):
     path = folder / "diffphong-programs" / f"{name}-{key}.bin"
     unexportable = path.with_suffix(".unexportable")
     if unexportable.exists():
-        _LOADED[key] = jax.jit(fun)
+        _LOADED[key] = jit(fun)
         return _LOADED[key]
     try:
         exp, out_tree = _load(path)
@@ -166,12 +232,12 @@ def exported(name: str, fun, args: tuple, *, static=None):
             exp, out_tree = _export(fun, in_tree, leaves)
             blob = bytes(exp.serialize())
         except ImportError:  # serialisation needs the flatbuffers package: trace as usual, mark nothing
-            _LOADED[key] = jax.jit(fun)
+            _LOADED[key] = jit(fun)
             return _LOADED[key]
         except Exception:  # noqa: BLE001 - not exportable (a host callback, a custom call): trace as usual
             with contextlib.suppress(OSError):
                 _write_atomic(unexportable, b"")
-            _LOADED[key] = jax.jit(fun)
+            _LOADED[key] = jit(fun)
             return _LOADED[key]
         with contextlib.suppress(OSError):  # a read-only cache costs speed, never the result
             # The output's structure as a value with int leaves: a pickled PyTreeDef of equinox
@@ -182,5 +248,5 @@ def exported(name: str, fun, args: tuple, *, static=None):
     def run(*xs):
         return jax.tree.unflatten(out_tree, exp.call(*jax.tree.leaves(xs)))
 
-    _LOADED[key] = jax.jit(run)
+    _LOADED[key] = jit(run)
     return _LOADED[key]

@@ -1,6 +1,7 @@
 """Point lights, the Phong material, and the scene that ties a mesh, camera and lights together."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -18,7 +19,15 @@ def _rgb(x, name: str, error: type[DiffPhongError]) -> Float[Array, "3"]:
         raise error(f"{name} must be a number or an RGB 3-vector: {e}") from e
     if x.shape not in ((), (1,), (3,)):
         raise error(f"{name} must be a scalar or an RGB 3-vector, got shape {x.shape}")
-    return jnp.broadcast_to(x.reshape(-1), (3,))
+    return x if x.shape == (3,) else _reshaped(x, (3,))
+
+
+def _reshaped(x, shape: tuple):
+    """`x` (one element, or `shape`'s) as `shape`: on the host for a concrete value (an eager
+    device op compiles a program in a fresh process), traced inside `jax.jit`."""
+    if isinstance(x, jax.core.Tracer):
+        return jnp.broadcast_to(x.reshape(-1), shape)
+    return jax.device_put(np.broadcast_to(np.asarray(x).reshape(-1), shape).copy())
 
 
 class PointLights(eqx.Module):
@@ -88,7 +97,7 @@ class Material(eqx.Module):
         h = _as_float(h)
         if h.shape not in ((), (1,)):
             raise MaterialError(f"h must be a scalar, got shape {h.shape}")
-        self.h = h.reshape(())
+        self.h = h if h.shape == () else _reshaped(h, ())
         if _concrete(self.ra, self.rd, self.rs, self.h):
             for name in ("ra", "rd", "rs"):
                 v = np.asarray(getattr(self, name))

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field, replace
 import jax
 import numpy as np
 
+from diffphong import compiler_options
+
 _STATE: contextvars.ContextVar = contextvars.ContextVar("fitting_batch", default=None)
 MODES = ("serial", "vmap", "map")
 
@@ -122,7 +124,7 @@ def _program(signature, fun, size: int, mode: str, chunk: int, x64: bool, args):
             return jax.lax.map(lambda a: fun(*a), xs, batch_size=chunk)
 
         with jax.enable_x64(x64):
-            _PROGRAMS[key] = jax.jit(many).lower(*args).compile()
+            _PROGRAMS[key] = jax.jit(many, compiler_options=compiler_options()).lower(*args).compile()
     return _PROGRAMS[key]
 
 

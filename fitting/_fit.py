@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
-from diffphong import exported
+from diffphong import compiler_options, exported, jit
 
 from . import _batch
 from ._linear import grid_start, nnls, normal_equations, solve_linear, spd_solve
@@ -331,7 +331,8 @@ def _compiled(cfg: _Config, args):
         solve = partial(_solve, cfg=cfg)
         # A stored program where the command line keeps them (diffphong._programs); verbose
         # prints from a host callback, which JAX cannot export.
-        jitted = jax.jit(solve if cfg.verbose else exported("solve", solve, args, static=cfg))
+        jitted = jax.jit(solve if cfg.verbose else exported("solve", solve, args, static=cfg),
+                         compiler_options=compiler_options())
         compiled = jitted.lower(*args).compile()
     _COMPILED[key] = compiled
     return compiled, time.perf_counter() - start
@@ -592,17 +593,17 @@ def _start(model_name: str, terms, target, weight, h=None):
     return exported(name, fun, args, static=model_name)(*args)
 
 
-@partial(jax.jit, static_argnums=0)
+@jit(static_argnums=0)
 def _grid_start(model_name, terms, target, weight):
     return grid_start(get_model(model_name), terms, target, weight, H_GRID)
 
 
-@partial(jax.jit, static_argnums=0)
+@jit(static_argnums=0)
 def _linear_start(model_name, terms, target, weight, h):
     x, _ = solve_linear(get_model(model_name), terms, target, weight, h)
     return jnp.concatenate([x, h[None]])
 
 
-@partial(jax.jit, static_argnums=0)
+@jit(static_argnums=0)
 def _solver_coordinates(model_name, theta):
     return from_physical(get_model(model_name), theta)

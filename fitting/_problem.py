@@ -4,13 +4,13 @@ import os
 from dataclasses import dataclass
 from functools import partial
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
 from diffphong import exported
+from diffphong import jit
 
 from ._batch import recorded, shared
 from ._terms import Terms, select_rows, shading_terms
@@ -201,7 +201,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     )
 
 
-@jax.jit
+@jit
 def _rasterize(scene):
     """Fragments and coverage in one program (`Fragments.mask` alone would be an eager op)."""
     frags = dp.rasterize(scene)
@@ -224,7 +224,7 @@ def _row_layout(views, rows: int):
     return local, view_of
 
 
-@eqx.filter_jit
+@jit(filter=True)
 def _terms_at(fragments, scenes, local, view_of, options: dp.RenderOptions, dtype) -> Terms:
     """The views' terms stacked row by row (`_row_layout`), zero on the padding, in `dtype`.
 

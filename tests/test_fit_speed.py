@@ -90,6 +90,34 @@ def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, sc
     assert _programs.program_dir() is None  # the cache is on only inside the block
 
 
+def test_fitting_programs_compile_with_diffphongs_options_and_fall_back_to_xlas(monkeypatch):
+    import jax
+    import jax.numpy as jnp
+
+    on_cpu = jax.default_backend() == "cpu"
+    assert dp.compiler_options() == (_programs.CPU_OPTIONS if on_cpu else None)
+
+    @dp.jit(static_argnums=1)
+    def f(x, k):
+        return jnp.exp(x) * k
+
+    x = np.linspace(-3.0, 3.0, 7)
+    expected = np.exp(x) * 2
+    assert np.allclose(f(x, 2), expected, rtol=1e-12)
+    # Inside another trace it is an ordinary jit (JAX takes options on the outermost one only).
+    assert np.allclose(jax.jit(lambda y: f(y, 2))(x), expected, rtol=1e-12)
+    assert np.allclose(jax.vmap(lambda y: f(y, 2))(x), expected, rtol=1e-12)
+    assert np.allclose(f.lower(x, 2).compile()(x), expected, rtol=1e-12)
+    # An XLA that rejects an option: diffphong compiles with XLA's own defaults.
+    monkeypatch.setattr(_programs, "CPU_OPTIONS", {"xla_no_such_option_here": True})
+    _programs._options_for.cache_clear()
+    try:
+        assert dp.compiler_options() is None
+        assert np.allclose(dp.jit(lambda y: f(y, 2))(x), expected, rtol=1e-12)
+    finally:
+        _programs._options_for.cache_clear()
+
+
 def test_the_key_changes_with_the_sources(tmp_path, monkeypatch):
     a = _programs.fingerprint()
     monkeypatch.setattr(_programs, "_source_hash", lambda d: "edited")
