@@ -1,4 +1,9 @@
-"""Reading mesh files with trimesh (imported on first use: it is slow to import)."""
+"""Reading mesh files with trimesh (imported on first use: it is slow to import).
+
+An OBJ file of nothing but `v x y z` and triangle `f a b c` lines (the bundled meshes, the
+Stanford bunny) is read by `_plain_obj` with numpy alone, to the same arrays as trimesh's reader
+gives: a process that only loads such a mesh never imports trimesh (half a second here).
+"""
 
 import contextlib
 import hashlib
@@ -99,6 +104,43 @@ def _check_obj_zero_index(path: pathlib.Path) -> None:
         raise MeshError(f"{path}: face index out of range on line {line}: OBJ indices start at 1, got 0")
 
 
+_PLAIN_INDICES = re.compile(rb"[0-9 \t]*")
+
+
+def _plain_obj(data: bytes):
+    """`(points, faces)` of an OBJ holding only `v x y z`, triangle `f a b c` (positive indices, in
+    range), comment and blank lines; else `None` (the file goes to trimesh).
+
+    As trimesh's OBJ reader (`process=False`): vertices no face uses are dropped, the others kept
+    in file order, faces as written.
+    """
+    # Keywords as trimesh matches them: at the start of the line, followed by a space.
+    lines = [line.rstrip() for line in data.split(b"\n")]
+    vertices = [line[2:] for line in lines if line[:2] == b"v "]
+    faces = [line[2:] for line in lines if line[:2] == b"f "]
+    other = sum(1 for line in lines if not line.strip() or line[:1] == b"#")
+    if not vertices or not faces or len(vertices) + len(faces) + other != len(lines):
+        return None  # other statements (vt, vn, o, g, usemtl...): trimesh's reader
+    if any(len(x.split()) != 3 for x in vertices) or any(len(x.split()) != 3 for x in faces):
+        return None  # colours, weights, polygons
+    indices = b" ".join(faces)
+    if not _PLAIN_INDICES.fullmatch(indices):
+        return None  # v/vt/vn references or negative indices
+    try:
+        points = np.array(b" ".join(vertices).split(), dtype=np.float64).reshape(-1, 3)
+    except ValueError:
+        return None
+    tri = np.array(indices.split(), dtype=np.int64).reshape(-1, 3) - 1
+    if tri.min() < 0 or tri.max() >= len(points):
+        return None  # trimesh's path reports it
+    used = np.unique(tri)
+    if used.size < len(points):
+        index = np.full(len(points), -1, np.int64)
+        index[used] = np.arange(used.size)
+        points, tri = points[used], index[tri]
+    return points, tri
+
+
 def _cache_path(path: pathlib.Path, data: bytes, welded: bool) -> pathlib.Path | None:
     """Where the parsed arrays of this file's content are kept, or None when no cache is on.
 
@@ -186,6 +228,15 @@ def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mes
             return Mesh(cached[0], cached[1], vertex_normals=cached[2], crease_angle=crease_angle)
         except MeshError as e:
             raise MeshError(f"{path}: {e}") from None
+    plain = None
+    if ext == ".obj":
+        with contextlib.suppress(OSError):  # unreadable: trimesh reports it below
+            plain = _plain_obj(path.read_bytes())
+    if plain is not None:
+        try:
+            return _finish(*plain, None, crease_angle, cache)
+        except MeshError as e:
+            raise MeshError(f"{path}: {e}") from None
     import trimesh
 
     options = {}
@@ -204,12 +255,16 @@ def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mes
             raise MeshError(
                 f"no faces: found no triangles (the file is empty, truncated or not valid {ext[1:].upper()})"
             )
-        points, faces, normals = _concatenate_scene(scene)
-        if normals is None or crease_angle is not None:
-            points, faces = _weld(points, faces)
-            normals = None
-        mesh = Mesh(points, faces, vertex_normals=normals, crease_angle=crease_angle)
-        _write_cached(cache, points, faces, normals)  # only what `Mesh` accepted
-        return mesh
+        return _finish(*_concatenate_scene(scene), crease_angle, cache)
     except MeshError as e:
         raise MeshError(f"{path}: {e}") from None
+
+
+def _finish(points, faces, normals, crease_angle, cache) -> Mesh:
+    """The `Mesh` of parsed arrays (welded unless the file's normals are used), kept in `cache`."""
+    if normals is None or crease_angle is not None:
+        points, faces = _weld(points, faces)
+        normals = None
+    mesh = Mesh(points, faces, vertex_normals=normals, crease_angle=crease_angle)
+    _write_cached(cache, points, faces, normals)  # only what `Mesh` accepted
+    return mesh

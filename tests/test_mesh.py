@@ -411,3 +411,63 @@ def test_shared_meshes(shared_mesh, name):
     v = np.asarray(n.vertices)
     np.testing.assert_allclose(np.linalg.norm(v, axis=1).max(), 1, rtol=1e-12)
     np.testing.assert_allclose((v.min(0) + v.max(0)) / 2, 0, atol=1e-12)
+
+
+def _trimesh_arrays(path):
+    from diffphong._mesh_io import _concatenate_scene
+
+    scene = trimesh.load_scene(str(path), file_type="obj", process=False, skip_materials=True)
+    return _concatenate_scene(scene)[:2]
+
+
+PLAIN_OBJS = {
+    "unused-vertex": "v 0 0 0\nv 5 5 5\nv 1 0 0\nv 0 1 0\nf 1 3 4\n",
+    "faces-out-of-order": "# two faces\nv 0 0 0\nv 1 0 0\nv 0 1 0\n\nv 1 1 0.5e-1\nf 2 4 3\nf 1\t2  3\n",
+    "crlf-and-spacing": "v 0  0\t0\r\nv 1 0 0\r\nv 0 1 0\r\nf 1  2\t3  \r\n",
+}
+NOT_PLAIN_OBJS = {  # read by trimesh: what the plain reader does not cover
+    "quad": "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n",
+    "texture": "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n",
+    "negative": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\n",
+    "colours": "v 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 0 1 0 0 0 1\nf 1 2 3\n",
+    "object": "o tri\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+}
+
+
+@pytest.mark.parametrize("name", sorted(PLAIN_OBJS) + sorted(NOT_PLAIN_OBJS))
+def test_plain_obj_reader_gives_trimeshs_arrays(tmp_path, name):
+    from diffphong._mesh_io import _plain_obj
+
+    path = tmp_path / f"{name}.obj"
+    path.write_text(PLAIN_OBJS.get(name) or NOT_PLAIN_OBJS[name], newline="")
+    plain = _plain_obj(path.read_bytes())
+    assert (plain is None) == (name in NOT_PLAIN_OBJS)
+    if plain is not None:
+        points, faces = _trimesh_arrays(path)
+        assert np.array_equal(plain[0], points) and np.array_equal(plain[1], faces)
+    # Either way load_mesh gives the mesh of trimesh's arrays.
+    expected = Mesh(*_trimesh_arrays(path))
+    m = load_mesh(path)
+    assert np.array_equal(m.vertices, expected.vertices) and np.array_equal(m.faces, expected.faces)
+
+
+@pytest.mark.parametrize("name", ["stanford-bunny.obj", "teapot.obj"])
+def test_plain_obj_reader_on_shared_meshes(shared_mesh, name):
+    from diffphong._mesh_io import _plain_obj
+
+    path = shared_mesh(name)
+    plain = _plain_obj(path.read_bytes())
+    points, faces = _trimesh_arrays(path)
+    assert plain is not None and np.array_equal(plain[0], points) and np.array_equal(plain[1], faces)
+
+
+def test_loading_a_plain_obj_leaves_trimesh_unimported():
+    import subprocess
+    import sys
+
+    code = ("import sys, diffphong as dp\n"
+            "m = dp.load_mesh(dp.DEFAULT_SCENE.parent / 'sphere.obj')\n"
+            "print(m.num_faces, 'trimesh' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True,
+                         cwd=pathlib.Path(__file__).resolve().parents[1])
+    assert out.stdout.split() == ["1280", "False"]
