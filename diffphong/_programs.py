@@ -12,7 +12,8 @@ options, the argument tree (with the static fields of equinox Modules) and avals
 the platform, the versions of JAX and the packages around it, and a hash of the source files of
 `diffphong` and of `fun`'s own package, so an edited checkout never runs a stale program. Outside
 `program_cache`, or for a function JAX cannot export (host callbacks, unregistered custom calls),
-`exported` returns `fun` itself (or `jax.jit(fun)` for what cannot be exported).
+`exported` returns `fun` itself (or `jax.jit(fun)` for what cannot be exported). Programs calling
+diffphong's own z-buffer kernel are exported too (the kernel is registered before one runs).
 """
 
 import contextlib
@@ -29,10 +30,12 @@ from functools import lru_cache
 import jax
 import numpy as np
 
+from . import _compiled
+
 _FOLDER: contextvars.ContextVar = contextvars.ContextVar("diffphong_program_cache", default=None)
 _LOADED: dict = {}  # key -> jitted program, per process
 _VERSIONED = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy")
-FORMAT = 1  # bump when the stored layout changes
+FORMAT = 2  # bump when the stored layout changes
 
 # XLA's CPU fusion emitters (jaxlib 0.10's default) compile the fitter's programs 1.4-2x slower
 # and run them slower too (the 256² solve: 2.9 -> 1.7 s to compile, 15 -> 8 ms to run), so
@@ -189,14 +192,25 @@ def _export(fun, in_tree, leaves):
         return values
 
     avals = [jax.ShapeDtypeStruct(np.shape(x), jax.numpy.result_type(x)) for x in leaves]
-    return jax.export.export(jax.jit(flat))(*avals), out_tree[0]
+    # diffphong's own FFI kernel (the z-buffer) may be in a program: JAX exports only the custom
+    # calls it vouches for, so this one is allowed by name, and registered before a later
+    # process runs the program (`_uses_zbuffer`).
+    checks = [jax.export.DisabledSafetyCheck.custom_call(_compiled.TARGET)]
+    return jax.export.export(jax.jit(flat), disabled_checks=checks)(*avals), out_tree[0]
+
+
+def _uses_zbuffer(exp) -> bool:
+    return _compiled.TARGET in exp.mlir_module()
 
 
 def _load(path: pathlib.Path):
+    """`(exported, out_tree)` from a stored file; registers the z-buffer kernel if the program calls it."""
     import jax.export
 
     with open(path, "rb") as f:
-        skeleton, blob = pickle.load(f)
+        skeleton, blob, zbuffer = pickle.load(f)
+    if zbuffer:
+        _compiled._register()
     return jax.export.deserialize(bytearray(blob)), jax.tree.structure(skeleton)
 
 
@@ -243,7 +257,7 @@ def exported(name: str, fun, args: tuple, *, static=None):
             # The output's structure as a value with int leaves: a pickled PyTreeDef of equinox
             # Modules does not survive unpickling, a pickled Module does.
             skeleton = jax.tree.unflatten(out_tree, list(range(out_tree.num_leaves)))
-            _write_atomic(path, pickle.dumps((skeleton, blob)))
+            _write_atomic(path, pickle.dumps((skeleton, blob, _uses_zbuffer(exp))))
 
     def run(*xs):
         return jax.tree.unflatten(out_tree, exp.call(*jax.tree.leaves(xs)))

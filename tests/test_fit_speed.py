@@ -2,7 +2,10 @@
 
 import io
 import json
+import os
 import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -80,7 +83,7 @@ def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, sc
     with _programs.program_cache(tmp_path):
         first = fitting.fit(target, scene, model="rgb")  # exports and stores the programs
     stored = sorted(p.name.split("-")[0] for p in (tmp_path / "diffphong-programs").glob("*.bin"))
-    assert {"grid_start", "solve", "terms", "start"} <= set(stored)
+    assert {"grid_start", "solve", "terms", "start", "rasterize"} <= set(stored)
     monkeypatch.setattr(_programs, "_LOADED", {})  # as a fresh process: read them back from disk
     monkeypatch.setattr(_fit, "_COMPILED", {})
     with _programs.program_cache(tmp_path):
@@ -155,6 +158,24 @@ def fit_args(tmp_path):
     assert main(["render", str(scene_file), "-o", str(target)]) == 0
     return ["fit", str(target), "--scene", str(scene_file), "--solver", "dogleg", "--json", str(tmp_path / "o.json"),
             "--force"]
+
+
+def test_a_fresh_process_runs_the_stored_programs_the_zbuffer_one_too(fit_args, tmp_path):
+    # The rasterize program calls diffphong's FFI z-buffer: it is exported like the others and
+    # the kernel registered before a later process runs it from the file.
+    args = [a for a in fit_args if a not in ("--solver", "dogleg")] + ["--model", "rgb"]
+    out = pathlib.Path(args[args.index("--json") + 1])
+    env = {**os.environ, "DIFFPHONG_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(ROOT)}
+    runs, stamps = [], []
+    for _ in range(2):
+        subprocess.run([sys.executable, "-m", "diffphong", *args], env=env, check=True, capture_output=True, timeout=600)
+        runs.append(json.loads(out.read_text()))
+        stored = sorted((tmp_path / "cache" / "diffphong-programs").iterdir())
+        stamps.append({p.name: p.stat().st_mtime_ns for p in stored})
+    assert {"rasterize", "terms", "grid_start", "start", "solve"} <= {name.split("-")[0] for name in stamps[0]}
+    assert not [name for name in stamps[0] if name.endswith(".unexportable")]
+    assert stamps[1] == stamps[0]  # read back, not exported again
+    assert runs[0]["success"] and runs[1]["params"] == runs[0]["params"]
 
 
 @pytest.mark.parametrize("tty, quiet, shown", [(True, False, True), (False, False, False), (True, True, False)])
