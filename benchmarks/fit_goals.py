@@ -73,6 +73,8 @@ def iteration(repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
 
+    import diffphong as dp
+
     from fitting._closed_form import ClosedFormLM, normal_in_y
     from fitting._model import from_physical, get_model, predict
     from fitting._problem import build_problem
@@ -89,9 +91,10 @@ def iteration(repeats: int) -> dict:
     args = (problem.terms, log_base(problem.terms), problem.target, jnp.sqrt(problem.weight), jnp.asarray(0.01))
     solver = ClosedFormLM(rtol=1e-10, atol=1e-14, normal=normal_in_y(model))
     state = solver.init(None, y, args, {}, None, None, frozenset())
-    step = jax.jit(lambda y, state, args: solver.step(None, y, args, {}, state, frozenset())[:2])
+    # Both compiled as the fit compiles its programs (diffphong.jit: diffphong's XLA options).
+    step = dp.jit(lambda y, state, args: solver.step(None, y, args, {}, state, frozenset())[:2])
     state = jax.block_until_ready(step(y, state, args)[1])  # past the first (zero) step
-    image = jax.jit(lambda terms, theta: predict(model, terms, theta))
+    image = dp.jit(lambda terms, theta: predict(model, terms, theta))
     step_s = _median_time(lambda: jax.block_until_ready(step(y, state, args)), repeats)
     image_s = _median_time(lambda: jax.block_until_ready(image(problem.terms, theta)), repeats)
     return dict(step=step_s, image=image_s, rows=problem.terms.rows)

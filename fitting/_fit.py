@@ -16,7 +16,7 @@ from diffphong import compiler_options, exported, jit
 
 from . import _batch
 from ._linear import grid_start, nnls, normal_equations, solve_linear, spd_solve
-from ._model import MODELS, Model, from_physical, get_model, predict, specular_sum, to_physical
+from ._model import MODELS, Model, from_physical, get_model, predict, to_physical
 from ._problem import FitError, Problem, build_problem
 from ._result import FitResult, diagnose
 from ._terms import log_base
@@ -141,7 +141,7 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
     import optimistix as optx
 
     from ._bounds import StopAtBounds
-    from ._closed_form import ClosedFormLM, evaluate, normal_in_y
+    from ._closed_form import ClosedFormLM, normal_in_y
 
     model = get_model(cfg.model)
     sqrt_w = jnp.sqrt(weight)
@@ -187,30 +187,61 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
                                  max_steps=cfg.max_steps, throw=False)
         y, result, steps = sol.value, sol.result, sol.stats["num_steps"]
 
-    def physical_residual(th):
-        return (sqrt_w * (predict(model, terms, th) - target)).reshape(-1)
-
-    def loss_of(th):
-        return 0.5 * jnp.sum(_robust(physical_residual(th), cfg.loss, scale) ** 2)
-
     theta = theta_of(y)
     candidates = _linear_candidates(model, terms, target, weight, theta[-1] if model.has_h else jnp.ones((), theta.dtype))
-    theta = _finish_at_bounds(theta, model, candidates, loss_of, bound_tol)
-    robust = None if cfg.loss == "l2" else (lambda r: _robust(r, cfg.loss, scale))
-    theta = _polish(theta, model, lambda th: evaluate(model, terms, logb, target, sqrt_w, th, robust)[1:3], loss_of)
+    theta = _finish_at_bounds(theta, model, candidates, _loss_of(model, cfg, terms, target, weight, scale), bound_tol)
+    # The best fit without a specular term (rs = 0, so any h): the rs ~ 0 rule compares with it.
+    rss_diffuse = candidates[1][2] if model.has_h else jnp.zeros((), theta.dtype)
+    return _answer(model, cfg, terms, logb, target, weight, scale, theta, _result_code(result), jnp.asarray(steps),
+                   rss_diffuse)
 
-    # Everything the diagnostics read, from one closed-form pass at the answer.
-    r, jtj, grad, image, spec = evaluate(model, terms, logb, target, sqrt_w, theta)
+
+def _loss_of(model: Model, cfg: _Config, terms, target, weight, scale):
+    """`theta -> 0.5 sum rho(r)` of the weighted residuals (from the model image)."""
+    sqrt_w = jnp.sqrt(weight)
+
+    def loss_of(theta):
+        r = (sqrt_w * (predict(model, terms, theta) - target)).reshape(-1)
+        return 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
+
+    return loss_of
+
+
+def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, theta, result, steps, rss_diffuse) -> Solved:
+    """The `Solved` at `theta`: everything the diagnostics read, from one closed-form pass there."""
+    from ._closed_form import evaluate
+
+    r, jtj, grad, image, spec = evaluate(model, terms, logb, target, jnp.sqrt(weight), theta)
     loss = 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
-    rss_diffuse = jnp.zeros((), theta.dtype)
     if model.has_h:
-        rss_diffuse = candidates[1][2]  # the best fit without a specular term: the rs ~ 0 rule compares with it
         counted = weight.T > 0  # terms are channels-first, (3, P)
         peak = jnp.max(jnp.where(counted, spec, 0)) / jnp.maximum(jnp.max(jnp.where(counted, terms.diffuse, 0)), 1e-300)
     else:
         peak = jnp.zeros((), theta.dtype)
-    return Solved(theta=theta, result=_result_code(result), steps=jnp.asarray(steps), jtj=jtj, grad=grad,
-                  rss=jnp.sum(r * r), loss=loss, peak=peak, rss_diffuse=rss_diffuse, fitted=image.T)
+    return Solved(theta=theta, result=result, steps=steps, jtj=jtj, grad=grad, rss=jnp.sum(r * r), loss=loss, peak=peak,
+                  rss_diffuse=rss_diffuse, fitted=image.T)
+
+
+def _held(theta: np.ndarray, model: Model) -> bool:
+    """Whether `_finish_at_bounds` put a parameter exactly on its bound (then `_polished` runs)."""
+    n = model.num_linear
+    return bool(np.any(theta[:n] == 0) or np.any(theta[n:] == 1))
+
+
+def _polished(terms, target, weight, scale, out: Solved, *, cfg: _Config) -> Solved:
+    """The second program of a solve whose answer has a parameter on its bound: `_polish`, then the answer there.
+
+    A program of its own, compiled only when a fit needs it, so that the solve's program (and
+    its compile time) holds no copy of it.
+    """
+    from ._closed_form import evaluate
+
+    model = get_model(cfg.model)
+    logb = log_base(terms)
+    robust = None if cfg.loss == "l2" else (lambda r: _robust(r, cfg.loss, scale))
+    theta = _polish(out.theta, model, lambda th: evaluate(model, terms, logb, target, jnp.sqrt(weight), th, robust)[1:3],
+                    _loss_of(model, cfg, terms, target, weight, scale))
+    return _answer(model, cfg, terms, logb, target, weight, scale, theta, out.result, out.steps, out.rss_diffuse)
 
 
 def _lm_verbose(model: Model):
@@ -230,8 +261,8 @@ def _bound_tol(dtype) -> float:
 def _polish(theta, model, normal_of, loss_of, steps: int = 3):
     """Gauss-Newton steps on the parameters off their bounds, those exactly on one held there.
 
-    Only where `_finish_at_bounds` put a parameter on its bound (else `theta` is returned):
-    the solve stopped while it crept there, so the others may still be a little off. A step
+    Run (by `_polished`) only where `_finish_at_bounds` put a parameter on its bound: the solve
+    stopped while it crept there, so the others may still be a little off. A step
     is kept only if it stays feasible and lowers the loss. `normal_of(theta)` gives the
     `(J^T J, J^T r)` of the (robust) residuals.
     """
@@ -252,8 +283,7 @@ def _polish(theta, model, normal_of, loss_of, steps: int = 3):
         ok = jnp.all(jnp.isfinite(cand)) & jnp.all(cand[:n] >= 0) & jnp.all(cand[n:] >= 1) & (cand_loss < best_loss)
         return jnp.where(ok, cand, best), jnp.where(ok, cand_loss, best_loss)
 
-    polished = lambda th: jax.lax.fori_loop(0, steps, step, (th, loss_of(th)))[0]  # noqa: E731
-    return jax.lax.cond(jnp.any(held), polished, lambda th: th, theta)
+    return jax.lax.fori_loop(0, steps, step, (theta, loss_of(theta)))[0]
 
 
 def _linear_candidates(model: Model, terms, target, weight, h):
@@ -316,11 +346,13 @@ class _LRU(OrderedDict):
 _COMPILED = _LRU(32)
 
 
-def _compiled(cfg: _Config, args):
-    """The compiled solve for these static options and argument shapes, compiled on first use."""
+def _compiled(cfg: _Config, args, name: str = "solve"):
+    """The compiled program `name` (`"solve"`: `_solve`; `"polish"`: `_polished`) for these static
+    options and argument shapes, compiled on first use. **Returns:** `(program, compile seconds)`."""
+    fun = partial(_solve if name == "solve" else _polished, cfg=cfg)
     if _batch.active() and not cfg.verbose:  # fit_many: run with the batch's other solves
-        return (lambda *a: _batch.batched("solve", cfg, partial(_solve, cfg=cfg), a)), 0.0
-    key = (cfg, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
+        return (lambda *a: _batch.batched(name, cfg, fun, a)), 0.0
+    key = (name, cfg, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     start = time.perf_counter()
@@ -328,11 +360,9 @@ def _compiled(cfg: _Config, args):
     # optimistix makes some internal constants (e.g. LM's step size) at the default float
     # width; under x64 a float32 problem would then mix widths, so trace it without x64.
     with jax.enable_x64(not single and jax.config.jax_enable_x64):
-        solve = partial(_solve, cfg=cfg)
         # A stored program where the command line keeps them (diffphong._programs); verbose
         # prints from a host callback, which JAX cannot export.
-        jitted = jax.jit(solve if cfg.verbose else exported("solve", solve, args, static=cfg),
-                         compiler_options=compiler_options())
+        jitted = jax.jit(fun if cfg.verbose else exported(name, fun, args, static=cfg), compiler_options=compiler_options())
         compiled = jitted.lower(*args).compile()
     _COMPILED[key] = compiled
     return compiled, time.perf_counter() - start
@@ -565,8 +595,16 @@ def fit_problem(
         compiled, seconds = _compiled(cfg, args)
         compile_seconds += seconds
         t1 = time.perf_counter()
-        outs.append(jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args))))
+        out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args)))
         run_seconds += time.perf_counter() - t1
+        if _held(out.theta, mdl):  # a parameter on its bound: settle the others (`_polished`)
+            polish_args = (terms, target, weight, args[4], jax.tree.map(jax.device_put, out))
+            compiled, seconds = _compiled(cfg, polish_args, "polish")
+            compile_seconds += seconds
+            t1 = time.perf_counter()
+            out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*polish_args)))
+            run_seconds += time.perf_counter() - t1
+        outs.append(out)
     ok = [converged(o) for o in outs]
     good = [o for o, c in zip(outs, ok) if c and np.all(np.isfinite(o.theta))] or outs
     out = min(good, key=lambda o: float(o.loss) if np.isfinite(o.loss) else np.inf)
