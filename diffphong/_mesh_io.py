@@ -207,7 +207,7 @@ def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mes
     no faces or invalid data.
 
     Inside `diffphong._programs.program_cache` (the command line) the parsed arrays are kept by
-    the file's content hash, so a later process skips importing trimesh (~1 s); `Mesh` checks
+    the file's content hash, so a later process skips importing trimesh (half a second); `Mesh` checks
     them as always.
     """
     path = pathlib.Path(path)

@@ -37,9 +37,10 @@ _LOADED: dict = {}  # key -> jitted program, per process
 _VERSIONED = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy")
 FORMAT = 2  # bump when the stored layout changes
 
-# XLA's CPU fusion emitters (jaxlib 0.10's default) compile the fitter's programs 1.4-2x slower
-# and run them slower too (the 256² solve: 2.9 -> 1.7 s to compile, 15 -> 8 ms to run), so
-# diffphong's fitting programs are compiled with the older loop emitters; see `compiler_options`.
+# XLA's CPU fusion emitters (jaxlib 0.10's default) compile the fitter's programs 1.3-1.7x slower
+# than its older loop emitters and run them no faster (`python -m benchmarks.compiler_options`:
+# the 256² rgb solve 2.7 -> 1.9 s to compile), so diffphong's fitting programs are compiled with
+# the loop emitters; see `compiler_options`.
 CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 

@@ -72,38 +72,45 @@ def _box(a: np.ndarray):
     return rows[:-2] + rows[1:-1] + rows[2:]
 
 
-def noise_sigma(images: list[np.ndarray], counted: list[np.ndarray]) -> tuple[float, int]:
+def noise_sigma(images: list[np.ndarray], counted: list[np.ndarray], counts: list[np.ndarray] | None = None
+                ) -> tuple[float, int]:
     """Robust noise deviation of images, and how many mask responses it used.
 
-    **Arguments:** `images`: `(H, W, 3)`; `counted`: `(H, W, 3)` bool, the values that count. **Returns:** `(sigma, n)`; sigma is NaN when `n == 0`.
+    **Arguments:** `images`: `(H, W, 3)`; `counted`: `(H, W, 3)` bool, the values that count;
+    `counts`: their 3x3 sums (`_box`), if already computed. **Returns:** `(sigma, n)`; sigma is
+    NaN when `n == 0`.
     """
     responses = []
-    for img, ok in zip(images, counted):
+    counts = counts or [_box(ok.astype(np.float32)) for ok in counted]  # counts up to 9: exact
+    for img, ok, n in zip(images, counted, counts):
         x = np.where(ok, img, 0.0).astype(np.float64)
         r = _second_difference(x)  # the mask N
-        full = _box(ok.astype(np.float32)) == 9  # counts up to 9: exact
-        responses.append(r[full])
+        responses.append(r[n == 9])
     r = np.concatenate(responses) if responses else np.zeros(0)
     if r.size == 0:
         return float("nan"), 0
     return 1.4826 * float(np.median(np.abs(r))) / 6.0, int(r.size)
 
 
-def structure(residuals: list[np.ndarray], sigma: float, outlier: float | None) -> tuple[float, int]:
+def structure(residuals: list[np.ndarray], sigma: float, outlier: float | None,
+              counts: list[np.ndarray] | None = None) -> tuple[float, int]:
     """`mean(n_j box_mean(e)_j^2) / sigma^2` over counted values, and the outliers left out.
 
     **Arguments:** `residuals`: `(H, W, 3)`, NaN where a value does not count; `outlier`:
-    leave out residuals beyond `outlier * sigma` (None: keep all).
+    leave out residuals beyond `outlier * sigma` (None: keep all); `counts`: the 3x3 sums of
+    the finite values (`_box`), if already computed (used only without `outlier`).
     """
     num, count, dropped = 0.0, 0, 0
-    for e in residuals:
+    for i, e in enumerate(residuals):
         ok = np.isfinite(e)
+        n = None if counts is None else counts[i]
         if outlier is not None:
             far = ok & (np.abs(np.where(ok, e, 0)) > outlier * sigma)
             dropped += int(far.sum())
             ok &= ~far
+            n = None
         x = np.where(ok, e, 0.0)
-        n = _box(ok.astype(np.float32))
+        n = _box(ok.astype(np.float32)) if n is None else n
         s = _box(x)
         num += float(np.sum(np.where(ok, s * s / np.maximum(n, 1), 0)))
         count += int(ok.sum())
@@ -120,7 +127,9 @@ def verdict(residuals, *, peak: float, eps: float, robust: bool) -> dict:
     # In units of the peak: targets of 1e150 must not overflow the squares. Cropped to the
     # counted values' bounding box: the filters see zeros outside either way.
     residuals = [_crop(e) / peak for e in residuals]
-    sigma, n = noise_sigma(residuals, [np.isfinite(e) for e in residuals])
+    counted = [np.isfinite(e) for e in residuals]
+    counts = [_box(ok.astype(np.float32)) for ok in counted]  # shared by both statistics
+    sigma, n = noise_sigma(residuals, counted, counts)
     floor = ROUNDING * eps
     if n < MIN_PIXELS or not np.isfinite(sigma):
         return dict(noise_sigma=float("nan"), noise_ratio=float("nan"), structure=float("nan"), outliers=0,
@@ -128,7 +137,7 @@ def verdict(residuals, *, peak: float, eps: float, robust: bool) -> dict:
     sigma = max(sigma, floor)
     values = np.concatenate([e[np.isfinite(e)] for e in residuals])
     rmse = float(np.sqrt(np.mean(values**2))) if values.size else float("nan")
-    stat, dropped = structure(residuals, sigma, OUTLIER if robust else None)
+    stat, dropped = structure(residuals, sigma, OUTLIER if robust else None, counts)
     return dict(noise_sigma=sigma * peak, noise_ratio=rmse / sigma, structure=stat, outliers=dropped,
                 explained=bool(stat <= STRUCTURE_MAX))
 
