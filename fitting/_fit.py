@@ -15,7 +15,7 @@ import diffphong as dp
 from diffphong import compiler_options, exported, jit
 
 from . import _batch
-from ._linear import grid_start, nnls, normal_equations, solve_linear, spd_solve
+from ._linear import channel_blocks, grid_start, nnls, normal_equations, solve_linear, spd_solve
 from ._model import MODELS, Model, from_physical, get_model, predict, to_physical
 from ._problem import FitError, Problem, build_problem
 from ._result import FitResult, diagnose
@@ -298,7 +298,9 @@ def _linear_candidates(model: Model, terms, target, weight, h):
     # Two passes over the pixels (at h and at 1); the fit without rs reuses the first (it has no h).
     gram, rhs, const = jax.lax.map(lambda a: normal_equations(model, terms, target, weight, a), jnp.stack([h, jnp.ones_like(h)]))
     pick = jnp.asarray([0, 1, 0])
-    return jax.lax.map(lambda a: nnls(*a), (gram[pick], rhs[pick], const[pick], jnp.asarray(np.stack([everything, everything, diffuse]))))
+    blocks = channel_blocks(model)
+    return jax.lax.map(lambda a: nnls(*a, blocks), (gram[pick], rhs[pick], const[pick],
+                                                   jnp.asarray(np.stack([everything, everything, diffuse]))))
 
 
 def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol):

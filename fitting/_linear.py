@@ -159,8 +159,45 @@ def _spd_solve_rolled(a, b):
     return jax.lax.fori_loop(0, n, backward, jnp.zeros_like(b))
 
 
-def nnls(gram, rhs, const, allowed=None):
-    """Exact NNLS from normal equations, over the variables `allowed` (a bool mask; default all). **Returns:** `(x, rss)`."""
+def channel_blocks(model: Model) -> tuple[tuple[int, ...], ...]:
+    """The model's linear coefficients grouped so that no two groups share a colour channel.
+
+    `J^T W J` couples two coefficients only through a channel both act on (the Gram matrix of
+    the per-channel coefficients is channel-diagonal, `assemble`), so NNLS separates into one
+    independent problem per group: `"rgb"`'s nine coefficients are three groups of three
+    (ra, rd, rs of one channel), 3 x 8 subsets to enumerate instead of 512. A gray coefficient
+    acts on every channel and joins everything into one group.
+    """
+    t = model.tie_matrix(np.float64)  # (9, n): rows (kind, channel), kind-major
+    n = t.shape[1]
+    channels = [frozenset(int(s) % 3 for s in np.flatnonzero(t[:, i])) for i in range(n)]
+    groups: list[tuple[set, list]] = []  # (channels, coefficients)
+    for i in range(n):
+        touching = [g for g in groups if g[0] & channels[i]]
+        merged = (set(channels[i]).union(*(g[0] for g in touching)), sorted([i, *(j for g in touching for j in g[1])]))
+        groups = [g for g in groups if not any(g is h for h in touching)] + [merged]
+    return tuple(sorted(tuple(g[1]) for g in groups))
+
+
+def nnls(gram, rhs, const, allowed=None, blocks=None):
+    """Exact NNLS from normal equations, over the variables `allowed` (a bool mask; default all). **Returns:** `(x, rss)`.
+
+    `blocks` (`channel_blocks`): groups of variables with no Gram coupling between groups,
+    each solved alone (the same optimum, with `2^size` subsets per group); default one group.
+    """
+    n = rhs.shape[0]
+    blocks = (tuple(range(n)),) if blocks is None else blocks
+    x, rss = jnp.zeros_like(rhs), const
+    for block in blocks:
+        idx = np.asarray(block)
+        sub = None if allowed is None else allowed[idx]
+        xb, part = _nnls_block(gram[np.ix_(idx, idx)], rhs[idx], sub)
+        x, rss = x.at[idx].set(xb), rss + part
+    return x, rss
+
+
+def _nnls_block(gram, rhs, allowed):
+    """The best feasible subset's `x` and its `rss - const` (`x^T G x - 2 x^T g`), by enumeration."""
     n = rhs.shape[0]
     free = jnp.asarray(_subsets(n))  # (2^n, n)
     scale = jnp.maximum(jnp.diagonal(gram), jnp.finfo(gram.dtype).tiny)
@@ -170,17 +207,17 @@ def nnls(gram, rhs, const, allowed=None):
     g = jnp.where(both, gram[None] + jnp.diag(ridge)[None], 0) + jnp.where(free, 0, 1)[:, :, None] * jnp.eye(n, dtype=gram.dtype)[None]
     r = jnp.where(free, rhs[None], 0)
     x = spd_solve(g, r)
-    rss = const - 2 * x @ rhs + jnp.einsum("si,ij,sj->s", x, gram, x)
+    part = -2 * x @ rhs + jnp.einsum("si,ij,sj->s", x, gram, x)
     feasible = jnp.all(x >= 0, axis=1) & jnp.all(jnp.isfinite(x), axis=1)
     if allowed is not None:
         feasible = feasible & ~jnp.any(free & ~allowed[None], axis=1)
-    best = jnp.argmin(jnp.where(feasible, rss, jnp.inf))
-    return x[best], rss[best]
+    best = jnp.argmin(jnp.where(feasible, part, jnp.inf))
+    return x[best], part[best]
 
 
 def solve_linear(model: Model, terms: Terms, target, weight, h, allowed=None):
     """The best non-negative linear coefficients `x(h)` `(n,)` (only `allowed` ones nonzero) and the residual sum of squares."""
-    return nnls(*normal_equations(model, terms, target, weight, h), allowed)
+    return nnls(*normal_equations(model, terms, target, weight, h), allowed, channel_blocks(model))
 
 
 GRID_ROWS = 4096

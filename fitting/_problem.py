@@ -2,7 +2,7 @@
 
 import os
 from dataclasses import dataclass
-from functools import partial
+from functools import cached_property, partial
 
 import jax
 import jax.numpy as jnp
@@ -47,7 +47,7 @@ class Problem:
     def rows(self) -> int:
         return int(self.target.shape[0])
 
-    @property
+    @cached_property
     def peak(self) -> float:
         """The largest counted target value, in the targets' units (`target` is divided by `scale`)."""
         return self.scale * float(np.max(np.abs(np.asarray(self.target))))

@@ -252,7 +252,7 @@ def stationarity(out, model: Model, problem, ignore=()) -> str:
                 " not a minimum); start closer (init=) or use several starts (starts=)")
     dtype = np.asarray(problem.target).dtype
     rss = float(out.rss)
-    scale = float(np.max(np.abs(np.asarray(problem.target))))
+    scale = problem.peak / problem.scale  # the largest counted target value, in the solve's units
     if not np.sqrt(rss / max(problem.num_residuals, 1)) > 1e3 * np.finfo(dtype).eps * scale:
         return ""  # an exact fit: the residual is rounding noise
     g = np.asarray(out.grad, np.float64)

@@ -71,3 +71,32 @@ def test_robust_normal_equations_in_solver_coordinates_match_jacfwd(loss):
     np.testing.assert_allclose(r.reshape(-1), residual(y), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(gram, jac.T @ jac, rtol=1e-11, atol=1e-13 * np.max(np.abs(jac.T @ jac)))
     np.testing.assert_allclose(grad, jac.T @ residual(y), rtol=1e-11, atol=1e-13 * np.max(np.abs(grad)))
+
+
+@pytest.mark.parametrize("model_name", MODELS)
+def test_nnls_by_channel_blocks_matches_the_joint_enumeration(model_name):
+    # The reference: every subset of all the coefficients at once (blocks=None), the exact NNLS
+    # before channel blocks; the targets include one whose best fit puts coefficients on 0.
+    from fitting._linear import channel_blocks, nnls, normal_equations
+
+    model, problem, _ = _problem(model_name, "phong")
+    blocks = channel_blocks(model)
+    expected_blocks = {"rgb": 3}.get(model_name, 1)
+    assert len(blocks) == expected_blocks and sorted(i for b in blocks for i in b) == list(range(model.num_linear))
+    rng = np.random.default_rng(1)
+    dark = np.asarray(problem.target) * np.array([1.0, 0.2, 0.0]) + 0.3 * rng.random(problem.target.shape)
+    diffuse_only = np.array([not n.startswith("rs") for n in model.linear_names])
+    solve = jax.jit(nnls, static_argnums=4)
+    zeros = 0
+    for target in (problem.target, jnp.asarray(dark * (np.asarray(problem.weight) > 0))):
+        for h in (1.0, 17.0, 300.0):
+            eqs = jax.jit(normal_equations, static_argnums=0)(model, problem.terms, target, problem.weight,
+                                                              jnp.asarray(h))
+            for allowed in (jnp.ones(model.num_linear, bool), jnp.asarray(diffuse_only)):
+                x_ref, rss_ref = solve(*eqs, allowed, None)
+                x, rss = solve(*eqs, allowed, blocks)
+                np.testing.assert_allclose(x, x_ref, rtol=1e-11, atol=1e-13 * float(np.max(x_ref)))
+                np.testing.assert_allclose(rss, rss_ref, rtol=1e-11, atol=1e-15 * float(eqs[2]))
+                assert np.all(np.asarray(x) >= 0)
+                zeros += int(np.sum(np.asarray(x_ref)[np.asarray(allowed)] == 0))
+    assert zeros > 0  # the bounds were active somewhere
