@@ -15,6 +15,8 @@
 - **Command line**: `diffphong fit` in a fresh process against `python -c "import jax"`
   (`benchmarks.cli_start`).
 - **Memory**: peak resident memory of a fresh process fitting a 1024² rgb target.
+- **Compiler options**: the start grid and solve compiled with XLA's CPU defaults and with
+  `diffphong.compiler_options()` (`benchmarks.compiler_options`).
 
 Times are medians of repeats in this process; the machine is shared, so compare ratios.
 """
@@ -115,7 +117,7 @@ def _verdict(ok: bool, note: str = "") -> str:
     return "met" if ok else "not met" + (f" ({note})" if note else "")
 
 
-def report(w: dict, it: dict, many: list[dict], cli: dict, mem: dict, seconds: float) -> str:
+def report(w: dict, it: dict, many: list[dict], cli: dict, mem: dict, seconds: float, xla: list[dict]) -> str:
     ms = lambda s: f"{1e3 * s:.1f} ms"  # noqa: E731
     per = it["step"] / it["image"]
     by_count = {r["count"]: r for r in many}
@@ -169,6 +171,13 @@ def report(w: dict, it: dict, many: list[dict], cli: dict, mem: dict, seconds: f
         c = cli[label]
         lines.append(f"| {label} | {c['wall']:.2f} s | {c['wall'] / bare:.1f}x | " + " | ".join(
             f"{c[k]:.2f} s" for k in ("import", "trace", "lower", "compile", "rest")) + " |")
+    lines += ["", "## XLA's CPU defaults against diffphong's compiler options (256², sphere, Phong shading)", "",
+              "`benchmarks.compiler_options`: each program compiled both ways in this process; run times are medians.", "",
+              "| model | program | compile, XLA defaults | compile, ours | ratio | run, XLA defaults | run, ours | ratio |",
+              "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['model']} | {r['program']} | {r['compile_default']:.2f} s | {r['compile_ours']:.2f} s |"
+              f" {r['compile_default'] / r['compile_ours']:.2f}x | {ms(r['run_default'])} | {ms(r['run_ours'])} |"
+              f" {r['run_default'] / r['run_ours']:.2f}x |" for r in xla]
     lines += ["", "## Reproduce", "", "    python -m benchmarks.fit_goals --out docs/fit-goals.md", ""]
     return "\n".join(lines)
 
@@ -181,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from . import cli_start, fit_many_throughput
+    from . import cli_start, compiler_options, fit_many_throughput
 
     start = time.perf_counter()
     repeats = 3 if args.quick else 9
@@ -189,9 +198,10 @@ def main(argv: list[str] | None = None) -> int:
     it = iteration(5 if args.quick else 21)
     many = fit_many_throughput.measure(128, [1, 8, 32] if args.quick else [1, 8, 32, 128], "gray", ["vmap"],
                                        1 if args.quick else 3)
-    cli = cli_start.measure(1 if args.quick else 3)
+    cli = cli_start.measure(1 if args.quick else 5)
     mem = memory()
-    text = report(w, it, many, cli, mem, time.perf_counter() - start)
+    xla = compiler_options.measure(5 if args.quick else 15)
+    text = report(w, it, many, cli, mem, time.perf_counter() - start, xla)
     if args.out:
         args.out.write_text(text)
     print(text)
