@@ -4,8 +4,10 @@ For fixed h the model image is `A(h) x` with the model's free linear coefficient
 `min_x>=0 |W^1/2 (A x - b)|^2` is a non-negative least-squares problem with at most 9
 unknowns. It is solved exactly by enumerating the `2^n` sets of free variables: each set's
 unconstrained solution of the normal equations is computed (in one batched solve), and the
-feasible one with the least residual is the unique optimum (KKT). This is the inner solve
-of variable projection and of the default start.
+feasible one with the least residual is the unique optimum (KKT). Coefficients that share no
+colour channel do not interact (`channel_blocks`), so each group is enumerated alone: the rgb
+model's nine are three groups of three. This is the inner solve of variable projection and
+of the default start.
 """
 
 import itertools
@@ -171,11 +173,13 @@ def channel_blocks(model: Model) -> tuple[tuple[int, ...], ...]:
     t = model.tie_matrix(np.float64)  # (9, n): rows (kind, channel), kind-major
     n = t.shape[1]
     channels = [frozenset(int(s) % 3 for s in np.flatnonzero(t[:, i])) for i in range(n)]
-    groups: list[tuple[set, list]] = []  # (channels, coefficients)
+    groups: list[tuple[set, list]] = []  # (channels, coefficients); no two share a channel
     for i in range(n):
-        touching = [g for g in groups if g[0] & channels[i]]
-        merged = (set(channels[i]).union(*(g[0] for g in touching)), sorted([i, *(j for g in touching for j in g[1])]))
-        groups = [g for g in groups if not any(g is h for h in touching)] + [merged]
+        chans, members = set(channels[i]), [i]
+        for g in [g for g in groups if g[0] & chans]:  # every group this coefficient touches joins it
+            groups.remove(g)
+            chans, members = chans | g[0], members + g[1]
+        groups.append((chans, sorted(members)))
     return tuple(sorted(tuple(g[1]) for g in groups))
 
 
