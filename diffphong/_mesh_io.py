@@ -93,11 +93,9 @@ def _weld(points, faces):
 _OBJ_ZERO_INDEX = re.compile(rb"(?m)^[ \t]*f[ \t][^\n#]*?(?<=[ \t/])[+-]?0+(?=[/ \t\r\n#]|$)")
 
 
-def _check_obj_zero_index(path: pathlib.Path) -> None:
-    try:
-        data = path.read_bytes()
-    except OSError:
-        return  # trimesh reports it
+def _check_obj_zero_index(path: pathlib.Path, data: bytes | None) -> None:
+    if data is None:
+        return  # unreadable: trimesh reports it
     match = _OBJ_ZERO_INDEX.search(data)
     if match:
         line = data.count(b"\n", 0, match.start()) + 1
@@ -218,20 +216,17 @@ def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mes
         )
     if not path.is_file():
         raise MeshError(f"{path}: no such file")
-    cache = None
-    if program_dir() is not None:
-        with contextlib.suppress(OSError):  # unreadable: trimesh reports it below
-            cache = _cache_path(path, path.read_bytes(), crease_angle is not None)
+    data = None
+    with contextlib.suppress(OSError):  # unreadable: trimesh reports it below
+        data = path.read_bytes()
+    cache = None if program_dir() is None or data is None else _cache_path(path, data, crease_angle is not None)
     cached = _read_cached(cache)
     if cached is not None:
         try:
             return Mesh(cached[0], cached[1], vertex_normals=cached[2], crease_angle=crease_angle)
         except MeshError as e:
             raise MeshError(f"{path}: {e}") from None
-    plain = None
-    if ext == ".obj":
-        with contextlib.suppress(OSError):  # unreadable: trimesh reports it below
-            plain = _plain_obj(path.read_bytes())
+    plain = _plain_obj(data) if ext == ".obj" and data is not None else None
     if plain is not None:
         try:
             return _finish(*plain, None, crease_angle, cache)
@@ -241,7 +236,7 @@ def load_mesh(path: str | os.PathLike, crease_angle: float | None = None) -> Mes
 
     options = {}
     if ext == ".obj":
-        _check_obj_zero_index(path)
+        _check_obj_zero_index(path, data)
         options = {"skip_materials": True}
     try:
         scene = trimesh.load_scene(str(path), file_type=ext[1:], process=False, **options)

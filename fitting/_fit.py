@@ -228,8 +228,9 @@ def _held(theta: np.ndarray, model: Model) -> bool:
     return bool(np.any(theta[:n] == 0) or np.any(theta[n:] == 1))
 
 
-def _polished(terms, target, weight, scale, out: Solved, *, cfg: _Config) -> Solved:
-    """The second program of a solve whose answer has a parameter on its bound: `_polish`, then the answer there.
+def _polished(terms, target, weight, scale, theta, result, steps, rss_diffuse, *, cfg: _Config) -> Solved:
+    """The second program of a solve whose answer `theta` has a parameter on its bound: `_polish`,
+    then the answer there (`result`, `steps`, `rss_diffuse`: the solve's, passed through).
 
     A program of its own, compiled only when a fit needs it, so that the solve's program (and
     its compile time) holds no copy of it.
@@ -239,9 +240,9 @@ def _polished(terms, target, weight, scale, out: Solved, *, cfg: _Config) -> Sol
     model = get_model(cfg.model)
     logb = log_base(terms)
     robust = None if cfg.loss == "l2" else (lambda r: _robust(r, cfg.loss, scale))
-    theta = _polish(out.theta, model, lambda th: evaluate(model, terms, logb, target, jnp.sqrt(weight), th, robust)[1:3],
+    theta = _polish(theta, model, lambda th: evaluate(model, terms, logb, target, jnp.sqrt(weight), th, robust)[1:3],
                     _loss_of(model, cfg, terms, target, weight, scale))
-    return _answer(model, cfg, terms, logb, target, weight, scale, theta, out.result, out.steps, out.rss_diffuse)
+    return _answer(model, cfg, terms, logb, target, weight, scale, theta, result, steps, rss_diffuse)
 
 
 def _lm_verbose(model: Model):
@@ -600,7 +601,8 @@ def fit_problem(
         out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args)))
         run_seconds += time.perf_counter() - t1
         if _held(out.theta, mdl):  # a parameter on its bound: settle the others (`_polished`)
-            polish_args = (terms, target, weight, args[4], jax.tree.map(jax.device_put, out))
+            passed = (out.theta, out.result, out.steps, out.rss_diffuse)
+            polish_args = (terms, target, weight, args[4], *(jax.device_put(x) for x in passed))
             compiled, seconds = _compiled(cfg, polish_args, "polish")
             compile_seconds += seconds
             t1 = time.perf_counter()
