@@ -38,9 +38,9 @@ _VERSIONED = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy")
 FORMAT = 2  # bump when the stored layout changes
 
 # XLA's CPU fusion emitters (jaxlib 0.10's default) compile the fitter's programs 1.3-1.7x slower
-# than its older loop emitters and run them no faster (`python -m benchmarks.compiler_options`:
-# the 256² rgb solve 2.7 -> 1.9 s to compile), so diffphong's fitting programs are compiled with
-# the loop emitters; see `compiler_options`.
+# than its older loop emitters, and run them no faster: from as fast to 1.3x slower in our runs
+# (`python -m benchmarks.compiler_options`; docs/fit-goals.md has one). So diffphong's fitting
+# programs are compiled with the loop emitters; see `compiler_options`.
 CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
