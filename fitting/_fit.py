@@ -222,10 +222,12 @@ def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, thet
                   rss_diffuse=rss_diffuse, fitted=image.T)
 
 
-def _held(theta: np.ndarray, model: Model) -> bool:
-    """Whether `_finish_at_bounds` put a parameter exactly on its bound (then `_polished` runs)."""
+def _held(theta, model: Model):
+    """Which parameters sit exactly on their bound (a coefficient at 0, h at 1), as `_finish_at_bounds`
+    leaves them: `_polish` holds these, and a fit runs `_polished` when any is (host or traced `theta`)."""
     n = model.num_linear
-    return bool(np.any(theta[:n] == 0) or np.any(theta[n:] == 1))
+    return jnp.concatenate([theta[:n] == 0, theta[n:] == 1]) if isinstance(theta, jax.Array) else \
+        np.concatenate([theta[:n] == 0, theta[n:] == 1])
 
 
 def _polished(terms, target, weight, scale, theta, result, steps, rss_diffuse, *, cfg: _Config) -> Solved:
@@ -268,7 +270,7 @@ def _polish(theta, model, normal_of, loss_of, steps: int = 3):
     `(J^T J, J^T r)` of the (robust) residuals.
     """
     n = model.num_linear
-    held = jnp.concatenate([theta[:n] == 0, theta[n:] == 1])
+    held = _held(theta, model)
 
     def step(_, carry):
         best, best_loss = carry
@@ -600,9 +602,10 @@ def fit_problem(
         t1 = time.perf_counter()
         out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args)))
         run_seconds += time.perf_counter() - t1
-        if _held(out.theta, mdl):  # a parameter on its bound: settle the others (`_polished`)
+        if _held(out.theta, mdl).any():  # a parameter on its bound: settle the others (`_polished`)
+            scale_arg = args[4]  # the loss scale, as the solve had it
             passed = (out.theta, out.result, out.steps, out.rss_diffuse)
-            polish_args = (terms, target, weight, args[4], *(jax.device_put(x) for x in passed))
+            polish_args = (terms, target, weight, scale_arg, *(jax.device_put(x) for x in passed))
             compiled, seconds = _compiled(cfg, polish_args, "polish")
             compile_seconds += seconds
             t1 = time.perf_counter()
