@@ -82,8 +82,12 @@ def _result_code(result) -> jax.Array:
     """The index in `RESULT_NAMES` of an optimistix RESULTS item (traced), -1 if it is none of them."""
     import optimistix as optx
 
-    hits = jnp.stack([result == getattr(optx.RESULTS, name) for name in RESULT_NAMES])
-    return jnp.where(jnp.any(hits), jnp.argmax(hits), -1).astype(jnp.int32)
+    # A chain of scalar selects, which XLA fuses into one kernel (a stack of the ten
+    # comparisons compiled as ten: ~15 ms of compile each on the CPU).
+    code = jnp.asarray(-1, jnp.int32)
+    for i, name in reversed(list(enumerate(RESULT_NAMES))):
+        code = jnp.where(result == getattr(optx.RESULTS, name), jnp.int32(i), code)
+    return code
 
 
 def converged(out: Solved) -> bool:

@@ -120,19 +120,22 @@ def spd_solve(a, b):
 
 
 def _spd_solve_unrolled(a, b):
+    # Divisions by the factor's diagonal as products with its reciprocal square roots: one
+    # expensive op per column instead of one per entry. XLA gives each expensive op with
+    # several users a kernel of its own (~15 ms of compile each on the CPU).
     n = a.shape[-1]
     low = [[None] * n for _ in range(n)]
+    inv = [None] * n  # 1 / L_jj
     for j in range(n):
-        d = jnp.sqrt(a[..., j, j] - sum(low[j][k] * low[j][k] for k in range(j)))
-        low[j][j] = d
+        inv[j] = jax.lax.rsqrt(a[..., j, j] - sum(low[j][k] * low[j][k] for k in range(j)))
         for i in range(j + 1, n):
-            low[i][j] = (a[..., i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / d
+            low[i][j] = (a[..., i, j] - sum(low[i][k] * low[j][k] for k in range(j))) * inv[j]
     y = []
     for i in range(n):
-        y.append((b[..., i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i])
+        y.append((b[..., i] - sum(low[i][k] * y[k] for k in range(i))) * inv[i])
     x = [None] * n
     for i in reversed(range(n)):
-        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) * inv[i]
     return jnp.stack(x, axis=-1)
 
 
@@ -192,11 +195,14 @@ def nnls(gram, rhs, const, allowed=None, blocks=None):
     n = rhs.shape[0]
     blocks = (tuple(range(n)),) if blocks is None else blocks
     x, rss = jnp.zeros_like(rhs), const
-    for block in blocks:
-        idx = np.asarray(block)
+    # Blocks of one size are solved as one batch (vmapped): one copy of the enumeration in the
+    # program, not one per block (rgb's three blocks of three cost three times the compile).
+    for size in sorted({len(b) for b in blocks}):
+        idx = np.asarray([b for b in blocks if len(b) == size])  # (blocks, size)
         sub = None if allowed is None else allowed[idx]
-        xb, part = _nnls_block(gram[np.ix_(idx, idx)], rhs[idx], sub)
-        x, rss = x.at[idx].set(xb), rss + part
+        grams = gram[idx[:, :, None], idx[:, None, :]]
+        xb, part = jax.vmap(_nnls_block, in_axes=(0, 0, None if sub is None else 0))(grams, rhs[idx], sub)
+        x, rss = x.at[idx.reshape(-1)].set(xb.reshape(-1)), rss + jnp.sum(part)
     return x, rss
 
 
