@@ -56,7 +56,7 @@ class Solved(eqx.Module):
     `RESULTS` item, -1 for one not named there); `steps` (int);
     `jtj` `(k, k)` and `grad` `(k,)` (`J^T J`, `J^T r` of the weighted residuals at `theta`);
     `rss`, `loss` (`0.5 sum rho(r)`); `peak` (peak specular / peak diffuse term, 0 without h);
-    `rss_diffuse` (the best RSS with every rs = 0, 0 without h); `fitted` `(P, 3)`.
+    `fitted` `(P, 3)`.
     """
 
     theta: jax.Array
@@ -67,7 +67,6 @@ class Solved(eqx.Module):
     rss: jax.Array
     loss: jax.Array
     peak: jax.Array
-    rss_diffuse: jax.Array
     fitted: jax.Array
 
 
@@ -192,12 +191,7 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
         y, result, steps = sol.value, sol.result, sol.stats["num_steps"]
 
     theta = theta_of(y)
-    candidates = _linear_candidates(model, terms, target, weight, theta[-1] if model.has_h else jnp.ones((), theta.dtype))
-    theta = _finish_at_bounds(theta, model, candidates, _loss_of(model, cfg, terms, target, weight, scale), bound_tol)
-    # The best fit without a specular term (rs = 0, so any h): the rs ~ 0 rule compares with it.
-    rss_diffuse = candidates[1][2] if model.has_h else jnp.zeros((), theta.dtype)
-    return _answer(model, cfg, terms, logb, target, weight, scale, theta, _result_code(result), jnp.asarray(steps),
-                   rss_diffuse)
+    return _answer(model, cfg, terms, logb, target, weight, scale, theta, _result_code(result), jnp.asarray(steps))
 
 
 def _loss_of(model: Model, cfg: _Config, terms, target, weight, scale):
@@ -211,7 +205,7 @@ def _loss_of(model: Model, cfg: _Config, terms, target, weight, scale):
     return loss_of
 
 
-def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, theta, result, steps, rss_diffuse) -> Solved:
+def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, theta, result, steps) -> Solved:
     """The `Solved` at `theta`: everything the diagnostics read, from one closed-form pass there."""
     from ._closed_form import evaluate
 
@@ -223,32 +217,51 @@ def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, thet
     else:
         peak = jnp.zeros((), theta.dtype)
     return Solved(theta=theta, result=result, steps=steps, jtj=jtj, grad=grad, rss=jnp.sum(r * r), loss=loss, peak=peak,
-                  rss_diffuse=rss_diffuse, fitted=image.T)
+                  fitted=image.T)
+
+
+def _near_bound(theta, model: Model, bound_tol: float):
+    """`(near_zero, near_one)`: whether a solve's answer has a coefficient within `bound_tol` (of
+    the largest) of 0, and h within `bound_tol` of 1, so that `_finish_at_bounds` tries the bound
+    there (host or traced `theta`; False for non-finite values). A fit runs `_finished` when either is."""
+    xp = jnp if isinstance(theta, jax.Array) else np
+    n = model.num_linear
+    near_zero = xp.any(theta[:n] <= bound_tol * xp.max(theta[:n]))
+    return near_zero, (theta[-1] - 1 <= bound_tol) if model.has_h else xp.zeros((), bool)
 
 
 def _held(theta, model: Model):
     """Which parameters sit exactly on their bound (a coefficient at 0, h at 1), as `_finish_at_bounds`
-    leaves them: `_polish` holds these, and a fit runs `_polished` when any is (host or traced `theta`)."""
+    leaves them: `_polish` holds these (traced `theta`)."""
     n = model.num_linear
-    return jnp.concatenate([theta[:n] == 0, theta[n:] == 1]) if isinstance(theta, jax.Array) else \
-        np.concatenate([theta[:n] == 0, theta[n:] == 1])
+    return jnp.concatenate([theta[:n] == 0, theta[n:] == 1])
 
 
-def _polished(terms, target, weight, scale, theta, result, steps, rss_diffuse, *, cfg: _Config) -> Solved:
-    """The second program of a solve whose answer `theta` has a parameter on its bound: `_polish`,
-    then the answer there (`result`, `steps`, `rss_diffuse`: the solve's, passed through).
+def _finished(terms, target, weight, scale, theta, result, steps, *, cfg: _Config) -> Solved:
+    """The second program of a solve whose answer `theta` lies next to a bound (`_near_bound`):
+    the exact NNLS answers there (`_finish_at_bounds`), `_polish` of the other parameters if
+    one of those put a parameter on its bound, and the answer (`result`, `steps`: the solve's,
+    passed through).
 
-    A program of its own, compiled only when a fit needs it, so that the solve's program (and
-    its compile time) holds no copy of it.
+    A program of its own, compiled and run only when a fit needs it: most answers lie off
+    their bounds, and the solve's program then holds no copy of it (its compile time, two
+    passes over the pixels for the candidates, three for their losses).
     """
     from ._closed_form import evaluate
 
     model = get_model(cfg.model)
     logb = log_base(terms)
+    loss_of = _loss_of(model, cfg, terms, target, weight, scale)
+    h = theta[-1] if model.has_h else jnp.ones((), theta.dtype)
+    theta = _finish_at_bounds(theta, model, _linear_candidates(model, terms, target, weight, h), loss_of,
+                              _bound_tol(target.dtype))
     robust = None if cfg.loss == "l2" else (lambda r: _robust(r, cfg.loss, scale))
-    theta = _polish(theta, model, lambda th: evaluate(model, terms, logb, target, jnp.sqrt(weight), th, robust)[1:3],
-                    _loss_of(model, cfg, terms, target, weight, scale))
-    return _answer(model, cfg, terms, logb, target, weight, scale, theta, result, steps, rss_diffuse)
+
+    def polish(th):
+        return _polish(th, model, lambda t: evaluate(model, terms, logb, target, jnp.sqrt(weight), t, robust)[1:3], loss_of)
+
+    theta = jax.lax.cond(jnp.any(_held(theta, model)), polish, lambda th: th, theta)
+    return _answer(model, cfg, terms, logb, target, weight, scale, theta, result, steps)
 
 
 def _lm_verbose(model: Model):
@@ -268,7 +281,7 @@ def _bound_tol(dtype) -> float:
 def _polish(theta, model, normal_of, loss_of, steps: int = 3):
     """Gauss-Newton steps on the parameters off their bounds, those exactly on one held there.
 
-    Run (by `_polished`) only where `_finish_at_bounds` put a parameter on its bound: the solve
+    Run (by `_finished`) only where `_finish_at_bounds` put a parameter on its bound: the solve
     stopped while it crept there, so the others may still be a little off. A step
     is kept only if it stays feasible and lowers the loss. `normal_of(theta)` gives the
     `(J^T J, J^T r)` of the (robust) residuals.
@@ -294,20 +307,11 @@ def _polish(theta, model, normal_of, loss_of, steps: int = 3):
 
 
 def _linear_candidates(model: Model, terms, target, weight, h):
-    """The exact NNLS answers `_finish_at_bounds` and the rs ~ 0 rule need: two passes over the pixels, one `lax.map` of NNLS.
-
-    At the solve's `h`; at h = 1; and with every rs = 0 (that fit has no h, so its RSS is
-    the best fit without a specular term at any h). **Returns:** `(xs (3, n), rss (3,))`.
-    """
-    n = model.num_linear
-    everything = np.ones(n, bool)
-    diffuse = np.array([not name.startswith("rs") for name in model.linear_names])
-    # Two passes over the pixels (at h and at 1); the fit without rs reuses the first (it has no h).
-    gram, rhs, const = jax.lax.map(lambda a: normal_equations(model, terms, target, weight, a), jnp.stack([h, jnp.ones_like(h)]))
-    pick = jnp.asarray([0, 1, 0])
+    """The exact NNLS answers `_finish_at_bounds` tries, at the solve's `h` and at h = 1: two
+    passes over the pixels and two NNLS, in one `lax.map`. **Returns:** `(xs (2, n), rss (2,))`."""
     blocks = channel_blocks(model)
-    return jax.lax.map(lambda a: nnls(*a, blocks), (gram[pick], rhs[pick], const[pick],
-                                                   jnp.asarray(np.stack([everything, everything, diffuse]))))
+    return jax.lax.map(lambda a: nnls(*normal_equations(model, terms, target, weight, a), None, blocks),
+                       jnp.stack([h, jnp.ones_like(h)]))
 
 
 def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol):
@@ -319,12 +323,12 @@ def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol):
     """
     n = model.num_linear
     xs, _ = candidates
-    near_zero = jnp.any(theta[:n] <= bound_tol * jnp.max(theta[:n]))
+    near_zero, near_one = _near_bound(theta, model, bound_tol)
     best, best_loss = theta, loss_of(theta)
     options = [(jnp.concatenate([xs[0], theta[n:]]), near_zero)]
     if model.has_h:
         one = jnp.ones((1,), theta.dtype)
-        options.append((jnp.concatenate([xs[1], one]), theta[-1] - 1 <= bound_tol))
+        options.append((jnp.concatenate([xs[1], one]), near_one))
     for cand, eligible in options:
         cand_loss = loss_of(cand)
         take = eligible & jnp.all(jnp.isfinite(cand)) & (cand_loss < best_loss)
@@ -356,9 +360,9 @@ _COMPILED = _LRU(32)
 
 
 def _compiled(cfg: _Config, args, name: str = "solve"):
-    """The compiled program `name` (`"solve"`: `_solve`; `"polish"`: `_polished`) for these static
+    """The compiled program `name` (`"solve"`: `_solve`; `"finish"`: `_finished`) for these static
     options and argument shapes, compiled on first use. **Returns:** `(program, compile seconds)`."""
-    fun = partial(_solve if name == "solve" else _polished, cfg=cfg)
+    fun = partial(_solve if name == "solve" else _finished, cfg=cfg)
     if _batch.active() and not cfg.verbose:  # fit_many: run with the batch's other solves
         return (lambda *a: _batch.batched(name, cfg, fun, a)), 0.0
     key = (name, cfg, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
@@ -606,14 +610,12 @@ def fit_problem(
         t1 = time.perf_counter()
         out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args)))
         run_seconds += time.perf_counter() - t1
-        if _held(out.theta, mdl).any():  # a parameter on its bound: settle the others (`_polished`)
-            scale_arg = args[4]  # the loss scale, as the solve had it
-            passed = (out.theta, out.result, out.steps, out.rss_diffuse)
-            polish_args = (terms, target, weight, scale_arg, *(jax.device_put(x) for x in passed))
-            compiled, seconds = _compiled(cfg, polish_args, "polish")
+        if any(_near_bound(out.theta, mdl, _bound_tol(dtype))):  # next to a bound: try it (`_finished`)
+            finish_args = (terms, target, weight, args[4], *(jax.device_put(x) for x in (out.theta, out.result, out.steps)))
+            compiled, seconds = _compiled(cfg, finish_args, "finish")
             compile_seconds += seconds
             t1 = time.perf_counter()
-            out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*polish_args)))
+            out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*finish_args)))
             run_seconds += time.perf_counter() - t1
         outs.append(out)
     ok = [converged(o) for o in outs]

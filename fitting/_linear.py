@@ -225,6 +225,41 @@ def _nnls_block(gram, rhs, allowed):
     return x[best], part[best]
 
 
+def diffuse_rss(model: Model, theta, jtj, grad, rss) -> float:
+    """The least RSS with every rs = 0 (the best fit without a specular term, any h), on the host
+    from the normal equations at a fitted `theta`: no pass over the pixels.
+
+    The model is linear in its coefficients `x = theta[:n]`, so the coefficient block of the
+    least-squares `J^T J` is `G = A^T W A` at any `theta`, `J^T r` gives `A^T W b = G x - g`,
+    and the RSS gives `b^T W b = rss + x^T G x - 2 x^T g`. The diffuse coefficients' NNLS on
+    those is enumerated as `nnls` does (per channel block, the same relative ridge), in NumPy:
+    a handful of solves of at most 6 unknowns. `theta`, `jtj`, `grad`: host values.
+    """
+    n = model.num_linear
+    theta, jtj, grad = (np.asarray(a, np.float64) for a in (theta, jtj, grad))
+    x, gram = theta[:n], jtj[:n, :n]
+    rhs = gram @ x - grad[:n]
+    total = float(rss) + x @ gram @ x - 2 * x @ grad[:n]
+    eps = np.finfo(np.float64).eps
+    for block in channel_blocks(model):
+        idx = np.asarray([i for i in block if not model.linear_names[i].startswith("rs")])
+        g, c = gram[np.ix_(idx, idx)], rhs[idx]
+        ridge = 16 * eps * np.maximum(np.diagonal(g), np.finfo(np.float64).tiny)
+        best = 0.0  # every coefficient of the block at 0
+        for free in _subsets(len(idx))[1:]:
+            f = np.flatnonzero(free)
+            with np.errstate(all="ignore"):
+                try:
+                    xf = np.linalg.solve(g[np.ix_(f, f)] + np.diag(ridge[f]), c[f])
+                except np.linalg.LinAlgError:
+                    continue
+                part = -2 * xf @ c[f] + xf @ g[np.ix_(f, f)] @ xf
+            if np.all(np.isfinite(xf)) and np.all(xf >= 0) and part < best:
+                best = part
+        total += best
+    return float(total)
+
+
 def solve_linear(model: Model, terms: Terms, target, weight, h, allowed=None):
     """The best non-negative linear coefficients `x(h)` `(n,)` (only `allowed` ones nonzero) and the residual sum of squares."""
     return nnls(*normal_equations(model, terms, target, weight, h), allowed, channel_blocks(model))

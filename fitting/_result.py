@@ -16,6 +16,7 @@ import numpy as np
 
 import diffphong as dp
 
+from ._linear import diffuse_rss
 from ._model import Model
 from ._verdict import misfit_message, verdict
 
@@ -290,8 +291,8 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     finite = bool(np.all(np.isfinite(theta)))
     success = converged and finite
     if finite:
-        reasons, cov_keep = _unidentifiable(names, theta, jtj, rss, m, float(out.peak), model,
-                                             float(out.rss_diffuse))
+        rss_diffuse = diffuse_rss(model, theta, jtj, out.grad, rss) if model.has_h else np.inf
+        reasons, cov_keep = _unidentifiable(names, theta, jtj, rss, m, float(out.peak), model, rss_diffuse)
     else:
         reasons, cov_keep = {n: "fit failed" for n in names}, []
     if not finite:

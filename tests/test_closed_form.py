@@ -100,3 +100,29 @@ def test_nnls_by_channel_blocks_matches_the_joint_enumeration(model_name):
                 assert np.all(np.asarray(x) >= 0)
                 zeros += int(np.sum(np.asarray(x_ref)[np.asarray(allowed)] == 0))
     assert zeros > 0  # the bounds were active somewhere
+
+
+@pytest.mark.parametrize("model_name", [m for m in MODELS if get_model(m).has_h])
+def test_diffuse_rss_from_the_normal_equations_matches_the_pixel_nnls(model_name):
+    # diagnose's best RSS without a specular term comes from J^T J, J^T r and the RSS at the
+    # fit, on the host; the reference is the NNLS on the diffuse coefficients' own pass over
+    # the pixels. Any theta will do (the model is linear in the coefficients); the second
+    # target puts diffuse coefficients on 0.
+    from fitting._linear import diffuse_rss, nnls, normal_equations
+
+    model, problem, theta = _problem(model_name, "phong")
+    rng = np.random.default_rng(2)
+    dark = np.asarray(problem.target) * np.array([1.0, 0.2, 0.0]) + 0.3 * rng.random(problem.target.shape)
+    diffuse_only = jnp.asarray([not n.startswith("rs") for n in model.linear_names])
+    logb = log_base(problem.terms)
+    zeros = 0
+    for target in (problem.target, jnp.asarray(dark * (np.asarray(problem.weight) > 0))):
+        for at in (theta, theta * np.r_[np.full(model.num_linear, 1.3), 0.5]):
+            at = jnp.asarray(at)
+            r, jtj, grad, _, _ = evaluate(model, problem.terms, logb, target, jnp.sqrt(problem.weight), at)
+            got = diffuse_rss(model, np.asarray(at), np.asarray(jtj), np.asarray(grad), float(jnp.sum(r * r)))
+            eqs = normal_equations(model, problem.terms, target, problem.weight, at[-1])
+            x, expected = nnls(*eqs, diffuse_only)
+            zeros += int(np.sum(np.asarray(x)[np.asarray(diffuse_only)] == 0))
+            assert got == pytest.approx(float(expected), rel=1e-12)  # measured: 1.6e-13
+    assert zeros > 0  # the bounds were active somewhere

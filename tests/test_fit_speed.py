@@ -84,6 +84,8 @@ def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, sc
         first = fitting.fit(target, scene, model="rgb")  # exports and stores the programs
     stored = sorted(p.name.split("-")[0] for p in (tmp_path / "diffphong-programs").glob("*.bin"))
     assert {"grid_start", "solve", "terms", "start", "rasterize"} <= set(stored)
+    # Every parameter is far from its bound: the second program (the finish there) is not needed.
+    assert "finish" not in stored and first.params["rs_r"] > 0.1 and first.params["h"] > 2
     monkeypatch.setattr(_programs, "_LOADED", {})  # as a fresh process: read them back from disk
     monkeypatch.setattr(_fit, "_COMPILED", {})
     with _programs.program_cache(tmp_path):
