@@ -253,7 +253,7 @@ def _finished(terms, target, weight, scale, theta, result, steps, *, cfg: _Confi
     logb = log_base(terms)
     loss_of = _loss_of(model, cfg, terms, target, weight, scale)
     h = theta[-1] if model.has_h else jnp.ones((), theta.dtype)
-    theta = _finish_at_bounds(theta, model, _linear_candidates(model, terms, target, weight, h), loss_of,
+    theta = _finish_at_bounds(theta, model, _linear_candidates(model, terms, logb, target, weight, h), loss_of,
                               _bound_tol(target.dtype))
     robust = None if cfg.loss == "l2" else (lambda r: _robust(r, cfg.loss, scale))
 
@@ -306,11 +306,11 @@ def _polish(theta, model, normal_of, loss_of, steps: int = 3):
     return jax.lax.fori_loop(0, steps, step, (theta, loss_of(theta)))[0]
 
 
-def _linear_candidates(model: Model, terms, target, weight, h):
+def _linear_candidates(model: Model, terms, logb, target, weight, h):
     """The exact NNLS answers `_finish_at_bounds` tries, at the solve's `h` and at h = 1: two
     passes over the pixels and two NNLS, in one `lax.map`. **Returns:** `(xs (2, n), rss (2,))`."""
     blocks = channel_blocks(model)
-    return jax.lax.map(lambda a: nnls(*normal_equations(model, terms, target, weight, a), None, blocks),
+    return jax.lax.map(lambda a: nnls(*normal_equations(model, terms, target, weight, a, logb), None, blocks),
                        jnp.stack([h, jnp.ones_like(h)]))
 
 

@@ -16,8 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffphong.lighting import light_sum
+
 from ._model import Model, specular_sum
-from ._terms import Terms
+from ._terms import LogBase, Terms, log_base
 
 
 def products(cols: list, r) -> tuple[jax.Array, jax.Array]:
@@ -78,23 +80,32 @@ def assemble(model: Model, gram_c, grad_c):
         cross = gram_c[:, :3, 3].T.reshape(9, 1)
         gram = jnp.block([[gram, cross], [cross.T, jnp.sum(gram_c[:, 3, 3]).reshape(1, 1)]])
         grad = jnp.append(grad, jnp.sum(grad_c[:, 3]))
-    t = jnp.asarray(_tie_with_h(model) if k == 4 else model.tie_matrix(np.float64), gram.dtype)
+    t = _tie_with_h(model) if k == 4 else model.tie_matrix(np.float64)
+    if t.shape[0] == t.shape[1] and np.array_equal(t, np.eye(len(t))):  # rgb: every slot its own parameter
+        return gram, grad  # what the products with the identity give, without their kernels
+    t = jnp.asarray(t, gram.dtype)
     return t.T @ gram @ t, t.T @ grad
 
 
-def _columns(model: Model, terms: Terms, h) -> jax.Array:
+def _columns(model: Model, terms: Terms, h, logb: LogBase | None = None) -> jax.Array:
     """Per-channel model columns `(3, 3, P)`: [(ambient, diffuse, specular), channel, p]."""
-    spec = specular_sum(terms, h) if model.has_h else jnp.zeros_like(terms.ambient)
+    if not model.has_h:
+        spec = jnp.zeros_like(terms.ambient)
+    elif logb is None:
+        spec = specular_sum(terms, h)
+    else:  # the same power as `specular_sum`, from a logarithm taken once for many h
+        spec = light_sum(terms.coef, jnp.where(logb.positive, jnp.exp(h * logb.log), 0))
     return jnp.stack([terms.ambient, terms.diffuse, spec])
 
 
-def normal_equations(model: Model, terms: Terms, target, weight, h):
+def normal_equations(model: Model, terms: Terms, target, weight, h, logb: LogBase | None = None):
     """`(G, g, c)`: `G = A^T W A` `(n, n)`, `g = A^T W b` `(n,)`, `c = b^T W b`; `target`, `weight` `(P, 3)`.
 
     One variadic pass over the pixels (`products`), 2.6x faster here than the einsums.
+    `logb` (`log_base(terms)`): given where one problem is solved at many h.
     """
     sqrt_w = jnp.sqrt(weight).T
-    cols = _columns(model, terms, h)[: 3 if model.has_h else 2]
+    cols = _columns(model, terms, h, logb)[: 3 if model.has_h else 2]
     gram, rhs = assemble(model, *products([c * sqrt_w for c in cols], sqrt_w * target.T))
     return gram, rhs, jnp.sum(weight * target * target)
 
@@ -260,9 +271,9 @@ def diffuse_rss(model: Model, theta, jtj, grad, rss) -> float:
     return float(total)
 
 
-def solve_linear(model: Model, terms: Terms, target, weight, h, allowed=None):
+def solve_linear(model: Model, terms: Terms, target, weight, h, allowed=None, logb: LogBase | None = None):
     """The best non-negative linear coefficients `x(h)` `(n,)` (only `allowed` ones nonzero) and the residual sum of squares."""
-    return nnls(*normal_equations(model, terms, target, weight, h), allowed, channel_blocks(model))
+    return nnls(*normal_equations(model, terms, target, weight, h, logb), allowed, channel_blocks(model))
 
 
 GRID_ROWS = 4096
@@ -293,6 +304,7 @@ def grid_start(model: Model, terms: Terms, target, weight, grid: np.ndarray):
         return x
     terms, target, weight = start_sample(terms, target, weight)
     hs = jnp.asarray(grid, target.dtype)
-    xs, rss = jax.lax.map(lambda h: solve_linear(model, terms, target, weight, h), hs)
+    logb = log_base(terms)  # once, not once per h: XLA does not hoist it out of the loop
+    xs, rss = jax.lax.map(lambda h: solve_linear(model, terms, target, weight, h, logb=logb), hs)
     best = jnp.argmin(rss)
     return jnp.concatenate([xs[best], hs[best][None]])
