@@ -14,7 +14,11 @@ from ._mesh import Mesh
 def _rgb(x, name: str, error: type[DiffPhongError]) -> Float[Array, "3"]:
     """A scalar (white) or RGB value as a `(3,)` array."""
     try:
-        x = _as_float(x)
+        host = None if isinstance(x, (jax.Array, jax.core.Tracer)) else np.asarray(x)
+        if host is not None and host.dtype.kind in "biuf" and host.shape in ((), (1,)):
+            x = host  # broadcast on the host: one transfer (below), not two
+        else:
+            x = _as_float(x)
     except (TypeError, ValueError) as e:
         raise error(f"{name} must be a number or an RGB 3-vector: {e}") from e
     if x.shape not in ((), (1,), (3,)):
@@ -27,7 +31,8 @@ def _reshaped(x, shape: tuple):
     device op compiles a program in a fresh process), traced inside `jax.jit`."""
     if isinstance(x, jax.core.Tracer):
         return jnp.broadcast_to(x.reshape(-1), shape)
-    return jax.device_put(np.broadcast_to(np.asarray(x).reshape(-1), shape).copy())
+    host = np.broadcast_to(np.asarray(x).reshape(-1), shape)
+    return jax.device_put(host if host.dtype.kind == "f" else host.astype(np.float64))
 
 
 class PointLights(eqx.Module):
