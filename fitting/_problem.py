@@ -1,6 +1,7 @@
 """Turning targets and scenes into a fit problem: the pixels that count, their weights and terms."""
 
 import os
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import cached_property, partial
 
@@ -113,6 +114,50 @@ def _bucket(n: int) -> int:
     return -(-n // step) * step
 
 
+# The last rasterizations and terms, for the next fit of the same scene objects (a study fits
+# many targets of one scene). Scenes are immutable (equinox modules of JAX arrays), so the same
+# object renders the same fragments; entries are matched by identity and keep their scene alive,
+# hence the small bound, in entries and in bytes.
+_REUSE_BYTES = 16 << 20  # a 512² fit's; larger ones are not kept
+_RASTERIZED: OrderedDict = OrderedDict()  # id(scene) -> (scene, (fragments, covered))
+_TERMS: dict = {}  # "last" -> (scenes, static, local, view_of, terms)
+
+
+def _nbytes(tree) -> int:
+    return sum(getattr(x, "nbytes", 0) for x in jax.tree.leaves(tree))
+
+
+def _rasterized(scene):
+    """`_rasterize(scene)` (a stored program), or what it gave this scene object before."""
+    hit = _RASTERIZED.get(id(scene))
+    if hit is not None and hit[0] is scene:
+        _RASTERIZED.move_to_end(id(scene))
+        return hit[1]
+    out = exported("rasterize", _rasterize, (scene,))(scene)
+    if _nbytes(out) <= _REUSE_BYTES:
+        _RASTERIZED[id(scene)] = (scene, out)
+        while len(_RASTERIZED) > 4:
+            _RASTERIZED.popitem(last=False)
+    return out
+
+
+def _terms_reused(fragments, scenes, local, view_of, options, dtype) -> Terms:
+    """`_terms_at` (a stored program), or what the last call gave for the same scene objects,
+    options and row layout (the same counted pixels)."""
+    static = (options, str(dtype))
+    hit = _TERMS.get("last")
+    if (hit is not None and len(hit[0]) == len(scenes) and all(a is b for a, b in zip(hit[0], scenes))
+            and hit[1] == static and np.array_equal(hit[2], local) and np.array_equal(hit[3], view_of)):
+        return hit[4]
+    args = (tuple(fragments), tuple(scenes), local, view_of)
+    terms_at = partial(_terms_at, options=options, dtype=jnp.dtype(dtype))
+    out = exported("terms", terms_at, args, static=static)(*args)
+    _TERMS.pop("last", None)
+    if _nbytes(out) <= _REUSE_BYTES:
+        _TERMS["last"] = (tuple(scenes), static, local, view_of, out)
+    return out
+
+
 def build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights) -> Problem:
     # Inside a batched fit_many, a fit replayed after its batch reuses the problem it built.
     return recorded(("build_problem", shading, specular, interpolation, two_sided),
@@ -145,29 +190,27 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     views, fragments = [], []
     for i, ((img, sat), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
         # `shared`: once per scene object for all the fits of a batched fit_many (fitting._batch).
-        frags, covered = shared(("rasterize", id(scene)), lambda: exported("rasterize", _rasterize, (scene,))(scene))
+        frags, covered = shared(("rasterize", id(scene)), lambda: _rasterized(scene))
         covered = np.asarray(covered)
         finite = np.isfinite(img)
-        weight = np.ones(img.shape, np.float64) if w is None else w.copy()
-        if m is not None:
-            weight *= m > 0
-        weight *= covered[..., None] & finite & ~sat[..., None]
         if not covered.any():
             raise FitError(f"target {i}: the mesh covers no pixel of its camera's image")
-        pixels = np.flatnonzero(np.any(weight > 0, axis=-1).reshape(-1))
+        if w is None and m is None and finite.all():
+            # The common case, per pixel: every counted pixel's three values count, with weight 1.
+            pixels = np.flatnonzero(covered & ~sat)
+            weight, nonfinite = np.ones((pixels.size, 3)), 0
+        else:
+            weight = np.ones(img.shape, np.float64) if w is None else w.copy()
+            if m is not None:
+                weight *= m > 0
+            weight *= covered[..., None] & finite & ~sat[..., None]
+            pixels = np.flatnonzero(np.any(weight > 0, axis=-1).reshape(-1))
+            weight, nonfinite = weight.reshape(-1, 3)[pixels], int(np.sum(~np.all(finite, axis=-1) & covered))
         if pixels.size == 0:
             raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
         fragments.append(frags)
-        views.append(
-            View(
-                scene=scene,
-                target=img,
-                pixels=pixels,
-                weight=weight.reshape(-1, 3)[pixels],
-                saturated=int(np.sum(sat & covered)),
-                nonfinite=int(np.sum(~np.all(finite, axis=-1) & covered)),
-            )
-        )
+        views.append(View(scene=scene, target=img, pixels=pixels, weight=weight, saturated=int(np.sum(sat & covered)),
+                          nonfinite=nonfinite))
     values = np.concatenate([np.nan_to_num(v.target.reshape(-1, 3)[v.pixels]) for v in views])
     wcat = np.concatenate([v.weight for v in views])
     used = values[wcat > 0]
@@ -187,9 +230,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     # The terms at the counted pixels only, gathered on the device: the image's other pixels are
     # never shaded, and nothing per pixel comes to the host and back.
     local, view_of = _row_layout(views, rows)
-    args = (tuple(fragments), tuple(scenes), local, view_of)
-    terms_at = partial(_terms_at, options=options, dtype=jnp.dtype(dtype))
-    stacked = exported("terms", terms_at, args, static=(options, str(dtype)))(*args)
+    stacked = _terms_reused(fragments, scenes, local, view_of, options, dtype)
     return Problem(
         views=tuple(views),
         terms=stacked,

@@ -7,6 +7,7 @@ import pathlib
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -76,10 +77,12 @@ def test_fit_many_batches_rgb_like_fit(scene):
 
 def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, scene, monkeypatch):
     target = _targets(scene, 0.01)[0]
-    from fitting import _fit
+    from fitting import _fit, _problem
 
     plain = fitting.fit(target, scene, model="rgb")
     monkeypatch.setattr(_fit, "_COMPILED", {})  # else this process's compiled solve is reused
+    monkeypatch.setattr(_problem, "_RASTERIZED", type(_problem._RASTERIZED)())  # and its rasterization
+    monkeypatch.setattr(_problem, "_TERMS", {})
     with _programs.program_cache(tmp_path):
         first = fitting.fit(target, scene, model="rgb")  # exports and stores the programs
     stored = sorted(p.name.split("-")[0] for p in (tmp_path / "diffphong-programs").glob("*.bin"))
@@ -88,6 +91,8 @@ def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, sc
     assert "finish" not in stored and first.params["rs_r"] > 0.1 and first.params["h"] > 2
     monkeypatch.setattr(_programs, "_LOADED", {})  # as a fresh process: read them back from disk
     monkeypatch.setattr(_fit, "_COMPILED", {})
+    monkeypatch.setattr(_problem, "_RASTERIZED", type(_problem._RASTERIZED)())  # and nothing reused
+    monkeypatch.setattr(_problem, "_TERMS", {})
     with _programs.program_cache(tmp_path):
         second = fitting.fit(target, scene, model="rgb")
     for r in (first, second):
@@ -95,8 +100,28 @@ def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, sc
     assert _programs.program_dir() is None  # the cache is on only inside the block
 
 
+def test_a_fit_of_the_same_scene_object_reuses_its_rasterization_and_terms(scene):
+    from fitting._problem import build_problem
+
+    kw = dict(shading="phong", specular="phong", interpolation="perspective", two_sided=False, weights=None)
+    target = _targets(scene, 0.01)[0]
+    first = build_problem(target, scene, mask=None, **kw)
+    again = build_problem(target * 1.5, scene, mask=None, **kw)  # another target, the same counted pixels
+    assert again.terms is first.terms
+    mask = np.ones(target.shape[:2])
+    mask[:12] = 0
+    half = build_problem(target, scene, mask=mask, **kw)  # other pixels: terms of their own
+    assert half.terms is not first.terms and half.num_residuals < first.num_residuals
+    twin = dp.Scene(scene.mesh, scene.camera, scene.lights, scene.ambient)  # equal, but another object
+    fresh = build_problem(target, twin, mask=None, **kw)
+    assert fresh.terms is not first.terms
+    for a, b in zip(jax.tree.leaves(fresh.terms), jax.tree.leaves(first.terms)):
+        np.testing.assert_array_equal(a, b)  # the reused terms are those a new computation gives
+    gouraud = build_problem(target, twin, mask=None, **{**kw, "shading": "gouraud"})
+    assert gouraud.terms is not fresh.terms  # the options are part of the match
+
+
 def test_fitting_programs_compile_with_diffphongs_options_and_fall_back_to_xlas(monkeypatch):
-    import jax
     import jax.numpy as jnp
 
     on_cpu = jax.default_backend() == "cpu"
