@@ -236,6 +236,13 @@ def _nnls_block(gram, rhs, allowed):
     return x[best], part[best]
 
 
+def _solve_or_nan(a, b):
+    try:
+        return np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        return np.full_like(b, np.nan)
+
+
 def diffuse_rss(model: Model, theta, jtj, grad, rss) -> float:
     """The least RSS with every rs = 0 (the best fit without a specular term, any h), on the host
     from the normal equations at a fitted `theta`: no pass over the pixels.
@@ -254,20 +261,18 @@ def diffuse_rss(model: Model, theta, jtj, grad, rss) -> float:
     eps = np.finfo(np.float64).eps
     for block in channel_blocks(model):
         idx = np.asarray([i for i in block if not model.linear_names[i].startswith("rs")])
-        g, c = gram[np.ix_(idx, idx)], rhs[idx]
+        g, c, k = gram[np.ix_(idx, idx)], rhs[idx], len(idx)
+        free = _subsets(k)  # every subset at once, as `_nnls_block` (the empty one: x = 0)
         ridge = 16 * eps * np.maximum(np.diagonal(g), np.finfo(np.float64).tiny)
-        best = 0.0  # every coefficient of the block at 0
-        for free in _subsets(len(idx))[1:]:
-            f = np.flatnonzero(free)
-            with np.errstate(all="ignore"):
-                try:
-                    xf = np.linalg.solve(g[np.ix_(f, f)] + np.diag(ridge[f]), c[f])
-                except np.linalg.LinAlgError:
-                    continue
-                part = -2 * xf @ c[f] + xf @ g[np.ix_(f, f)] @ xf
-            if np.all(np.isfinite(xf)) and np.all(xf >= 0) and part < best:
-                best = part
-        total += best
+        systems = np.where(free[:, :, None] & free[:, None, :], g + np.diag(ridge), 0) + np.where(free, 0, 1)[:, :, None] * np.eye(k)
+        with np.errstate(all="ignore"):
+            try:
+                x = np.linalg.solve(systems, np.where(free, c, 0)[..., None])[..., 0]
+            except np.linalg.LinAlgError:  # a singular subset (an empty column): solved one by one
+                x = np.stack([_solve_or_nan(a, b) for a, b in zip(systems, np.where(free, c, 0))])
+            part = -2 * x @ c + np.einsum("si,ij,sj->s", x, g, x)
+        feasible = np.all(np.isfinite(x) & (x >= 0), axis=1)
+        total += float(np.min(part[feasible]))
     return float(total)
 
 
