@@ -415,7 +415,8 @@ def fit(
 ) -> FitResult:
     """Recover the Phong material `(ra, rd, rs, h)` from target images of known scenes.
 
-    Rasterisation and every material-independent term are computed once; the solve is
+    Rasterisation and every material-independent term are computed once (and reused by the
+    next fit of the same scene objects with the same options and counted pixels); the solve is
     one jit-compiled optimistix least-squares call on the residuals
     `sqrt(w) (I(theta) - target)` over covered, finite, unsaturated pixels, with
     forward-mode Jacobians and the constraints `ra, rd, rs >= 0`, `h >= 1` kept by a
