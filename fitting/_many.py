@@ -41,7 +41,7 @@ def _host(x):
     return jax.tree.map(lambda a: np.asarray(a) if isinstance(a, jax.Array) else a, x)
 
 
-def _job(problem, common: dict, converted: dict) -> dict:
+def _job(problem, common: dict, converted: dict | None) -> dict:
     if isinstance(problem, dict):
         job = {**common, **problem}
     elif isinstance(problem, (tuple, list)) and len(problem) == 2:
@@ -50,6 +50,8 @@ def _job(problem, common: dict, converted: dict) -> dict:
         raise FitError("each problem must be a dict of fit() arguments or a (targets, scenes) pair")
     if "targets" not in job or "scenes" not in job:
         raise FitError("each problem needs 'targets' and 'scenes'")
+    if converted is None:  # in this process: the user's own objects (a fit reuses a scene's terms by identity)
+        return job
     # The same scene object stays one object after conversion, so a batch computes its terms once.
     scenes = job["scenes"]
     if id(scenes) not in converted:
@@ -90,7 +92,8 @@ def fit_many(problems: Iterable, *, executor: cf.Executor | None = None, batch: 
     died has `success=False` and the reason in `message`.
     """
     dp.check_option("batch", batch, _batch.MODES + (None,))
-    converted: dict = {}
+    # For workers, NumPy leaves (`_host`); in this process the objects as given.
+    converted: dict | None = None if executor is None else {}
     jobs = [_job(p, common, converted) for p in problems]
     x64 = bool(jax.config.jax_enable_x64)
     if executor is None:
