@@ -1,7 +1,6 @@
 """`fit`: recover a Phong material from target images with an optimistix least-squares solve."""
 
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any
@@ -17,7 +16,7 @@ from diffphong import compiler_options, exported, jit
 from . import _batch
 from ._linear import channel_blocks, grid_start, nnls, normal_equations, solve_linear, spd_solve
 from ._model import MODELS, Model, from_physical, get_model, predict, to_physical
-from ._problem import FitError, Problem, build_problem
+from ._problem import _LRU, FitError, Problem, build_problem
 from ._result import FitResult, diagnose
 from ._terms import log_base
 
@@ -334,25 +333,6 @@ def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol):
         take = eligible & jnp.all(jnp.isfinite(cand)) & (cand_loss < best_loss)
         best, best_loss = jnp.where(take, cand, best), jnp.where(take, cand_loss, best_loss)
     return best
-
-
-class _LRU(OrderedDict):
-    """A dict that keeps only its `maxsize` most recently used entries."""
-
-    def __init__(self, maxsize: int):
-        super().__init__()
-        self.maxsize = maxsize
-
-    def __getitem__(self, key):
-        value = super().__getitem__(key)
-        self.move_to_end(key)
-        return value
-
-    def __setitem__(self, key, value):
-        super().__setitem__(key, value)
-        self.move_to_end(key)
-        while len(self) > self.maxsize:
-            self.popitem(last=False)
 
 
 # A compiled solve holds its executable (a few MB): a long session of varied fits must not keep them all.

@@ -114,12 +114,31 @@ def _bucket(n: int) -> int:
     return -(-n // step) * step
 
 
+class _LRU(OrderedDict):
+    """A dict that keeps only its `maxsize` most recently used entries."""
+
+    def __init__(self, maxsize: int):
+        super().__init__()
+        self.maxsize = maxsize
+
+    def __getitem__(self, key):
+        value = super().__getitem__(key)
+        self.move_to_end(key)
+        return value
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        self.move_to_end(key)
+        while len(self) > self.maxsize:
+            self.popitem(last=False)
+
+
 # The last rasterizations and terms, for the next fit of the same scene objects (a study fits
 # many targets of one scene). Scenes are immutable (equinox modules of JAX arrays), so the same
 # object renders the same fragments; entries are matched by identity and keep their scene alive,
 # hence the small bound, in entries and in bytes.
 _REUSE_BYTES = 16 << 20  # a 512² fit's; larger ones are not kept
-_RASTERIZED: OrderedDict = OrderedDict()  # id(scene) -> (scene, (fragments, covered))
+_RASTERIZED = _LRU(4)  # id(scene) -> (scene, (fragments, covered))
 _TERMS: dict = {}  # "last" -> (scenes, static, local, view_of, terms)
 
 
@@ -129,15 +148,11 @@ def _nbytes(tree) -> int:
 
 def _rasterized(scene):
     """`_rasterize(scene)` (a stored program), or what it gave this scene object before."""
-    hit = _RASTERIZED.get(id(scene))
-    if hit is not None and hit[0] is scene:
-        _RASTERIZED.move_to_end(id(scene))
-        return hit[1]
+    if id(scene) in _RASTERIZED and _RASTERIZED[id(scene)][0] is scene:
+        return _RASTERIZED[id(scene)][1]
     out = exported("rasterize", _rasterize, (scene,))(scene)
     if _nbytes(out) <= _REUSE_BYTES:
         _RASTERIZED[id(scene)] = (scene, out)
-        while len(_RASTERIZED) > 4:
-            _RASTERIZED.popitem(last=False)
     return out
 
 

@@ -81,7 +81,7 @@ def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, sc
 
     plain = fitting.fit(target, scene, model="rgb")
     monkeypatch.setattr(_fit, "_COMPILED", {})  # else this process's compiled solve is reused
-    monkeypatch.setattr(_problem, "_RASTERIZED", type(_problem._RASTERIZED)())  # and its rasterization
+    monkeypatch.setattr(_problem, "_RASTERIZED", _problem._LRU(4))  # and its rasterization
     monkeypatch.setattr(_problem, "_TERMS", {})
     with _programs.program_cache(tmp_path):
         first = fitting.fit(target, scene, model="rgb")  # exports and stores the programs
@@ -91,7 +91,7 @@ def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, sc
     assert "finish" not in stored and first.params["rs_r"] > 0.1 and first.params["h"] > 2
     monkeypatch.setattr(_programs, "_LOADED", {})  # as a fresh process: read them back from disk
     monkeypatch.setattr(_fit, "_COMPILED", {})
-    monkeypatch.setattr(_problem, "_RASTERIZED", type(_problem._RASTERIZED)())  # and nothing reused
+    monkeypatch.setattr(_problem, "_RASTERIZED", _problem._LRU(4))  # and nothing reused
     monkeypatch.setattr(_problem, "_TERMS", {})
     with _programs.program_cache(tmp_path):
         second = fitting.fit(target, scene, model="rgb")
