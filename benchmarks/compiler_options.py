@@ -5,10 +5,13 @@
 For the bundled sphere at 256² (noise-free, Phong shading), the default start grid and the
 solve of a gray and an rgb fit are compiled twice in this process, once with XLA's defaults
 and once with `diffphong.compiler_options()`, and each executable is run `--repeats` times.
-Printed: compile seconds and median run milliseconds of each, and their ratios.
+Printed: compile seconds and median run milliseconds of each, their ratios, and each
+program's fused kernels (`kernels`): on the CPU XLA spends about the same compile time on each
+kernel whatever its size, so the count is what a program's compile time follows (compare the columns).
 """
 
 import argparse
+import re
 import statistics
 import sys
 import time
@@ -27,8 +30,16 @@ def _median_run(compiled, args, repeats: int) -> float:
     return statistics.median(times)
 
 
+def kernels(compiled) -> int:
+    """The fused kernels of a compiled program (its optimised HLO's `fusion` instructions): on the
+    CPU each costs about the same compile time, whatever its size, so their number is what a
+    program's compile time follows."""
+    return len(re.findall(r" fusion\(", compiled.as_text()))
+
+
 def measure(repeats: int = 15) -> list[dict]:
-    """One row per (model, program): `compile_default`, `compile_ours` (s), `run_default`, `run_ours` (s)."""
+    """One row per (model, program): `compile_default`, `compile_ours` (s), `run_default`, `run_ours` (s),
+    `kernels_default`, `kernels_ours`."""
     import jax
     import numpy as np
 
@@ -60,6 +71,7 @@ def measure(repeats: int = 15) -> list[dict]:
                     compiled = lowered.compile(opts) if opts else lowered.compile()
                     row["compile_" + label] = time.perf_counter() - t
                     row["run_" + label] = _median_run(compiled, args, repeats)
+                    row["kernels_" + label] = kernels(compiled)
                 rows.append(row)
     return rows
 
@@ -72,11 +84,13 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"diffphong.compiler_options(): {dp.compiler_options()}; 256², sphere, Phong shading; "
           f"medians of {args.repeats} runs")
-    print(f"{'model':>5} {'program':>10}  {'compile: XLA':>12} {'ours':>6} {'ratio':>6}  {'run: XLA':>9} {'ours':>8} {'ratio':>6}")
+    print(f"{'model':>5} {'program':>10}  {'compile: XLA':>12} {'ours':>6} {'ratio':>6}  {'run: XLA':>9} {'ours':>8} {'ratio':>6}"
+          f"  {'kernels: XLA':>12} {'ours':>5}")
     for r in measure(args.repeats):
         print(f"{r['model']:>5} {r['program']:>10}  {r['compile_default']:11.2f}s {r['compile_ours']:5.2f}s"
               f" {r['compile_default'] / r['compile_ours']:5.2f}x  {1e3 * r['run_default']:7.2f}ms"
-              f" {1e3 * r['run_ours']:6.2f}ms {r['run_default'] / r['run_ours']:5.2f}x")
+              f" {1e3 * r['run_ours']:6.2f}ms {r['run_default'] / r['run_ours']:5.2f}x"
+              f"  {r['kernels_default']:12d} {r['kernels_ours']:5d}")
     return 0
 
 

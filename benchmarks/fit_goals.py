@@ -191,12 +191,14 @@ def report(w: dict, it: dict, many: list[dict], cli: dict, mem: dict, seconds: f
         lines.append(f"| {label} | {c['wall']:.2f} s | {c['wall'] / bare:.1f}x | " + " | ".join(
             f"{c[k]:.2f} s" for k in ("import", "trace", "lower", "compile", "rest")) + " |")
     lines += ["", "## XLA's CPU defaults against diffphong's compiler options (256², sphere, Phong shading)", "",
-              "`benchmarks.compiler_options`: each program compiled both ways in this process; run times are medians.", "",
-              "| model | program | compile, XLA defaults | compile, ours | ratio | run, XLA defaults | run, ours | ratio |",
-              "|---|---|---|---|---|---|---|---|"]
+              "`benchmarks.compiler_options`: each program compiled both ways in this process; run times are medians;"
+              " kernels: the fused kernels of the compiled program (on the CPU each costs about the same compile time).", "",
+              "| model | program | compile, XLA defaults | compile, ours | ratio | run, XLA defaults | run, ours | ratio"
+              " | kernels, XLA defaults | kernels, ours |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r['model']} | {r['program']} | {r['compile_default']:.2f} s | {r['compile_ours']:.2f} s |"
               f" {r['compile_default'] / r['compile_ours']:.2f}x | {ms(r['run_default'])} | {ms(r['run_ours'])} |"
-              f" {r['run_default'] / r['run_ours']:.2f}x |" for r in xla]
+              f" {r['run_default'] / r['run_ours']:.2f}x | {r['kernels_default']} | {r['kernels_ours']} |" for r in xla]
     lines += ["", "## Reproduce", "", "    python -m benchmarks.fit_goals --out docs/fit-goals.md", ""]
     return "\n".join(lines)
 
