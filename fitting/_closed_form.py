@@ -42,7 +42,7 @@ def evaluate(model: Model, terms: Terms, logb: LogBase, target, sqrt_w, theta, r
     n = model.num_linear
     c = model.coefficients(theta[:n])  # rows ra, rd, rs; columns RGB
     if model.has_h:
-        power = jnp.where(logb.positive, jnp.exp(theta[-1] * logb.log), 0)
+        power = logb.power(theta[-1])
         spec = light_sum(terms.coef, power)
         kinds = [terms.ambient, terms.diffuse, spec, light_sum(terms.coef, power * logb.log) * c[2][:, None]]
     else:

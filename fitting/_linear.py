@@ -94,7 +94,7 @@ def _columns(model: Model, terms: Terms, h, logb: LogBase | None = None) -> jax.
     elif logb is None:
         spec = specular_sum(terms, h)
     else:  # the same power as `specular_sum`, from a logarithm taken once for many h
-        spec = light_sum(terms.coef, jnp.where(logb.positive, jnp.exp(h * logb.log), 0))
+        spec = light_sum(terms.coef, logb.power(h))
     return jnp.stack([terms.ambient, terms.diffuse, spec])
 
 

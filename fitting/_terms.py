@@ -54,6 +54,10 @@ class LogBase(eqx.Module):
     log: jax.Array
     positive: jax.Array
 
+    def power(self, h) -> jax.Array:
+        """`B^h` (0 where `B = 0`): `diffphong.lighting.safe_pow` from the logarithm taken once."""
+        return jnp.where(self.positive, jnp.exp(h * self.log), 0)
+
 
 def log_base(terms: Terms) -> LogBase:
     positive = terms.base > 0
