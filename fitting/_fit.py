@@ -156,9 +156,10 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
         x, _ = solve_linear(model, terms, target, weight, h)
         return jnp.concatenate([x, h[None]])
 
+    residual_at = _residual_of(model, cfg, terms, target, weight, scale)
+
     def residual(y, args):
-        r = sqrt_w * (predict(model, terms, theta_of(y)) - target)
-        return _robust(r.reshape(-1), cfg.loss, scale)
+        return residual_at(theta_of(y))
 
     def verbose(**kw):
         step = kw.get("num_steps", ("", 0))[1]
@@ -193,15 +194,20 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
     return _answer(model, cfg, terms, logb, target, weight, scale, theta, _result_code(result), jnp.asarray(steps))
 
 
-def _loss_of(model: Model, cfg: _Config, terms, target, weight, scale):
-    """`theta -> 0.5 sum rho(r)` of the weighted residuals (from the model image)."""
+def _residual_of(model: Model, cfg: _Config, terms, target, weight, scale):
+    """`theta -> ` the (robust) weighted residuals `(3 P,)`, from the model image."""
     sqrt_w = jnp.sqrt(weight)
 
-    def loss_of(theta):
-        r = (sqrt_w * (predict(model, terms, theta) - target)).reshape(-1)
-        return 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
+    def residual(theta):
+        return _robust((sqrt_w * (predict(model, terms, theta) - target)).reshape(-1), cfg.loss, scale)
 
-    return loss_of
+    return residual
+
+
+def _loss_of(model: Model, cfg: _Config, terms, target, weight, scale):
+    """`theta -> 0.5 sum rho(r)` of the weighted residuals (`_residual_of`)."""
+    residual = _residual_of(model, cfg, terms, target, weight, scale)
+    return lambda theta: 0.5 * jnp.sum(residual(theta) ** 2)
 
 
 def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, theta, result, steps) -> Solved:
