@@ -29,6 +29,20 @@ from ._model import Model, softplus, softplus_inverse
 from ._terms import LogBase, Terms
 
 
+def model_image_parts(model: Model, terms: Terms, logb: LogBase, theta):
+    """`(c, power, spec, image)` at physical `theta`: the per-channel coefficients `(3, 3)` (rows
+    ra, rd, rs), `B^h` `(J, P)` (None without h), `S(h)` and the model image `(3, P)` (`S` zeros
+    without h). The exponentials of one pass over the pixels, without the Jacobian's products."""
+    c = model.coefficients(theta[: model.num_linear])
+    if model.has_h:
+        power = logb.power(theta[-1])
+        spec = light_sum(terms.coef, power)
+    else:
+        power, spec = None, jnp.zeros_like(terms.diffuse)
+    image = terms.ambient * c[0][:, None] + terms.diffuse * c[1][:, None] + spec * c[2][:, None]
+    return c, power, spec, image
+
+
 def evaluate(model: Model, terms: Terms, logb: LogBase, target, sqrt_w, theta, robust: Callable | None = None):
     """The residual and its normal equations at physical parameters `theta`, in one pass.
 
@@ -39,16 +53,11 @@ def evaluate(model: Model, terms: Terms, logb: LogBase, target, sqrt_w, theta, r
     (channels first), `J^T J` `(k, k)` and `J^T r` `(k,)` with `J = dr/dtheta`, the model
     image `(3, P)` and `S(h)` `(3, P)` (zeros without h).
     """
-    n = model.num_linear
-    c = model.coefficients(theta[:n])  # rows ra, rd, rs; columns RGB
+    c, power, spec, image = model_image_parts(model, terms, logb, theta)
     if model.has_h:
-        power = logb.power(theta[-1])
-        spec = light_sum(terms.coef, power)
         kinds = [terms.ambient, terms.diffuse, spec, light_sum(terms.coef, power * logb.log) * c[2][:, None]]
     else:
-        spec = jnp.zeros_like(terms.diffuse)
         kinds = [terms.ambient, terms.diffuse]
-    image = terms.ambient * c[0][:, None] + terms.diffuse * c[1][:, None] + spec * c[2][:, None]
     w = sqrt_w.T
     r = w * (image - target.T)
     if robust is not None:
@@ -62,6 +71,7 @@ class _State(eqx.Module):
     residual: jax.Array  # at the current (accepted) y
     gram: jax.Array
     grad: jax.Array
+    aux: Any  # `normal`'s fourth output at the current y
     loss: jax.Array
     damping: jax.Array  # Marquardt's mu: the step solves (G + mu diag G) d = -g
     growth: jax.Array  # Nielsen's nu: mu's factor on the next rejection
@@ -73,7 +83,9 @@ class _State(eqx.Module):
 class ClosedFormLM(optx.AbstractLeastSquaresSolver):
     """Levenberg-Marquardt on normal equations a function gives in closed form.
 
-    `normal(y, args) -> (residual, J^T J, J^T r)` (the residual a pytree, as `fn`'s). Each
+    `normal(y, args) -> (residual, J^T J, J^T r, aux)` (the residual a pytree, as `fn`'s;
+    `aux` any pytree, kept with the others at the accepted point: the final state's
+    `aux` is that of the answer, so the caller reads it without another pass). Each
     step solves `(J^T J + mu D) d = -J^T r` with `D` the diagonal of `J^T J` (Marquardt's
     scaling, floored so a column with no effect gets a tiny damping, not none) by a written-
     out Cholesky, evaluates the trial point once, and accepts it when the loss falls by at
@@ -103,9 +115,9 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
         # No evaluation here: the first step evaluates at y itself (a zero step from an infinite
         # loss, always accepted), so the compiled loop holds one copy of `normal`, not two.
         k = y.shape[0]
-        r = jax.eval_shape(self.normal, y, args)[0]
-        return _State(residual=jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), r), gram=jnp.eye(k, dtype=y.dtype),
-                      grad=jnp.zeros(k, y.dtype), loss=jnp.asarray(jnp.inf, y.dtype),
+        r, _, _, aux = jax.eval_shape(self.normal, y, args)
+        zeros = lambda tree: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)  # noqa: E731
+        return _State(residual=zeros(r), gram=jnp.eye(k, dtype=y.dtype), grad=jnp.zeros(k, y.dtype), aux=zeros(aux), loss=jnp.asarray(jnp.inf, y.dtype),
                       damping=jnp.asarray(self.damping, y.dtype), growth=jnp.asarray(2.0, y.dtype),
                       steps=jnp.array(0), terminate=jnp.array(False), result=optx.RESULTS.successful)
 
@@ -122,7 +134,7 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
         delta = jnp.where(first, 0, _at_most_a_tenth(y, delta))
         finite = jnp.all(jnp.isfinite(delta))
         y_trial = y + jnp.where(finite, delta, 0)
-        r, gram, grad = self.normal(y_trial, args)
+        r, gram, grad, aux = self.normal(y_trial, args)
         loss = _loss(r)
         predicted = -(state.grad @ delta + 0.5 * delta @ state.gram @ delta)
         ratio = (state.loss - loss) / jnp.where(predicted > 0, predicted, jnp.inf)
@@ -154,7 +166,7 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)  # noqa: E731
         new_state = _State(
             residual=keep(r, state.residual), gram=keep(gram, state.gram), grad=keep(grad, state.grad),
-            loss=keep(loss, state.loss), damping=damping, growth=growth, steps=state.steps + 1, terminate=terminate | stuck,
+            aux=keep(aux, state.aux), loss=keep(loss, state.loss), damping=damping, growth=growth, steps=state.steps + 1, terminate=terminate | stuck,
             result=optx.RESULTS.successful,
         )
         return keep(y_trial, y), new_state, None
@@ -187,7 +199,8 @@ def normal_in_y(model: Model, robust: Callable | None = None):
     """`normal(y, args)` for `ClosedFormLM` in the softplus coordinates of `fitting._model`.
 
     `args = (terms, logb, target, sqrt_w, scale)`; `robust(r, scale)` maps the weighted
-    residuals element-wise (`None`: least squares).
+    residuals element-wise (`None`: least squares). Its `aux` is `(J^T J, J^T r)` in the
+    physical parameters (what the fit reports; the solver's own are in `y`).
     """
 
     def normal(y, args):
@@ -197,6 +210,6 @@ def normal_in_y(model: Model, robust: Callable | None = None):
         rho = None if robust is None else (lambda r: robust(r, scale))
         r, gram, grad, _, _ = evaluate(model, terms, logb, target, sqrt_w, theta, rho)
         slope = jax.nn.sigmoid(y)  # d theta / d y
-        return r, gram * jnp.outer(slope, slope), grad * slope
+        return r, gram * jnp.outer(slope, slope), grad * slope, (gram, grad)
 
     return normal

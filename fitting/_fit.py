@@ -138,16 +138,20 @@ def _print_step(step, loss, theta, names):
     print(f"step {int(step):4d}  loss {float(loss):.6e}  {values}", flush=True)
 
 
-def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
-    """One jit-compiled solve."""
+def _solve(terms, target, weight, theta0, consts, *, cfg: _Config) -> Solved:
+    """One jit-compiled solve from the physical start `theta0`; `consts = (loss scale, atol)`."""
     import optimistix as optx
 
     from ._bounds import StopAtBounds
     from ._closed_form import ClosedFormLM, normal_in_y
 
     model = get_model(cfg.model)
+    scale, atol = consts[0], consts[1]
     sqrt_w = jnp.sqrt(weight)
     varpro = cfg.solver == "varpro"
+    y0 = _solver_start(model, theta0)
+    if varpro:
+        y0 = y0[-1:] if model.has_h else jnp.zeros((1,), y0.dtype)
 
     def theta_of(y):
         if not varpro:
@@ -182,6 +186,7 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
     if isinstance(solver, optx.AbstractGaussNewton):
         solver = StopAtBounds(solver, theta_of, model.num_linear, model.has_h, spec_idx, bound_tol, cfg.rtol, atol)
     options = {"jac": "fwd"} if isinstance(solver, optx.AbstractGaussNewton | StopAtBounds) else {}
+    normal = None
     if varpro and not model.has_h:
         y, result, steps = y0, optx.RESULTS.successful, jnp.asarray(0)
     else:
@@ -189,9 +194,20 @@ def _solve(terms, target, weight, y0, scale, atol, *, cfg: _Config) -> Solved:
         sol = optx.least_squares(lambda y, _: residual(y, None), solver, y0, args, options=options,
                                  max_steps=cfg.max_steps, throw=False)
         y, result, steps = sol.value, sol.result, sol.stats["num_steps"]
+        if cfg.solver == "lm" and cfg.loss == "l2":
+            normal = sol.state.aux  # J^T J, J^T r at the answer: the solver's last accepted pass
 
     theta = theta_of(y)
-    return _answer(model, cfg, terms, logb, target, weight, scale, theta, _result_code(result), jnp.asarray(steps))
+    return _answer(model, cfg, terms, logb, target, weight, scale, theta, _result_code(result), jnp.asarray(steps),
+                   normal)
+
+
+def _solver_start(model: Model, theta) -> jax.Array:
+    """The solver coordinates of a start `theta`, moved off the bounds first: softplus is flat
+    there (a coefficient at 0, h at 1), and a solver started on them barely moves."""
+    n = model.num_linear
+    floor = 1e-6 * jnp.maximum(jnp.max(theta[:n]), 1e-12)
+    return from_physical(model, jnp.concatenate([jnp.maximum(theta[:n], floor), jnp.maximum(theta[n:], 1.05)]))
 
 
 def _residual_of(model: Model, cfg: _Config, terms, target, weight, scale):
@@ -210,11 +226,22 @@ def _loss_of(model: Model, cfg: _Config, terms, target, weight, scale):
     return lambda theta: 0.5 * jnp.sum(residual(theta) ** 2)
 
 
-def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, theta, result, steps) -> Solved:
-    """The `Solved` at `theta`: everything the diagnostics read, from one closed-form pass there."""
-    from ._closed_form import evaluate
+def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, theta, result, steps,
+            normal=None) -> Solved:
+    """The `Solved` at `theta`: everything the diagnostics read, from one closed-form pass there.
 
-    r, jtj, grad, image, spec = evaluate(model, terms, logb, target, jnp.sqrt(weight), theta)
+    `normal`: the `(J^T J, J^T r)` of the least-squares residuals at `theta`, where the solve
+    has them (its last accepted pass): then the pass computes the image alone, without the
+    Jacobian's products.
+    """
+    from ._closed_form import evaluate, model_image_parts
+
+    sqrt_w = jnp.sqrt(weight)
+    if normal is None:
+        r, jtj, grad, image, spec = evaluate(model, terms, logb, target, sqrt_w, theta)
+    else:
+        (jtj, grad), (_, _, spec, image) = normal, model_image_parts(model, terms, logb, theta)
+        r = sqrt_w.T * (image - target.T)
     loss = 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
     if model.has_h:
         counted = weight.T > 0  # terms are channels-first, (3, P)
@@ -242,7 +269,7 @@ def _held(theta, model: Model):
     return jnp.concatenate([theta[:n] == 0, theta[n:] == 1])
 
 
-def _finished(terms, target, weight, scale, theta, result, steps, *, cfg: _Config) -> Solved:
+def _finished(terms, target, weight, consts, theta, result, steps, *, cfg: _Config) -> Solved:
     """The second program of a solve whose answer `theta` lies next to a bound (`_near_bound`):
     the exact NNLS answers there (`_finish_at_bounds`), `_polish` of the other parameters if
     one of those put a parameter on its bound, and the answer (`result`, `steps`: the solve's,
@@ -255,6 +282,7 @@ def _finished(terms, target, weight, scale, theta, result, steps, *, cfg: _Confi
     from ._closed_form import evaluate
 
     model = get_model(cfg.model)
+    scale = consts[0]
     logb = log_base(terms)
     loss_of = _loss_of(model, cfg, terms, target, weight, scale)
     h = theta[-1] if model.has_h else jnp.ones((), theta.dtype)
@@ -566,7 +594,7 @@ def fit_problem(
         atol = 100 * float(jnp.finfo(dtype).eps) * problem.weighted_peak
     if init is None:
         h = None if start_h is None or not mdl.has_h else jax.device_put(np.asarray(start_h, dtype))
-        theta0 = np.asarray(_start(mdl.name, problem, h))
+        theta0 = _start(mdl.name, problem, h)  # left on the device: the solve reads it there
     else:
         theta0 = _check_init(init, mdl)
         theta0[: mdl.num_linear] /= problem.scale  # the solve sees target / scale
@@ -579,27 +607,23 @@ def fit_problem(
         loss_scale = max(0.01 * float(np.percentile(counted, 99)), 1e-12)
     else:
         loss_scale = loss_scale / problem.scale
-    rng = np.random.default_rng(seed)
-    thetas = [theta0] + [_random_start(mdl, theta0, rng) for _ in range(starts - 1)]
+    thetas = [theta0]
+    if starts > 1:
+        rng, theta0 = np.random.default_rng(seed), np.asarray(theta0)
+        thetas = [theta0] + [_random_start(mdl, theta0, rng) for _ in range(starts - 1)]
     cfg = _Config(mdl.name, solver, loss, float(rtol), max_steps, bool(verbose))
+    consts = np.asarray([loss_scale, atol], dtype)
     compile_seconds, run_seconds, outs = 0.0, 0.0, []
     for theta in thetas:
-        # Start off the bounds: softplus is flat there (a coefficient at 0, h at 1), and a
-        # solver started on them barely moves.
-        floor = 1e-6 * max(float(np.max(theta[: mdl.num_linear])), 1e-12)
-        theta = np.concatenate([np.maximum(theta[: mdl.num_linear], floor), np.maximum(theta[mdl.num_linear :], 1.05)])
-        # One program, not a dozen eager ops (each is a compilation in a fresh process).
-        y0 = np.asarray(exported("start", partial(_solver_coordinates, mdl.name), (theta,), static=mdl)(theta))
-        if solver == "varpro":
-            y0 = y0[-1:] if mdl.has_h else np.zeros((1,), dtype)
-        args = (terms, target, weight, *jax.device_put([np.asarray(x, dtype) for x in (y0, loss_scale, atol)]))
+        args = (terms, target, weight, theta if isinstance(theta, jax.Array) else np.asarray(theta, dtype), consts)
         compiled, seconds = _compiled(cfg, args)
         compile_seconds += seconds
+        jax.block_until_ready(theta)  # the start's own time is not the solve's
         t1 = time.perf_counter()
         out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args)))
         run_seconds += time.perf_counter() - t1
         if any(_near_bound(out.theta, mdl, _bound_tol(dtype))):  # next to a bound: try it (`_finished`)
-            finish_args = (terms, target, weight, args[4], *jax.device_put([out.theta, out.result, out.steps]))
+            finish_args = (terms, target, weight, consts, out.theta, out.result, out.steps)
             compiled, seconds = _compiled(cfg, finish_args, "finish")
             compile_seconds += seconds
             t1 = time.perf_counter()
@@ -649,8 +673,3 @@ def _grid_start(model_name, terms, target, weight, rows=None):
 def _linear_start(model_name, terms, target, weight, h):
     x, _ = solve_linear(get_model(model_name), terms, target, weight, h)
     return jnp.concatenate([x, h[None]])
-
-
-@jit(static_argnums=0)
-def _solver_coordinates(model_name, theta):
-    return from_physical(get_model(model_name), theta)

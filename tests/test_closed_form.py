@@ -67,7 +67,7 @@ def test_robust_normal_equations_in_solver_coordinates_match_jacfwd(loss):
     y = jnp.log(jnp.expm1(theta.at[-1].add(-1.0)))  # softplus^-1 of theta (h - 1 for h)
     jac = jax.jacfwd(residual)(y)
     rho = lambda r, s: _robust(r, loss, s)  # noqa: E731
-    r, gram, grad = normal_in_y(model, rho)(y, (terms, log_base(terms), target, sqrt_w, scale))
+    r, gram, grad, _ = normal_in_y(model, rho)(y, (terms, log_base(terms), target, sqrt_w, scale))
     np.testing.assert_allclose(r.reshape(-1), residual(y), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(gram, jac.T @ jac, rtol=1e-11, atol=1e-13 * np.max(np.abs(jac.T @ jac)))
     np.testing.assert_allclose(grad, jac.T @ residual(y), rtol=1e-11, atol=1e-13 * np.max(np.abs(grad)))

@@ -86,7 +86,7 @@ def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, sc
     with _programs.program_cache(tmp_path):
         first = fitting.fit(target, scene, model="rgb")  # exports and stores the programs
     stored = sorted(p.name.split("-")[0] for p in (tmp_path / "diffphong-programs").glob("*.bin"))
-    assert {"grid_start", "solve", "terms", "start", "rasterize"} <= set(stored)
+    assert {"grid_start", "solve", "terms", "rasterize"} <= set(stored)
     # Every parameter is far from its bound: the second program (the finish there) is not needed.
     assert "finish" not in stored and first.params["rs_r"] > 0.1 and first.params["h"] > 2
     monkeypatch.setattr(_programs, "_LOADED", {})  # as a fresh process: read them back from disk
@@ -199,7 +199,7 @@ def test_a_fresh_process_runs_the_stored_programs_the_zbuffer_one_too(fit_args, 
         runs.append(json.loads(out.read_text()))
         stored = sorted((tmp_path / "cache" / "diffphong-programs").iterdir())
         stamps.append({p.name: p.stat().st_mtime_ns for p in stored})
-    assert {"rasterize", "terms", "grid_start", "start", "solve"} <= {name.split("-")[0] for name in stamps[0]}
+    assert {"rasterize", "terms", "grid_start", "solve"} <= {name.split("-")[0] for name in stamps[0]}
     assert not [name for name in stamps[0] if name.endswith(".unexportable")]
     assert stamps[1] == stamps[0]  # read back, not exported again
     assert runs[0]["success"] and runs[1]["params"] == runs[0]["params"]
@@ -280,6 +280,39 @@ def test_host_row_helpers_match_numpy():
     for size in (1, 2, 7, 10, 1001, 1000):
         a = rng.normal(size=size)
         assert _median(a) == np.median(a)
+
+
+@pytest.mark.parametrize("model_name, loss", [("gray", "l2"), ("rgb", "l2"), ("diffuse", "l2"), ("gray", "huber")])
+def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(model_name, loss):
+    """The solve reads J^T J and J^T r at its answer from the LM state's last accepted pass (least
+    squares): equal to a closed-form pass there to 1e-12, and so is the rest of the `Solved`.
+    A robust loss's state holds the robust residuals' equations: it makes the full pass."""
+    import jax.numpy as jnp
+
+    from fitting import _fit
+    from fitting._model import get_model
+    from fitting._problem import build_problem
+    from fitting._terms import log_base
+
+    with jax.enable_x64(True):
+        scene = case_scene(CASE, load_case_mesh(CASE))
+        truth = dict(ra=0.2, rd=[0.6, 0.5, 0.4], rs=[0.5, 0.4, 0.6], h=20.0)
+        rng = np.random.default_rng(5)
+        target = np.asarray(dp.render(scene, dp.Material(**truth))) + rng.normal(0, 0.01, (24, 24, 3))
+        problem = build_problem(target, scene, shading="phong", specular="phong", interpolation="perspective",
+                                two_sided=False, mask=None, weights=None)
+        model = get_model(model_name)
+        cfg = _fit._Config(model_name, "lm", loss, 1e-10, 256, False)
+        theta0 = _fit._start(model_name, problem)
+        consts = np.asarray([0.02, 100 * np.finfo(np.float64).eps * problem.weighted_peak])
+        args = (problem.terms, problem.target, problem.weight, theta0, consts)
+        out = jax.jit(lambda *a: _fit._solve(*a, cfg=cfg))(*args)
+        ref = jax.jit(lambda t, x: _fit._answer(model, cfg, t, log_base(t), problem.target, problem.weight, jnp.asarray(0.02),
+                                                x, out.result, out.steps))(problem.terms, out.theta)
+    assert int(out.steps) > 1
+    for name in ("jtj", "grad", "rss", "loss", "peak", "fitted"):
+        a, b = np.asarray(getattr(out, name)), np.asarray(getattr(ref, name))
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.max(np.abs(b)), err_msg=name)
 
 
 def test_start_sample_takes_strided_rows_and_the_first_counted_highlights():
