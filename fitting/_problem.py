@@ -263,8 +263,12 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     target, weight = _padded(values, rows, dtype), _padded(wcat, rows, dtype)
     sample = start_sample(np.asarray(bright), weight)
     if sample is not None:
-        sample = (np.take(target, sample[0], axis=0), np.take(weight, sample[0], axis=0) * sample[1][:, None], sample[0])
-    target, weight, sample = jax.device_put((target, weight, sample))  # one transfer
+        at, used = sample
+        rows_s = _aligned(at.shape, at.dtype)
+        rows_s[...] = at
+        sample = (np.take(target, at, axis=0, out=_aligned(at.shape + (3,), dtype)),
+                  np.multiply(np.take(weight, at, axis=0), used[:, None], out=_aligned(at.shape + (3,), dtype)), rows_s)
+    target, weight, sample = jax.device_put((target, weight, sample))  # one transfer, of aligned (shared) buffers
     return Problem(
         views=tuple(views),
         terms=stacked,
@@ -279,10 +283,29 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
 
 
 def _padded(a: np.ndarray, rows: int, dtype) -> np.ndarray:
-    """`a` `(n, 3)` in `dtype` with zero rows appended up to `rows` (`np.pad` costs 10x this)."""
-    out = np.zeros((rows,) + a.shape[1:], dtype)
+    """`a` `(n, 3)` in `dtype` with zero rows appended up to `rows` (`np.pad` costs 10x this), `_aligned`."""
+    out = _aligned((rows,) + a.shape[1:], dtype)
     out[: a.shape[0]] = a
+    out[a.shape[0] :] = 0
     return out
+
+
+ALIGNMENT = 64
+
+
+def _aligned(shape: tuple, dtype) -> np.ndarray:
+    """An uninitialised C-contiguous host array whose data starts on a 64-byte boundary.
+
+    On the CPU, `jax.device_put` shares such a buffer instead of copying it (measured here:
+    0.17 ms against 1.2-2.2 ms for the 2 MB of a 256^2 problem's target and weight); an
+    array numpy allocated itself is only 16-byte aligned and is copied. The caller must not
+    write to it once it is on the device.
+    """
+    dtype = np.dtype(dtype)
+    size = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    raw = np.empty(size + ALIGNMENT, np.uint8)
+    start = (-raw.ctypes.data) % ALIGNMENT
+    return raw[start : start + size].view(dtype).reshape(shape)
 
 
 def put_rows(out: np.ndarray, pixels: np.ndarray, rows: np.ndarray) -> None:

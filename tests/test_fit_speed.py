@@ -282,6 +282,21 @@ def test_host_row_helpers_match_numpy():
         assert _median(a) == np.median(a)
 
 
+def test_host_buffers_for_the_device_are_aligned_and_padded_with_zeros():
+    """`_aligned` starts every buffer on a 64-byte boundary (what lets the CPU device share it
+    instead of copying); `_padded` is the rows followed by zero rows, as `np.pad` writes it."""
+    from fitting._problem import ALIGNMENT, _aligned, _padded
+
+    rng = np.random.default_rng(1)
+    for shape, dtype in (((5120,), np.int32), ((7, 3), np.float32), ((1, 3), np.float64), ((40960, 3), np.float64)):
+        assert _aligned(shape, dtype).ctypes.data % ALIGNMENT == 0 and _aligned(shape, dtype).shape == shape
+    for n, rows, dtype in ((5, 8, np.float64), (17, 32, np.float32), (8, 8, np.float64)):
+        a = rng.normal(size=(n, 3))
+        out = _padded(a, rows, dtype)
+        np.testing.assert_array_equal(out, np.pad(a, ((0, rows - n), (0, 0))).astype(dtype))
+        assert out.dtype == dtype and out.ctypes.data % ALIGNMENT == 0
+
+
 @pytest.mark.parametrize("model_name, loss", [("gray", "l2"), ("rgb", "l2"), ("diffuse", "l2"), ("gray", "huber")])
 def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(model_name, loss):
     """The solve reads J^T J and J^T r at its answer from the LM state's last accepted pass (least
