@@ -1,5 +1,7 @@
 """Point lights, the Phong material, and the scene that ties a mesh, camera and lights together."""
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -141,7 +143,19 @@ def _host_material(ra, rd, rs, h) -> tuple:
                             else f"h must be a number, got dtype {hv.dtype}")
     out.append(hv.reshape(()))
     _check_values(*out)
-    return tuple(jax.device_put(out))
+    return _to_device(*out)
+
+
+@functools.cache
+def _identity():
+    return jax.jit(lambda *xs: xs)
+
+
+def _to_device(*arrays) -> tuple:
+    """Small host arrays on the default device, through a jitted identity: its C++ dispatch costs
+    a tenth of `jax.device_put`'s Python path for a few scalars (0.03 against 0.25 ms here),
+    which a fit pays for its answer's `Material`."""
+    return tuple(_identity()(*arrays))
 
 
 def _check_values(ra, rd, rs, h) -> None:
