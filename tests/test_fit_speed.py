@@ -406,31 +406,45 @@ def test_refined_start_is_nearer_the_optimum_than_the_grid_point():
         assert fine.params[name] == pytest.approx(value, rel=1e-12)
 
 
-def _reference_goodness(residuals, peak):
-    """The verdict's statistics written out: each 3x3 window summed offset by offset, no crop."""
-    sigma_r, num, count, squares = [], 0.0, 0, 0.0
+def _reference_goodness(residuals, peak, robust=False):
+    """The verdict's statistics written out: each 3x3 window summed offset by offset, no crop;
+    `robust`: the structure without the residuals beyond 5 sigma, counted as outliers."""
+    mask = np.outer([1, -2, 1], [1, -2, 1])
+    views, sigma_r, squares, count = [], [], 0.0, 0
+
+    def windows(a, i, j):
+        h, w = a.shape[0] - 2, a.shape[1] - 2
+        return a[1 + i : 1 + i + h, 1 + j : 1 + j + w]
+
+    def sums(a, weights=np.ones((3, 3))):
+        pad = np.pad(a, ((1, 1), (1, 1), (0, 0)))
+        return sum(weights[i + 1, j + 1] * windows(pad, i, j) for i in (-1, 0, 1) for j in (-1, 0, 1))
+
     for e in residuals:
         ok = np.isfinite(e)
         x = np.where(ok, e / peak, 0.0)
-        h, w = x.shape[:2]
-        pad_x, pad_ok = np.pad(x, ((1, 1), (1, 1), (0, 0))), np.pad(ok, ((1, 1), (1, 1), (0, 0)))
-        window = lambda a, i, j: a[1 + i : 1 + i + h, 1 + j : 1 + j + w]  # noqa: E731
-        n = sum(window(pad_ok, i, j).astype(int) for i in (-1, 0, 1) for j in (-1, 0, 1))
-        s = sum(window(pad_x, i, j) for i in (-1, 0, 1) for j in (-1, 0, 1))
-        mask = np.outer([1, -2, 1], [1, -2, 1])
-        response = sum(mask[i + 1, j + 1] * window(pad_x, i, j) for i in (-1, 0, 1) for j in (-1, 0, 1))
-        sigma_r.append(response[n == 9])
-        num += float(np.sum((s * s / np.maximum(n, 1))[ok]))
-        count += int(ok.sum())
+        sigma_r.append(sums(x, mask)[sums(ok.astype(int)) == 9])
         squares += float(np.sum(x[ok] ** 2))
+        count += int(ok.sum())
+        views.append((x, ok))
     sigma = 1.4826 * np.median(np.abs(np.concatenate(sigma_r))) / 6
-    return dict(noise_sigma=sigma * peak, structure=num / count / sigma**2, noise_ratio=np.sqrt(squares / count) / sigma)
+    num, kept_count, dropped = 0.0, 0, 0
+    for x, ok in views:
+        far = ok & (np.abs(x) > 5 * sigma) if robust else np.zeros_like(ok)
+        kept = ok & ~far
+        s, n = sums(np.where(far, 0, x)), sums(kept.astype(int))
+        num += float(np.sum((s * s / np.maximum(n, 1))[kept]))
+        kept_count += int(kept.sum())
+        dropped += int(far.sum())
+    return dict(noise_sigma=sigma * peak, structure=num / kept_count / sigma**2, noise_ratio=np.sqrt(squares / count) / sigma,
+                outliers=dropped)
 
 
 def test_diagnostics_on_the_kept_pixel_layout_match_the_statistics_written_out():
     """A fit's verdict reads crop boxes and 3x3 counts kept per pixel layout (`fitting._result._layout`):
     the same statistics as the formulas written out on the residual images, for a NaN channel, a
-    mask, and a mask after a fit of other pixels (the kept layout must not be reused)."""
+    mask, a mask after a fit of other pixels (the kept layout must not be reused) and two views;
+    with a robust loss, outliers beyond 5 sigma left out."""
     from benchmarks.fit import Problem
 
     from fitting import _result
@@ -444,11 +458,16 @@ def test_diagnostics_on_the_kept_pixel_layout_match_the_statistics_written_out()
         holed[10:20, 30:50, 1] = np.nan
         mask = np.ones(noisy.shape[:2])
         mask[20:30] = 0
-        for target, m in ((noisy, None), (holed, None), (noisy, mask), (noisy, None), (noisy, mask)):
-            problem = build_problem(target, p.scene, shading="phong", specular="phong", interpolation="perspective",
+        cases = [(noisy, None), (holed, None), (noisy, mask), (noisy, None), (noisy, mask), ([noisy, holed], [mask, np.ones(noisy.shape[:2])])]
+        for (target, m), robust in [(c, False) for c in cases] + [(cases[1], True), (cases[-1], True)]:
+            scenes = [p.scene] * len(target) if isinstance(target, list) else p.scene
+            problem = build_problem(target, scenes, shading="phong", specular="phong", interpolation="perspective",
                                     two_sided=False, mask=m, weights=None)
             fitted = 0.98 * np.concatenate([np.take(v.target.reshape(-1, 3), v.pixels, axis=0) for v in problem.views])
-            got = _result._goodness(fitted, problem, eps=1e-15, robust=False)
-            want = _reference_goodness(_result._residual_images(fitted, problem.views), problem.peak)
+            fitted[::97] += 0.3 * problem.peak  # outliers, for the robust rule
+            got = _result._goodness(fitted, problem, eps=1e-15, robust=robust)
+            want = _reference_goodness(_result._residual_images(fitted, problem.views), problem.peak, robust)
+            assert not robust or want["outliers"] > 10
+            assert got["outliers"] == (want["outliers"] if robust else 0)
             for name, value in want.items():
                 assert got[name] == pytest.approx(value, rel=1e-12), name
