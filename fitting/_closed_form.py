@@ -97,7 +97,9 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
     also when the undamped Gauss-Newton step from the current point is that small in `y`
     (stationary), when the loss that step could gain is below 16 ulps of the loss (with
     noise, the gradient's own rounding keeps the step above the tolerance), or when mu passes
-    1e16 (no step lowers the loss). All of these report success: `fitting._result.diagnose`
+    1e16 (no step lowers the loss). A stationary point is known before its step's trial, which
+    is then not evaluated (the last step costs no pass over the pixels). All of these report
+    success: `fitting._result.diagnose`
     then checks the answer is a minimum (KKT). With `physical` given (`y -> theta`),
     `fitting._bounds`' rule stops it once the parameters settle at a bound (rs = 0, h = 1).
     """
@@ -134,13 +136,6 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
         delta = jnp.where(first, 0, _at_most_a_tenth(y, delta))
         finite = jnp.all(jnp.isfinite(delta))
         y_trial = y + jnp.where(finite, delta, 0)
-        r, gram, grad, aux = self.normal(y_trial, args)
-        loss = _loss(r)
-        predicted = -(state.grad @ delta + 0.5 * delta @ state.gram @ delta)
-        ratio = (state.loss - loss) / jnp.where(predicted > 0, predicted, jnp.inf)
-        accept = first | (finite & jnp.isfinite(loss) & (loss < state.loss) & (ratio > 1e-4))
-        y_small = self.norm(jnp.abs(y_trial - y) / self._scaled(y)) < 1
-        f_small = self.norm(jax.tree.map(lambda a, b: jnp.abs(a - b) / self._scaled(b), r, state.residual)) < 1
         # Stationary: the undamped step from y is within the tolerance (also where the loss is at its
         # rounding floor and no step can lower it).
         # Or the most the undamped step could gain is below the loss's own rounding: a gradient at
@@ -148,6 +143,16 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
         gain = -0.5 * (state.grad @ newton)
         flat = gain <= 16 * jnp.finfo(y.dtype).eps * state.loss
         stationary = ~first & ((self.norm(jnp.abs(newton) / self._scaled(y)) < 1) | flat)
+        # A stationary y is the answer: no trial is evaluated (its pass over the pixels is skipped:
+        # the trial is y itself, rejected) and the loop stops.
+        r, gram, grad, aux = jax.lax.cond(stationary, lambda: (state.residual, state.gram, state.grad, state.aux),
+                                          lambda: self.normal(y_trial, args))
+        loss = _loss(r)
+        predicted = -(state.grad @ delta + 0.5 * delta @ state.gram @ delta)
+        ratio = (state.loss - loss) / jnp.where(predicted > 0, predicted, jnp.inf)
+        accept = first | (~stationary & finite & jnp.isfinite(loss) & (loss < state.loss) & (ratio > 1e-4))
+        y_small = self.norm(jnp.abs(y_trial - y) / self._scaled(y)) < 1
+        f_small = self.norm(jax.tree.map(lambda a, b: jnp.abs(a - b) / self._scaled(b), r, state.residual)) < 1
         # The optimistix rule, for steps not shrunk by heavy damping (that makes any step small).
         terminate = (~first & accept & y_small & f_small & (state.damping <= 1)) | stationary
         if self.physical is not None:
