@@ -281,15 +281,16 @@ def solve_linear(model: Model, terms: Terms, target, weight, h, allowed=None, lo
     return nnls(*normal_equations(model, terms, target, weight, h, logb), allowed, channel_blocks(model))
 
 
-GRID_ROWS = 4096
+GRID_ROWS = 2048
 BRIGHT = 0.95  # a specular base at least this: a highlight row, which the start sample always scores
 
 
 def start_sample(bright: np.ndarray, weight: np.ndarray, rows: int = GRID_ROWS):
     """The rows the start grid scores, for problems of more than `2 rows` rows (host arrays).
 
-    Every k-th row (about `rows` of them) and the first `rows / 4` highlight rows (`bright`
-    `(P,)`: specular base >= `BRIGHT`, which decide h) that count (`weight` `(P, 3)`). The start
+    Every k-th row (about `rows` of them) and at most `rows / 4` highlight rows (`bright`
+    `(P,)`: specular base >= `BRIGHT`, which decide h) that count (`weight` `(P, 3)`), evenly
+    spaced among them. The start
     only has to land in the optimum's basin; the solve then uses every pixel.
     **Returns:** `(rows, used)`: row indices (int32) and whether each counts (the highlight
     slots past the last bright row repeat row 0 and do not), or `None` for small problems.
@@ -301,7 +302,9 @@ def start_sample(bright: np.ndarray, weight: np.ndarray, rows: int = GRID_ROWS):
     extra = rows // 4
     highlight = np.flatnonzero(bright)
     counts = np.take(weight, highlight, axis=0) > 0
-    highlight = highlight[counts[:, 0] | counts[:, 1] | counts[:, 2]][:extra]  # numpy reduces a short axis slowly
+    highlight = highlight[counts[:, 0] | counts[:, 1] | counts[:, 2]]  # numpy reduces a short axis slowly
+    if highlight.size > extra:  # evenly spaced over the highlight (its first rows are its top)
+        highlight = highlight[np.arange(extra) * highlight.size // extra]
     pixels = np.zeros(strided.size + extra, np.int32)
     pixels[: strided.size], pixels[strided.size : strided.size + highlight.size] = strided, highlight
     used = np.arange(pixels.size) < strided.size + highlight.size

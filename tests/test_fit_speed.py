@@ -330,10 +330,11 @@ def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(mode
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.max(np.abs(b)), err_msg=name)
 
 
-def test_start_sample_takes_strided_rows_and_the_first_counted_highlights():
+def test_start_sample_takes_strided_rows_and_evenly_spaced_counted_highlights():
     """`fitting._linear.start_sample` against the rule written out: every `P // rows`-th row,
-    then the first `rows / 4` bright rows with a counted value (a row with no weight is left
-    out), the unused highlight slots not counting; small problems are not sampled."""
+    then `rows / 4` of the bright rows with a counted value (a row with no weight is left out),
+    evenly spaced among them, or all of them with the unused slots not counting; small
+    problems are not sampled."""
     from fitting._linear import start_sample
 
     rows, p = 64, 1000
@@ -344,7 +345,8 @@ def test_start_sample_takes_strided_rows_and_the_first_counted_highlights():
     weight[300] = (0, 0.5, 0)  # one counted value is enough
     pixels, used = start_sample(bright, weight, rows)
     strided = list(range(0, p, p // rows))
-    highlight = [5, 300, 301, 302, 303, 640, 641, 642, 643, 700, 701, 702, 703, 704, 705, 706]  # the first 16
+    counted = [5, 300, 301, 302, 303, 640, 641, 642, 643, 700, 701, 702, 703, 704, 705, 706, 900, 901, 902]
+    highlight = [counted[i] for i in (0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 13, 14, 15, 16, 17)]  # i * 19 // 16
     assert pixels.tolist() == strided + highlight and used.all()
     bright[:] = False
     bright[[10, 20]] = True
