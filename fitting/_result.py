@@ -201,7 +201,8 @@ def _goodness(fitted, problem, *, eps: float, robust: bool) -> dict:
     values, layout = [], _layout(problem.views)
     for v, (local, near), r in zip(problem.views, layout, _view_residuals(fitted, problem.views)):
         x = np.zeros(near.counted.shape)
-        put_rows(x.reshape(-1, 3), local, np.where(v.weight > 0, r / problem.peak, 0))
+        r /= problem.peak
+        put_rows(x.reshape(-1, 3), local, r if near.num_counted == r.size else np.where(v.weight > 0, r, 0))
         values.append(x)
     return verdict(values, [near for _, near in layout], peak=problem.peak, eps=eps, robust=robust)
 

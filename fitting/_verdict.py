@@ -79,19 +79,21 @@ class Neighbourhoods:
     layout, so a fit's diagnostics keep it for the next fit of the same pixels.
 
     **Attributes:** `counted` (bool); `counts` (their 3x3 sums, `_box`); `full` (flat indices of
-    the values whose whole 3x3 neighbourhood counts); `inverse` (`1 / counts` where counted, else 0).
+    the values whose whole 3x3 neighbourhood counts); `inverse` (`1 / counts` where counted, else 0);
+    `num_counted`.
     """
 
     counted: np.ndarray
     counts: np.ndarray
     full: np.ndarray
     inverse: np.ndarray
+    num_counted: int
 
     @classmethod
     def of(cls, counted: np.ndarray) -> "Neighbourhoods":
         counts = _box(counted.astype(np.float32))  # counts up to 9: exact
         inverse = np.where(counted, 1.0 / np.maximum(counts, 1).astype(np.float64), 0.0)
-        return cls(counted, counts, np.flatnonzero(counts == 9), inverse)
+        return cls(counted, counts, np.flatnonzero(counts == 9), inverse, int(counted.sum()))
 
     @property
     def nbytes(self) -> int:
@@ -127,7 +129,7 @@ def structure(values: list[np.ndarray], near: list[Neighbourhoods], sigma: float
             x, nb = np.where(far, 0.0, x), Neighbourhoods.of(nb.counted & ~far)
         s = _box(x)
         num += float(np.vdot(s * s, nb.inverse))
-        count += int(nb.counted.sum())
+        count += nb.num_counted
     return (num / count / sigma**2 if count else float("nan")), dropped
 
 
@@ -150,7 +152,7 @@ def verdict(values: list[np.ndarray], near: list[Neighbourhoods], *, peak: float
                     explained=None)
     sigma = max(sigma, floor)
     squares = sum(float(np.vdot(x, x)) for x in values)
-    m = sum(int(nb.counted.sum()) for nb in near)
+    m = sum(nb.num_counted for nb in near)
     rmse = float(np.sqrt(squares / m)) if m else float("nan")
     stat, dropped = structure(values, near, sigma, OUTLIER if robust else None)
     return dict(noise_sigma=sigma * peak, noise_ratio=rmse / sigma, structure=stat, outliers=dropped,
