@@ -119,8 +119,9 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
         k = y.shape[0]
         r, _, _, aux = jax.eval_shape(self.normal, y, args)
         zeros = lambda tree: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)  # noqa: E731
-        return _State(residual=zeros(r), gram=jnp.eye(k, dtype=y.dtype), grad=jnp.zeros(k, y.dtype), aux=zeros(aux), loss=jnp.asarray(jnp.inf, y.dtype),
-                      damping=jnp.asarray(self.damping, y.dtype), growth=jnp.asarray(2.0, y.dtype),
+        return _State(residual=zeros(r), gram=jnp.eye(k, dtype=y.dtype), grad=jnp.zeros(k, y.dtype), aux=zeros(aux),
+                      loss=jnp.asarray(jnp.inf, y.dtype), damping=jnp.asarray(self.damping, y.dtype),
+                      growth=jnp.asarray(2.0, y.dtype),
                       steps=jnp.array(0), terminate=jnp.array(False), result=optx.RESULTS.successful)
 
     def _scaled(self, value):
@@ -171,7 +172,8 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)  # noqa: E731
         new_state = _State(
             residual=keep(r, state.residual), gram=keep(gram, state.gram), grad=keep(grad, state.grad),
-            aux=keep(aux, state.aux), loss=keep(loss, state.loss), damping=damping, growth=growth, steps=state.steps + 1, terminate=terminate | stuck,
+            aux=keep(aux, state.aux), loss=keep(loss, state.loss), damping=damping, growth=growth,
+            steps=state.steps + 1, terminate=terminate | stuck,
             result=optx.RESULTS.successful,
         )
         return keep(y_trial, y), new_state, None

@@ -322,8 +322,8 @@ def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(mode
         consts = np.asarray([0.02, 100 * np.finfo(np.float64).eps * problem.weighted_peak])
         args = (problem.terms, problem.target, problem.weight, theta0, consts)
         out = jax.jit(lambda *a: _fit._solve(*a, cfg=cfg))(*args)
-        ref = jax.jit(lambda t, x: _fit._answer(model, cfg, t, log_base(t), problem.target, problem.weight, jnp.asarray(0.02),
-                                                x, out.result, out.steps))(problem.terms, out.theta)
+        ref = jax.jit(lambda t, x: _fit._answer(model, cfg, t, log_base(t), problem.target, problem.weight,
+                                                jnp.asarray(0.02), x, out.result, out.steps))(problem.terms, out.theta)
     assert int(out.steps) > 1
     for name in ("jtj", "grad", "rss", "loss", "peak", "fitted"):
         a, b = np.asarray(getattr(out, name)), np.asarray(getattr(ref, name))
@@ -438,8 +438,8 @@ def _reference_goodness(residuals, peak, robust=False):
         num += float(np.sum((s * s / np.maximum(n, 1))[kept]))
         kept_count += int(kept.sum())
         dropped += int(far.sum())
-    return dict(noise_sigma=sigma * peak, structure=num / kept_count / sigma**2, noise_ratio=np.sqrt(squares / count) / sigma,
-                outliers=dropped)
+    return dict(noise_sigma=sigma * peak, structure=num / kept_count / sigma**2,
+                noise_ratio=np.sqrt(squares / count) / sigma, outliers=dropped)
 
 
 def test_diagnostics_on_the_kept_pixel_layout_match_the_statistics_written_out():
@@ -460,7 +460,8 @@ def test_diagnostics_on_the_kept_pixel_layout_match_the_statistics_written_out()
         holed[10:20, 30:50, 1] = np.nan
         mask = np.ones(noisy.shape[:2])
         mask[20:30] = 0
-        cases = [(noisy, None), (holed, None), (noisy, mask), (noisy, None), (noisy, mask), ([noisy, holed], [mask, np.ones(noisy.shape[:2])])]
+        two = ([noisy, holed], [mask, np.ones(noisy.shape[:2])])
+        cases = [(noisy, None), (holed, None), (noisy, mask), (noisy, None), (noisy, mask), two]
         for (target, m), robust in [(c, False) for c in cases] + [(cases[1], True), (cases[-1], True)]:
             scenes = [p.scene] * len(target) if isinstance(target, list) else p.scene
             problem = build_problem(target, scenes, shading="phong", specular="phong", interpolation="perspective",
