@@ -205,7 +205,7 @@ def test_float32_target_fitted_in_float64_is_explained():
     assert target.dtype == np.float32
     r = fitting.fit(target, scene, model="gray")
     assert r.success and r.explained, r.message
-    assert max(relative_errors(r.params, truth).values()) < 2e-5  # measured 5.2e-6
+    assert max(relative_errors(r.params, truth).values()) < 2e-5  # measured 2.9e-6 (5.2e-6 before the last step was skipped at a stationary point)
     assert not fitting.fit(target.astype(np.float64), scene, model="gray").explained
 
 
