@@ -264,10 +264,9 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     sample = start_sample(np.asarray(bright), weight)
     if sample is not None:
         at, used = sample
-        rows_s = _aligned(at.shape, at.dtype)
-        rows_s[...] = at
         sample = (np.take(target, at, axis=0, out=_aligned(at.shape + (3,), dtype)),
-                  np.multiply(np.take(weight, at, axis=0), used[:, None], out=_aligned(at.shape + (3,), dtype)), rows_s)
+                  np.multiply(np.take(weight, at, axis=0), used[:, None], out=_aligned(at.shape + (3,), dtype)),
+                  _padded(at, at.size, at.dtype))  # an aligned copy: no rows to append
     target, weight, sample = jax.device_put((target, weight, sample))  # one transfer, of aligned (shared) buffers
     return Problem(
         views=tuple(views),
@@ -283,7 +282,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
 
 
 def _padded(a: np.ndarray, rows: int, dtype) -> np.ndarray:
-    """`a` `(n, 3)` in `dtype` with zero rows appended up to `rows` (`np.pad` costs 10x this), `_aligned`."""
+    """`a` `(n, ...)` in `dtype` with zero rows appended up to `rows` (`np.pad` costs 10x this), `_aligned`."""
     out = _aligned((rows,) + a.shape[1:], dtype)
     out[: a.shape[0]] = a
     out[a.shape[0] :] = 0
