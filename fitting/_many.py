@@ -8,7 +8,7 @@ shares only that per-scene work and runs the fits' programs one after another: o
 measured fastest (benchmarks/fit_many_throughput.py: vmap runs every problem's LM loop until the
 slowest converges, and optimistix's branches become selects that compute both sides);
 `batch="threads"` runs two `fit` calls at a time in threads, so that one fit's host work (its
-problem and diagnostics, in NumPy) overlaps another's compiled programs (1.4x the throughput of
+problem and diagnostics, in NumPy) overlaps another's compiled programs (1.1-1.4x the throughput of
 serial here, on 2 cores); `None` runs plain `fit` calls. Each problem keeps its own convergence, result and failure, and its results are
 those of `fit` on it alone (to rounding: tests/test_many.py). With an executor, the
 fits are spread over its workers; any `concurrent.futures.Executor` works, e.g.
