@@ -282,6 +282,7 @@ def solve_linear(model: Model, terms: Terms, target, weight, h, allowed=None, lo
 
 
 GRID_ROWS = 2048
+FINE = 0.125  # the second refinement's spacing, in grid steps
 BRIGHT = 0.95  # a specular base at least this: a highlight row, which the start sample always scores
 
 
@@ -341,6 +342,14 @@ def grid_start(model: Model, terms: Terms, target, weight, grid: np.ndarray, row
     xs, rss = jax.vmap(lambda h: solve_linear(model, terms, target, weight, h, logb=logb))(hs)
     best = jnp.argmin(rss)
     h = _refined(hs, rss)
-    x, refined_rss = solve_linear(model, terms, target, weight, h, logb=logb)
-    keep = refined_rss <= rss[best]
-    return jnp.where(keep, jnp.concatenate([x, h[None]]), jnp.concatenate([xs[best], hs[best][None]]))
+    # The parabola through grid points a step apart leaves h ~1% off; a second parabola
+    # through points FINE of a step apart around it leaves ~1e-4 (noise-free), which saves
+    # the solve a step.
+    fine = h * jnp.exp(jnp.asarray([-1.0, 0.0, 1.0], h.dtype) * FINE * jnp.log(hs[1] / hs[0]))
+    xf, rf = jax.vmap(lambda a: solve_linear(model, terms, target, weight, a, logb=logb))(fine)
+    h2 = _refined(fine, rf)
+    x2, rss2 = solve_linear(model, terms, target, weight, h2, logb=logb)
+    cand_x = jnp.concatenate([xs[best][None], xf, x2[None]])
+    cand_h = jnp.concatenate([hs[best][None], fine, h2[None]])
+    i = jnp.argmin(jnp.stack([rss[best], *rf, rss2]))
+    return jnp.concatenate([cand_x[i], cand_h[i][None]])

@@ -381,8 +381,10 @@ def test_refined_h_is_the_vertex_of_the_parabola_in_log_h():
 
 def test_refined_start_is_nearer_the_optimum_than_the_grid_point():
     """The default start on a noise-free sphere (h = 35, between grid points 31.6 and 42.2)
-    refines h to within 1% of the truth, and the fit from it needs fewer steps than from the
-    best grid point's NNLS solution (measured: h 34.68; 5 steps against 6)."""
+    refines h, by a parabola through the grid's points and a second through points an eighth of
+    a grid step apart, to within 0.03% of the truth, and the fit from it needs fewer steps than
+    from the best grid point's NNLS solution (measured: h 34.9944; 4 steps against 6). Both
+    reach the optimum to the solver's tolerance (rtol 1e-10)."""
     from benchmarks.fit import Problem
 
     from fitting._fit import H_GRID, _start
@@ -395,7 +397,7 @@ def test_refined_start_is_nearer_the_optimum_than_the_grid_point():
         problem = build_problem(p.target, p.scene, shading="phong", specular="phong", interpolation="perspective",
                                 two_sided=False, mask=None, weights=None)
         theta = np.asarray(_start("gray", problem))
-        assert abs(theta[-1] - 35.0) < 0.35, theta
+        assert abs(theta[-1] - 35.0) < 0.01, theta
         model = get_model("gray")
         grid = [solve_linear(model, problem.terms, problem.target, problem.weight, np.float64(h)) for h in H_GRID]
         best = int(np.argmin([float(r) for _, r in grid]))
@@ -405,7 +407,7 @@ def test_refined_start_is_nearer_the_optimum_than_the_grid_point():
         from_grid = fitting.fit(p.target, p.scene, shading="phong", model="gray", init=model.material(coarse))
     assert fine.success and from_grid.success and fine.num_steps < from_grid.num_steps
     for name, value in from_grid.params.items():
-        assert fine.params[name] == pytest.approx(value, rel=1e-12)
+        assert fine.params[name] == pytest.approx(value, rel=1e-10)
 
 
 def _reference_goodness(residuals, peak, robust=False):
