@@ -46,8 +46,9 @@ def model_image_parts(model: Model, terms: Terms, logb: LogBase, theta):
 def evaluate(model: Model, terms: Terms, logb: LogBase, target, sqrt_w, theta, robust: Callable | None = None):
     """The residual and its normal equations at physical parameters `theta`, in one pass.
 
-    **Arguments:** `target`, `sqrt_w`: `(P, 3)`; `robust`: an element-wise map of the
-    weighted residuals (the robust loss, `None` for least squares).
+    **Arguments:** `target`, `sqrt_w`: `(P, 3)`; `sqrt_w=None`: every row counts with weight 1
+    or is zero padding (terms and target zero: a zero residual), so no weight is applied;
+    `robust`: an element-wise map of the weighted residuals (the robust loss, `None` for least squares).
 
     **Returns:** `(r, gram, grad, image, spec)`: the (robust) weighted residuals `(3, P)`
     (channels first), `J^T J` `(k, k)` and `J^T r` `(k,)` with `J = dr/dtheta`, the model
@@ -58,12 +59,13 @@ def evaluate(model: Model, terms: Terms, logb: LogBase, target, sqrt_w, theta, r
         kinds = [terms.ambient, terms.diffuse, spec, light_sum(terms.coef, power * logb.log) * c[2][:, None]]
     else:
         kinds = [terms.ambient, terms.diffuse]
-    w = sqrt_w.T
-    r = w * (image - target.T)
+    w = None if sqrt_w is None else sqrt_w.T
+    r = image - target.T if w is None else w * (image - target.T)
     if robust is not None:
         r, slope = jax.jvp(robust, (r,), (jnp.ones_like(r),))  # element-wise: the diagonal of its derivative
-        w = w * slope
-    gram, grad = assemble(model, *products([x * w for x in kinds], r))  # the Jacobian's per-channel columns
+        w = slope if w is None else w * slope
+    cols = kinds if w is None else [x * w for x in kinds]  # the Jacobian's per-channel columns
+    gram, grad = assemble(model, *products(cols, r))
     return r, gram, grad, image, spec
 
 
@@ -205,9 +207,10 @@ def _loss(r) -> jax.Array:
 def normal_in_y(model: Model, robust: Callable | None = None):
     """`normal(y, args)` for `ClosedFormLM` in the softplus coordinates of `fitting._model`.
 
-    `args = (terms, logb, target, sqrt_w, scale)`; `robust(r, scale)` maps the weighted
-    residuals element-wise (`None`: least squares). Its `aux` is `(J^T J, J^T r)` in the
-    physical parameters (what the fit reports; the solver's own are in `y`).
+    `args = (terms, logb, target, sqrt_w, scale)` (`sqrt_w=None`: unit weights, as `evaluate`);
+    `robust(r, scale)` maps the weighted residuals element-wise (`None`: least squares). Its
+    `aux` is `(J^T J, J^T r, peak S)` in the physical parameters (what the fit reports; the
+    solver's own are in `y`), with the largest `S(h)` of a counted value (0 without h).
     """
 
     def normal(y, args):
@@ -215,8 +218,10 @@ def normal_in_y(model: Model, robust: Callable | None = None):
         theta = softplus(y)
         theta = theta.at[-1].add(1.0) if model.has_h else theta
         rho = None if robust is None else (lambda r: robust(r, scale))
-        r, gram, grad, _, _ = evaluate(model, terms, logb, target, sqrt_w, theta, rho)
+        r, gram, grad, _, spec = evaluate(model, terms, logb, target, sqrt_w, theta, rho)
+        # Padding rows have zero terms, so S there is 0 <= every counted S.
+        peak = jnp.max(spec if sqrt_w is None else jnp.where(sqrt_w.T > 0, spec, 0))
         slope = jax.nn.sigmoid(y)  # d theta / d y
-        return r, gram * jnp.outer(slope, slope), grad * slope, (gram, grad)
+        return r, gram * jnp.outer(slope, slope), grad * slope, (gram, grad, peak)
 
     return normal

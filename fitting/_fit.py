@@ -33,6 +33,7 @@ class _Config:
     rtol: float
     max_steps: int
     verbose: bool
+    unit_weight: bool = False  # `Problem.unit_weight`: the closed-form passes apply no weights
 
 
 def _robust(r, loss: str, scale):
@@ -190,12 +191,13 @@ def _solve(terms, target, weight, theta0, consts, *, cfg: _Config) -> Solved:
     if varpro and not model.has_h:
         y, result, steps = y0, optx.RESULTS.successful, jnp.asarray(0)
     else:
-        args = (terms, logb, target, sqrt_w, scale)
+        args = (terms, logb, target, None if cfg.unit_weight else sqrt_w, scale)
         sol = optx.least_squares(lambda y, _: residual(y, None), solver, y0, args, options=options,
                                  max_steps=cfg.max_steps, throw=False)
         y, result, steps = sol.value, sol.result, sol.stats["num_steps"]
         if cfg.solver == "lm" and cfg.loss == "l2":
-            normal = sol.state.aux  # J^T J, J^T r at the answer: the solver's last accepted pass
+            # J^T J, J^T r, peak S and the residual at the answer: the solver's last accepted pass
+            normal = (sol.state.aux, sol.state.residual)
 
     theta = theta_of(y)
     return _answer(model, cfg, terms, logb, target, weight, scale, theta, _result_code(result), jnp.asarray(steps),
@@ -230,22 +232,22 @@ def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, thet
             normal=None) -> Solved:
     """The `Solved` at `theta`: everything the diagnostics read, from one closed-form pass there.
 
-    `normal`: the `(J^T J, J^T r)` of the least-squares residuals at `theta`, where the solve
-    has them (its last accepted pass): then the pass computes the image alone, without the
-    Jacobian's products.
+    `normal`: `((J^T J, J^T r, peak S), r)` of the least-squares residuals at `theta`, where
+    the solve has them (its last accepted pass, `normal_in_y`): then no pass is made with unit
+    weights (the image is `r + target`), and one for the image alone otherwise.
     """
     from ._closed_form import evaluate, model_image_parts
 
-    sqrt_w = jnp.sqrt(weight)
+    counted = weight.T > 0  # terms are channels-first, (3, P)
     if normal is None:
-        r, jtj, grad, image, spec = evaluate(model, terms, logb, target, sqrt_w, theta)
+        r, jtj, grad, image, spec = evaluate(model, terms, logb, target, jnp.sqrt(weight), theta)
+        spec_peak = jnp.max(jnp.where(counted, spec, 0))
     else:
-        (jtj, grad), (_, _, spec, image) = normal, model_image_parts(model, terms, logb, theta)
-        r = sqrt_w.T * (image - target.T)
+        (jtj, grad, spec_peak), r = normal
+        image = r + target.T if cfg.unit_weight else model_image_parts(model, terms, logb, theta)[3]
     loss = 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
     if model.has_h:
-        counted = weight.T > 0  # terms are channels-first, (3, P)
-        peak = jnp.max(jnp.where(counted, spec, 0)) / jnp.maximum(jnp.max(jnp.where(counted, terms.diffuse, 0)), 1e-300)
+        peak = spec_peak / jnp.maximum(jnp.max(jnp.where(counted, terms.diffuse, 0)), 1e-300)
     else:
         peak = jnp.zeros((), theta.dtype)
     return Solved(theta=theta, result=result, steps=steps, jtj=jtj, grad=grad, rss=jnp.sum(r * r), loss=loss, peak=peak,
@@ -611,7 +613,7 @@ def fit_problem(
     if starts > 1:
         rng, theta0 = np.random.default_rng(seed), np.asarray(theta0)
         thetas = [theta0] + [_random_start(mdl, theta0, rng) for _ in range(starts - 1)]
-    cfg = _Config(mdl.name, solver, loss, float(rtol), max_steps, bool(verbose))
+    cfg = _Config(mdl.name, solver, loss, float(rtol), max_steps, bool(verbose), problem.unit_weight)
     consts = np.asarray([loss_scale, atol], dtype)
     compile_seconds, run_seconds, outs = 0.0, 0.0, []
     for theta in thetas:

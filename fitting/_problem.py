@@ -48,6 +48,9 @@ class Problem:
     peak: float  # the largest counted target value, in the targets' units
     weighted_peak: float  # the largest `sqrt(weight) |target|`, in the solve's units (target / scale)
     sample: tuple | None = None  # the start grid's target, weight and rows (`_linear.start_sample`)
+    # Every value of every counted pixel counts, with weight 1 (no mask, weights or non-finite
+    # values): `weight` is 1 on the counted rows and 0 on the padding, where terms and target are 0.
+    unit_weight: bool = False
 
     @property
     def rows(self) -> int:
@@ -278,6 +281,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
         peak=peak,
         weighted_peak=peak / scale if simple else float(np.max(np.sqrt(wcat) * np.abs(values))),
         sample=sample,
+        unit_weight=simple,
     )
 
 

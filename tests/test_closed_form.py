@@ -24,8 +24,8 @@ def _reference_image(model, terms, theta):
     return image
 
 
-def _problem(model_name, shading):
-    case = Case("sphere.obj", shading, "phong", "rgb", "two-coloured", size=24)
+def _problem(model_name, shading, size=24):
+    case = Case("sphere.obj", shading, "phong", "rgb", "two-coloured", size=size)
     scene, truth, target = case_problem(case)
     problem = build_problem(np.asarray(target), scene, shading=shading, specular="phong", interpolation="perspective",
                             two_sided=False, mask=None, weights=None)
@@ -52,6 +52,22 @@ def test_normal_equations_match_jacfwd_of_the_model_image(model_name, shading):
     scale = np.max(np.abs(jac.T @ jac))
     np.testing.assert_allclose(gram, jac.T @ jac, rtol=1e-12, atol=1e-13 * scale)
     np.testing.assert_allclose(grad, jac.T @ r_ref, rtol=1e-12, atol=1e-13 * np.max(np.abs(jac.T @ r_ref)))
+
+
+@pytest.mark.parametrize("loss", [None, "huber"])
+@pytest.mark.parametrize("model_name", ["gray", "rgb"])
+def test_the_unweighted_pass_of_a_unit_weight_problem_matches_the_weighted_one(model_name, loss):
+    """`sqrt_w=None` (a problem whose counted values all have weight 1, `Problem.unit_weight`)
+    gives what the pass with the problem's own weights (1 on the counted rows, 0 on the
+    padding) gives: the padding's zero terms and target leave a zero residual there."""
+    model, problem, theta = _problem(model_name, "phong", size=25)
+    assert problem.unit_weight and problem.rows > problem.num_residuals // 3  # padding rows present
+    terms, target, logb = problem.terms, problem.target, log_base(problem.terms)
+    robust = None if loss is None else (lambda r: _robust(r, loss, 0.02))
+    weighted = evaluate(model, terms, logb, target, jnp.sqrt(problem.weight), theta, robust)
+    unweighted = evaluate(model, terms, logb, target, None, theta, robust)
+    for name, a, b in zip(("r", "gram", "grad", "image", "spec"), unweighted, weighted):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15 * np.max(np.abs(b)), err_msg=name)
 
 
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])

@@ -297,11 +297,17 @@ def test_host_buffers_for_the_device_are_aligned_and_padded_with_zeros():
         assert out.dtype == dtype and out.ctypes.data % ALIGNMENT == 0
 
 
-@pytest.mark.parametrize("model_name, loss", [("gray", "l2"), ("rgb", "l2"), ("diffuse", "l2"), ("gray", "huber")])
-def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(model_name, loss):
-    """The solve reads J^T J and J^T r at its answer from the LM state's last accepted pass (least
-    squares): equal to a closed-form pass there to 1e-12, and so is the rest of the `Solved`.
-    A robust loss's state holds the robust residuals' equations: it makes the full pass."""
+@pytest.mark.parametrize("model_name, loss, masked", [("gray", "l2", False), ("rgb", "l2", False),
+                                                      ("diffuse", "l2", False), ("gray", "huber", False),
+                                                      ("gray", "l2", True), ("rgb", "l2", True)])
+def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(model_name, loss, masked):
+    """The solve reads J^T J, J^T r, the peak specular term and the residual at its answer from
+    the LM state's last accepted pass (least squares): equal to a closed-form pass there to
+    1e-12, and so is the rest of the `Solved`, whose image is the residual plus the target
+    with unit weights (no mask: the pass applies no weights either) and a pass for the image
+    alone with a per-channel mask (values of a counted pixel that do not count: the image
+    there is the model's). A robust loss's state holds the robust residuals' equations: it
+    makes the full pass."""
     import jax.numpy as jnp
 
     from fitting import _fit
@@ -314,10 +320,12 @@ def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(mode
         truth = dict(ra=0.2, rd=[0.6, 0.5, 0.4], rs=[0.5, 0.4, 0.6], h=20.0)
         rng = np.random.default_rng(5)
         target = np.asarray(dp.render(scene, dp.Material(**truth))) + rng.normal(0, 0.01, (24, 24, 3))
+        mask = (rng.uniform(size=(24, 24, 3)) > 0.2) if masked else None
         problem = build_problem(target, scene, shading="phong", specular="phong", interpolation="perspective",
-                                two_sided=False, mask=None, weights=None)
+                                two_sided=False, mask=mask, weights=None)
+        assert problem.unit_weight == (not masked)
         model = get_model(model_name)
-        cfg = _fit._Config(model_name, "lm", loss, 1e-10, 256, False)
+        cfg = _fit._Config(model_name, "lm", loss, 1e-10, 256, False, problem.unit_weight)
         theta0 = _fit._start(model_name, problem)
         consts = np.asarray([0.02, 100 * np.finfo(np.float64).eps * problem.weighted_peak])
         args = (problem.terms, problem.target, problem.weight, theta0, consts)
@@ -325,9 +333,13 @@ def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(mode
         ref = jax.jit(lambda t, x: _fit._answer(model, cfg, t, log_base(t), problem.target, problem.weight,
                                                 jnp.asarray(0.02), x, out.result, out.steps))(problem.terms, out.theta)
     assert int(out.steps) > 1
+    # J^T r at an optimum is a sum that cancels to its rounding: it is compared against the size
+    # of its summands, |J| |r| (~50 ulps of it), not its own.
+    summands = np.sqrt(np.max(np.diag(np.asarray(ref.jtj))) * float(ref.rss))
     for name in ("jtj", "grad", "rss", "loss", "peak", "fitted"):
         a, b = np.asarray(getattr(out, name)), np.asarray(getattr(ref, name))
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.max(np.abs(b)), err_msg=name)
+        atol = 1e-14 * summands if name == "grad" else 1e-12 * np.max(np.abs(b))
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=atol, err_msg=name)
 
 
 def test_start_sample_takes_strided_rows_and_evenly_spaced_counted_highlights():
