@@ -590,8 +590,8 @@ def fit_problem(
     # bright pixels stops before a faint highlight has pinned down rs and h.
     terms, target, weight = problem.terms, problem.target, problem.weight
     if not isinstance(solver, str):  # used as given: its own tolerances (the bound rule reads them too)
-        rtol, atol = float(getattr(solver, "rtol", 0.0)), float(getattr(solver, "atol", 0.0))
-    rtol = (1e-10 if dtype == jnp.float64 else 1e-6) if rtol is None else rtol
+        atol = float(getattr(solver, "atol", 0.0))
+    rtol = solve_rtol(solver, rtol, dtype)
     if atol is None:
         atol = 100 * float(jnp.finfo(dtype).eps) * problem.weighted_peak
     if init is None:
@@ -645,6 +645,14 @@ def fit_problem(
     if throw and not result.success:
         raise FitError(f"fit failed: {result.message}")
     return result
+
+
+def solve_rtol(solver, rtol, dtype) -> float:
+    """The relative tolerance a solve stops at: a solver instance's own, else `rtol`, else
+    1e-10 (float64) or 1e-6 (float32)."""
+    if not isinstance(solver, str):
+        return float(getattr(solver, "rtol", 0.0))
+    return (1e-10 if dtype == jnp.float64 else 1e-6) if rtol is None else float(rtol)
 
 
 def _start(model_name: str, problem: Problem, h=None):

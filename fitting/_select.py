@@ -9,9 +9,10 @@ fitted to the same pixels and scored by
 
 with the root-mean-square residual floored at the rounding level the verdict uses
 (`fitting._verdict.ROUNDING` ulps of the peak, in the coarser of the solve's and the
-target's own precision): below it, residuals differ by rounding alone,
-and on a noise-free target every model at least as rich as the truth fits to that floor, so
-it is a tie and the fewest parameters win.
+target's own precision, or the solver's `rtol` of it if larger): below it, residuals differ
+by rounding, or by where within its tolerance a solve stopped, alone, and on a noise-free
+target every model at least as rich as the truth fits to that floor, so it is a tie and the
+fewest parameters win.
 
 **The rule:** among the candidates whose fit succeeded, take those within 2 of the smallest
 BIC (a difference below 2 is "not worth more than a bare mention") and choose the one with the
@@ -38,7 +39,7 @@ from dataclasses import replace
 import numpy as np
 
 from ._batch import sharing
-from ._fit import fit_problem
+from ._fit import fit_problem, solve_rtol
 from ._model import get_model
 from ._problem import build_problem
 from ._result import H_DIVERGED
@@ -76,7 +77,9 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
         for sh in shadings:
             for sp in speculars:
                 problem = build_problem(targets, scenes, shading=sh, specular=sp, **geometry)
-                floor = ROUNDING * problem.precision * problem.peak  # the verdict's rounding floor
+                # The verdict's rounding floor (fitting._result.diagnose's `eps`).
+                rtol = solve_rtol(options["solver"], options["rtol"], problem.target.dtype)
+                floor = ROUNDING * max(problem.precision, rtol) * problem.peak
                 below = None  # the rung below's h: its neighbour starts there (no start grid)
                 for name in models:
                     if name == "diffuse" and sp != speculars[0]:
