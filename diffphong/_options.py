@@ -1,5 +1,8 @@
 """`RenderOptions`: how fragments are shaded, as one checked, static value."""
 
+import dataclasses
+import functools
+
 import equinox as eqx
 
 from ._constants import INTERPOLATIONS as INTERPOLATIONS, SHADINGS as SHADINGS, SPECULARS as SPECULARS
@@ -40,14 +43,42 @@ class RenderOptions(eqx.Module):
 
     def as_dict(self) -> dict:
         """The four options as keyword arguments (`render(scene, material, **options.as_dict())`)."""
-        return {name: getattr(self, name) for name in FIELDS}
+        return as_dict(self)
 
     def replace(self, **changes) -> "RenderOptions":
         """A copy with some options changed (`None` values are ignored), validated again."""
-        return RenderOptions(**{**self.as_dict(), **{k: v for k, v in changes.items() if v is not None}})
+        return replaced(self, **changes)
 
 
 FIELDS = ("shading", "specular", "interpolation", "two_sided")
+
+
+# `RenderOptions.as_dict` and `.replace` as functions: equinox binds a Module's method anew on
+# every attribute access (~0.05 ms each here), which a fit pays for its options.
+def as_dict(options: RenderOptions) -> dict:
+    return {name: getattr(options, name) for name in FIELDS}
+
+
+def replaced(options: RenderOptions, **changes) -> RenderOptions:
+    return options_of(**{**as_dict(options), **{k: v for k, v in changes.items() if v is not None}})
+
+
+@functools.lru_cache(maxsize=64)
+def _cached(*values) -> RenderOptions:
+    return RenderOptions(*values)
+
+
+def options_of(**fields) -> RenderOptions:
+    """`RenderOptions(**fields)`, one shared instance per distinct value: building and checking an
+    equinox Module costs ~0.1 ms, which a fit would pay several times a call (it is immutable)."""
+    values = tuple(fields.get(f.name, f.default) for f in dataclasses.fields(RenderOptions))
+    try:
+        hash(values)
+    except TypeError:  # an unhashable value: the constructor's own check names it
+        return RenderOptions(**fields)
+    if set(fields) - set(FIELDS):  # an unknown keyword: the constructor's own error
+        return RenderOptions(**fields)
+    return _cached(*values)
 
 
 def resolve_options(options: RenderOptions | str | None = None, **keywords) -> RenderOptions:
@@ -64,7 +95,7 @@ def resolve_options(options: RenderOptions | str | None = None, **keywords) -> R
             raise OptionError(f"shading={given['shading']!r} conflicts with the positional shading {options!r}")
         options = None
     if options is None:
-        return RenderOptions(**given)
+        return options_of(**given)
     if not isinstance(options, RenderOptions):
         raise OptionError(f"options must be a diffphong.RenderOptions, got {type(options).__name__}")
     for name, value in given.items():

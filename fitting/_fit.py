@@ -12,6 +12,7 @@ import numpy as np
 
 import diffphong as dp
 from diffphong import compiler_options, exported, jit
+from diffphong._options import as_dict, options_of, replaced
 
 from . import _batch
 from ._linear import channel_blocks, grid_start, nnls, normal_equations, solve_linear, spd_solve
@@ -533,7 +534,7 @@ def _render_options(options, **keywords) -> tuple:
     auto = {k: v for k, v in keywords.items() if k in ("shading", "specular") and v == "auto"}
     given = {k: v for k, v in keywords.items() if v is not None and k not in auto}
     if options is None:
-        options = dp.RenderOptions()
+        options = options_of()
     elif not isinstance(options, dp.RenderOptions):
         raise dp.OptionError(f"options must be a diffphong.RenderOptions, got {type(options).__name__}")
     else:
@@ -541,7 +542,7 @@ def _render_options(options, **keywords) -> tuple:
             if getattr(options, name) != value:
                 raise dp.OptionError(f"{name}={value!r} conflicts with options.{name}={getattr(options, name)!r};"
                                      " give one or the other")
-    resolved = {**options.replace(**given).as_dict(), **auto}  # replace() validates two_sided too
+    resolved = {**as_dict(replaced(options, **given)), **auto}  # replaced() validates two_sided too
     return resolved["shading"], resolved["specular"], resolved["interpolation"], resolved["two_sided"]
 
 

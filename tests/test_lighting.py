@@ -9,6 +9,7 @@ from helpers import phong_reference
 from jax.test_util import check_grads
 
 import diffphong as dp
+from diffphong._options import options_of
 from diffphong import _lighting as lighting
 
 DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "meshes"
@@ -99,6 +100,25 @@ def test_render_options_defaults_and_validation():
     ]:
         with pytest.raises(dp.OptionError, match=valid):
             dp.RenderOptions(**kwargs)
+        with pytest.raises(dp.OptionError, match=valid):  # the cached constructor and replace() check too
+            options_of(**kwargs)
+        with pytest.raises(dp.OptionError, match=valid):
+            o.replace(**kwargs)
+    with pytest.raises(dp.OptionError, match="False, True"):  # unhashable: not cached, still checked
+        options_of(two_sided=[True])
+
+
+def test_cached_options_are_the_constructors_values_one_instance_each():
+    """`options_of` (what the fitter builds its options with) equals `RenderOptions(**fields)`
+    and returns one instance per distinct value; `replace` goes through it."""
+    for fields in [{}, dict(shading="flat"), dict(specular="blinn", two_sided=True),
+                   dict(shading="gouraud", specular="phong", interpolation="screen", two_sided=False)]:
+        a = options_of(**fields)
+        assert a == dp.RenderOptions(**fields) and a.as_dict() == dp.RenderOptions(**fields).as_dict()
+        assert options_of(**fields) is a
+    o = dp.RenderOptions("flat", "blinn", "screen", True)
+    assert o.replace(shading="phong", specular=None) == dp.RenderOptions("phong", "blinn", "screen", True)
+    assert o.replace() == o
 
 
 def test_render_takes_options_or_keywords_but_not_both_disagreeing():
