@@ -358,4 +358,5 @@ def _terms_at(fragments, scenes, local, view_of, options: dp.RenderOptions, dtyp
         t = shading_terms(frags, scene, jnp.where(mine, local, local[jnp.argmax(mine)]), options)
         out = t if out is None else select_rows(mine, t, out)
     out = jax.tree.map(lambda x: jnp.where(view_of >= 0, x, 0).astype(dtype), out)
+    out = Terms(out.ambient, out.diffuse, out.coef, out.base)  # the log of the padded base, in dtype
     return out, jnp.max(out.base, axis=0) >= BRIGHT

@@ -23,17 +23,34 @@ import diffphong as dp
 from diffphong.lighting import diffuse_sum, face_geometry, front_facing, pixel_samples, point_geometry, vertex_geometry
 
 
+# ln B where B = 0: exp(h LOG_ZERO) is exactly 0 for every h >= 1 (in float32 too), and so is
+# its product with LOG_ZERO (the h derivative), with no mask.
+LOG_ZERO = -1.0e4
+
+
+def _log_of(base):
+    positive = base > 0
+    return jnp.where(positive, jnp.log(jnp.where(positive, base, 1)), jnp.asarray(LOG_ZERO, base.dtype))
+
+
 class Terms(eqx.Module):
     """Material-independent terms for `P` pixels and `J` specular terms, pixels along the last axis.
 
     **Attributes:** `ambient` `(3, P)` = A, `diffuse` `(3, P)` = D, `coef` `(J, 3, P)` = C,
-    `base` `(J, P)` = B (all zero on padding columns).
+    `base` `(J, P)` = B (all zero on padding columns), and `log` `(J, P)` = ln B (`LOG_ZERO` where
+    B = 0), computed from `base` unless given: a fit's terms are computed once per scene, its
+    solves take a power `B^h` per pass from this logarithm.
     """
 
     ambient: Float[Array, "3 P"]
     diffuse: Float[Array, "3 P"]
     coef: Float[Array, "J 3 P"]
     base: Float[Array, "J P"]
+    log: Float[Array, "J P"]
+
+    def __init__(self, ambient, diffuse, coef, base, log=None):
+        self.ambient, self.diffuse, self.coef, self.base = ambient, diffuse, coef, base
+        self.log = _log_of(base) if log is None else log
 
     @property
     def rows(self) -> int:
@@ -42,26 +59,26 @@ class Terms(eqx.Module):
 
     def take(self, pixels) -> "Terms":
         """The terms at the given pixel indices (along the last axis)."""
-        return Terms(*(x[..., pixels] for x in (self.ambient, self.diffuse, self.coef, self.base)))
+        return Terms(*(x[..., pixels] for x in (self.ambient, self.diffuse, self.coef, self.base, self.log)))
 
     def astype(self, dtype) -> "Terms":
+        """The terms in `dtype`, `log` taken again from the cast `base`."""
         return Terms(*(x.astype(dtype) for x in (self.ambient, self.diffuse, self.coef, self.base)))
 
 
 class LogBase(eqx.Module):
-    """`L = ln B` where `B > 0` (else 0) and the mask `B > 0`: `(J, P)`, computed once per solve."""
+    """`L = ln B` `(J, P)` (`LOG_ZERO` where `B = 0`), for the powers `B^h` of many h."""
 
     log: jax.Array
-    positive: jax.Array
 
     def power(self, h) -> jax.Array:
-        """`B^h` (0 where `B = 0`): `diffphong.lighting.safe_pow` from the logarithm taken once."""
-        return jnp.where(self.positive, jnp.exp(h * self.log), 0)
+        """`B^h` for `h >= 1` (0 where `B = 0`): `diffphong.lighting.safe_pow` from the logarithm taken once."""
+        return jnp.exp(h * self.log)
 
 
 def log_base(terms: Terms) -> LogBase:
-    positive = terms.base > 0
-    return LogBase(jnp.log(jnp.where(positive, terms.base, 1)), positive)
+    """The terms' logarithm (`Terms.log`, computed with them: no work here)."""
+    return LogBase(terms.log)
 
 
 def _terms(n_dot_l, base, coef, ambient) -> Terms:
@@ -109,5 +126,5 @@ def select_rows(which, a: Terms, b: Terms) -> Terms:
     def pad(x):
         return jnp.pad(x, [(0, j - x.shape[0])] + [(0, 0)] * (x.ndim - 1))
 
-    a, b = (Terms(t.ambient, t.diffuse, pad(t.coef), pad(t.base)) for t in (a, b))
+    a, b = (Terms(t.ambient, t.diffuse, pad(t.coef), pad(t.base)) for t in (a, b))  # log from the padded base
     return jax.tree.map(lambda x, y: jnp.where(which, x, y), a, b)

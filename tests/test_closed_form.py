@@ -142,3 +142,26 @@ def test_diffuse_rss_from_the_normal_equations_matches_the_pixel_nnls(model_name
             zeros += int(np.sum(np.asarray(x)[np.asarray(diffuse_only)] == 0))
             assert got == pytest.approx(float(expected), rel=1e-12)  # measured: 1.6e-13
     assert zeros > 0  # the bounds were active somewhere
+
+
+def test_terms_carry_the_log_of_their_base_and_its_powers_are_safe_pow():
+    """`Terms.log` (computed with the terms, once per scene) is ln B where B > 0 and
+    `LOG_ZERO` elsewhere, padding rows included; its powers are `safe_pow(B, h)` (0 at B = 0,
+    with a zero h derivative there: no NaN from 0 * LOG_ZERO) for the h a fit uses."""
+    from diffphong._lighting import safe_pow
+    from fitting._terms import LOG_ZERO
+
+    _, problem, _ = _problem("gray", "phong", size=25)
+    terms = problem.terms
+    base, log = np.asarray(terms.base), np.asarray(terms.log)
+    assert problem.rows > problem.num_residuals // 3 and np.all(base[:, problem.num_residuals // 3:] == 0)
+    assert np.any(base == 0) and np.any(base > 0)
+    np.testing.assert_array_equal(log[base > 0], np.log(base[base > 0]))
+    assert np.all(log[base == 0] == LOG_ZERO)
+    taken = terms.take(jnp.arange(0, problem.rows, 7))
+    np.testing.assert_array_equal(taken.log, log[:, ::7])
+    logb = log_base(terms)
+    for h in (1.0, 35.0, 1000.0):
+        np.testing.assert_allclose(logb.power(h), safe_pow(terms.base, h), rtol=1e-15, atol=0)
+        slope = jax.jvp(lambda a: logb.power(a), (jnp.asarray(h),), (jnp.asarray(1.0),))[1]
+        assert np.all(np.isfinite(slope)) and np.all(np.asarray(slope)[base == 0] == 0)
