@@ -345,7 +345,10 @@ def grid_start(model: Model, terms: Terms, target, weight, grid: np.ndarray, row
     # The parabola through grid points a step apart leaves h ~1% off; a second parabola
     # through points FINE of a step apart around it leaves ~1e-4 (noise-free), which saves
     # the solve a step.
-    fine = h * jnp.exp(jnp.asarray([-1.0, 0.0, 1.0], h.dtype) * FINE * jnp.log(hs[1] / hs[0]))
+    # Centred inside the grid's range, so that every h tried is one of the model's (h >= 1).
+    delta = FINE * jnp.log(hs[1] / hs[0])
+    centre = jnp.clip(h, hs[0] * jnp.exp(delta), hs[-1] * jnp.exp(-delta))
+    fine = centre * jnp.exp(jnp.asarray([-1.0, 0.0, 1.0], h.dtype) * delta)
     xf, rf = jax.vmap(lambda a: solve_linear(model, terms, target, weight, a, logb=logb))(fine)
     h2 = _refined(fine, rf)
     x2, rss2 = solve_linear(model, terms, target, weight, h2, logb=logb)

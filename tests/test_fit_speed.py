@@ -488,3 +488,20 @@ def test_diagnostics_on_the_kept_pixel_layout_match_the_statistics_written_out()
             assert got["outliers"] == (want["outliers"] if robust else 0)
             for name, value in want.items():
                 assert got[name] == pytest.approx(value, rel=1e-12), name
+
+
+@pytest.mark.parametrize("truth_h", [1.0, 1000.0])
+def test_the_start_stays_in_the_models_range_of_h_at_the_grids_ends(truth_h):
+    """A highlight at either end of the grid (h = 1, h = 1000): the second parabola's points
+    are centred inside [1, 1000], so the start's h is one of the model's, and it is within a
+    hundredth (relative) of the truth (noise-free)."""
+    from fitting._fit import _start
+    from fitting._problem import build_problem
+
+    with jax.enable_x64(True):
+        scene = case_scene(CASE, load_case_mesh(CASE))
+        target = np.asarray(dp.render(scene, dp.Material(ra=0.2, rd=0.5, rs=0.4, h=truth_h)))
+        problem = build_problem(target, scene, shading="phong", specular="phong", interpolation="perspective",
+                                two_sided=False, mask=None, weights=None)
+        h = float(np.asarray(_start("gray", problem))[-1])
+    assert 1.0 <= h <= 1000.0 and abs(h - truth_h) <= 1e-2 * truth_h, h
