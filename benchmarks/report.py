@@ -381,8 +381,8 @@ WHY = {
         "reductions over the last axis, the layout measured 3-6x slower than structure-of-arrays here."),
     "At 256², our fastest solver to 1e-6 >= 20x": (
         "A step of the default solver (fitting._closed_form.ClosedFormLM) costs about one image evaluation, "
-        "but each solve also pays a pass at its start (the first step evaluates the start) and the image "
-        "pass the diagnostics read; and on this shared 2-core machine the same solve's time swings between "
+        "but each solve also pays a pass at its start (the first step evaluates the start), and with weights "
+        "or a mask a pass for the image the diagnostics read; and on this shared 2-core machine the same solve's time swings between "
         "measurements (compare the 256² row of the size table, measured in the same run; python -m "
         "benchmarks.fit_goals splits the whole call)."),
     "Cold first fit": (

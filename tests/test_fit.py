@@ -178,8 +178,8 @@ def test_second_fit_does_not_retrace(monkeypatch):
 
 
 # Measured (sphere, 40x40, two lights, noise-free, float32, default solver, 2026-12-17, with the
-# refined start and the stationary step evaluating no trial): max relative error 4.8e-7 at h = 1,
-# 1.2e-7 at 3, 1.1e-6 at 10, 2.9e-6 at 30, 1.3e-5 at 100, 4.7e-5 at 300, 1.3e-4 at 1000 (the start
+# twice-refined start and the stationary step evaluating no trial): max relative error 4.8e-7 at h = 1,
+# 4.8e-7 at 3, 5.0e-7 at 10, 2.9e-6 at 30, 1.3e-5 at 100, 4.7e-5 at 300, 1.3e-4 at 1000 (the start
 # grid holds h = 1000 exactly and the solve stops at once: the float32 normal equations of the
 # linear part then limit it).
 @pytest.mark.parametrize("h", [1.0, 3.0, 30.0, 300.0, 1000.0])
