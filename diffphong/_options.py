@@ -53,8 +53,8 @@ class RenderOptions(eqx.Module):
 FIELDS = ("shading", "specular", "interpolation", "two_sided")
 
 
-# `RenderOptions.as_dict` and `.replace` as functions: equinox binds a Module's method anew on
-# every attribute access (~0.05 ms each here), which a fit pays for its options.
+# The bodies of `RenderOptions.as_dict` and `.replace`, as functions for this module's own use:
+# equinox binds a Module's method anew on every access from an instance (~0.05 ms each here).
 def as_dict(options: RenderOptions) -> dict:
     return {name: getattr(options, name) for name in FIELDS}
 

@@ -12,7 +12,6 @@ import numpy as np
 
 import diffphong as dp
 from diffphong import compiler_options, exported, jit
-from diffphong._options import as_dict, options_of, replaced
 
 from . import _batch
 from ._linear import channel_blocks, grid_start, nnls, normal_equations, solve_linear, spd_solve
@@ -520,6 +519,9 @@ def fit(
                                    two_sided=two_sided), **fit_options)
 
 
+_NO_OPTIONS = dp.RenderOptions()  # `options=None`: the defaults
+
+
 def _render_options(options, **keywords) -> tuple:
     """`(shading, specular, interpolation, two_sided)` from `options` and the keywords (`None`: not given).
 
@@ -534,7 +536,7 @@ def _render_options(options, **keywords) -> tuple:
     auto = {k: v for k, v in keywords.items() if k in ("shading", "specular") and v == "auto"}
     given = {k: v for k, v in keywords.items() if v is not None and k not in auto}
     if options is None:
-        options = options_of()
+        options = _NO_OPTIONS
     elif not isinstance(options, dp.RenderOptions):
         raise dp.OptionError(f"options must be a diffphong.RenderOptions, got {type(options).__name__}")
     else:
@@ -542,7 +544,10 @@ def _render_options(options, **keywords) -> tuple:
             if getattr(options, name) != value:
                 raise dp.OptionError(f"{name}={value!r} conflicts with options.{name}={getattr(options, name)!r};"
                                      " give one or the other")
-    resolved = {**as_dict(replaced(options, **given)), **auto}  # replaced() validates two_sided too
+    # The methods called through the class: equinox binds a Module's method anew on every access
+    # from an instance (~0.05 ms each here, which every fit would pay). replace() validates
+    # two_sided too, and returns one shared instance per distinct value.
+    resolved = {**dp.RenderOptions.as_dict(dp.RenderOptions.replace(options, **given)), **auto}
     return resolved["shading"], resolved["specular"], resolved["interpolation"], resolved["two_sided"]
 
 

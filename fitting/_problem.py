@@ -12,7 +12,6 @@ import numpy as np
 
 import diffphong as dp
 from diffphong import exported
-from diffphong._options import options_of
 from diffphong import jit
 
 from ._batch import recorded, shared
@@ -218,7 +217,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     masks = _per_view(mask, len(targets), "mask", shapes)
     wts = _per_view(weights, len(targets), "weights", shapes)
     dtype = jnp.result_type(*(s.mesh.vertices.dtype for s in scenes), *(s.camera.eye.dtype for s in scenes))
-    options = options_of(shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
+    options = dp.RenderOptions(shading, specular, interpolation, two_sided)
     views, fragments, simple = [], [], True  # simple: every value of every counted pixel counts, with weight 1
     for i, ((img, sat), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
         # `shared`: once per scene object for all the fits of a batched fit_many (fitting._batch).
