@@ -60,7 +60,7 @@ def measure(repeats: int = 15) -> list[dict]:
             theta = np.asarray(_fit._start(model, problem))
             start_args = _fit.start_program(model, problem)[2]
             solve_args = (*data, theta, np.asarray([1.0, 1e-13]))  # the start, then (loss scale, atol)
-            cfg = _fit._Config(model, "lm", "l2", 1e-10, 256, False)
+            cfg = _fit._Config(model, "lm", "l2", 1e-10, 256, False, problem.unit_weight)  # as fit compiles it
             programs = (("start grid", partial(_fit._grid_start.__wrapped__, model), start_args),
                         ("solve", partial(_fit._solve, cfg=cfg), solve_args))
             for name, fun, args in programs:

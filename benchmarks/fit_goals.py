@@ -121,7 +121,9 @@ def iteration(repeats: int) -> dict:
     model = get_model("gray")
     theta = jnp.asarray([0.3, 0.5, 0.4, 20.0])
     y = from_physical(model, theta)
-    args = (problem.terms, log_base(problem.terms), problem.target, jnp.sqrt(problem.weight), jnp.asarray(0.01))
+    # As the fit's solve passes them: no weights for a problem whose counted values all have weight 1.
+    sqrt_w = None if problem.unit_weight else jnp.sqrt(problem.weight)
+    args = (problem.terms, log_base(problem.terms), problem.target, sqrt_w, jnp.asarray(0.01))
     solver = ClosedFormLM(rtol=1e-10, atol=1e-14, normal=normal_in_y(model))
     state = solver.init(None, y, args, {}, None, None, frozenset())
     # Both compiled as the fit compiles its programs (diffphong.jit: diffphong's XLA options).
