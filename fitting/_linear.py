@@ -282,7 +282,8 @@ def solve_linear(model: Model, terms: Terms, target, weight, h, allowed=None, lo
 
 
 GRID_ROWS = 2048
-FINE = 0.125  # the second refinement's spacing, in grid steps
+FINE = 0.125  # each refinement round's spacing, in units of the last one's (the grid's step first)
+REFINE = 2  # refinement rounds after the grid's parabola
 BRIGHT = 0.95  # a specular base at least this: a highlight row, which the start sample always scores
 
 
@@ -338,21 +339,29 @@ def grid_start(model: Model, terms: Terms, target, weight, grid: np.ndarray, row
     terms = terms if rows is None else terms.take(rows)
     hs = jnp.asarray(grid, target.dtype)
     logb = log_base(terms)  # once, not once per h
-    # Every h at once (vmapped): 1.5x faster here than one h after another (lax.map).
-    xs, rss = jax.vmap(lambda h: solve_linear(model, terms, target, weight, h, logb=logb))(hs)
+
+    def scores(h):  # NNLS at each h of `h`, vmapped: 1.5x faster here than one h after another (lax.map)
+        return jax.vmap(lambda a: solve_linear(model, terms, target, weight, a, logb=logb))(h)
+
+    xs, rss = scores(hs)
     best = jnp.argmin(rss)
-    h = _refined(hs, rss)
-    # The parabola through grid points a step apart leaves h ~1% off; a second parabola
-    # through points FINE of a step apart around it leaves ~1e-4 (noise-free), which saves
-    # the solve a step.
-    # Centred inside the grid's range, so that every h tried is one of the model's (h >= 1).
-    delta = FINE * jnp.log(hs[1] / hs[0])
-    centre = jnp.clip(h, hs[0] * jnp.exp(delta), hs[-1] * jnp.exp(-delta))
-    fine = centre * jnp.exp(jnp.asarray([-1.0, 0.0, 1.0], h.dtype) * delta)
-    xf, rf = jax.vmap(lambda a: solve_linear(model, terms, target, weight, a, logb=logb))(fine)
-    h2 = _refined(fine, rf)
-    x2, rss2 = solve_linear(model, terms, target, weight, h2, logb=logb)
-    cand_x = jnp.concatenate([xs[best][None], xf, x2[None]])
-    cand_h = jnp.concatenate([hs[best][None], fine, h2[None]])
-    i = jnp.argmin(jnp.stack([rss[best], *rf, rss2]))
-    return jnp.concatenate([cand_x[i], cand_h[i][None]])
+    # The parabola through grid points a step apart leaves h ~1% off. Each of REFINE rounds
+    # scores three points FINE times the last round's spacing apart around the last vertex
+    # (centred inside the grid's range, so that every h tried is one of the model's, h >= 1)
+    # and takes the vertex of their parabola: ~1e-4 off after the first (noise-free), which
+    # saves the solve a step. The rounds are one loop body: one copy of the NNLS in the program.
+    offsets = jnp.asarray([-1.0, 0.0, 1.0], target.dtype)
+
+    def round_(_, carry):
+        h, delta, x_best, h_best, rss_best = carry
+        centre = jnp.clip(h, hs[0] * jnp.exp(delta), hs[-1] * jnp.exp(-delta))
+        points = centre * jnp.exp(offsets * delta)
+        x, r = scores(points)
+        i = jnp.argmin(r)
+        better = r[i] < rss_best
+        return (_refined(points, r), delta * FINE, jnp.where(better, x[i], x_best), jnp.where(better, points[i], h_best),
+                jnp.where(better, r[i], rss_best))
+
+    start = (_refined(hs, rss), FINE * jnp.log(hs[1] / hs[0]), xs[best], hs[best], rss[best])
+    _, _, x, h, _ = jax.lax.fori_loop(0, REFINE, round_, start)
+    return jnp.concatenate([x, h[None]])

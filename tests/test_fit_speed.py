@@ -492,7 +492,7 @@ def test_diagnostics_on_the_kept_pixel_layout_match_the_statistics_written_out()
 
 @pytest.mark.parametrize("truth_h", [1.0, 1000.0])
 def test_the_start_stays_in_the_models_range_of_h_at_the_grids_ends(truth_h):
-    """A highlight at either end of the grid (h = 1, h = 1000): the second parabola's points
+    """A highlight at either end of the grid (h = 1, h = 1000): the refinement rounds' points
     are centred inside [1, 1000], so the start's h is one of the model's, and it is within a
     hundredth (relative) of the truth (noise-free)."""
     from fitting._fit import _start
