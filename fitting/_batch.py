@@ -115,16 +115,23 @@ def batched(name: str, static, fun, args: tuple):
 _PROGRAMS: dict = {}
 
 
-def _program(signature, fun, size: int, mode: str, chunk: int, x64: bool, args):
-    key = (signature, size, mode, chunk, x64)
+def _program(signature, fun, size: int, mode: str, chunk: int, x64: bool, shared: tuple, tree, batched, common):
+    """The compiled batched program of `fun` over `size` problems, called as `(batched, common)`:
+    `shared[i]` says whether leaf `i` of the arguments (`tree`) is one array for all (in
+    `common`, unbatched), else stacked (in `batched`)."""
+    key = (signature, size, mode, chunk, x64, shared)
     if key not in _PROGRAMS:
-        def many(*xs):
+        def one(batched, common):
+            it_b, it_c = iter(batched), iter(common)
+            return fun(*jax.tree.unflatten(tree, [next(it_c) if s else next(it_b) for s in shared]))
+
+        def many(batched, common):
             if mode == "vmap":
-                return jax.vmap(fun)(*xs)
-            return jax.lax.map(lambda a: fun(*a), xs, batch_size=chunk)
+                return jax.vmap(one, in_axes=(0, None))(batched, common)
+            return jax.lax.map(lambda b: one(b, common), batched, batch_size=chunk)
 
         with jax.enable_x64(x64):
-            _PROGRAMS[key] = jax.jit(many, compiler_options=compiler_options()).lower(*args).compile()
+            _PROGRAMS[key] = jax.jit(many, compiler_options=compiler_options()).lower(batched, common).compile()
     return _PROGRAMS[key]
 
 
@@ -134,18 +141,29 @@ def _bucket(n: int) -> int:
 
 
 def _run_group(requests: list, mode: str, chunk: int, max_batch: int):
-    """Run the recorded calls of one program together. **Returns:** `(outputs, seconds)` per call."""
+    """Run the recorded calls of one program together. **Returns:** `(outputs, seconds)` per call.
+
+    An argument that is one object in every call (a scene's terms, shared by its fits) is
+    passed once, not stacked: no copy of it per problem, and one read of it for all.
+    """
     signature, fun, _, x64 = requests[0]
     outs, seconds = [], []
     for start in range(0, len(requests), max_batch):
         group = [r[2] for r in requests[start : start + max_batch]]
         size = _bucket(len(group))
-        padded = group + [group[-1]] * (size - len(group))  # copies of a member: results discarded
+        flat = [jax.tree.flatten(args) for args in group]
+        tree = flat[0][1]
+        columns = list(zip(*(leaves for leaves, _ in flat)))  # per leaf, its value in every call
+        shared = [len(group) > 1 and all(x is column[0] for x in column) for column in columns]
+        shared = (False, *shared[1:]) if all(shared) else tuple(shared)  # a map needs one batched argument
         with jax.enable_x64(x64):
-            stacked = jax.tree.map(lambda *xs: jax.device_put(np.stack([np.asarray(x) for x in xs])), *padded)
-            program = _program(signature, fun, size, mode, chunk, x64, stacked)
+            # copies of a member pad the batch: their results are discarded
+            batched = [jax.device_put(np.stack([np.asarray(x) for x in column] + [np.asarray(column[-1])] * (size - len(group))))
+                       for column, s in zip(columns, shared) if not s]
+            common = [column[0] for column, s in zip(columns, shared) if s]
+            program = _program(signature, fun, size, mode, chunk, x64, shared, tree, batched, common)
             t = time.perf_counter()
-            result = jax.tree.map(np.asarray, jax.block_until_ready(program(*stacked)))
+            result = jax.tree.map(np.asarray, jax.block_until_ready(program(batched, common)))
             elapsed = time.perf_counter() - t
         for i in range(len(group)):
             outs.append(jax.tree.map(lambda x: x[i], result))
