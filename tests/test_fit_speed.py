@@ -65,6 +65,33 @@ def test_fit_many_matches_one_by_one_fits_and_fails_alone(scene, batch):
     assert fitting.fit_many([(zero, scene)], batch=batch, **kw)[0].message == results[1].message
 
 
+def test_fit_many_passes_a_scenes_terms_once_to_a_batched_program(scene, monkeypatch):
+    """`batch="map"`: the leaves one object in every call of a batch (the scene's terms) go to the
+    program once, unstacked; the targets are stacked. The fits equal one-by-one fits (to a
+    millionth of a standard error: the batched solve rounds differently)."""
+    from fitting import _batch
+
+    seen = []
+    original = _batch._program
+
+    def spy(signature, fun, size, mode, chunk, x64, shared, tree, batched, common):
+        seen.append((signature[0], size, shared, [np.shape(x) for x in batched], [np.shape(x) for x in common]))
+        return original(signature, fun, size, mode, chunk, x64, shared, tree, batched, common)
+
+    monkeypatch.setattr(_batch, "_program", spy)
+    targets = _targets(scene, 0.01)
+    results = fitting.fit_many([(t, scene) for t in targets], batch="map", model="gray")
+    solves = [s for s in seen if s[0] == "solve"]
+    assert solves, seen
+    for _, size, shared, batched, common in solves:
+        assert size == 4 and any(shared) and not all(shared)
+        assert all(shape[0] == size for shape in batched)  # stacked: the targets, weights, starts, constants
+        rows = results[0].num_residuals // 3
+        assert any(len(shape) == 2 and shape[1] >= rows for shape in common)  # the terms, (3, P) and (J, P)
+    for r, t in zip(results, targets):
+        _assert_same(r, fitting.fit(t, scene, model="gray"), se=1e-6)
+
+
 def test_fit_many_batches_rgb_like_fit(scene):
     targets = _targets(scene, 0.005)[:2]
     for kw in (dict(model="rgb"),):
