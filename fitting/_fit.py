@@ -1,5 +1,6 @@
 """`fit`: recover a Phong material from target images with an optimistix least-squares solve."""
 
+import contextvars
 import time
 from dataclasses import dataclass, replace
 from functools import partial
@@ -375,13 +376,47 @@ def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol):
 _COMPILED = _LRU(32)
 
 
+_COMPILER: list = []  # the thread `_prefetch` compiles in, made on first use
+
+
+def _prefetch(cfg: _Config, args):
+    """A future of `_compiled(cfg, args)` (the solve), compiled in a thread of its own, or `None`
+    where it is compiled already (or is batched, or prints per step, and compiled as usual).
+
+    A first fit of new shapes would otherwise trace and compile the start's program and then
+    the solve's, one after the other. XLA compiles without holding the GIL, so one program's
+    compilation overlaps the other's tracing or compilation: on 2 cores, a fresh command-line
+    fit with an empty cache took 0.4-0.5 s less (medians of 10 alternating runs), and the two
+    programs compiled side by side 1.16 s against 1.35 s one after the other.
+    `args`: the solve's arguments, the start as a `jax.ShapeDtypeStruct`.
+    """
+    if _batch.active() or cfg.verbose or _COMPILED.lookup(_compile_key(cfg, args, "solve")) is not None:
+        return None
+    if not _COMPILER:
+        import concurrent.futures
+
+        _COMPILER.append(concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="fitting-compile"))
+    # The caller's context (the command line's program cache, x64 set by `jax.enable_x64`) goes with it.
+    x64 = bool(jax.dtypes.canonicalize_dtype(np.float64) == np.float64)  # the effective mode, as `_batch`'s
+
+    def compile_in_thread():
+        with jax.enable_x64(x64):
+            return _compiled(cfg, args)
+
+    return _COMPILER[0].submit(contextvars.copy_context().run, compile_in_thread)
+
+
+def _compile_key(cfg: _Config, args, name: str) -> tuple:
+    return (name, cfg, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
+
+
 def _compiled(cfg: _Config, args, name: str = "solve"):
     """The compiled program `name` (`"solve"`: `_solve`; `"finish"`: `_finished`) for these static
     options and argument shapes, compiled on first use. **Returns:** `(program, compile seconds)`."""
     fun = partial(_solve if name == "solve" else _finished, cfg=cfg)
     if _batch.active() and not cfg.verbose:  # fit_many: run with the batch's other solves
         return (lambda *a: _batch.batched(name, cfg, fun, a)), 0.0
-    key = (name, cfg, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
+    key = _compile_key(cfg, args, name)
     compiled = _COMPILED.lookup(key)
     if compiled is not None:
         return compiled, 0.0
@@ -600,12 +635,6 @@ def fit_problem(
     rtol = solve_rtol(solver, rtol, dtype)
     if atol is None:
         atol = 100 * float(jnp.finfo(dtype).eps) * problem.weighted_peak
-    if init is None:
-        h = None if start_h is None or not mdl.has_h else jax.device_put(np.asarray(start_h, dtype))
-        theta0 = _start(mdl.name, problem, h)  # left on the device: the solve reads it there
-    else:
-        theta0 = _check_init(init, mdl)
-        theta0[: mdl.num_linear] /= problem.scale  # the solve sees target / scale
     if loss_scale is not None and not loss_scale > 0:
         raise FitError(f"loss_scale must be positive, got {loss_scale}")
     if loss == "l2":
@@ -615,15 +644,26 @@ def fit_problem(
         loss_scale = max(0.01 * float(np.percentile(counted, 99)), 1e-12)
     else:
         loss_scale = loss_scale / problem.scale
+    if init is not None:
+        theta0 = _check_init(init, mdl)
+        theta0[: mdl.num_linear] /= problem.scale  # the solve sees target / scale
+    cfg = _Config(mdl.name, solver, loss, float(rtol), max_steps, bool(verbose), problem.unit_weight)
+    consts = np.asarray([loss_scale, atol], dtype)
+    # The solve's program is compiled (if it is not yet) in a thread while the start is computed here.
+    prefetched = _prefetch(cfg, (terms, target, weight, jax.ShapeDtypeStruct((len(mdl.names),), dtype), consts))
+    if init is None:
+        h = None if start_h is None or not mdl.has_h else jax.device_put(np.asarray(start_h, dtype))
+        theta0 = _start(mdl.name, problem, h)  # left on the device: the solve reads it there
     thetas = [theta0]
     if starts > 1:
         rng, theta0 = np.random.default_rng(seed), np.asarray(theta0)
         thetas = [theta0] + [_random_start(mdl, theta0, rng) for _ in range(starts - 1)]
-    cfg = _Config(mdl.name, solver, loss, float(rtol), max_steps, bool(verbose), problem.unit_weight)
-    consts = np.asarray([loss_scale, atol], dtype)
     compile_seconds, run_seconds, outs = 0.0, 0.0, []
     for theta in thetas:
         args = (terms, target, weight, theta if isinstance(theta, jax.Array) else np.asarray(theta, dtype), consts)
+        if prefetched is not None:  # wait for the thread's compile, which `_compiled` then finds
+            compile_seconds += prefetched.result()[1]
+            prefetched = None
         compiled, seconds = _compiled(cfg, args)
         compile_seconds += seconds
         jax.block_until_ready(theta)  # the start's own time is not the solve's

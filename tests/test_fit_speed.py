@@ -102,6 +102,30 @@ def test_fit_many_batches_rgb_like_fit(scene):
             _assert_same(r, a, se=1e-6)
 
 
+def test_a_first_fit_compiles_its_solve_in_a_thread_beside_the_start(scene, monkeypatch):
+    """A fit of new shapes traces and compiles its solve in the compile thread (`_fit._prefetch`)
+    while the start is computed, once; the fit equals one with the solve compiled in line."""
+    import threading
+
+    from fitting import _fit
+
+    target = _targets(scene, 0.01)[0]
+    traced = []
+    original = _fit._solve
+    monkeypatch.setattr(_fit, "_solve", lambda *a, **k: traced.append(threading.current_thread().name) or original(*a, **k))
+    monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
+    threaded = fitting.fit(target, scene, model="gray")
+    again = fitting.fit(target, scene, model="gray")
+    assert len(traced) == 1 and traced[0].startswith("fitting-compile"), traced
+    assert threaded.compile_seconds > 0 and again.compile_seconds == 0.0
+    monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
+    monkeypatch.setattr(_fit, "_prefetch", lambda cfg, args: None)
+    inline = fitting.fit(target, scene, model="gray")
+    assert len(traced) == 2 and traced[1] == threading.current_thread().name
+    for r in (threaded, again):
+        _assert_same(r, inline, tol=0)
+
+
 def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, scene, monkeypatch):
     target = _targets(scene, 0.01)[0]
     from fitting import _fit, _problem
