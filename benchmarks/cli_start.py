@@ -12,7 +12,10 @@ with an empty cache (emptied before every run) and a warm one (after a first run
 `import` (every module until the command starts), `trace` (Python tracing to jaxprs), `lower`
 (jaxprs to StableHLO), `compile` (XLA compilation or loading it from the persistent cache),
 and `rest` (the fit's own work: reading files, the solve, diagnostics, writing the JSON).
-Trace and lower intervals are merged where they nest, so nothing is counted twice. Medians of
+Intervals of one kind are merged where they nest or overlap, so nothing is counted twice in a
+column; intervals of different kinds overlap where the fit compiles its solve in a thread beside
+the start, so the columns can add up to more than the wall time (`rest` is the time outside all
+of them). Medians of
 `--runs` processes; the goals are <= 2x (warm) and <= 4x (empty) the bare import.
 """
 
@@ -66,7 +69,9 @@ def child(argv: list[str], report: pathlib.Path) -> int:
     code = main(argv)
     done = time.perf_counter()
     split = {"import": imported - start, **{k: _union(v) for k, v in intervals.items()}}
-    split["rest"] = done - imported - sum(split[k] for k in EVENTS)
+    # The fit compiles its solve in a thread while it makes the start (`fitting._fit._prefetch`):
+    # intervals of different kinds can overlap, so `rest` is the time outside all of them.
+    split["rest"] = done - imported - _union([i for v in intervals.values() for i in v])
     report.write_text(json.dumps(dict(split, code=code)))
     return code
 

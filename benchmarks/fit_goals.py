@@ -212,7 +212,8 @@ def report(w: dict, it: dict, many: list[dict], cli: dict, mem: dict, seconds: f
               + f" | {max(r['diff_' + m] for m in MANY_MODES):.1e} |" for r in many]
     lines += ["", "## Command line in a fresh process (256², rgb)", "",
               f"`python -c 'import jax'`: {bare:.2f} s. Split measured inside the process (trace, lower, compile from"
-              " `jax.monitoring`).", "",
+              " `jax.monitoring`). The fit compiles its solve in a thread beside the start, so trace, lower and"
+              " compile can overlap and add up to more than the wall time; rest is the time outside all of them.", "",
               "| cache | wall | ratio | import | trace | lower | compile | rest |", "|---|---|---|---|---|---|---|---|"]
     for label in ("empty", "warm"):
         c = cli[label]
