@@ -2,14 +2,18 @@
 
 In one process (`executor=None`) the fits are batched (`fitting._batch`): each runs the code of
 `fit`, but the start grids and solves of problems with inputs of the same shapes run as one
-vmapped program (`batch="vmap"`; `"map"` runs `lax.map` over chunks of 8), and the
-rasterization and terms of one scene object are computed once. The default, `batch="serial"`,
-shares only that per-scene work and runs the fits' programs one after another: on the CPU it was
-measured fastest (benchmarks/fit_many_throughput.py: vmap runs every problem's LM loop until the
-slowest converges, and optimistix's branches become selects that compute both sides);
-`batch="threads"` runs two `fit` calls at a time in threads, so that one fit's host work (its
-problem and diagnostics, in NumPy) overlaps another's compiled programs (1.1-1.4x the throughput of
-serial here, on 2 cores); `None` runs plain `fit` calls. Each problem keeps its own convergence, result and failure, and its results are
+vmapped program (`batch="vmap"`; `"map"` runs `lax.map` over chunks of 8), with the arguments
+that are one object for all (a scene's terms) passed once, and the rasterization and terms of one
+scene object are computed once. The default, `batch="serial"`, shares only that per-scene work
+and runs the fits' programs one after another; `batch="threads"` runs two `fit` calls at a time
+in threads, so that one fit's host work (its problem and diagnostics, in NumPy) overlaps
+another's compiled programs; `None` runs plain `fit` calls. On 2 cores at 128² the four modes
+measured within the machine's noise of one another, 0.8-1.7x the throughput of one-by-one fits
+across runs (benchmarks/fit_many_throughput.py, docs/fit-goals.md): a fit there is about 9 ms,
+of which the batched programs would save at most the difference between 2.3 ms a problem
+batched and 3.0 ms alone (vmap also runs every problem's LM loop until the slowest converges,
+and optimistix's branches become selects that compute both sides), and the rest is each fit's
+own host work. Each problem keeps its own convergence, result and failure, and its results are
 those of `fit` on it alone (to rounding: tests/test_many.py). With an executor, the
 fits are spread over its workers; any `concurrent.futures.Executor` works, e.g.
 `ProcessPoolExecutor(mp_context=multiprocessing.get_context("spawn"))`, or on a cluster
