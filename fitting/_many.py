@@ -8,7 +8,7 @@ scene object are computed once. The default, `batch="serial"`, shares only that 
 and runs the fits' programs one after another; `batch="threads"` runs two `fit` calls at a time
 in threads, so that one fit's host work (its problem and diagnostics, in NumPy) overlaps
 another's compiled programs; `None` runs plain `fit` calls. On 2 cores at 128² the four modes
-measured within the machine's noise of one another, 0.8-1.7x the throughput of one-by-one fits
+measured within the machine's noise of one another, 0.6-1.7x the throughput of one-by-one fits
 across runs (benchmarks/fit_many_throughput.py, docs/fit-goals.md): a fit there is about 9 ms,
 of which the batched programs would save at most the difference between 2.3 ms a problem
 batched and 3.0 ms alone (vmap also runs every problem's LM loop until the slowest converges,
