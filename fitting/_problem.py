@@ -66,6 +66,12 @@ class Problem:
         dtypes = [self.target.dtype] + [v.target.dtype for v in self.views if np.issubdtype(v.target.dtype, np.floating)]
         return float(max(np.finfo(d).eps for d in dtypes))
 
+    def resolution(self, rtol: float) -> float:
+        """The relative level below which residuals are rounding, or where within its tolerance
+        `rtol` a solve stopped: the larger of `precision` and `rtol`. The verdict floors the noise
+        at `ROUNDING` times this (of the peak), and model selection its rmse (`fitting._select`)."""
+        return max(self.precision, rtol)
+
 
 def _load_target(t, index: int):
     """`(image (H, W, 3) float, saturated (H, W) bool)` from a path or an array."""

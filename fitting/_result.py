@@ -366,7 +366,7 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     if finite:
         rows = np.asarray(out.fitted, np.float64)
         fitted = rows[: sum(v.pixels.size for v in problem.views)] * problem.scale
-        stats = _goodness(fitted, problem, eps=max(problem.precision, rtol), robust=cfg.get("loss", "l2") != "l2")
+        stats = _goodness(fitted, problem, eps=problem.resolution(rtol), robust=cfg.get("loss", "l2") != "l2")
     warnings: tuple = ()
     if stats.get("explained") is False:
         warnings = (misfit_message(stats, cfg["model"], cfg),)

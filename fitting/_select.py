@@ -79,7 +79,7 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                 problem = build_problem(targets, scenes, shading=sh, specular=sp, **geometry)
                 # The verdict's rounding floor (fitting._result.diagnose's `eps`).
                 rtol = solve_rtol(options["solver"], options["rtol"], problem.target.dtype)
-                floor = ROUNDING * max(problem.precision, rtol) * problem.peak
+                floor = ROUNDING * problem.resolution(rtol) * problem.peak
                 below = None  # the rung below's h: its neighbour starts there (no start grid)
                 for name in models:
                     if name == "diffuse" and sp != speculars[0]:
