@@ -160,7 +160,8 @@ def _solve(terms, target, weight, theta0, consts, *, cfg: _Config) -> Solved:
             return to_physical(model, y)
         h = 1 + jax.nn.softplus(y[0])
         x, _ = solve_linear(model, terms, target, weight, h)
-        return jnp.concatenate([x, h[None]])
+        # y holds h only; a diffuse model has no h to append (its y is a dummy that never moves)
+        return jnp.concatenate([x, h[None]]) if model.has_h else x
 
     residual_at = _residual_of(model, cfg, terms, target, weight, scale)
 

@@ -210,6 +210,25 @@ def test_float32_target_fitted_in_float64_is_explained():
     assert not fitting.fit(target.astype(np.float64), scene, model="gray").explained
 
 
+def test_varpro_fits_the_diffuse_model():
+    """varpro on a model without h: its solver coordinate is a dummy, and the answer is (ra, rd)
+    alone (it once came back with a spurious h, and the diagnostics failed on the shapes)."""
+    scene, _, _ = case_problem(SPHERE)
+    truth = dict(ra=0.25, rd=0.6)
+    target = np.asarray(dp.render(scene, dp.Material(rs=0.0, h=1.0, **truth)))
+    r = fitting.fit(target, scene, model="diffuse", solver="varpro")
+    assert r.success and r.names == ("ra", "rd"), r.message
+    assert max(relative_errors(r.params, truth).values()) <= 1e-10
+    sigma = 0.01 * float(np.max(target))
+    noisy = _noisy(target, sigma, 3)
+    r = fitting.fit(noisy, scene, model="diffuse", solver="varpro")
+    assert r.success, r.message
+    for name, value in truth.items():
+        assert abs(r.params[name] - value) <= 3 * r.stderr[name], (name, r.params[name], value, r.stderr[name])
+    lm = fitting.fit(noisy, scene, model="diffuse")
+    assert all(r.params[n] == pytest.approx(lm.params[n], rel=1e-8) for n in truth), (r.params, lm.params)
+
+
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_robust_losses_resist_outliers(loss):
     scene, truth, target = case_problem(SPHERE)
