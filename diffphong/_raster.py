@@ -99,9 +99,14 @@ def _window_samples(scene: Scene, window: int, chunk: int, cull_backfaces: bool)
     **Returns:** `(total, samples)`: the number of windows, and a function mapping the
     index of a chunk's first window to `(pix, depth, face, inside)`, each
     `(chunk * K * K,)`, with `pix = H * W` for samples outside the image or the face.
+    `depth` has the dtype of `Camera.to_pixels`' widest output.
     """
     camera, faces = scene.camera, scene.mesh.faces
     x, y, w = jax.tree.map(jax.lax.stop_gradient, camera.to_pixels(scene.mesh.vertices))
+    # Mixed inputs (a float32 eye, the default float64 up) give float64 x, y and float32 w:
+    # one dtype for all three, so that the depth is the z-buffer's dtype (`_visibility`).
+    dtype = jnp.result_type(x, y, w)
+    x, y, w = x.astype(dtype), y.astype(dtype), w.astype(dtype)
     x, y, w = x[faces], y[faces], w[faces]
     edges, top_left, valid, (i0, i1, j0, j1) = _face_boxes(x, y, w, camera, cull_backfaces)
     k = window
@@ -154,7 +159,10 @@ def _visibility(scene: Scene, window: int, chunk: int, cull_backfaces: bool) -> 
         return start + chunk, znew, fid
 
     num_pixels = camera.width * camera.height
-    zbuf = jnp.full((num_pixels,), jnp.inf, jnp.result_type(scene.mesh.vertices.dtype, camera.eye.dtype))
+    # The buffer holds the samples' depths exactly: a narrower one rounds them on the
+    # scatter, and `depth == znew` then finds no winner.
+    dtype = jnp.result_type(*jax.eval_shape(camera.to_pixels, scene.mesh.vertices))
+    zbuf = jnp.full((num_pixels,), jnp.inf, dtype)
     fid = jnp.full((num_pixels,), _NO_FACE, jnp.int32)
     init = (jnp.zeros((), total.dtype), zbuf, fid)
     _, _, fid = jax.lax.while_loop(lambda s: s[0] < total, body, init)

@@ -412,6 +412,31 @@ def test_vmap_over_cameras_and_vertices(backend):
     _assert_same_up_to_rounding(one, eye_only[1], _ids(one, "jax"))
 
 
+@needs_kernel
+def test_any_float32_float64_mix_renders_the_same_picture():
+    # The camera's default up is float64 under x64 while eye and mesh may be float32: the JAX
+    # path once kept float32 depths in a float32 buffer and float64 ones in the samples, and
+    # its scatter-min's rounding then matched no sample (nothing drawn).
+    ref = _sphere()
+    mesh32, cam32, lights32 = (_cast(t, np.float32) for t in (ref.mesh, ref.camera, LIGHTS))
+    eye32 = dp.Camera(np.float32([0.3, 0.4, 3.2]), np.float32([0.0, 0.0, 0.0]), fov_y=50.0, width=20, height=16)
+    assert eye32.eye.dtype == np.float32 and eye32.up.dtype == np.float64
+    # Each of mesh, camera and lights in both dtypes (the reference is all float64).
+    mixes = [(mesh32, cam32, lights32), (mesh32, eye32, LIGHTS), (ref.mesh, cam32, lights32)]
+    material = dp.Material(0.2, 0.5, 0.4, 15.0)
+    want, image = _ids(ref, "compiled"), np.asarray(dp.render(ref, material, backend="compiled"))
+    assert np.sum(want >= 0) > 50
+
+    @jax.jit
+    def jax_path(scene):  # one program per mix: compilation is most of this test's time
+        return dp.rasterize(scene, backend="jax").face_id, dp.render(scene, material, backend="jax")
+
+    for k, (mesh, cam, lights) in enumerate(mixes):
+        ids, got = jax_path(dp.Scene(mesh, cam, lights, 0.1))
+        np.testing.assert_array_equal(np.asarray(ids), want, err_msg=f"mix {k}")
+        np.testing.assert_allclose(np.asarray(got), image, atol=1e-5, err_msg=f"mix {k}")
+
+
 def test_backend_jax_runs_without_the_kernel():
     scene = _sphere(width=24, height=18)
     lowered = jax.jit(lambda s: dp.rasterize(s, backend="jax").face_id).lower(scene).as_text()
