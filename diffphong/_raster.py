@@ -112,8 +112,17 @@ def _window_samples(scene: Scene, window: int, chunk: int, cull_backfaces: bool)
     k = window
     nx = jnp.where(j1 >= j0, (j1 - j0) // k + 1, 0)
     ny = jnp.where(i1 >= i0, (i1 - i0) // k + 1, 0)
-    count = jnp.where(valid, nx * ny, 0)
+    # Window indices run to the total over all faces, which passes 2^31 (2,200 full-screen faces
+    # at 4096^2): int64 where x64 is on. Without it, a total that int32 cannot hold is an error.
+    index = jax.dtypes.canonicalize_dtype(jnp.int64)
+    count = jnp.where(valid, nx * ny, 0).astype(index)
     ends = jnp.cumsum(count)
+    if index != jnp.int64:
+        # Each count is below 2^31, so the first wrap leaves its end below its own count.
+        wraps = jnp.any(ends < count) | (ends[-1] > jnp.iinfo(index).max - chunk)
+        ends = eqx.error_if(
+            ends, wraps, f"the JAX rasterizer's {window}x{window} pixel windows over all faces number 2^31 or"
+            " more, past its int32 counts: enable jax_enable_x64, pass a larger window=, or use backend='compiled'")
     num_faces = faces.shape[0]
     num_pixels = camera.width * camera.height
     off_i, off_j = jnp.divmod(jnp.arange(k * k, dtype=jnp.int32), k)
@@ -122,7 +131,7 @@ def _window_samples(scene: Scene, window: int, chunk: int, cull_backfaces: bool)
     def samples(start):
         idx = start + jnp.arange(chunk, dtype=ends.dtype)
         t = jnp.minimum(jnp.searchsorted(ends, idx, side="right"), num_faces - 1)
-        local = idx - (ends[t] - count[t])
+        local = (idx - (ends[t] - count[t])).astype(jnp.int32)  # below one face's count (+ chunk)
         wi, wj = jnp.divmod(local, jnp.maximum(nx[t], 1))
         pi = (i0[t] + wi * k)[:, None] + off_i[None]
         pj = (j0[t] + wj * k)[:, None] + off_j[None]

@@ -307,6 +307,34 @@ def test_one_triangle_covering_the_whole_image(projection):
     assert np.all(_ids(scene, "jax") == 0)
 
 
+def _full_screen_faces(num_faces, size):
+    v = np.array([[-50.0, -50.0, 0.0], [50.0, -50.0, 0.0], [0.0, 80.0, 0.0]])
+    cam = dp.Camera((0.1, 0.2, 4.0), (0.0, 0.0, 0.0), width=size, height=size)
+    return dp.Scene(dp.Mesh(v, np.zeros((num_faces, 3), np.int32) + [0, 1, 2]), cam, LIGHTS, 0.0)
+
+
+def test_window_counts_pass_int32_without_wrapping():
+    # 2,200 faces covering a 4096^2 image each have (4096 / 4)^2 windows of 4 x 4 pixels:
+    # 2,306,867,200 in all, past 2^31. The render itself would take minutes: count directly.
+    scene, chunk = _full_screen_faces(2200, 4096), 1024
+
+    @jax.jit
+    def last_chunk(scene):
+        total, samples = _raster._window_samples(scene, 4, chunk, False)
+        pix, _, face, inside = samples(total - chunk)
+        return total, pix, face, inside
+
+    total, pix, face, inside = (np.asarray(a) for a in last_chunk(scene))
+    assert int(total) == 2200 * 1024**2
+    # The last windows (indices past 2^31) are the last face's bottom rows, ending at the last pixel.
+    assert np.all(inside) and np.all(face == 2199) and pix.max() == 4096**2 - 1
+    assert np.array_equal(np.unique(pix // 4096), np.arange(4096 - 4, 4096))
+    with jax.enable_x64(False):  # int32 counts: an error that says so, not an empty image
+        with pytest.raises(RuntimeError, match="jax_enable_x64"):
+            jax.block_until_ready(last_chunk(_full_screen_faces(2200, 4096)))
+        assert np.all(np.asarray(coverage_count(_full_screen_faces(3, 8))) == 3)
+
+
 @needs_kernel
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 @pytest.mark.parametrize("projection", ["perspective", "orthographic"])
