@@ -51,6 +51,16 @@ from ._shading import (
 )
 
 from . import lighting as lighting
+from ._budget import (
+    bounded as bounded,
+    bounded_programs as bounded_programs,
+    live_programs as live_programs,
+    on_release as on_release,
+    program_budget as program_budget,
+    programs_created as programs_created,
+    release_programs as release_programs,
+    set_program_budget as set_program_budget,
+)
 from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._programs import (
     compiler_options as compiler_options,

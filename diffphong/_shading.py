@@ -12,6 +12,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from ._budget import bounded
 from ._camera import Camera
 from ._errors import check_option
 from ._lighting import geometry, radiance, safe_pow, unit  # noqa: F401 (safe_pow: re-exported)
@@ -263,6 +264,7 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
     return image.T.reshape(face_id.shape + (3,))
 
 
+@bounded  # a call that ends with more than the budget of programs compiled releases them
 @eqx.filter_jit
 def render(
     scene: Scene,

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 import jax
 import numpy as np
 
-from diffphong import compiler_options
+from diffphong import compiler_options, on_release
 
 _STATE: contextvars.ContextVar = contextvars.ContextVar("fitting_batch", default=None)
 MODES = ("serial", "vmap", "map")
@@ -112,7 +112,9 @@ def batched(name: str, static, fun, args: tuple):
     raise Pending
 
 
-_PROGRAMS: dict = {}
+_PROGRAMS: dict = {}  # the batched programs, the oldest dropped past _PROGRAMS_MAX
+_PROGRAMS_MAX = 32
+on_release(lambda: _PROGRAMS.clear())  # with JAX's caches, when the program budget is passed
 
 
 def _program(signature, fun, size: int, mode: str, chunk: int, x64: bool, shared: tuple, tree, batched, common):
@@ -132,6 +134,8 @@ def _program(signature, fun, size: int, mode: str, chunk: int, x64: bool, shared
 
         with jax.enable_x64(x64):
             _PROGRAMS[key] = jax.jit(many, compiler_options=compiler_options()).lower(batched, common).compile()
+        while len(_PROGRAMS) > _PROGRAMS_MAX:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
     return _PROGRAMS[key]
 
 

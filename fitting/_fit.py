@@ -375,6 +375,7 @@ def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol):
 
 # A compiled solve holds its executable (a few MB): a long session of varied fits must not keep them all.
 _COMPILED = _LRU(32)
+dp.on_release(lambda: _COMPILED.clear())  # with JAX's caches, when the program budget is passed
 
 
 _COMPILER: list = []  # the thread `_prefetch` compiles in, made on first use

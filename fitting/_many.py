@@ -75,7 +75,8 @@ def run_job(job: dict, x64: bool) -> FitResult:
     job = dict(job)
     targets, scenes = job.pop("targets"), job.pop("scenes")
     try:
-        return fit(targets, scenes, **job)
+        with dp.bounded_programs():  # one fit of a study: where the program budget is kept
+            return fit(targets, scenes, **job)
     except FitError as e:
         if job.get("throw"):
             raise
