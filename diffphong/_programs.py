@@ -14,28 +14,43 @@ the platform, the versions of JAX and the packages around it, and a hash of the 
 `program_cache`, or for a function JAX cannot export (host callbacks, unregistered custom calls),
 `exported` returns `fun` itself (or `jax.jit(fun)` for what cannot be exported). Programs calling
 diffphong's own z-buffer kernel are exported too (the kernel is registered before one runs).
+
+A stored file holds data only, never code to run on loading: a line of JSON (the key, whether the
+program calls the z-buffer, and the output's tree: tuples, lists, dicts, `None` and equinox Modules
+of diffphong, fitting and the libraries they use, named by class, with their static fields as JSON
+values), then the bytes of `jax.export.Exported.serialize()`. The folder is used only where no one
+else may write to it (`diffphong._cache.private_folder`), and a file that does not load is
+reported (a warning) and replaced.
 """
 
 import contextlib
 import contextvars
+import dataclasses
 import functools
 import hashlib
+import importlib
+import json
 import os
 import pathlib
-import pickle
 import sys
 import tempfile
+import warnings
 from functools import lru_cache
 
 import jax
 import numpy as np
 
-from . import _compiled
+from . import _budget, _cache, _compiled
 
 _FOLDER: contextvars.ContextVar = contextvars.ContextVar("diffphong_program_cache", default=None)
-_LOADED: dict = {}  # key -> jitted program, per process
+_LOADED: dict = {}  # key -> jitted program, per process; emptied when programs are released
+_LOADED_MAX = 256
 _VERSIONED = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy")
-FORMAT = 2  # bump when the stored layout changes
+FORMAT = 3  # bump when the stored layout changes
+_MAGIC = b"diffphong-program\n"
+# The packages whose Module classes a stored tree may name (imported by name on loading).
+_TRUSTED = ("diffphong", "fitting", "equinox", "optimistix", "lineax")
+_budget.on_release(lambda: _LOADED.clear())
 
 # XLA's CPU fusion emitters (jaxlib 0.10's default) compile the fitter's programs 1.3-1.7x slower
 # than its older loop emitters, and run them no faster: from as fast to 1.3x slower in our runs
@@ -51,8 +66,17 @@ def program_dir() -> pathlib.Path | None:
 
 @contextlib.contextmanager
 def program_cache(folder: str | os.PathLike | None):
-    """Within this block, keep traced programs and parsed meshes in `folder` (`None`: keep none)."""
-    token = _FOLDER.set(None if folder is None else pathlib.Path(folder))
+    """Within this block, keep traced programs and parsed meshes in `folder` (`None`: keep none).
+
+    The folder is used only if this user owns it and neither group nor others may write to it
+    (created with mode 0700 where absent); otherwise nothing is kept, with one warning.
+    """
+    if folder is not None:
+        folder = _cache.private_folder(folder)
+        for sub in ("diffphong-programs", "diffphong-meshes"):
+            if folder is not None and _cache.private_folder(folder / sub) is None:
+                folder = None
+    token = _FOLDER.set(folder)
     try:
         yield
     finally:
@@ -168,7 +192,7 @@ def _key(name: str, fun, static, in_tree, leaves) -> str:
 
 
 def _write_atomic(path: pathlib.Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
     try:
         with os.fdopen(fd, "wb") as f:
@@ -204,15 +228,128 @@ def _uses_zbuffer(exp) -> bool:
     return _compiled.TARGET in exp.mlir_module()
 
 
-def _load(path: pathlib.Path):
-    """`(exported, out_tree)` from a stored file; registers the z-buffer kernel if the program calls it."""
+class _NotData(Exception):
+    """A tree that the stored format cannot describe (or a description that names no such tree)."""
+
+
+_LEAF = object()  # a leaf's place in a skeleton (the tree with placeholder leaves)
+
+
+def _static_value(v):
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    if isinstance(v, tuple):
+        return {"tuple": [_static_value(x) for x in v]}
+    raise _NotData(f"a static field of type {type(v).__name__}")
+
+
+def _describe(x):
+    """The JSON description of a skeleton (see `_LEAF`)."""
+    import equinox as eqx
+
+    if x is _LEAF:
+        return "*"
+    if x is None:
+        return None
+    if type(x) in (tuple, list):
+        return {type(x).__name__: [_describe(c) for c in x]}
+    if type(x) is dict and all(isinstance(k, str) for k in x):
+        return {"dict": [[k, _describe(x[k])] for k in sorted(x)]}
+    if isinstance(x, eqx.Module):
+        cls, fields = type(x), dataclasses.fields(x)
+        if set(x.__dict__) != {f.name for f in fields} or "<locals>" in cls.__qualname__:
+            raise _NotData(f"a {cls.__qualname__} with fields of its own")
+        return {"module": f"{cls.__module__}:{cls.__qualname__}",
+                "fields": {f.name: _describe(x.__dict__[f.name]) for f in fields if not f.metadata.get("static")},
+                "static": {f.name: _static_value(x.__dict__[f.name]) for f in fields if f.metadata.get("static")}}
+    raise _NotData(f"a node of type {type(x).__name__}")
+
+
+def _static_from(v):
+    if isinstance(v, dict):
+        if set(v) != {"tuple"} or not isinstance(v["tuple"], list):
+            raise _NotData("a static value that is not JSON data")
+        return tuple(_static_from(x) for x in v["tuple"])
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    raise _NotData("a static value that is not JSON data")
+
+
+def _module_class(name):
+    """The equinox Module class `module:qualname`, imported from one of `_TRUSTED` only."""
+    import equinox as eqx
+
+    module, _, qualname = str(name).partition(":")
+    if module.split(".")[0] not in _TRUSTED or not qualname:
+        raise _NotData(f"a class outside {', '.join(_TRUSTED)}: {name!r}")
+    obj = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    if not (isinstance(obj, type) and issubclass(obj, eqx.Module)):
+        raise _NotData(f"{name!r} is not an equinox Module")
+    return obj
+
+
+def _skeleton(d):
+    """The skeleton a `_describe` description describes (Modules made as equinox unflattens them)."""
+    if d == "*":
+        return _LEAF
+    if d is None:
+        return None
+    if not isinstance(d, dict) or len(d) not in (1, 3):
+        raise _NotData("not a tree description")
+    if "tuple" in d or "list" in d:
+        kind = tuple if "tuple" in d else list
+        return kind(_skeleton(c) for c in d[kind.__name__])
+    if "dict" in d:
+        return {str(k): _skeleton(v) for k, v in d["dict"]}
+    cls = _module_class(d["module"])
+    fields = {f.name: bool(f.metadata.get("static")) for f in dataclasses.fields(cls)}
+    dynamic, static = dict(d["fields"]), dict(d["static"])
+    if {k for k, s in fields.items() if not s} != set(dynamic) or {k for k, s in fields.items() if s} != set(static):
+        raise _NotData(f"the fields of {d['module']} have changed")
+    obj = object.__new__(cls)
+    for k, v in dynamic.items():
+        object.__setattr__(obj, k, _skeleton(v))
+    for k, v in static.items():
+        object.__setattr__(obj, k, _static_from(v))
+    return obj
+
+
+def _encode(key: str, exp, out_tree) -> bytes:
+    """A stored file: `_MAGIC`, one line of JSON, then the serialised program."""
+    skeleton = jax.tree.unflatten(out_tree, [_LEAF] * out_tree.num_leaves)
+    header = dict(format=FORMAT, key=key, zbuffer=_uses_zbuffer(exp), out=_describe(skeleton), out_tree=str(out_tree))
+    return _MAGIC + json.dumps(header, separators=(",", ":")).encode() + b"\n" + bytes(exp.serialize())
+
+
+def _load(path: pathlib.Path, key: str):
+    """`(exported, out_tree)` from a stored file; registers the z-buffer kernel if the program calls it.
+
+    Raises `FileNotFoundError` where there is none, another exception where it does not load.
+    """
     import jax.export
 
-    with open(path, "rb") as f:
-        skeleton, blob, zbuffer = pickle.load(f)
-    if zbuffer:
+    data = path.read_bytes()
+    if not data.startswith(_MAGIC):
+        raise _NotData("not a stored program of this format")
+    line, _, blob = data[len(_MAGIC):].partition(b"\n")
+    header = json.loads(line)
+    if not isinstance(header, dict) or header.get("format") != FORMAT or header.get("key") != key:
+        raise _NotData("a stored program of another format or key")
+    out_tree = jax.tree.structure(_skeleton(header["out"]))
+    if str(out_tree) != header.get("out_tree"):
+        raise _NotData("its tree description does not give its tree")
+    if header.get("zbuffer"):
         _compiled._register()
-    return jax.export.deserialize(bytearray(blob)), jax.tree.structure(skeleton)
+    return jax.export.deserialize(bytearray(blob)), out_tree
+
+
+def _remember(key: str, program):
+    _LOADED[key] = program
+    while len(_LOADED) > _LOADED_MAX:
+        _LOADED.pop(next(iter(_LOADED)))
+    return program
 
 
 def exported(name: str, fun, args: tuple, *, static=None):
@@ -238,30 +375,31 @@ def exported(name: str, fun, args: tuple, *, static=None):
     path = folder / "diffphong-programs" / f"{name}-{key}.bin"
     unexportable = path.with_suffix(".unexportable")
     if unexportable.exists():
-        _LOADED[key] = jit(fun)
-        return _LOADED[key]
+        return _remember(key, jit(fun))
     try:
-        exp, out_tree = _load(path)
-    except Exception:  # noqa: BLE001 - absent, truncated, or from another build: export it again
+        exp, out_tree = _load(path, key)
+    except FileNotFoundError:
+        exp = None
+    except Exception as e:  # noqa: BLE001 - truncated, planted, or from another build: say so, replace it
+        warnings.warn(f"diffphong: the stored program {path} did not load ({type(e).__name__}: {e}); "
+                      "it is traced again and replaced", stacklevel=2)
+        exp = None
+    if exp is None:
         try:
             exp, out_tree = _export(fun, in_tree, leaves)
-            blob = bytes(exp.serialize())
+            data = _encode(key, exp, out_tree)
         except ImportError:  # serialisation needs the flatbuffers package: trace as usual, mark nothing
-            _LOADED[key] = jit(fun)
-            return _LOADED[key]
+            return _remember(key, jit(fun))
+        except _NotData:  # an output tree the format cannot describe: trace as usual each process
+            return _remember(key, jit(fun))
         except Exception:  # noqa: BLE001 - not exportable (a host callback, a custom call): trace as usual
             with contextlib.suppress(OSError):
                 _write_atomic(unexportable, b"")
-            _LOADED[key] = jit(fun)
-            return _LOADED[key]
+            return _remember(key, jit(fun))
         with contextlib.suppress(OSError):  # a read-only cache costs speed, never the result
-            # The output's structure as a value with int leaves: a pickled PyTreeDef of equinox
-            # Modules does not survive unpickling, a pickled Module does.
-            skeleton = jax.tree.unflatten(out_tree, list(range(out_tree.num_leaves)))
-            _write_atomic(path, pickle.dumps((skeleton, blob, _uses_zbuffer(exp))))
+            _write_atomic(path, data)
 
     def run(*xs):
         return jax.tree.unflatten(out_tree, exp.call(*jax.tree.leaves(xs)))
 
-    _LOADED[key] = jit(run)
-    return _LOADED[key]
+    return _remember(key, jit(run))

@@ -31,7 +31,7 @@ def test_importing_the_packages_leaves_jax_config_unchanged():
     assert result.stdout.strip() == "[]"
 
 
-def test_enable_compilation_cache_sets_the_two_documented_values(tmp_path):
+def test_enable_compilation_cache_sets_the_three_documented_values(tmp_path):
     code = (
         "import jax, diffphong, pathlib, sys\n"
         "before = dict(jax.config.values)\n"
@@ -44,7 +44,8 @@ def test_enable_compilation_cache_sets_the_two_documented_values(tmp_path):
                             check=True, env=env, cwd=ROOT)
     path, changed = result.stdout.strip().splitlines()
     assert path == str(folder) and folder.is_dir()
-    assert changed == "['jax_compilation_cache_dir', 'jax_persistent_cache_min_compile_time_secs']"
+    assert changed == ("['jax_compilation_cache_dir', 'jax_compilation_cache_max_size', "
+                       "'jax_persistent_cache_min_compile_time_secs']")
 
 
 def _imports(path: pathlib.Path, top_level_only: bool) -> set[str]:
