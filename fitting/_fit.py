@@ -19,6 +19,7 @@ from ._linear import channel_blocks, grid_start, nnls, normal_equations, solve_l
 from ._model import MODELS, Model, from_physical, get_model, predict, to_physical
 from ._problem import _LRU, FitError, Problem, build_problem
 from ._result import FitResult, diagnose
+from ._verdict import DEFAULT_TOLERANCE
 from ._terms import log_base
 
 SOLVERS = ("lm", "optimistix-lm", "dogleg", "gauss-newton", "bfgs", "varpro")
@@ -466,6 +467,7 @@ def fit(
     throw: bool = False,
     starts: int = 1,
     seed: int = 0,
+    tolerance: float | None = None,
 ) -> FitResult:
     """Recover the Phong material `(ra, rd, rs, h)` from target images of known scenes.
 
@@ -517,6 +519,9 @@ def fit(
     - `starts`: multi-start: the default (or given) start plus `starts - 1` random ones
       (seeded by `seed`); the best solution is kept and `starts_agreed` says how many of
       the starts reached it.
+    - `tolerance`: the systematic residual, relative to the target's peak, below which the
+      verdict calls no misfit however significant (`fitting._verdict`); default 1e-4, above the
+      ~1e-7 by which float32 renderers (ours, OpenGL's) differ from the float64 model.
 
     `model="auto"` (and `shading="auto"`, `specular="auto"`) chooses by BIC among the
     candidates, see `fitting._select`. A fit whose residuals the model does not explain
@@ -541,8 +546,11 @@ def fit(
         raise FitError(f"max_steps must be a positive integer, got {max_steps!r}")
     if not (isinstance(starts, int) and starts >= 1):
         raise FitError(f"starts must be a positive integer, got {starts!r}")
+    tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not 0 <= tolerance < 1:
+        raise FitError(f"tolerance must be a number in [0, 1) (a fraction of the target's peak), got {tolerance!r}")
     fit_options = dict(solver=solver, init=init, loss=loss, loss_scale=loss_scale, max_steps=max_steps, rtol=rtol,
-                       atol=atol, verbose=verbose, throw=throw, starts=starts, seed=seed)
+                       atol=atol, verbose=verbose, throw=throw, starts=starts, seed=seed, tolerance=float(tolerance))
     geometry = dict(interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights)
     if "auto" in (model, shading, specular):
         from ._select import select
@@ -618,7 +626,7 @@ def _agree(a: np.ndarray, b: np.ndarray, tol: float = 1e-4) -> bool:
 def fit_problem(
     problem: Problem, model: str, *, solver="lm", init=None, loss="l2", loss_scale=None, max_steps=256,
     rtol=None, atol=None, verbose=False, throw=False, starts=1, seed=0, setup_seconds=0.0, labels=None,
-    start_h=None,
+    start_h=None, tolerance=DEFAULT_TOLERANCE,
 ) -> FitResult:
     """Fit one material model to an already built `Problem` (what `fit` and model selection share).
 
@@ -687,7 +695,7 @@ def fit_problem(
     result = diagnose(
         out, mdl, problem, cfg=dict(model=mdl.name, solver=solver_name(solver), loss=loss, **(labels or {})),
         compile_seconds=compile_seconds, run_seconds=run_seconds, setup_seconds=setup_seconds,
-        converged=converged(out), message=_message(out), rtol=float(rtol),
+        converged=converged(out), message=_message(out), rtol=float(rtol), tolerance=tolerance,
     )
     result = replace(result, starts=starts, starts_agreed=agreed)
     if throw and not result.success:

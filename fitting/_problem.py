@@ -15,6 +15,7 @@ from diffphong import exported
 from diffphong import jit
 
 from ._batch import recorded, shared
+from ._encoding import FLOAT64, Encoding, of_array, of_file
 from ._linear import BRIGHT, start_sample
 from ._terms import Terms, select_rows, shading_terms
 
@@ -33,6 +34,7 @@ class View:
     weight: np.ndarray  # (P_v, 3)
     saturated: int
     nonfinite: int
+    encoding: Encoding = FLOAT64  # how the target was stored (`fitting._encoding`)
 
 
 @dataclass(frozen=True)
@@ -74,11 +76,11 @@ class Problem:
 
 
 def _load_target(t, index: int):
-    """`(image (H, W, 3) float, saturated (H, W) bool)` from a path or an array."""
+    """`(image (H, W, 3) float, saturated (H, W) bool, Encoding)` from a path or an array."""
     if isinstance(t, (str, os.PathLike)):
         info = dp.read_image_info(t)
         saturated = info.saturated if info.ldr else np.zeros(info.image.shape[:2], bool)
-        return np.asarray(info.image), saturated
+        return np.asarray(info.image), saturated, of_file(info)
     a = np.asarray(t)
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=-1)
@@ -87,10 +89,10 @@ def _load_target(t, index: int):
     if np.issubdtype(a.dtype, np.integer):
         # Integer arrays are LDR code values: decode sRGB, and the top code is saturated.
         top = np.iinfo(a.dtype).max
-        return dp.srgb_to_linear(a / top), np.any(a == top, axis=-1)
+        return dp.srgb_to_linear(a / top), np.any(a == top, axis=-1), of_array(a)
     if not np.issubdtype(a.dtype, np.floating):
         raise FitError(f"target {index} has unsupported dtype {a.dtype}")
-    return a, np.zeros(a.shape[:2], bool)
+    return a, np.zeros(a.shape[:2], bool), of_array(a)
 
 
 def _per_view(value, n: int, name: str, shapes) -> list:
@@ -216,7 +218,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
         if not isinstance(s, dp.Scene):
             raise FitError(f"scene {i} must be a diffphong.Scene, got {type(s).__name__}")
     loaded = [_load_target(t, i) for i, t in enumerate(targets)]
-    for i, ((img, _), s) in enumerate(zip(loaded, scenes)):
+    for i, ((img, *_), s) in enumerate(zip(loaded, scenes)):
         if img.shape[:2] != s.camera.shape:
             raise FitError(f"target {i} is {img.shape[1]}x{img.shape[0]} but its camera renders {s.camera.width}x{s.camera.height}")
     shapes = [s.camera.shape for s in scenes]
@@ -225,7 +227,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     dtype = jnp.result_type(*(s.mesh.vertices.dtype for s in scenes), *(s.camera.eye.dtype for s in scenes))
     options = dp.RenderOptions(shading, specular, interpolation, two_sided)
     views, fragments, simple = [], [], True  # simple: every value of every counted pixel counts, with weight 1
-    for i, ((img, sat), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
+    for i, ((img, sat, encoding), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
         # `shared`: once per scene object for all the fits of a batched fit_many (fitting._batch).
         frags, covered = shared(("rasterize", id(scene)), lambda: _rasterized(scene))
         covered = np.asarray(covered)
@@ -248,7 +250,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
             raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
         fragments.append(frags)
         views.append(View(scene=scene, target=img, pixels=pixels, weight=weight, saturated=int(np.sum(sat & covered)),
-                          nonfinite=nonfinite))
+                          nonfinite=nonfinite, encoding=encoding))
     values = np.concatenate([np.take(v.target.reshape(-1, 3), v.pixels, axis=0) for v in views])
     wcat = np.concatenate([v.weight for v in views])
     used = values if simple else np.nan_to_num(values)[wcat > 0]

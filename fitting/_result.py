@@ -19,7 +19,7 @@ import diffphong as dp
 from ._linear import diffuse_rss
 from ._model import Model
 from ._problem import _LRU, _REUSE_BYTES, put_rows
-from ._verdict import Neighbourhoods, misfit_message, verdict
+from ._verdict import DEFAULT_TOLERANCE, Neighbourhoods, misfit_message, verdict
 
 NO_HIGHLIGHT = 1e-4  # peak specular / peak diffuse below this: no highlight in view
 MAX_VIF = 1e8
@@ -40,8 +40,11 @@ class FitResult:
     `model`, `solver`, `options`, `compile_seconds`, `run_seconds`, `setup_seconds`.
     Goodness of fit (`fitting._verdict`): `explained` (False: the model does not explain the
     target, and `success` is False; None: too few pixels to judge), `noise_sigma` (the noise
-    estimated from the target), `noise_ratio` (rmse / noise_sigma), `structure` (about 1 when
-    the residuals are the noise), `outliers`.
+    estimated from the target), `noise_ratio` (rmse / noise_sigma), `noise_correlation` (the
+    variance of the noise's 3x3 mean over that of independent noise: 1 for white noise),
+    `structure` (about 1 when the residuals are the noise), `systematic` (the smooth residual
+    beyond the noise, relative to the target's peak), `tolerance` (the systematic residual below
+    which no misfit is called), `outliers`.
     `images()` and `residual_images()` give the fitted and residual images per target.
     """
 
@@ -73,7 +76,10 @@ class FitResult:
     explained: bool | None = None
     noise_sigma: float = float("nan")
     noise_ratio: float = float("nan")
+    noise_correlation: float = float("nan")
     structure: float = float("nan")
+    systematic: float = float("nan")
+    tolerance: float = DEFAULT_TOLERANCE
     outliers: int = 0
     # For images(): the targets, their counted pixels and the fitted values there. Not the
     # problem's terms: a result that comes back from a worker carries no more than this.
@@ -133,7 +139,9 @@ class FitResult:
             lines.append(f"  {n:>6} = {self.params[n]:.6g}  {e}")
         if np.isfinite(self.structure):
             lines.append(f"  residuals: structure {self.structure:.3g} (about 1 for noise), rmse"
-                         f" {self.noise_ratio:.3g} x the noise {self.noise_sigma:.3g} estimated from the target")
+                         f" {self.noise_ratio:.3g} x the noise {self.noise_sigma:.3g} estimated from the target;"
+                         f" the model explains the target to {100 * self.systematic:.2g}% of its peak"
+                         f" (tolerance {100 * self.tolerance:.2g}%)")
         if self.starts > 1:
             lines.append(f"  {self.starts_agreed} of {self.starts} starts reached this solution")
         if self.candidates:
@@ -196,15 +204,26 @@ def _layout(views) -> list[tuple]:
     return out
 
 
-def _goodness(fitted, problem, *, eps: float, robust: bool) -> dict:
-    """`fitting._verdict.verdict` of the residual images, built cropped (`_layout`) in units of the peak."""
-    values, layout = [], _layout(problem.views)
+def _goodness(fitted, problem, *, eps: float, robust: bool, tolerance: float = DEFAULT_TOLERANCE) -> dict:
+    """`fitting._verdict.verdict` of the residual images, built cropped (`_layout`) in units of the peak,
+    with each target's storage rounding (`fitting._encoding`) as its noise floor."""
+    values, floors, layout = [], [], _layout(problem.views)
     for v, (local, near), r in zip(problem.views, layout, _view_residuals(fitted, problem.views)):
         x = np.zeros(near.counted.shape)
         r /= problem.peak
-        put_rows(x.reshape(-1, 3), local, r if near.num_counted == r.size else np.where(v.weight > 0, r, 0))
+        every = near.num_counted == r.size
+        put_rows(x.reshape(-1, 3), local, r if every else np.where(v.weight > 0, r, 0))
         values.append(x)
-    return verdict(values, [near for _, near in layout], peak=problem.peak, eps=eps, robust=robust)
+        step = v.encoding.step(np.take(v.target.reshape(-1, 3), v.pixels, axis=0))
+        if step is None:
+            floors.append(None)
+            continue
+        f = np.zeros(near.counted.shape)
+        q = (step / problem.peak) ** 2 / 12
+        put_rows(f.reshape(-1, 3), local, q if every else np.where(v.weight > 0, q, 0))
+        floors.append(f)
+    return verdict(values, [near for _, near in layout], floors, peak=problem.peak, eps=eps, robust=robust,
+                   tolerance=tolerance)
 
 
 def _unidentifiable(names, theta, jtj, rss, m, peak, model: Model, rss_diffuse=np.inf) -> tuple[dict, list[int]]:
@@ -291,12 +310,15 @@ def stationarity(out, model: Model, problem, ignore=()) -> str:
     of the feasible set. Solvers can stall where this fails, most often at h = 1 or h huge,
     where the softplus flattens the loss. The test is scale-free: the cosine between the
     residual and each column. Parameters in `ignore` (those the image does not pin down, e.g.
-    h when rs ~ 0) are not tested: the loss along them is flat within the noise.
+    h when rs ~ 0) are not tested for the cosine: the loss along them is flat within the noise;
+    but an h past `H_DIVERGED` fails whether or not it is identifiable (a run-away start on a
+    specular-free target once reported h = 3e5, rs = 6e83 as a success).
     """
     theta = np.asarray(out.theta, np.float64)
-    if model.has_h and theta[-1] > H_DIVERGED and (len(theta) - 1) not in ignore:
+    if model.has_h and theta[-1] > H_DIVERGED:  # identifiable or not: such an h is never an answer
         return (f"h diverged to {theta[-1]:.3g}: the specular term vanished from the model (a flat valley,"
-                " not a minimum); start closer (init=) or use several starts (starts=)")
+                " not a minimum); a target with no highlight needs model='diffuse' (or 'auto'); otherwise"
+                " start closer (init=) or use several starts (starts=)")
     dtype = np.asarray(problem.target).dtype
     rss = float(out.rss)
     scale = problem.peak / problem.scale  # the largest counted target value, in the solve's units
@@ -327,7 +349,7 @@ def stationarity(out, model: Model, problem, ignore=()) -> str:
 
 
 def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, setup_seconds, converged, message,
-             rtol=0.0) -> FitResult:
+             rtol=0.0, tolerance=DEFAULT_TOLERANCE) -> FitResult:
     """The `FitResult` of a solve's output `out` (`fitting._fit.Solved`, host values); `converged`: optimistix's verdict."""
     names = model.names
     k = len(names)
@@ -366,7 +388,8 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     if finite:
         rows = np.asarray(out.fitted, np.float64)
         fitted = rows[: sum(v.pixels.size for v in problem.views)] * problem.scale
-        stats = _goodness(fitted, problem, eps=problem.resolution(rtol), robust=cfg.get("loss", "l2") != "l2")
+        stats = _goodness(fitted, problem, eps=problem.resolution(rtol), robust=cfg.get("loss", "l2") != "l2",
+                          tolerance=tolerance)
     warnings: tuple = ()
     if stats.get("explained") is False:
         warnings = (misfit_message(stats, cfg["model"], cfg),)

@@ -1,38 +1,63 @@
 """Does the model explain the target? Residuals against the noise the target itself shows.
 
-**Noise.** `sigma` is estimated from the pixels themselves (Immerkaer 1996), not from the
-fit's RSS: the response of the 3x3 mask `N = [1 -2 1]^T [1 -2 1]` at every pixel whose 3x3
-neighbourhood counts. `N` cancels every image that is at most linear in the row or in the
-column direction (smooth shading, smooth model error), while white noise of deviation sigma
-gives a response of deviation `6 sigma`; the median absolute response, robust to the few
-pixels at highlights and edges, gives `sigma = 1.4826 median|N * x| / 6`. It is applied to
-the target less the fitted image: a sphere's own curvature at its rim reads through `N` as
-noise of ~3e-4 of the peak at 40x40 pixels, the residual's does not, and `N` removes the smooth
-error a wrong model leaves, so sigma is the target's noise either way. Signal left in the
-response can only raise sigma, which makes the verdict more lenient, never harsher.
+A misfit is called when the residuals are both *significant* (spatially structured beyond
+what the target's own noise and storage explain) and *large* (a systematic part above a
+stated `tolerance` of the target's peak): a model that explains an image to 1e-5 of its
+peak is not wrong because another renderer's float32 arithmetic differs there.
+
+**Pixel noise.** `sigma` is estimated from the pixels themselves (Immerkaer 1996): the
+response of the 3x3 mask `N = [1 -2 1]^T [1 -2 1]` at every value whose 3x3 neighbourhood
+counts. `N` cancels every image that is linear in the row or in the column direction, while
+white noise of deviation sigma gives a response of deviation `6 sigma`, so
+`sigma = 1.4826 median|N * e| / 6`. It is applied to the residual `e` (target less fit).
+
+**Correlated noise.** Blurred, binned, demosaiced or resampled noise is correlated between
+neighbouring pixels: `N` sees only its high frequencies (a 3x3 binomial blur leaves ~1/10 of
+sigma there), while the 3x3 means that `structure` reads keep its low ones. So the variance
+of a 3x3 mean of the noise is estimated directly, one scale up, by the same robust estimator:
+`N` dilated by `SPACING` (= 4) applied to the image of 3x3 sums `B`, at the values whose nine
+3x3 boxes all count. Boxes 4 pixels apart are disjoint with a one-pixel gap, so for noise
+correlated over at most that (binning, demosaicing; a 3x3 blur's correlation at two pixels is
+1/36) the nine sums are independent and the response has deviation `6 sd(B)`:
+`var_box = (1.4826 median|N_4 * B| / 6)^2 / 81`, whatever the correlation inside a box. For
+white noise it equals `sigma^2 / 9`; `noise_correlation = 9 var_box / sigma^2` (1 for white
+noise) is reported. A misfit leaks into it more than into `N` (its taps span 11 pixels: on a
+40-pixel object a moved highlight raises it to 2-3 over white noise, which halves the
+structure), so it is used only between `CORRELATED` = (4, 400): a 3x3 blur reads ~150, 2x2
+binning ~25, noise through JPEG 10-20, while a noise-free target's misfit, which is all the box
+estimate then sees, reads 2e3 to 1e6. Outside, the noise is taken as independent, `sigma^2 / 9`.
+
+**Storage.** A target stored in a coarser format than its values (8- or 16-bit sRGB codes,
+half floats, RGBE, float32 data in a float64 array: `fitting._encoding`) carries a rounding
+error of variance `q^2 / 12` per value (`q` its step there). It is not independent between
+neighbours (a smooth gradient quantised to 8 bits bands), so the floor it sets on the variance
+of a 3x3 mean is the whole `q^2 / 12`, averaged over the box, not a ninth of it.
 
 **Structure.** A model that does not explain the image leaves smooth residuals; noise leaves
-independent ones. Averaging the residuals over each pixel's counted 3x3 neighbourhood keeps
-the first and divides the variance of the second by the number averaged, `n_j`, so
+residuals whose 3x3 means `b_j` have the variance `v_j` above. So
 
-    structure = mean_j( n_j mean_{3x3}(e)_j^2 ) / sigma^2
+    structure = sum_j b_j^2 / sum_j v_j,   v_j = var_box 9 / n_j + mean_{3x3}(q^2 / 12)_j
 
-is about 1 when the residuals are the noise, and `1 + 9 b^2 / sigma^2` for a smooth bias `b`.
-`noise_ratio = rmse / sigma` (about 1 when the residuals are the noise) is reported beside it.
+over the counted values (`n_j` of whose 3x3 neighbours count) is about 1 when the residuals
+are the noise, and grows with any misfit. `noise_ratio = rmse / sigma` is reported beside it.
+`var_box` is floored at rounding level (`ROUNDING` ulps of the target's peak in the coarser of
+the solve's and the target's own float precision, or the solver's `rtol` of it if larger, over
+9), so an exact fit is not flagged for its rounding, nor for stopping within its tolerance.
 
-**Verdict.** The model does not explain the target when `structure > STRUCTURE_MAX` (= 2: on
-the catalog at 0.1-5% noise it never exceeded 1.06, its spread under noise being about
-`3 / sqrt(m)` for `m` values; a smooth error of a third of the noise over the whole image
-reaches it, a local one (a highlight's wrong shape) must be larger). `sigma` is floored at
-rounding level (`ROUNDING` ulps of the target's peak in the coarser of the solve's and the target's own
-float precision, or the solver's `rtol` of it if
-larger), so an exact fit is not flagged for its rounding, nor for stopping within the
-solver's tolerance. With a robust loss, residuals beyond `OUTLIER` sigma are left out (the
-loss already treats them as outliers) and counted. Calibrated by `benchmarks/verdict_calibration.py`.
+**Size.** `systematic = sqrt(max(mean_j b_j^2 - mean_j v_j, 0))`, relative to the target's peak:
+the root-mean-square of the smooth residual beyond what the noise explains ("the model explains
+the target to 0.04% of its peak").
 
-**Limits.** The noise must be roughly independent between neighbouring pixels: demosaiced,
-compressed or blurred photographs have correlated noise, which reads as structure. Fewer than
-`MIN_PIXELS` usable neighbourhoods: no verdict (`structure` is NaN, nothing is flagged).
+**Verdict.** The model does not explain the target when `structure > STRUCTURE_MAX` (= 2; its
+spread under noise is a few `1 / sqrt(m)` for `m` values) *and* `systematic > tolerance`
+(`DEFAULT_TOLERANCE` = 1e-4 of the peak, by default: a float32 render, ours or OpenGL's, differs
+from the float64 model by ~1e-7 of its peak; a Phong highlight fitted with Blinn's leaves 2e-3
+to 6e-3). With a robust loss, residuals beyond `OUTLIER` pixel deviations are left out (the
+loss already treats them as outliers) and counted.
+
+**Limits.** Noise correlated over more than a pixel's gap (strong blurs, JPEG's 8x8 blocks)
+still reads partly as structure. Fewer than `MIN_PIXELS` usable neighbourhoods: no verdict
+(`structure` is NaN, nothing is flagged). Calibrated by `benchmarks/verdict_calibration.py`.
 """
 
 from dataclasses import dataclass
@@ -40,22 +65,28 @@ from dataclasses import dataclass
 import numpy as np
 
 STRUCTURE_MAX = 2.0
+DEFAULT_TOLERANCE = 1e-4
+SPACING = 4
+CORRELATED = (4.0, 400.0)  # the box estimate over the white-noise one read as correlated noise between these
 ROUNDING = 64
 OUTLIER = 5.0
 MIN_PIXELS = 50
 
 
-def _pad(a: np.ndarray) -> np.ndarray:
-    out = np.zeros((a.shape[0] + 2, a.shape[1] + 2) + a.shape[2:], a.dtype)
-    out[1:-1, 1:-1] = a
+def _pad(a: np.ndarray, k: int = 1) -> np.ndarray:
+    out = np.zeros((a.shape[0] + 2 * k, a.shape[1] + 2 * k) + a.shape[2:], a.dtype)
+    out[k:-k, k:-k] = a
     return out
 
 
-def _second_difference(a: np.ndarray) -> np.ndarray:
-    """The 3x3 correlation of `a` (H, W, C), zeros outside, with N = outer((1, -2, 1), (1, -2, 1)): rows, then columns."""
-    p = _pad(a)
-    rows = p[:, :-2] - 2 * p[:, 1:-1] + p[:, 2:]
-    return rows[:-2] - 2 * rows[1:-1] + rows[2:]
+def _second_difference(a: np.ndarray, k: int = 1) -> np.ndarray:
+    """The correlation of `a` (H, W, C), zeros outside, with N = outer((1, -2, 1), (1, -2, 1))
+    dilated by `k` (taps `k` pixels apart): rows, then columns."""
+    p = _pad(a, k)
+    n = p.shape[1] - 2 * k
+    rows = p[:, :n] - 2 * p[:, k : k + n] + p[:, 2 * k :]
+    n = p.shape[0] - 2 * k
+    return rows[:n] - 2 * rows[k : k + n] + rows[2 * k :]
 
 
 def _box(a: np.ndarray):
@@ -80,7 +111,8 @@ class Neighbourhoods:
 
     **Attributes:** `counted` (bool); `counts` (their 3x3 sums, `_box`); `full` (flat indices of
     the values whose whole 3x3 neighbourhood counts); `inverse` (`1 / counts` where counted, else 0);
-    `num_counted`.
+    `num_counted`; `spaced` (flat indices of the values at which the nine 3x3 boxes `SPACING`
+    apart, of the dilated mask, all count in full).
     """
 
     counted: np.ndarray
@@ -88,16 +120,25 @@ class Neighbourhoods:
     full: np.ndarray
     inverse: np.ndarray
     num_counted: int
+    spaced: np.ndarray
 
     @classmethod
     def of(cls, counted: np.ndarray) -> "Neighbourhoods":
         counts = _box(counted.astype(np.float32))  # counts up to 9: exact
         inverse = np.where(counted, 1.0 / np.maximum(counts, 1).astype(np.float64), 0.0)
-        return cls(counted, counts, np.flatnonzero(counts == 9), inverse, int(counted.sum()))
+        # The dilated mask's nine taps read nine full boxes exactly where its 3x3 sum of full-box
+        # indicators (with taps SPACING apart) is 9.
+        whole = (counts == 9).astype(np.float32)
+        p, k = _pad(whole, SPACING), SPACING
+        n = p.shape[1] - 2 * k
+        rows = p[:, :n] + p[:, k : k + n] + p[:, 2 * k :]
+        n = p.shape[0] - 2 * k
+        taps = rows[:n] + rows[k : k + n] + rows[2 * k :]
+        return cls(counted, counts, np.flatnonzero(counts == 9), inverse, int(counted.sum()), np.flatnonzero(taps == 9))
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.counted, self.counts, self.full, self.inverse))
+        return sum(a.nbytes for a in (self.counted, self.counts, self.full, self.inverse, self.spaced))
 
 
 def noise_sigma(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[float, int]:
@@ -113,50 +154,85 @@ def noise_sigma(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[f
     return 1.4826 * _median(r) / 6.0, int(r.size)
 
 
-def structure(values: list[np.ndarray], near: list[Neighbourhoods], sigma: float, outlier: float | None
-              ) -> tuple[float, int]:
-    """`mean(n_j box_mean(e)_j^2) / sigma^2` over counted values, and the outliers left out.
+def box_variance(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[float, int]:
+    """Robust variance of the noise's 3x3 mean, correlation within a box included, and how many
+    responses it used: `(1.4826 median|N_SPACING * B| / 6)^2 / 81` over `Neighbourhoods.spaced`,
+    `B` the 3x3 sums (NaN when there are none)."""
+    r = [np.take(_second_difference(_box(x), SPACING), nb.spaced) for x, nb in zip(values, near)]
+    r = np.abs(np.concatenate(r)) if r else np.zeros(0)
+    if r.size == 0:
+        return float("nan"), 0
+    return (1.4826 * _median(r) / 6.0) ** 2 / 81.0, int(r.size)
+
+
+def structure(values: list[np.ndarray], near: list[Neighbourhoods], var_box: float, floors: list,
+              outlier: float | None) -> tuple[float, float, int]:
+    """`sum b_j^2 / sum v_j` over counted values (the module's docstring), the mean squared 3x3
+    mean beyond the noise's share (`systematic^2`), and the outliers left out.
 
     **Arguments:** `values`: the residuals `(H, W, 3)`, zero where a value does not count;
-    `near`: their `Neighbourhoods`; `outlier`: leave out residuals beyond `outlier * sigma`
-    (None: keep all).
+    `near`: their `Neighbourhoods`; `var_box`: the noise's variance of a full 3x3 mean;
+    `floors`: per image `None` or the storage's rounding variance `q^2 / 12` per value `(H, W, 3)`;
+    `outlier`: leave out residuals beyond this (None: keep all).
     """
-    num, count, dropped = 0.0, 0, 0
-    for x, nb in zip(values, near):
+    num, den, count, dropped = 0.0, 0.0, 0, 0
+    for x, nb, floor in zip(values, near, floors):
         if outlier is not None:
-            far = np.abs(x) > outlier * sigma  # zero where not counted: never far
+            far = np.abs(x) > outlier  # zero where not counted: never far
             dropped += int(far.sum())
-            x, nb = np.where(far, 0.0, x), Neighbourhoods.of(nb.counted & ~far)
+            if far.any():
+                x, nb = np.where(far, 0.0, x), Neighbourhoods.of(nb.counted & ~far)
+                floor = None if floor is None else np.where(far, 0.0, floor)
         s = _box(x)
-        num += float(np.vdot(s * s, nb.inverse))
+        num += float(np.vdot(s * s * nb.inverse, nb.inverse))  # sum of squared 3x3 means
+        den += 9.0 * var_box * float(nb.inverse.sum())
+        if floor is not None:
+            den += float(np.vdot(_box(floor), nb.inverse))
         count += nb.num_counted
-    return (num / count / sigma**2 if count else float("nan")), dropped
+    if not count or not den > 0:
+        return float("nan"), float("nan"), dropped
+    return num / den, max(num - den, 0.0) / count, dropped
 
 
-def verdict(values: list[np.ndarray], near: list[Neighbourhoods], *, peak: float, eps: float, robust: bool) -> dict:
+def verdict(values: list[np.ndarray], near: list[Neighbourhoods], floors: list | None = None, *, peak: float,
+            eps: float, robust: bool, tolerance: float = DEFAULT_TOLERANCE) -> dict:
     """The goodness-of-fit statistics and whether the model explains the target.
 
     **Arguments:** `values`: the residual images `(H, W, 3)` in units of the target's `peak`
     (targets of 1e150 must not overflow the squares), zero where a value does not count,
     cropped to the counted values' bounding box (the filters see zeros outside either way);
-    `near`: their `Neighbourhoods`; `eps`: the rounding level the noise is floored at.
+    `near`: their `Neighbourhoods`; `floors`: per image `None` or the storage's rounding
+    variance `q^2 / 12` per value, in units of the peak squared, laid out as `values`;
+    `eps`: the rounding level the noise is floored at; `tolerance`: the systematic residual,
+    relative to the peak, below which no misfit is called.
 
     **Returns:** a dict: `noise_sigma` (from the target, floored at rounding), `noise_ratio`
-    (rmse / noise_sigma), `structure`, `outliers` (left out, robust losses only),
-    `explained` (True, False, or None when there are too few pixels to judge).
+    (rmse / noise_sigma), `noise_correlation` (the noise's 3x3-mean variance over that of
+    independent noise), `structure`, `systematic` (relative to the peak), `outliers` (left out,
+    robust losses only), `explained` (True, False, or None when there are too few pixels to judge).
     """
     sigma, n = noise_sigma(values, near)
-    floor = ROUNDING * eps
+    var_box, n_box = box_variance(values, near)
     if n < MIN_PIXELS or not np.isfinite(sigma):
-        return dict(noise_sigma=float("nan"), noise_ratio=float("nan"), structure=float("nan"), outliers=0,
-                    explained=None)
+        return dict(noise_sigma=float("nan"), noise_ratio=float("nan"), noise_correlation=float("nan"),
+                    structure=float("nan"), systematic=float("nan"), tolerance=tolerance, outliers=0, explained=None)
+    floor = ROUNDING * eps
     sigma = max(sigma, floor)
+    correlation = 9 * var_box / sigma**2 if n_box >= MIN_PIXELS and np.isfinite(var_box) else float("nan")
+    if not CORRELATED[0] < correlation < CORRELATED[1]:
+        var_box = sigma**2 / 9  # independent noise (or too small an image to tell)
+    var_box = max(var_box, floor**2 / 9)
     squares = sum(float(np.vdot(x, x)) for x in values)
     m = sum(nb.num_counted for nb in near)
     rmse = float(np.sqrt(squares / m)) if m else float("nan")
-    stat, dropped = structure(values, near, sigma, OUTLIER if robust else None)
-    return dict(noise_sigma=sigma * peak, noise_ratio=rmse / sigma, structure=stat, outliers=dropped,
-                explained=bool(stat <= STRUCTURE_MAX))
+    floors = floors or [None] * len(values)
+    # Outliers: beyond OUTLIER deviations of a value, the larger of the fine and the box estimate's.
+    outlier = OUTLIER * max(sigma, 3 * np.sqrt(var_box)) if robust else None
+    stat, excess, dropped = structure(values, near, var_box, floors, outlier)
+    systematic = float(np.sqrt(excess)) if np.isfinite(excess) else float("nan")
+    misfit = bool(stat > STRUCTURE_MAX and systematic > tolerance)
+    return dict(noise_sigma=sigma * peak, noise_ratio=rmse / sigma, noise_correlation=correlation,
+                structure=stat, systematic=systematic, tolerance=tolerance, outliers=dropped, explained=not misfit)
 
 
 def misfit_message(stats: dict, model: str, options: dict) -> str:
@@ -170,5 +246,7 @@ def misfit_message(stats: dict, model: str, options: dict) -> str:
         tries.append("specular='auto' (Phong vs Blinn highlights)")
     tries.append("check the scene: camera, lights, mesh and ambient must be those of the target")
     return (f"the model does not explain the target: its residuals are spatially structured"
-            f" (structure {stats['structure']:.3g} > {STRUCTURE_MAX:g}; rmse {stats['noise_ratio']:.3g} x the noise"
-            f" {stats['noise_sigma']:.3g} estimated from the target); try " + "; ".join(tries))
+            f" (structure {stats['structure']:.3g} > {STRUCTURE_MAX:g}) and their systematic part is"
+            f" {stats['systematic']:.2g} of the target's peak (tolerance {stats['tolerance']:.2g}; rmse"
+            f" {stats['noise_ratio']:.3g} x the noise {stats['noise_sigma']:.3g} estimated from the target); try "
+            + "; ".join(tries))

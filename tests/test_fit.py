@@ -196,9 +196,11 @@ def test_float32_fit(h):
 
 
 def test_float32_target_fitted_in_float64_is_explained():
-    """A float32 render (as an EXR file holds one) fitted with the float64 scene: the render's
-    rounding is structured (23.6 > 2 when the same values are passed as float64), but below the
-    float32 target's own precision, so it is not reported as misfit."""
+    """A float32 render (as an EXR file or another renderer holds one) fitted with the float64
+    scene, as float32 and as the same values in a float64 array (what a user with x64 on
+    passes): explained both ways. The float64 array's values lie on float32's lattice, whose
+    rounding (structured: 29 > 2 without it as a floor) is the noise floor, and the systematic
+    residual, ~3e-8 of the peak, is far under the default tolerance (1e-4) either way."""
     scene, _, _ = case_problem(SPHERE)
     to32 = lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
     truth = dict(ra=0.25, rd=0.6, rs=0.45, h=35.0)
@@ -207,7 +209,89 @@ def test_float32_target_fitted_in_float64_is_explained():
     r = fitting.fit(target, scene, model="gray")
     assert r.success and r.explained, r.message
     assert max(relative_errors(r.params, truth).values()) < 2e-5  # measured 2.9e-6 (5.2e-6 before the last step was skipped at a stationary point)
-    assert not fitting.fit(target.astype(np.float64), scene, model="gray").explained
+    wide = fitting.fit(target.astype(np.float64), scene, model="gray")
+    assert wide.success and wide.explained, wide.message
+    assert wide.structure < 2.0 and wide.systematic < 1e-6, (wide.structure, wide.systematic)  # 1.21, 2.9e-8
+    for bad in (-1e-3, 1.0, "1e-4", float("nan"), True):
+        with pytest.raises(fitting.FitError, match="tolerance"):
+            fitting.fit(target, scene, model="gray", tolerance=bad)
+
+
+def test_tolerance_sets_the_size_of_a_misfit_worth_a_failure():
+    """A Blinn highlight fitted as Phong, noise-free (40x40): significant (structure >> 2) and its
+    systematic residual 8.8e-3 of the peak; failed at the default tolerance (1e-4), explained
+    with a tolerance above it, and the message gives both figures."""
+    scene, truth, _ = case_problem(SPHERE)
+    target = dp.render(scene, truth, shading="phong", specular="blinn")
+    r = fitting.fit(target, scene, model="gray", specular="phong")
+    assert not r.success and r.explained is False and r.structure > 5 and 3e-3 < r.systematic < 3e-2, r.systematic  # systematic 8.8e-3
+    assert f"{r.systematic:.2g} of the target's peak (tolerance 0.0001" in r.message
+    lenient = fitting.fit(target, scene, model="gray", specular="phong", tolerance=2 * r.systematic)
+    assert lenient.explained and lenient.systematic == pytest.approx(r.systematic, rel=1e-6)
+
+
+def test_encodings_are_read_from_the_data():
+    """`fitting._encoding`: the coarsest lattice that holds every value, and its rounding step,
+    against steps computed by hand (the sRGB decode of a code's two half-way points; 2^-10 and
+    2^-23 of a value in [1, 2) for half and float32; 2^(e - 8) for RGBE)."""
+    from fitting._encoding import detect, of_array
+
+    rng = np.random.default_rng(0)
+    codes = rng.integers(0, 256, (16, 16, 3))
+    srgb8 = np.asarray(dp.srgb_to_linear(codes / 255.0))
+    values = rng.uniform(1.0, 2.0, (16, 16, 3))
+    cases = [(srgb8, "srgb8"), (srgb8.astype(np.float32), "srgb8"), (codes.astype(np.uint8), "srgb8"),
+             (np.asarray(dp.srgb_to_linear(rng.integers(0, 65536, (16, 16, 3)) / 65535.0)), "srgb16"),
+             (values.astype(np.float16).astype(np.float64), "half"), (values.astype(np.float32).astype(np.float64), "float32"),
+             (values.astype(np.float32), "float32"), (values, "float64")]
+    for a, kind in cases:
+        assert of_array(a).kind == kind, (a.dtype, kind)
+    c = 200
+    step = detect(srgb8).step(np.full((1, 3), dp.srgb_to_linear(c / 255.0)))
+    want = dp.srgb_to_linear((c + 0.5) / 255) - dp.srgb_to_linear((c - 0.5) / 255)
+    assert step == pytest.approx(np.full((1, 3), want), rel=1e-9)
+    assert detect(values.astype(np.float16).astype(np.float64)).step(np.full((1, 3), 1.5)) == pytest.approx(2.0**-10)
+    assert detect(values.astype(np.float32)).step(np.full((1, 3), 1.5)) == pytest.approx(2.0**-23)
+    # RGBE: 8-bit mantissas of the largest channel's exponent (2^1 for 1.5, so steps of 2^-7).
+    mant = rng.integers(0, 256, (16, 16, 3)).astype(np.float64)
+    mant[..., 0] = rng.integers(128, 256, (16, 16))  # the largest channel: exponent 1 after scaling
+    rgbe = (mant + 0.5) * 2.0**-7
+    assert detect(rgbe).kind == "rgbe" and detect(rgbe).step(rgbe[:1, 0]) == pytest.approx(np.full((1, 3), 2.0**-7))
+
+
+def _blur(n):
+    """A 3x3 binomial blur of a noise field (edges reflected), as demosaicing or resampling leave it."""
+    k = np.array([1.0, 2.0, 1.0]) / 4
+    p = np.pad(n, ((1, 1), (1, 1), (0, 0)), mode="reflect")
+    rows = k[0] * p[:, :-2] + k[1] * p[:, 1:-1] + k[2] * p[:, 2:]
+    return k[0] * rows[:-2] + k[1] * rows[1:-1] + k[2] * rows[2:]
+
+
+def test_stored_and_correlated_targets_are_explained(tmp_path):
+    """Targets from elsewhere, of the right model: 8- and 16-bit PNG, half-float EXR and RGBE round
+    trips of a render, and 1% noise blurred (3x3 binomial) or constant over 2x2 blocks. Each
+    is explained and recovered to within its storage or noise; white noise reads as before.
+    Before the storage floor and the box-noise estimate, at this size (40x40): RGBE 2.16,
+    blurred 140, binned 22 (flagged); PNG and EXR 0.95-1.07 (2.18 for a PNG at 256^2)."""
+    scene, truth, target = case_problem(SPHERE)
+    t = np.asarray(target)
+    peak = float(t.max())
+    files = {".png": dict(), "16.png": dict(bits=16), ".exr": dict(bits=16), ".hdr": dict()}
+    for name, kw in files.items():
+        path = dp.write_image(tmp_path / ("t" + name), t, **kw)
+        r = fitting.fit(str(path), scene, model="gray")
+        assert r.success and r.explained, (name, r.message)
+        assert r.structure < 0.5, (name, r.structure)  # measured 0.09-0.18
+        assert max(relative_errors(r.params, case_truth(SPHERE)).values()) < 0.05, name
+    rng = np.random.default_rng(3)
+    noise = 0.01 * peak * rng.standard_normal(t.shape)
+    h, w, _ = t.shape
+    binned = np.repeat(np.repeat(noise[::2, ::2], 2, 0), 2, 1)[:h, :w]
+    for name, n in (("white", noise), ("blurred", _blur(noise)), ("binned", binned)):
+        r = fitting.fit(t + n, scene, model="gray")
+        assert r.success and r.explained, (name, r.message)
+        assert r.structure < 1.5, (name, r.structure)
+        assert (r.noise_correlation > 5) == (name != "white"), (name, r.noise_correlation)
 
 
 def test_varpro_fits_the_diffuse_model():
@@ -427,3 +511,17 @@ def test_compiled_solves_are_kept_in_a_bounded_cache():
     assert cache.lookup("a") == 1 and cache.lookup("b") is None and cache.lookup("b", 0) == 0
     cache["d"] = 4  # "a" was looked up after "c": "c" goes
     assert list(cache) == ["a", "d"]
+
+
+def test_a_run_away_h_is_never_a_success_even_when_unidentifiable():
+    """The stationarity rule (`fitting._result.stationarity`) on a solve that ran off to h = 3.3e5,
+    rs = 6.1e83 on a specular-free target (what `starts=8` once returned as a success): h is
+    unidentifiable there (rs ~ 0 relative to nothing), yet the answer is a failure, naming the fix."""
+    from types import SimpleNamespace
+
+    from fitting._result import stationarity
+
+    out = SimpleNamespace(theta=np.array([0.2, 0.5, 6.1e83, 3.3e5]), rss=1.0, grad=np.zeros(4), jtj=np.eye(4))
+    for ignore in ((), (3,), (2, 3)):
+        message = stationarity(out, get_model("gray"), problem=None, ignore=ignore)
+        assert message.startswith("h diverged to 3.3e+05") and "model='diffuse'" in message, ignore

@@ -474,37 +474,46 @@ def test_refined_start_is_nearer_the_optimum_than_the_grid_point():
 
 
 def _reference_goodness(residuals, peak, robust=False):
-    """The verdict's statistics written out: each 3x3 window summed offset by offset, no crop;
-    `robust`: the structure without the residuals beyond 5 sigma, counted as outliers."""
+    """The verdict's statistics written out (`fitting._verdict`'s docstring): each window summed
+    offset by offset, no crop; the noise's 3x3-mean variance from the 3x3 sums at taps 4 apart;
+    `robust`: the structure without the residuals beyond 5 deviations, counted as outliers."""
     mask = np.outer([1, -2, 1], [1, -2, 1])
-    views, sigma_r, squares, count = [], [], 0.0, 0
+    views, sigma_r, box_r, squares, count = [], [], [], 0.0, 0
 
-    def windows(a, i, j):
-        h, w = a.shape[0] - 2, a.shape[1] - 2
-        return a[1 + i : 1 + i + h, 1 + j : 1 + j + w]
+    def shifted(a, i, j, pad):
+        h, w = a.shape[0] - 2 * pad, a.shape[1] - 2 * pad
+        return a[pad + i : pad + i + h, pad + j : pad + j + w]
 
-    def sums(a, weights=np.ones((3, 3))):
-        pad = np.pad(a, ((1, 1), (1, 1), (0, 0)))
-        return sum(weights[i + 1, j + 1] * windows(pad, i, j) for i in (-1, 0, 1) for j in (-1, 0, 1))
+    def sums(a, weights=np.ones((3, 3)), step=1):
+        k = step
+        p = np.pad(a, ((k, k), (k, k), (0, 0)))
+        return sum(weights[i + 1, j + 1] * shifted(p, i * k, j * k, k) for i in (-1, 0, 1) for j in (-1, 0, 1))
 
     for e in residuals:
         ok = np.isfinite(e)
         x = np.where(ok, e / peak, 0.0)
-        sigma_r.append(sums(x, mask)[sums(ok.astype(int)) == 9])
+        full = sums(ok.astype(int)) == 9
+        sigma_r.append(sums(x, mask)[full])
+        box_r.append(sums(sums(x), mask, step=4)[sums(full.astype(int), step=4) == 9])
         squares += float(np.sum(x[ok] ** 2))
         count += int(ok.sum())
         views.append((x, ok))
     sigma = 1.4826 * np.median(np.abs(np.concatenate(sigma_r))) / 6
-    num, kept_count, dropped = 0.0, 0, 0
+    var_box = (1.4826 * np.median(np.abs(np.concatenate(box_r))) / 6) ** 2 / 81
+    correlation = 9 * var_box / sigma**2
+    var_box = var_box if 4 < correlation < 400 else sigma**2 / 9  # white unless clearly correlated noise
+    num, den, kept_count, dropped = 0.0, 0.0, 0, 0
     for x, ok in views:
-        far = ok & (np.abs(x) > 5 * sigma) if robust else np.zeros_like(ok)
+        far = ok & (np.abs(x) > 5 * max(sigma, 3 * np.sqrt(var_box))) if robust else np.zeros_like(ok)
         kept = ok & ~far
         s, n = sums(np.where(far, 0, x)), sums(kept.astype(int))
-        num += float(np.sum((s * s / np.maximum(n, 1))[kept]))
+        num += float(np.sum((s / np.maximum(n, 1))[kept] ** 2))
+        den += float(np.sum((9 * var_box / np.maximum(n, 1))[kept]))
         kept_count += int(kept.sum())
         dropped += int(far.sum())
-    return dict(noise_sigma=sigma * peak, structure=num / kept_count / sigma**2,
-                noise_ratio=np.sqrt(squares / count) / sigma, outliers=dropped)
+    return dict(noise_sigma=sigma * peak, structure=num / den, noise_ratio=np.sqrt(squares / count) / sigma,
+                noise_correlation=correlation, systematic=np.sqrt(max(num - den, 0) / kept_count),
+                outliers=dropped)
 
 
 def test_diagnostics_on_the_kept_pixel_layout_match_the_statistics_written_out():
