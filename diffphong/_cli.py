@@ -78,6 +78,20 @@ def _one_line(e: BaseException) -> str:
     return " ".join(str(e).split()) or type(e).__name__
 
 
+EXIT_BROKEN_PIPE = 141
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's flush at exit raises no second BrokenPipeError."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+
+
 def main(argv: list[str] | None = None, commands=None) -> int:
     """Run `diffphong` with `argv` (default `sys.argv[1:]`) and return the exit code (see the module doc)."""
     from ._errors import DiffPhongError
@@ -107,6 +121,11 @@ def main(argv: list[str] | None = None, commands=None) -> int:
     except KeyboardInterrupt:
         print("diffphong: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of stdout went away (`| head -1`): quiet, as other Unix tools, whose
+        # SIGPIPE death the shell reports as 128 + 13. Outputs were written before any print.
+        _silence_stdout()
+        return EXIT_BROKEN_PIPE
     except (DiffPhongError, OSError) as e:
         if args.debug:
             raise

@@ -35,6 +35,9 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", type=material_arg, metavar="RA,RD,RS,H", help="start (default: data-driven)")
     parser.add_argument("--max-steps", type=int, default=256)
     parser.add_argument("--starts", type=int, default=1, help="multi-start: number of starts (default 1)")
+    parser.add_argument("--tolerance", type=float, default=None, metavar="FRACTION",
+                        help="systematic residual (fraction of the target's peak) below which no misfit is called"
+                             " (default 1e-4)")
     parser.add_argument("--json", type=pathlib.Path, help="write the result as JSON (also when the fit fails)")
     parser.add_argument("--render", type=pathlib.Path, metavar="FITTED",
                         help="write the fitted image(s) (only for a successful fit, unless --force-output)")
@@ -51,6 +54,14 @@ def _outputs(path: pathlib.Path | None, n: int) -> list[pathlib.Path]:
     if path is None:
         return []
     return [path] if n == 1 else [path.with_name(f"{path.stem}-{i}{path.suffix}") for i in range(n)]
+
+
+def _as_flags(text: str) -> str:
+    """The library's hints in the command line's own terms: `shading='auto'` -> `--shading auto`."""
+    import re
+
+    return re.sub(r"\b(model|shading|specular|solver|starts|init|tolerance)=(?:'([\w.-]+)'|([\w.-]+))",
+                  lambda m: f"--{m.group(1)} {m.group(2) or m.group(3)}", re.sub(r"\((init|starts)=\)", r"(--\1)", text))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,17 +93,21 @@ def run(args: argparse.Namespace) -> int:
         result = fit(
             [str(t) for t in args.targets], [s.scene for s in loaded], model=args.model, solver=args.solver,
             loss=args.loss, init=init, mask=[str(m) for m in args.mask] if args.mask else None,
-            max_steps=args.max_steps, starts=args.starts, verbose=args.verbose,
+            max_steps=args.max_steps, starts=args.starts, verbose=args.verbose, tolerance=args.tolerance,
             **render_options(loaded[0].options, args),
         )
-    print(result.summary())
+    # Every output is written before anything is printed: a closed stdout must not cost the JSON.
+    notes = []
     if args.json:
         write_text_atomic(args.json, result.to_json() + "\n")
-        print(f"wrote {args.json}")
+        notes.append(f"wrote {args.json}")
     if outs and (result.success or args.force_output):
         for out, image in zip(outs, result.images()):
             dp.write_image(out, image)
-            print(f"wrote {out}")
+            notes.append(f"wrote {out}")
     elif outs:
-        print(f"not written: {', '.join(map(str, outs))} (the fit is not a success; --force-output writes it anyway)")
+        notes.append(f"not written: {', '.join(map(str, outs))} (the fit is not a success; --force-output writes it anyway)")
+    print(_as_flags(result.summary()))
+    for line in notes:
+        print(line)
     return 0 if result.success else EXIT_NOT_A_SUCCESS

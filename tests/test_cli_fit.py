@@ -88,3 +88,33 @@ def test_a_fit_that_is_not_a_success_exits_1_and_writes_the_json_only(tmp_path, 
     assert not fitted.exists() and "--force-output" in capsys.readouterr().out
     assert main(argv + ["--force", "--force-output"]) == 1
     assert fitted.exists()
+
+
+def test_a_closed_stdout_costs_no_output_and_exits_quietly(tmp_path, scene_file):
+    """`diffphong fit ... --json o.json | head -0`: the reader is gone before the summary is
+    printed. The JSON is written first; the broken pipe exits with 141 (128 + SIGPIPE, as the
+    shell reports other tools) and prints no error (it once exited 2 as "bad input", JSON unwritten)."""
+    import os
+    import subprocess
+    import sys
+
+    target = tmp_path / "target.exr"
+    assert main(["render", str(scene_file), "-o", str(target)]) == 0
+    out_json = tmp_path / "o.json"
+    env = dict(os.environ, DIFFPHONG_CACHE_DIR=str(tmp_path / "cache"))
+    child = subprocess.Popen([sys.executable, "-m", "diffphong", "fit", str(target), "--scene", str(scene_file),
+                              "--model", "gray", "--json", str(out_json), "--quiet"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    child.stdout.close()  # as `head` does once it has what it wants
+    err = child.stderr.read().decode()
+    assert child.wait(timeout=300) == 141, err
+    assert "error" not in err and "Traceback" not in err, err
+    assert json.loads(out_json.read_text())["success"] is True
+
+
+def test_hints_use_the_command_lines_flags():
+    from fitting._cli_fit import _as_flags
+
+    text = "try model='auto' (coloured); shading='auto'; specular='auto'; start closer (init=) or use several starts (starts=)"
+    assert _as_flags(text) == ("try --model auto (coloured); --shading auto; --specular auto; start closer (--init)"
+                               " or use several starts (--starts)")
