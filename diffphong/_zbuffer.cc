@@ -144,6 +144,14 @@ DIFFPHONG_INLINE int64_t setup_range_impl(const SetupWork<T>& s, int64_t lo, int
     if (!setup_face(s.x, s.y, s.w, tri, s.near, s.perspective, s.cull, s.width, s.height, &s.tris[f], &s.rows0[f],
                     &s.rows1[f]))
       continue;
+    // A face wholly above, below, left or right of the image has an empty range (first >
+    // last) on that axis: it meets no band. Counted anyway, it took a slot in a band's list
+    // that binning (which skips it) never filled. (-1 / kBandRows is 0: band 0.)
+    if ((s.rows0[f] > s.rows1[f]) | (s.tris[f].j0 > s.tris[f].j1)) {
+      s.rows0[f] = 1;
+      s.rows1[f] = 0;
+      continue;
+    }
     for (int64_t band = s.rows0[f] / kBandRows; band <= s.rows1[f] / kBandRows; ++band) ++count[band + 1];
   }
   return bad;
@@ -343,22 +351,35 @@ void draw_band(const BandWork& b, const Face<T>* faces, const int32_t* list, int
   draw_band_generic<T, kPerspective>(b, faces, list, n, z, ids);
 }
 
-// Runs work(0) .. work(n - 1) on n threads; a thread that cannot be started runs inline,
-// which changes nothing in the result since the work is shared out by index or counter.
+// Runs work(0) .. work(n - 1) on n threads; work whose thread cannot be started runs on this
+// one, which changes nothing in the result since the work is shared out by index or counter.
+// An exception never leaves a thread (that would terminate the process): it comes back as
+// an error, after every thread has been joined.
 template <typename Fn>
-void parallel(int n, const Fn& work) {
-  std::vector<std::thread> pool;
-  std::vector<int> inline_ids;
-  for (int t = 1; t < n; ++t) {
+ffi::Error parallel(int n, const Fn& work) {
+  std::atomic<int> failed{0};  // 1: out of memory, 2: anything else
+  const auto guarded = [&](int t) noexcept {
     try {
-      pool.emplace_back(work, t);
-    } catch (const std::system_error&) {
-      inline_ids.push_back(t);
+      work(t);
+    } catch (const std::bad_alloc&) {
+      failed.store(1);
+    } catch (...) {
+      failed.store(2);
     }
+  };
+  std::vector<std::thread> pool;
+  int started = 1;
+  try {
+    pool.reserve(n - 1);  // so that emplace_back cannot reallocate (and throw) mid-way
+    for (; started < n; ++started) pool.emplace_back(guarded, started);
+  } catch (...) {  // no thread to be had (system_error) or no memory for one
   }
-  work(0);
-  for (int t : inline_ids) work(t);
+  guarded(0);
+  for (int t = started; t < n; ++t) guarded(t);
   for (auto& th : pool) th.join();
+  if (failed.load() == 1) return ffi::Error(ffi::ErrorCode::kResourceExhausted, "diffphong z-buffer: out of memory");
+  if (failed.load() == 2) return ffi::Error::Internal("diffphong z-buffer: a worker thread failed");
+  return ffi::Error::Success();
 }
 
 int choose_threads(int32_t requested, int64_t height, int64_t width, int64_t faces) {
@@ -383,19 +404,18 @@ ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, con
   std::vector<int32_t> rows0, rows1;
   // Thread t sets up faces [F t / n, F (t + 1) / n) and bins them: starts[t] holds the offset
   // of each band's list in lists[t] (num_bands + 1 entries).
-  std::vector<std::vector<int64_t>> starts(nthreads);
+  // fills[t]: the next free slot of each band's list while binning. Everything but the lists
+  // is allocated here; a failed allocation anywhere is a bad_alloc that ZBufferImpl reports.
+  std::vector<std::vector<int64_t>> starts(nthreads), fills(nthreads);
   std::vector<std::vector<int32_t>> lists(nthreads);
   std::vector<std::vector<T>> depth(nthreads);
-  try {
-    tris.resize(num_faces);
-    rows0.resize(num_faces);
-    rows1.resize(num_faces);
-    for (int t = 0; t < nthreads; ++t) {
-      starts[t].resize(num_bands + 1);
-      depth[t].resize(kBandRows * width);
-    }
-  } catch (const std::bad_alloc&) {
-    return ffi::Error(ffi::ErrorCode::kResourceExhausted, "diffphong z-buffer: out of memory");
+  tris.resize(num_faces);
+  rows0.resize(num_faces);
+  rows1.resize(num_faces);
+  for (int t = 0; t < nthreads; ++t) {
+    starts[t].resize(num_bands + 1);
+    fills[t].resize(num_bands);
+    depth[t].resize(kBandRows * width);
   }
   for (int64_t b = 0; b < batch; ++b) {
     const T* xb = x + b * num_vertices;
@@ -404,8 +424,8 @@ ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, con
     const int32_t* fb = faces + b * num_faces * 3;
     int32_t* ids = out + b * num_pixels;
     std::atomic<int64_t> bad_face{-1};
-    std::atomic<bool> no_memory{false};
-    parallel(nthreads, [&](int t) {
+    std::atomic<bool> unfilled{false};
+    ffi::Error error = parallel(nthreads, [&](int t) {
       const int64_t lo = num_faces * t / nthreads, hi = num_faces * (t + 1) / nthreads;
       std::vector<int64_t>& start = starts[t];
       std::fill(start.begin(), start.end(), 0);
@@ -414,26 +434,27 @@ ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, con
       const int64_t bad = setup_range(work, lo, hi, start.data());
       if (bad >= 0) bad_face.store(bad);
       for (int64_t band = 0; band < num_bands; ++band) start[band + 1] += start[band];
-      try {
-        lists[t].resize(start[num_bands]);
-      } catch (const std::bad_alloc&) {
-        no_memory.store(true);
-        return;
-      }
-      std::vector<int64_t> fill(start.begin(), start.end() - 1);
+      lists[t].resize(start[num_bands]);
+      std::vector<int64_t>& fill = fills[t];
+      std::copy(start.begin(), start.end() - 1, fill.begin());
       for (int64_t f = lo; f < hi; ++f) {
         if (rows0[f] > rows1[f]) continue;
         for (int64_t band = rows0[f] / kBandRows; band <= rows1[f] / kBandRows; ++band)
           lists[t][fill[band]++] = static_cast<int32_t>(f);
       }
+      // Every slot counted is filled, or a band would draw what its list held before.
+      for (int64_t band = 0; band < num_bands; ++band) {
+        if (fill[band] != start[band + 1]) unfilled.store(true);
+      }
     });
+    if (error.failure()) return error;
     if (bad_face.load() >= 0) {
       return ffi::Error::InvalidArgument("diffphong z-buffer: face " + std::to_string(bad_face.load()) +
                                          " has a vertex index outside 0.." + std::to_string(num_vertices - 1));
     }
-    if (no_memory.load()) return ffi::Error(ffi::ErrorCode::kResourceExhausted, "diffphong z-buffer: out of memory");
+    if (unfilled.load()) return ffi::Error::Internal("diffphong z-buffer: a band's face count and its faces disagree");
     std::atomic<int64_t> next_band{0};
-    parallel(nthreads, [&](int t) {
+    error = parallel(nthreads, [&](int t) {
       T* z = depth[t].data();
       for (int64_t band = next_band++; band < num_bands; band = next_band++) {
         const BandWork work{band * kBandRows, std::min(height, band * kBandRows + kBandRows),
@@ -453,6 +474,7 @@ ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, con
         }
       }
     });
+    if (error.failure()) return error;
   }
   return ffi::Error::Success();
 }
@@ -495,15 +517,26 @@ ffi::Error ZBufferImpl(ffi::AnyBuffer x, ffi::AnyBuffer y, ffi::AnyBuffer w, ffi
     return ffi::Error::InvalidArgument("diffphong z-buffer: the image is too large");
   }
   int32_t* ids = out->typed_data();
-  if (dtype == ffi::DataType::F32) {
-    return zbuffer<float>(x.typed_data<float>(), y.typed_data<float>(), w.typed_data<float>(), faces.typed_data(),
-                          near.typed_data<float>(), ids, batch, num_vertices, num_faces, height, width, perspective,
-                          cull_backfaces, threads);
-  }
-  if (dtype == ffi::DataType::F64) {
-    return zbuffer<double>(x.typed_data<double>(), y.typed_data<double>(), w.typed_data<double>(),
-                           faces.typed_data(), near.typed_data<double>(), ids, batch, num_vertices, num_faces,
-                           height, width, perspective, cull_backfaces, threads);
+  // No exception may leave the handler: XLA's side of the FFI is C.
+  try {
+    if (height <= 0 || width <= 0) {
+      return ffi::Error::InvalidArgument("diffphong z-buffer: the image needs at least one row and one column, got " +
+                                         std::to_string(height) + " x " + std::to_string(width));
+    }
+    if (dtype == ffi::DataType::F32) {
+      return zbuffer<float>(x.typed_data<float>(), y.typed_data<float>(), w.typed_data<float>(), faces.typed_data(),
+                            near.typed_data<float>(), ids, batch, num_vertices, num_faces, height, width, perspective,
+                            cull_backfaces, threads);
+    }
+    if (dtype == ffi::DataType::F64) {
+      return zbuffer<double>(x.typed_data<double>(), y.typed_data<double>(), w.typed_data<double>(),
+                             faces.typed_data(), near.typed_data<double>(), ids, batch, num_vertices, num_faces,
+                             height, width, perspective, cull_backfaces, threads);
+    }
+  } catch (const std::bad_alloc&) {
+    return ffi::Error(ffi::ErrorCode::kResourceExhausted, "diffphong z-buffer: out of memory");
+  } catch (const std::exception& e) {
+    return ffi::Error::Internal(std::string("diffphong z-buffer: ") + e.what());
   }
   return ffi::Error::InvalidArgument("diffphong z-buffer: coordinates must be float32 or float64");
 }

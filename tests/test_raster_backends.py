@@ -368,6 +368,100 @@ def test_result_does_not_depend_on_the_thread_count():
     assert all(np.array_equal(r, results[0]) for r in results)
 
 
+@needs_kernel
+def test_faces_outside_the_image_rows_across_a_batch():
+    # Faces wholly above the image, and below it on a height that is not a multiple of the
+    # kernel's 16-row bands, meet no band; the kernel once counted them in one and left the
+    # slot unfilled, holding the previous batch element's id. Batches in both orders, so that
+    # each element reuses the other's lists; every element against exact rationals.
+    width, height = 16, 21
+    inside = [(1, 1), (7, 1), (4, 6), (8, 3), (15, 3), (12, 12), (2, 14), (9, 14), (5, 20)]
+    moved = inside[:3] + [(8, -9), (15, -9), (12, -0.5), (2, 21.5), (9, 21.5), (5, 30)]
+    faces = [(0, 1, 2), (3, 4, 5), (6, 7, 8)]
+    # Orthographic, ortho_height = H: world (x, y) = (px - W/2, H/2 - py), exactly.
+    cam = dp.Camera.orthographic((0, 0, 3), (0, 0, 0), ortho_height=float(height), width=width, height=height)
+
+    def world(pix):  # vertices off the pixel grid: no centre within rounding of an edge (H = 21 is inexact)
+        return jnp.array([[x - width / 2, height / 2 - y, 0.0] for x, y in pix])
+
+    inside, moved = ([(x + 0.1234, y + 0.0567) for x, y in pix] for pix in (inside, moved))
+
+    def ids(v):
+        return dp.rasterize(dp.Scene(_raw_mesh(v, faces), cam, LIGHTS, 0.0), backend="compiled").face_id
+
+    expect = {}
+    for name, pix in (("inside", inside), ("moved", moved)):
+        owners = _exact_owners(pix, faces, width, height)
+        expect[name] = np.array([[o[0] if o else -1 for o in row] for row in owners])
+    assert set(np.unique(expect["inside"])) == {-1, 0, 1, 2} and set(np.unique(expect["moved"])) == {-1, 0}
+    for order in (("inside", "moved"), ("moved", "inside")):
+        batch = np.asarray(jax.vmap(ids)(jnp.stack([world(inside if k == "inside" else moved) for k in order])))
+        for k, name in enumerate(order):
+            np.testing.assert_array_equal(batch[k], expect[name], err_msg=str(order))
+
+
+def _zbuffer_call(height, width):
+    """The kernel's FFI call made directly, with a side effect so that XLA calls it even for an empty image."""
+    _compiled._register()
+    call = jax.ffi.ffi_call(_compiled.TARGET, jax.ShapeDtypeStruct((height, width), jnp.int32), has_side_effect=True)
+    x, y, w = jnp.array([0.0, 4.0, 0.0]), jnp.array([0.0, 0.0, 4.0]), jnp.ones(3)
+    return call(x, y, w, jnp.array([[0, 1, 2]], jnp.int32), jnp.asarray(0.1), perspective=True, cull_backfaces=False,
+                threads=np.int32(0))
+
+
+@needs_kernel
+def test_kernel_rejects_an_empty_image():
+    owners = _exact_owners([(0, 0), (4, 0), (0, 4)], [(0, 1, 2)], 3, 3)
+    np.testing.assert_array_equal(_zbuffer_call(3, 3), [[o[0] if o else -1 for o in row] for row in owners])
+    for height, width in ((0, 5), (5, 0), (0, 0)):
+        with pytest.raises(jax.errors.JaxRuntimeError, match=f"at least one row and one column, got {height} x {width}"):
+            jax.block_until_ready(_zbuffer_call(height, width))
+
+
+# Allocation failures under a limit on the address space, in a process of its own: each call
+# allowed a little more room than the last, from too little for the kernel's lists to enough.
+# Out of memory must come back as an error (a worker thread's bad_alloc once ended the process).
+_OUT_OF_MEMORY = """
+import resource, jax, jax.numpy as jnp
+from diffphong import _compiled
+H, MB = 16 << 20, 1 << 20  # one column, 2^20 bands: the kernel's per-band arrays are 4-8 MB
+x, y, w = jnp.array([-1e9, 1e9, 0.5], jnp.float32), jnp.array([-1.0, -1.0, 3.0 * H], jnp.float32), jnp.ones(3, jnp.float32)
+run = jax.jit(lambda x, y, w: _compiled.face_ids(x, y, w, jnp.array([[0, 1, 2]]), jnp.float32(0.1), width=1, height=H,
+                                                 perspective=True, cull_backfaces=False, threads=2)).lower(x, y, w).compile()
+outcomes = []
+for extra in range(4, 72, 4):  # below 4 MB, XLA's own allocation of the result may fail
+    ids = None
+    vm = int(next(l for l in open("/proc/self/status") if l.startswith("VmSize")).split()[1]) * 1024
+    resource.setrlimit(resource.RLIMIT_AS, (vm + 4 * H + extra * MB, resource.RLIM_INFINITY))
+    try:
+        ids = run(x, y, w)
+        outcomes.append("ok" if int(ids[0, 0]) == 0 and int(ids[-1, 0]) == 0 else "wrong")
+    except jax.errors.JaxRuntimeError as e:
+        outcomes.append("oom" if "RESOURCE_EXHAUSTED: diffphong z-buffer: out of memory" in str(e) else str(e))
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
+    del ids
+print(" ".join(outcomes))
+"""
+
+
+@needs_kernel
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="reads /proc/self/status")
+def test_kernel_out_of_memory_is_an_error_not_a_crash():
+    import os
+    import subprocess
+    import sys
+
+    # glibc would keep freed blocks and raise its mmap threshold, so that the address space
+    # counted room already freed: with a fixed threshold and one arena it follows live memory.
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="1048576", MALLOC_ARENA_MAX="1")
+    proc = subprocess.run([sys.executable, "-c", _OUT_OF_MEMORY], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    outcomes = proc.stdout.split()
+    # The room grows from nothing to enough: some calls run out, the later ones draw.
+    assert set(outcomes) == {"oom", "ok"} and outcomes[0] == "oom" and outcomes[-1] == "ok", outcomes
+
+
 def _sphere(width=20, height=16):
     return _scene(dp.load_mesh(DATA / "sphere.obj"), (0.3, 0.4, 3.2), width=width, height=height)
 
