@@ -493,7 +493,8 @@ def fit(
       are the exception: they replace that one field of `options`.
     - `model`: `"auto"` (the default: the ladder below, chosen by BIC; at most about twice
       the cost of one `"rgb"` fit), `"gray"` (ra, rd, rs, h), `"rgb"` (RGB ra, rd, rs; h),
-      `"diffuse"` (ra, rd) or `"rgb-white-specular"` (RGB ra, rd; scalar rs, h).
+      `"diffuse"` (ra, rd), `"rgb-diffuse"` (RGB ra, rd: a matte coloured surface) or
+      `"rgb-white-specular"` (RGB ra, rd; scalar rs, h).
     - `solver`: `"lm"` (`fitting._closed_form.ClosedFormLM`, an optimistix solver: a
       Levenberg-Marquardt on `J^T J`, `J^T r` in closed form, one pass over the pixels a
       step), `"optimistix-lm"` (`optimistix.LevenbergMarquardt`, forward-mode Jacobians),

@@ -21,7 +21,7 @@ from diffphong import lighting
 
 from ._terms import Terms
 
-MODELS = ("gray", "rgb", "diffuse", "rgb-white-specular")
+MODELS = ("gray", "rgb", "diffuse", "rgb-white-specular", "rgb-diffuse")
 _CHANNELS = ("r", "g", "b")
 
 
@@ -98,6 +98,7 @@ def get_model(name: str) -> Model:
         "rgb": ("rgb", "rgb", "rgb"),
         "diffuse": ("gray", "gray", "none"),
         "rgb-white-specular": ("rgb", "rgb", "gray"),
+        "rgb-diffuse": ("rgb", "rgb", "none"),  # matte and coloured: RGB ra, rd; no rs, no h
     }[name]
     names, tie = _channel_tie(*modes)
     return Model(name=name, linear_names=names, tie=tie, has_h=modes[2] != "none")

@@ -147,7 +147,7 @@ class FitResult:
         if self.candidates:
             lines.append(f"  {'candidate':>36} {'k':>3} {'RSS':>11} {'BIC':>12}")
             for c in self.candidates:
-                mark = " <- chosen" if c["chosen"] else ("" if c["success"] else " (fit failed: not eligible)")
+                mark = " <- chosen" if c["chosen"] else ("" if c["success"] else f" (lost: {c.get('why') or 'not a success'})")
                 lines.append(f"  {c['label']:>36} {c['k']:3d} {c['rss']:11.4e} {c['bic']:12.2f}{mark}")
         for w in self.warnings:
             if w != self.message:

@@ -1,7 +1,7 @@
 """Model selection: fit no more parameters than the image supports.
 
-`fit(..., model="auto")` fits the ladder `diffuse` (ra, rd: k = 2) -> `gray` (ra, rd, rs, h:
-4) -> `rgb-white-specular` (8) -> `rgb` (10); `shading="auto"` adds Gouraud and Phong shading
+`fit(..., model="auto")` fits the ladder `diffuse` (ra, rd: k = 2) -> `rgb-diffuse` (RGB ra,
+rd: 6) -> `gray` (ra, rd, rs, h: 4) -> `rgb-white-specular` (8) -> `rgb` (10); `shading="auto"` adds Gouraud and Phong shading
 as candidates and `specular="auto"` the Phong and Blinn specular forms. Every candidate is
 fitted to the same pixels and scored by
 
@@ -45,7 +45,7 @@ from ._problem import build_problem
 from ._result import H_DIVERGED
 from ._verdict import ROUNDING
 
-LADDER = ("diffuse", "gray", "rgb-white-specular", "rgb")
+LADDER = ("diffuse", "rgb-diffuse", "gray", "rgb-white-specular", "rgb")
 WARM = ("gray", "rgb-white-specular")  # rungs whose h starts the next one
 BIC_TIE = 2.0
 
@@ -57,6 +57,26 @@ def bic(rss: float, m: int, k: int) -> float:
 def _bic_of(rmse: float, m: int, k: int) -> float:
     """`bic` from the rmse (`ln(RSS / m) = 2 ln rmse`), which cannot overflow."""
     return 2 * m * np.log(max(rmse, 1e-300)) + k * np.log(m)
+
+
+def _why_not(r) -> str:
+    """Why a candidate is not eligible, in a few words ("" for a success)."""
+    if r.success:
+        return ""
+    if r.explained is False:
+        return f"does not explain the target: structure {r.structure:.3g}, systematic {r.systematic:.2g} of the peak"
+    return r.message.split(":")[0] if r.message else "the solve did not converge"
+
+
+def _no_highlight(candidates: list[dict], chosen: int) -> str:
+    """What a user reads when the ladder stops below every specular rung: that, and why."""
+    c = candidates[chosen]
+    richer = [d for d in candidates if get_model(d["model"]).has_h and d["success"]]
+    if not richer:
+        return f"no highlight is visible: rs and h were dropped (model {c['model']!r}; no specular candidate succeeded)"
+    best = min(richer, key=lambda d: d["bic"])
+    return (f"no highlight is visible: rs and h were dropped (model {c['model']!r} chosen by BIC, {c['bic']:.6g},"
+            f" over the best specular candidate, {best['label']}, {best['bic']:.6g})")
 
 
 def choose(candidates: list[dict]) -> int:
@@ -82,7 +102,7 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                 floor = ROUNDING * problem.resolution(rtol) * problem.peak
                 below = None  # the rung below's h: its neighbour starts there (no start grid)
                 for name in models:
-                    if name == "diffuse" and sp != speculars[0]:
+                    if not get_model(name).has_h and sp != speculars[0]:
                         continue  # no specular term: the specular form makes no difference
                     labels = dict(shading=sh, specular=sp, interpolation=geometry["interpolation"],
                                   two_sided=geometry["two_sided"])
@@ -94,11 +114,14 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                     rss = r.rmse**2 * r.num_residuals
                     label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
                     candidates.append(dict(label=label, model=name, shading=sh, specular=sp, k=k, rss=rss,
-                                           bic=_bic_of(max(r.rmse, floor), r.num_residuals, k), success=r.success, chosen=False))
+                                           bic=_bic_of(max(r.rmse, floor), r.num_residuals, k), success=r.success, chosen=False,
+                                           why=_why_not(r)))
                     results.append(r)
     chosen = choose(candidates)
     candidates[chosen]["chosen"] = True
     result = replace(results[chosen], candidates=tuple(candidates))
+    if not get_model(result.model).has_h and any(get_model(c["model"]).has_h for c in candidates):
+        result = replace(result, warnings=result.warnings + (_no_highlight(candidates, chosen),))
     result = replace(result, options={**result.options, "selected_by": "BIC"})
     if throw and not result.success:
         from ._problem import FitError
