@@ -9,12 +9,13 @@ Internally pixels (and vertices, faces) lie along the last axis: `(C, P)`, as `_
 from typing import Literal
 
 import equinox as eqx
+import numpy as np
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._budget import bounded
 from ._camera import Camera
-from ._errors import check_option
+from ._errors import OptionError, check_option
 from ._lighting import geometry, radiance, safe_pow, unit  # noqa: F401 (safe_pow: re-exported)
 from ._mesh import face_normals
 from ._options import (  # noqa: F401
@@ -277,6 +278,7 @@ def render(
     *,
     shading: Literal["flat", "gouraud", "phong"] | None = None,
     backend: Literal["auto", "compiled", "jax"] = "auto",
+    samples: int = 1,
 ) -> Float[Array, "H W 3"]:
     """`shade(rasterize(scene), scene, material, options)`: an `(H, W, 3)` linear image.
 
@@ -289,6 +291,19 @@ def render(
     to `rasterize`. Differentiable with respect to the material, the lights, and (inside faces)
     vertex positions and the camera. Jit-compiled (`equinox.filter_jit`: the options are
     static); calls with same-shaped scenes reuse one compilation.
+
+    `samples=k` (static) antialiases: each pixel is the mean of a `k x k` grid of point samples
+    evenly spread over its footprint (at `(j + (b + 0.5) / k, i + (a + 0.5) / k)`), i.e. the
+    image rendered at `k` times the width and height, box-filtered; the background counts as 0.
     """
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
+        raise OptionError(f"samples must be a positive integer (k for k x k samples a pixel), got {samples!r}")
     opts = resolve_options(options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
-    return _shade_faces(_face_id(scene, backend, None, cull_backfaces), scene, material, opts)
+    if samples == 1:
+        return _shade_faces(_face_id(scene, backend, None, cull_backfaces), scene, material, opts)
+    k, cam = int(samples), scene.camera
+    fine = Camera(cam.eye, cam.target, cam.up, cam.fov_y, cam.width * k, cam.height * k, cam.projection,
+                  cam.ortho_height, cam.near)
+    big = Scene(scene.mesh, fine, scene.lights, scene.ambient)
+    image = _shade_faces(_face_id(big, backend, None, cull_backfaces), big, material, opts)
+    return image.reshape(cam.height, k, cam.width, k, image.shape[-1]).mean(axis=(1, 3))

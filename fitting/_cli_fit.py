@@ -35,6 +35,8 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", type=material_arg, metavar="RA,RD,RS,H", help="start (default: data-driven)")
     parser.add_argument("--max-steps", type=int, default=256)
     parser.add_argument("--starts", type=int, default=1, help="multi-start: number of starts (default 1)")
+    parser.add_argument("--edges", choices=("exclude", "keep"), default="exclude",
+                        help="pixels whose footprint may cross a silhouette or occluding edge (default: left out)")
     parser.add_argument("--tolerance", type=float, default=None, metavar="FRACTION",
                         help="systematic residual (fraction of the target's peak) below which no misfit is called"
                              " (default 1e-4)")
@@ -93,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         result = fit(
             [str(t) for t in args.targets], [s.scene for s in loaded], model=args.model, solver=args.solver,
             loss=args.loss, init=init, mask=[str(m) for m in args.mask] if args.mask else None,
-            max_steps=args.max_steps, starts=args.starts, verbose=args.verbose, tolerance=args.tolerance,
+            max_steps=args.max_steps, starts=args.starts, verbose=args.verbose, tolerance=args.tolerance, edges=args.edges,
             **render_options(loaded[0].options, args),
         )
     # Every output is written before anything is printed: a closed stdout must not cost the JSON.

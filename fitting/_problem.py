@@ -35,6 +35,7 @@ class View:
     saturated: int
     nonfinite: int
     encoding: Encoding = FLOAT64  # how the target was stored (`fitting._encoding`)
+    edges: int = 0  # covered pixels left out as partial (`partial_pixels`)
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,54 @@ def _load_target(t, index: int):
     if not np.issubdtype(a.dtype, np.floating):
         raise FitError(f"target {index} has unsupported dtype {a.dtype}")
     return a, np.zeros(a.shape[:2], bool), of_array(a)
+
+
+JUMP = 4.0  # a depth step this many times both steps beside it on its line: an occluding edge
+JUMP_DEPTH = 0.01  # ... and at least this fraction of the depth
+
+
+def partial_pixels(depth: np.ndarray) -> np.ndarray:
+    """Covered pixels whose footprint may cross a silhouette or an occluding edge `(H, W)` bool.
+
+    An antialiased image (any camera, any renderer that integrates over the pixel) averages
+    such a pixel over two surfaces, or a surface and the background, which no point-sampled
+    model reproduces. From the rasterizer's depth `(H, W)` (`inf` on the background):
+
+    - silhouettes: a covered pixel with a background pixel within 2 (its 5x5 neighbourhood).
+      A footprint that reaches past a locally straight silhouette, by however little, has a
+      background pixel centre that near; the 3x3 neighbourhood misses those covered to ~90%.
+    - occluding edges: a depth step to a neighbour (along a row, column or diagonal) that is
+      `JUMP` times both steps beside it on that line and at least `JUMP_DEPTH` of the depth (the
+      surface does not continue across it, where a smooth surface's steps change slowly); the
+      pixels either side of it, and their 8 neighbours.
+    """
+    covered = np.isfinite(depth)
+    h, w = depth.shape
+    pad = np.full((h + 4, w + 4), np.inf)
+    pad[2:-2, 2:-2] = depth
+
+    def at(dy, dx):
+        return slice(2 + dy, 2 + dy + h), slice(2 + dx, 2 + dx + w)
+
+    def near(a: np.ndarray, r: int) -> np.ndarray:
+        """Pixels within `r` (Chebyshev) of a true pixel of `a` (H, W)."""
+        p = np.zeros((h + 4, w + 4), bool)
+        p[2:-2, 2:-2] = a
+        out = np.zeros((h, w), bool)
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                out |= p[at(dy, dx)]
+        return out
+
+    jump = np.zeros((h, w), bool)
+    with np.errstate(invalid="ignore"):
+        for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            z0, z1 = pad[at(0, 0)], pad[at(dy, dx)]
+            step = np.abs(z1 - z0)
+            before, after = np.abs(z0 - pad[at(-dy, -dx)]), np.abs(pad[at(2 * dy, 2 * dx)] - z1)
+            found = np.isfinite(step) & (step > JUMP * np.fmax(before, after)) & (step > JUMP_DEPTH * np.minimum(z0, z1))
+            jump |= found & (np.isfinite(before) | np.isfinite(after))  # not a sliver 2 pixels long
+    return covered & (near(~covered, 2) | near(jump, 1))
 
 
 def _per_view(value, n: int, name: str, shapes) -> list:
@@ -197,14 +246,29 @@ def _terms_reused(fragments, scenes, local, view_of, options, dtype) -> tuple:
     return out
 
 
-def build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights) -> Problem:
+def build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights,
+                  edges="exclude") -> Problem:
     # Inside a batched fit_many, a fit replayed after its batch reuses the problem it built.
-    return recorded(("build_problem", shading, specular, interpolation, two_sided),
+    return recorded(("build_problem", shading, specular, interpolation, two_sided, edges),
                     lambda: _build_problem(targets, scenes, shading=shading, specular=specular,
-                                           interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights))
+                                           interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights,
+                                           edges=edges))
 
 
-def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights) -> Problem:
+_PARTIAL = _LRU(4)  # id(scene) -> (scene, partial pixels), as `_RASTERIZED`
+
+
+def _partial(scene, frags) -> np.ndarray:
+    hit = _PARTIAL.lookup(id(scene))
+    if hit is not None and hit[0] is scene:
+        return hit[1]
+    out = partial_pixels(np.asarray(frags.depth))
+    _PARTIAL[id(scene)] = (scene, out)
+    return out
+
+
+def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights,
+                   edges="exclude") -> Problem:
     single = not isinstance(targets, (list, tuple))
     targets = [targets] if single else list(targets)
     if not targets:
@@ -234,6 +298,11 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
         finite = np.isfinite(img)
         if not covered.any():
             raise FitError(f"target {i}: the mesh covers no pixel of its camera's image")
+        edge = 0
+        if edges == "exclude":
+            partial = shared(("partial", id(scene)), lambda: _partial(scene, frags))
+            if np.any(partial & covered) and not np.all(partial | ~covered):  # keep them where nothing else is
+                covered, edge = covered & ~partial, int(np.sum(partial & covered))
         if w is None and m is None and finite.all():
             # The common case, per pixel: every counted pixel's three values count, with weight 1.
             pixels = np.flatnonzero(covered & ~sat)
@@ -250,7 +319,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
             raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
         fragments.append(frags)
         views.append(View(scene=scene, target=img, pixels=pixels, weight=weight, saturated=int(np.sum(sat & covered)),
-                          nonfinite=nonfinite, encoding=encoding))
+                          nonfinite=nonfinite, encoding=encoding, edges=edge))
     values = np.concatenate([np.take(v.target.reshape(-1, 3), v.pixels, axis=0) for v in views])
     wcat = np.concatenate([v.weight for v in views])
     used = values if simple else np.nan_to_num(values)[wcat > 0]

@@ -36,7 +36,7 @@ class FitResult:
     `num_steps`, `loss` (`0.5 sum rho(r)`), `rmse` (weighted, over the `num_residuals`
     residuals that count), `correlation` (`k x k`, NaN for unidentifiable parameters),
     `condition_number` (of the column-normalised Jacobian), `identifiable` (name -> bool),
-    `reasons` (name -> why not), `masked_saturated`, `masked_nonfinite` (pixel counts),
+    `reasons` (name -> why not), `masked_saturated`, `masked_nonfinite`, `masked_edges` (pixel counts),
     `model`, `solver`, `options`, `compile_seconds`, `run_seconds`, `setup_seconds`.
     Goodness of fit (`fitting._verdict`): `explained` (False: the model does not explain the
     target, and `success` is False; None: too few pixels to judge), `noise_sigma` (the noise
@@ -81,6 +81,7 @@ class FitResult:
     systematic: float = float("nan")
     tolerance: float = DEFAULT_TOLERANCE
     outliers: int = 0
+    masked_edges: int = 0
     # For images(): the targets, their counted pixels and the fitted values there. Not the
     # problem's terms: a result that comes back from a worker carries no more than this.
     _views: tuple = field(default=(), repr=False, compare=False)
@@ -152,8 +153,9 @@ class FitResult:
         for w in self.warnings:
             if w != self.message:
                 lines.append(f"  warning: {w}")
-        if self.masked_saturated or self.masked_nonfinite:
-            lines.append(f"  masked: {self.masked_saturated} saturated, {self.masked_nonfinite} non-finite pixel(s)")
+        if self.masked_saturated or self.masked_nonfinite or self.masked_edges:
+            lines.append(f"  masked: {self.masked_saturated} saturated, {self.masked_nonfinite} non-finite,"
+                         f" {self.masked_edges} edge pixel(s)")
         return "\n".join(lines)
 
 
@@ -420,6 +422,7 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         reasons=reasons,
         masked_saturated=sum(v.saturated for v in views),
         masked_nonfinite=sum(v.nonfinite for v in views),
+        masked_edges=sum(v.edges for v in views),
         model=cfg["model"],
         solver=cfg["solver"],
         options=cfg,

@@ -9,7 +9,7 @@ import fitting
 from fitting import _fit as fit_module
 from fitting._model import get_model, predict
 
-from helpers import Case, case_problem, case_truth, relative_errors
+from helpers import DATA, Case, case_problem, case_truth, relative_errors
 
 SPHERE = Case("sphere.obj", "phong", "phong", "gray", "two-coloured")
 
@@ -525,3 +525,58 @@ def test_a_run_away_h_is_never_a_success_even_when_unidentifiable():
     for ignore in ((), (3,), (2, 3)):
         message = stationarity(out, get_model("gray"), problem=None, ignore=ignore)
         assert message.startswith("h diverged to 3.3e+05") and "model='diffuse'" in message, ignore
+
+
+def test_partial_pixels_cover_every_footprint_that_crosses_a_silhouette():
+    """`fitting._problem.partial_pixels` against the footprints themselves: an 8x8 grid of point
+    samples a pixel (the camera at 8x the size) marks a pixel partial when its samples reach the
+    background or span a depth range of more than 5% (an occluding edge; the torus occludes
+    itself). Every such pixel of the sphere and the cylinder is flagged (of the torus, all but a
+    few whose depth changes fast inside the pixel without an edge: 4 of 109 measured), and
+    the flagged ring is at most 2.5 times the partial footprints (a ring 2-3 pixels wide)."""
+    from fitting._problem import partial_pixels
+
+    k, size, args = 8, 40, ((0.6, 1.0, 2.8), (0.0, 0.0, 0.0))
+    light = dp.PointLights([[2.0, 2.0, 3.0]], [1.0])
+    for name, missed_at_most in (("sphere", 0), ("cylinder", 0), ("torus", 10)):
+        mesh = dp.load_mesh(f"{DATA}/{name}.obj", crease_angle=30).normalized()
+        coarse = dp.rasterize(dp.Scene(mesh, dp.Camera.look_at(*args, fov_y=50, width=size, height=size), light))
+        fine = dp.rasterize(dp.Scene(mesh, dp.Camera.look_at(*args, fov_y=50, width=k * size, height=k * size), light))
+        z = np.asarray(fine.depth).reshape(size, k, size, k).transpose(0, 2, 1, 3).reshape(size, size, k * k)
+        covered = np.asarray(coarse.mask)
+        lo, hi = np.min(z, -1), np.max(np.where(np.isfinite(z), z, -np.inf), -1)
+        with np.errstate(invalid="ignore"):
+            spread = np.where(np.isfinite(lo), (hi - lo) / lo, 0.0)
+        truth = covered & (np.any(~np.isfinite(z), -1) | (spread > 0.05))
+        got = partial_pixels(np.asarray(coarse.depth))
+        assert not np.any(got & ~covered), name
+        assert np.sum(truth & ~got) <= missed_at_most, (name, np.sum(truth & ~got))
+        assert np.sum(got) <= 2.5 * np.sum(truth), (name, got.sum(), truth.sum())  # measured 1.7-2.1x
+
+
+def test_edge_pixels_are_left_out_of_a_fit_unless_kept():
+    """By default the fit counts no partial pixel (`masked_edges` of them); `edges="keep"` counts
+    every covered pixel. An antialiased matte target (`render(samples=4)`): inside the
+    silhouette its area means differ from the point-sampled model by the shading's curvature
+    (2.1e-4 of the peak on this 30-pixel sphere, over the default tolerance: so 1e-3 here);
+    with its edges left out it is explained and (ra, rd) recovered to 2e-3, with them kept
+    the edges' partial pixels leave 1.3e-2 of the peak and ra 27% off."""
+    from fitting._problem import partial_pixels
+
+    scene, truth, target = case_problem(SPHERE)
+    covered = np.asarray(dp.rasterize(scene).mask)
+    partial = partial_pixels(np.asarray(dp.rasterize(scene).depth))
+    out = fitting.fit(target, scene, model="gray")
+    kept = fitting.fit(target, scene, model="gray", edges="keep")
+    assert out.masked_edges == partial.sum() and out.num_residuals == 3 * (covered.sum() - partial.sum())
+    assert kept.masked_edges == 0 and kept.num_residuals == 3 * covered.sum()
+    assert out.success and kept.success
+    matte = dict(ra=0.25, rd=0.6)
+    smooth = np.asarray(dp.render(scene, dp.Material(rs=0.0, **matte), samples=4))
+    aa = fitting.fit(smooth, scene, model="diffuse", tolerance=1e-3)
+    assert aa.success and aa.explained and aa.systematic < 5e-4, aa.message
+    assert max(relative_errors(aa.params, matte).values()) < 5e-3, aa.params
+    edged = fitting.fit(smooth, scene, model="diffuse", edges="keep", tolerance=1e-3)
+    assert edged.explained is False and edged.systematic > 5e-3 and relative_errors(edged.params, matte)["ra"] > 0.1
+    with pytest.raises(dp.OptionError, match="edges"):
+        fitting.fit(target, scene, model="gray", edges="drop")

@@ -413,3 +413,36 @@ def test_material_from_host_values_matches_one_from_device_arrays():
                         (lambda: dp.Material(0.1, 0.5, -0.1), "rs must be finite and >= 0")]:
         with pytest.raises(dp.MaterialError, match=match):
             make()
+
+
+def test_samples_antialias_by_the_mean_over_each_footprint():
+    """`render(samples=k)`: the mean of a k x k grid of point samples over each pixel. Against
+    (1) the block means of the same scene rendered at k times the size (numpy), and (2) the
+    exact covered area of each pixel under a straight edge (a slow fine-grid integral): an
+    orthographic view of a large triangle lit by ambient alone (value 1 where covered)."""
+    k, w, h = 4, 24, 16
+    cam = dp.Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), projection="orthographic", ortho_height=2.0, width=w, height=h)
+    slope, offset = 0.37, 0.11  # the edge y = slope x + offset crosses the view at an angle
+    verts = np.array([[-10.0, -10 * slope + offset, 0.0], [10.0, 10 * slope + offset, 0.0], [0.0, -100.0, 0.0]])
+    scene = dp.Scene(dp.Mesh(verts, np.array([[0, 2, 1]])), cam, dp.PointLights([[0.0, 0.0, 5.0]], [0.0]), 1.0)
+    material = dp.Material(ra=1.0, rd=0.0, rs=0.0, h=1.0)
+    image = np.asarray(dp.render(scene, material, samples=k))[..., 0]
+    big = dp.Scene(scene.mesh, dp.Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), projection="orthographic", ortho_height=2.0,
+                                         width=k * w, height=k * h), scene.lights, 1.0)
+    blocks = np.asarray(dp.render(big, material))[..., 0].reshape(h, k, w, k).mean(axis=(1, 3))
+    np.testing.assert_allclose(image, blocks, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(dp.render(scene, material, samples=1)), np.asarray(dp.render(scene, material)))
+    # The exact area under the edge, per pixel: a 200 x 200 grid of points in each footprint.
+    px = 2.0 / h  # world units per pixel (ortho_height / height; square pixels)
+    n = 200
+    sub = (np.arange(n) + 0.5) / n
+    j, i = np.meshgrid(np.arange(w), np.arange(h))
+    x = (-w / 2 + j[..., None, None] + sub[None, None, None, :]) * px
+    y = (h / 2 - i[..., None, None] - sub[None, None, :, None]) * px
+    area = np.mean(y < slope * x + offset, axis=(2, 3))
+    partial = (area > 0) & (area < 1)
+    assert partial.sum() >= w  # the edge crosses every column
+    err = np.abs(image - area)
+    assert err.max() <= 0.1 and err[partial].mean() < 0.03, (err.max(), err[partial].mean())  # 0.047, 0.018
+    with pytest.raises(dp.OptionError, match="samples"):
+        dp.render(scene, material, samples=0)
