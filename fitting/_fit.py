@@ -291,8 +291,14 @@ def _finished(terms, target, weight, consts, theta, result, steps, *, cfg: _Conf
     logb = log_base(terms)
     loss_of = _loss_of(model, cfg, terms, target, weight, scale)
     h = theta[-1] if model.has_h else jnp.ones((), theta.dtype)
-    theta = _finish_at_bounds(theta, model, _linear_candidates(model, terms, logb, target, weight, h), loss_of,
-                              _bound_tol(target.dtype))
+    tol = _bound_tol(target.dtype)
+    profile = None
+    if model.has_h and cfg.loss == "l2":
+        profile = jax.lax.cond(_near_bound(theta, model, tol)[1],
+                               lambda: _profile_near_one(model, terms, logb, target, weight, h, tol),
+                               lambda: (theta[: model.num_linear], h))
+    theta = _finish_at_bounds(theta, model, _linear_candidates(model, terms, logb, target, weight, h), loss_of, tol,
+                              profile)
     robust = None if cfg.loss == "l2" else (lambda r: _robust(r, cfg.loss, scale))
 
     def polish(th):
@@ -352,12 +358,49 @@ def _linear_candidates(model: Model, terms, logb, target, weight, h):
                        jnp.stack([h, jnp.ones_like(h)]))
 
 
-def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol):
+GOLDEN = 40  # golden-section steps of `_profile_near_one`: its bracket shrinks 0.618^40 ~ 4e-9 times
+NEAR_ONE = 8.0  # its bracket: [1, 1 + NEAR_ONE max(h - 1, bound_tol)]
+
+
+def _profile_near_one(model: Model, terms, logb, target, weight, h, bound_tol):
+    """The exact minimum of the least-squares profile `RSS(h) = min_{x >= 0} |r(x, h)|^2` over
+    `[1, 1 + NEAR_ONE max(h - 1, bound_tol)]` by golden section (a fit's answer near h = 1).
+
+    Near h = 1 the softplus that keeps h >= 1 flattens the loss in the solver's coordinates
+    (dh/dy -> 0), so a solve stalls there short of a minimum at h = 1.0001 (7 of 100 fits at
+    40x40 with 1% noise, before this). In h itself the profile is smooth and, over so short a
+    bracket, unimodal; at each h the coefficients are an exact NNLS. **Returns:** `(x, h)`.
+    """
+    blocks = channel_blocks(model)
+
+    def rss(a):
+        return nnls(*normal_equations(model, terms, target, weight, a, logb), None, blocks)[1]
+
+    ratio = 0.5 * (np.sqrt(5.0) - 1.0)
+    lo, hi = jnp.ones_like(h), 1 + NEAR_ONE * jnp.maximum(h - 1, bound_tol)
+    a, b = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+
+    def step(_, carry):
+        lo, hi, a, b, fa, fb = carry
+        left = fa <= fb  # the minimum lies in [lo, b]: b becomes the new right point
+        lo, hi = jnp.where(left, lo, a), jnp.where(left, b, hi)
+        a2, b2 = jnp.where(left, hi - ratio * (hi - lo), b), jnp.where(left, a, lo + ratio * (hi - lo))
+        f_new = rss(jnp.where(left, a2, b2))
+        return lo, hi, a2, b2, jnp.where(left, f_new, fb), jnp.where(left, fa, f_new)
+
+    lo, hi, a, b, fa, fb = jax.lax.fori_loop(0, GOLDEN, step, (lo, hi, a, b, rss(a), rss(b)))
+    best = jnp.where(fa <= fb, a, b)
+    x, _ = nnls(*normal_equations(model, terms, target, weight, best, logb), None, blocks)
+    return x, best
+
+
+def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol, profile=None):
     """Put parameters the solve left next to a bound exactly on it, when that lowers the loss.
 
     The linear coefficients at a fixed h are an exact NNLS problem, so the candidates are
     the NNLS solution at the solve's h (any coefficient near 0) and at h = 1 (h near 1); the
     best of them and the solve's own answer is kept. `diagnose` then checks it is a minimum.
+    `profile` (least squares): `_profile_near_one`'s `(x, h)`, a candidate too where h is near 1.
     """
     n = model.num_linear
     xs, _ = candidates
@@ -367,6 +410,8 @@ def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol):
     if model.has_h:
         one = jnp.ones((1,), theta.dtype)
         options.append((jnp.concatenate([xs[1], one]), near_one))
+    if profile is not None:
+        options.append((jnp.concatenate([profile[0], profile[1][None]]), near_one))
     for cand, eligible in options:
         cand_loss = loss_of(cand)
         take = eligible & jnp.all(jnp.isfinite(cand)) & (cand_loss < best_loss)

@@ -580,3 +580,22 @@ def test_edge_pixels_are_left_out_of_a_fit_unless_kept():
     assert edged.explained is False and edged.systematic > 5e-3 and relative_errors(edged.params, matte)["ra"] > 0.1
     with pytest.raises(dp.OptionError, match="edges"):
         fitting.fit(target, scene, model="gray", edges="drop")
+
+
+def test_a_truth_at_h_one_under_noise_is_found_at_the_bound():
+    """h = 1 (the model's bound) at 1% noise, 100 seeded fits at 40x40: the softplus that keeps
+    h >= 1 flattens the loss near it, and 9 of these 100 (counting edge pixels) stalled at h ~ 1.0007 or at 1
+    with the loss still decreasing ("stopped away from a minimum"); the finish now minimises the
+    exact least-squares profile in h over a bracket at 1 (`_profile_near_one`). Measured: 0 of 100."""
+    scene, _, _ = case_problem(SPHERE)
+    truth = dict(ra=0.25, rd=0.6, rs=0.45, h=1.0)
+    target = np.asarray(dp.render(scene, dp.Material(**truth)))
+    peak = float(target.max())
+    failed, hs = [], []
+    for seed in range(100):
+        r = fitting.fit(_noisy(target, 0.01 * peak, seed), scene, model="gray")
+        hs.append(r.params["h"])
+        if not r.success:
+            failed.append((seed, r.params["h"], r.message))
+    assert len(failed) <= 1, failed
+    assert 1.0 <= min(hs) and np.median(hs) < 1.01
