@@ -35,8 +35,9 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", type=material_arg, metavar="RA,RD,RS,H", help="start (default: data-driven)")
     parser.add_argument("--max-steps", type=int, default=256)
     parser.add_argument("--starts", type=int, default=1, help="multi-start: number of starts (default 1)")
-    parser.add_argument("--edges", choices=("exclude", "keep"), default="exclude",
-                        help="pixels whose footprint may cross a silhouette or occluding edge (default: left out)")
+    parser.add_argument("--edges", choices=("auto", "exclude", "keep"), default="auto",
+                        help="pixels whose footprint may cross a silhouette or occluding edge (default auto: left out"
+                             " where the target is antialiased)")
     parser.add_argument("--tolerance", type=float, default=None, metavar="FRACTION",
                         help="systematic residual (fraction of the target's peak) below which no misfit is called"
                              " (default 1e-4)")

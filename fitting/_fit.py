@@ -513,7 +513,7 @@ def fit(
     starts: int = 1,
     seed: int = 0,
     tolerance: float | None = None,
-    edges: str = "exclude",
+    edges: str = "auto",
 ) -> FitResult:
     """Recover the Phong material `(ra, rd, rs, h)` from target images of known scenes.
 
@@ -566,10 +566,12 @@ def fit(
     - `starts`: multi-start: the default (or given) start plus `starts - 1` random ones
       (seeded by `seed`); the best solution is kept and `starts_agreed` says how many of
       the starts reached it.
-    - `edges`: `"exclude"` (the default) leaves out the covered pixels whose footprint may cross
-      a silhouette or an occluding edge (`fitting._problem.partial_pixels`, from the
-      rasterizer's depth): an antialiased target (a photograph, most renderers) averages them
-      over two surfaces, which the point-sampled model cannot reproduce; `"keep"` fits them.
+    - `edges`: `"exclude"` leaves out the covered pixels whose footprint may cross a silhouette
+      or an occluding edge (`fitting._problem.partial_pixels`, from the rasterizer's depth): an
+      antialiased target (a photograph, most renderers) averages them over two surfaces, which
+      the point-sampled model cannot reproduce; `"keep"` fits them; `"auto"` (the default)
+      excludes them where the target bleeds into the background next to its silhouette
+      (`fitting._problem.bleeds`: antialiased), and keeps them in a point-sampled target.
     - `tolerance`: the systematic residual, relative to the target's peak, below which the
       verdict calls no misfit however significant (`fitting._verdict`); default 1e-4, above the
       ~1e-7 by which float32 renderers (ours, OpenGL's) differ from the float64 model.
@@ -602,7 +604,7 @@ def fit(
         raise FitError(f"tolerance must be a number in [0, 1) (a fraction of the target's peak), got {tolerance!r}")
     fit_options = dict(solver=solver, init=init, loss=loss, loss_scale=loss_scale, max_steps=max_steps, rtol=rtol,
                        atol=atol, verbose=verbose, throw=throw, starts=starts, seed=seed, tolerance=float(tolerance))
-    dp.check_option("edges", edges, ("exclude", "keep"))
+    dp.check_option("edges", edges, ("auto", "exclude", "keep"))
     geometry = dict(interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights, edges=edges)
     if "auto" in (model, shading, specular):
         from ._select import select

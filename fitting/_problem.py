@@ -81,7 +81,7 @@ def _load_target(t, index: int):
     if isinstance(t, (str, os.PathLike)):
         info = dp.read_image_info(t)
         saturated = info.saturated if info.ldr else np.zeros(info.image.shape[:2], bool)
-        return np.asarray(info.image), saturated, of_file(info)
+        return np.asarray(info.image), saturated, of_file(info, t)
     a = np.asarray(t)
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=-1)
@@ -142,6 +142,42 @@ def partial_pixels(depth: np.ndarray) -> np.ndarray:
             found = np.isfinite(step) & (step > JUMP * np.fmax(before, after)) & (step > JUMP_DEPTH * np.minimum(z0, z1))
             jump |= found & (np.isfinite(before) | np.isfinite(after))  # not a sliver 2 pixels long
     return covered & (near(~covered, 2) | near(jump, 1))
+
+
+BLEED = 4.0  # standard errors of the far ring's mean
+
+
+def bleeds(target: np.ndarray, covered: np.ndarray) -> bool:
+    """Whether the object bleeds into the background pixels next to it: a target averaged over
+    each pixel's footprint (antialiased: a camera, most renderers), not point-sampled.
+
+    The uncovered pixels touching the silhouette (8-neighbours of a covered pixel) are compared
+    with those 3-4 pixels out: where the image was point-sampled (diffphong's own renders,
+    OpenGL without multisampling) both hold the same background (zero, or zero plus noise);
+    an antialiased image's near ring holds part of the object. True when a channel's near mean
+    differs from the far one by more than `BLEED` standard errors (and rounding); also when
+    there is no far ring to compare with (the object fills the image), where it cannot be told.
+    """
+    h, w = covered.shape
+
+    def near(a: np.ndarray, r: int) -> np.ndarray:
+        p = np.zeros((h + 2 * r, w + 2 * r), bool)
+        p[r:-r, r:-r] = a
+        out = np.zeros((h, w), bool)
+        for dy in range(2 * r + 1):
+            for dx in range(2 * r + 1):
+                out |= p[dy : dy + h, dx : dx + w]
+        return out
+
+    img = np.asarray(target, np.float64)
+    ok = np.all(np.isfinite(img), axis=-1) & ~covered
+    ring, far = ok & near(covered, 1), ok & near(covered, 4) & ~near(covered, 2)
+    if ring.sum() < 8 or far.sum() < 8:
+        return True
+    a, b = img[ring], img[far]
+    spread = np.sqrt(np.var(a, axis=0) / len(a) + np.var(b, axis=0) / len(b))  # the difference's standard error
+    scale = max(float(np.max(np.abs(img[np.all(np.isfinite(img), -1)]))), 1e-300)
+    return bool(np.any(np.abs(a.mean(axis=0) - b.mean(axis=0)) > BLEED * spread + 1e-12 * scale))
 
 
 def _per_view(value, n: int, name: str, shapes) -> list:
@@ -247,7 +283,7 @@ def _terms_reused(fragments, scenes, local, view_of, options, dtype) -> tuple:
 
 
 def build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights,
-                  edges="exclude") -> Problem:
+                  edges="auto") -> Problem:
     # Inside a batched fit_many, a fit replayed after its batch reuses the problem it built.
     return recorded(("build_problem", shading, specular, interpolation, two_sided, edges),
                     lambda: _build_problem(targets, scenes, shading=shading, specular=specular,
@@ -268,7 +304,7 @@ def _partial(scene, frags) -> np.ndarray:
 
 
 def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights,
-                   edges="exclude") -> Problem:
+                   edges="auto") -> Problem:
     single = not isinstance(targets, (list, tuple))
     targets = [targets] if single else list(targets)
     if not targets:
@@ -298,8 +334,8 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
         finite = np.isfinite(img)
         if not covered.any():
             raise FitError(f"target {i}: the mesh covers no pixel of its camera's image")
-        edge = 0
-        if edges == "exclude":
+        edge, every = 0, covered
+        if edges == "exclude" or (edges == "auto" and bleeds(img, covered)):
             partial = shared(("partial", id(scene)), lambda: _partial(scene, frags))
             if np.any(partial & covered) and not np.all(partial | ~covered):  # keep them where nothing else is
                 covered, edge = covered & ~partial, int(np.sum(partial & covered))
@@ -314,11 +350,11 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
                 weight *= m > 0
             weight *= covered[..., None] & finite & ~sat[..., None]
             pixels = np.flatnonzero(np.any(weight > 0, axis=-1).reshape(-1))
-            weight, nonfinite = weight.reshape(-1, 3)[pixels], int(np.sum(~np.all(finite, axis=-1) & covered))
+            weight, nonfinite = weight.reshape(-1, 3)[pixels], int(np.sum(~np.all(finite, axis=-1) & every))
         if pixels.size == 0:
             raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
         fragments.append(frags)
-        views.append(View(scene=scene, target=img, pixels=pixels, weight=weight, saturated=int(np.sum(sat & covered)),
+        views.append(View(scene=scene, target=img, pixels=pixels, weight=weight, saturated=int(np.sum(sat & every)),
                           nonfinite=nonfinite, encoding=encoding, edges=edge))
     values = np.concatenate([np.take(v.target.reshape(-1, 3), v.pixels, axis=0) for v in views])
     wcat = np.concatenate([v.weight for v in views])

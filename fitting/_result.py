@@ -222,6 +222,11 @@ def _goodness(fitted, problem, *, eps: float, robust: bool, tolerance: float = D
             continue
         f = np.zeros(near.counted.shape)
         q = (step / problem.peak) ** 2 / 12
+        if v.encoding.jpeg is not None:  # the compression's error at the model's image, the target elsewhere
+            image = v.target.astype(np.float64).reshape(-1, 3).copy()
+            put_rows(image, v.pixels, r * problem.peak + np.take(image, v.pixels, axis=0))
+            lossy = v.encoding.compression_variance(image.reshape(v.target.shape)).reshape(-1, 3)
+            q = q + np.take(lossy, v.pixels, axis=0) / problem.peak**2
         put_rows(f.reshape(-1, 3), local, q if every else np.where(v.weight > 0, q, 0))
         floors.append(f)
     return verdict(values, [near for _, near in layout], floors, peak=problem.peak, eps=eps, robust=robust,

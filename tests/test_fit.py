@@ -259,6 +259,35 @@ def test_encodings_are_read_from_the_data():
     assert detect(rgbe).kind == "rgbe" and detect(rgbe).step(rgbe[:1, 0]) == pytest.approx(np.full((1, 3), 2.0**-7))
 
 
+def test_jpeg_compression_error_is_predicted_from_the_files_tables(tmp_path):
+    """`Encoding.compression_variance` from a JPEG file's own DQT tables (quality 50-95, 4:4:4,
+    written by libjpeg through OpenImageIO) against the error libjpeg actually leaves on a matte
+    render of the default scene: the mean squared error over the object within a factor 1.6 of
+    the prediction (measured 0.65-0.89: the model is a little conservative)."""
+    import OpenImageIO as oiio
+
+    from fitting._encoding import Encoding, jpeg_tables, of_file
+
+    scene, *_ = dp.load_scene(dp.DEFAULT_SCENE)
+    t = np.asarray(dp.render(scene, dp.Material(0.1, 0.5, 0.0, 1.0)))
+    on = t.max(axis=-1) > 0
+    codes = np.rint(dp.linear_to_srgb(np.clip(t, 0, 1)) * 255).astype(np.uint8)
+    for quality in (50, 75, 95):
+        path = str(tmp_path / f"q{quality}.jpg")
+        spec = oiio.ImageSpec(t.shape[1], t.shape[0], 3, "uint8")
+        spec.attribute("Compression", f"jpeg:{quality}")
+        spec.attribute("jpeg:subsampling", "4:4:4")
+        out = oiio.ImageOutput.create(path)
+        assert out.open(path, spec) and out.write_image(codes) and out.close()
+        encoding = of_file(dp.read_image_info(path), path)
+        assert encoding.jpeg == jpeg_tables(path) and len(encoding.jpeg) == 3
+        predicted = encoding.compression_variance(t) + encoding.step(t) ** 2 / 12
+        observed = (np.asarray(dp.read_image(path), np.float64) - t) ** 2
+        ratio = observed[on].mean() / predicted[on].mean()
+        assert 1 / 1.6 < ratio < 1.6, (quality, ratio)
+    assert Encoding("srgb8").compression_variance(t) is None
+
+
 def _blur(n):
     """A 3x3 binomial blur of a noise field (edges reflected), as demosaicing or resampling leave it."""
     k = np.array([1.0, 2.0, 1.0]) / 4
@@ -272,17 +301,22 @@ def test_stored_and_correlated_targets_are_explained(tmp_path):
     trips of a render, and 1% noise blurred (3x3 binomial) or constant over 2x2 blocks. Each
     is explained and recovered to within its storage or noise; white noise reads as before.
     Before the storage floor and the box-noise estimate, at this size (40x40): RGBE 2.16,
-    blurred 140, binned 22 (flagged); PNG and EXR 0.95-1.07 (2.18 for a PNG at 256^2)."""
+    blurred 140, binned 22 (flagged); PNG and EXR 0.95-1.07 (2.18 for a PNG at 256^2); a JPEG
+    (quality 95) 4-5 at 64^2. An RGB target fitted gray is flagged through JPEG too."""
     scene, truth, target = case_problem(SPHERE)
     t = np.asarray(target)
     peak = float(t.max())
-    files = {".png": dict(), "16.png": dict(bits=16), ".exr": dict(bits=16), ".hdr": dict()}
+    files = {".png": dict(), "16.png": dict(bits=16), ".exr": dict(bits=16), ".hdr": dict(), ".jpg": dict()}
     for name, kw in files.items():
         path = dp.write_image(tmp_path / ("t" + name), t, **kw)
         r = fitting.fit(str(path), scene, model="gray")
         assert r.success and r.explained, (name, r.message)
-        assert r.structure < 0.5, (name, r.structure)  # measured 0.09-0.18
+        assert r.structure < 0.5, (name, r.structure)  # measured 0.09-0.18 (JPEG 0.16, floored by its compression)
         assert max(relative_errors(r.params, case_truth(SPHERE)).values()) < 0.05, name
+    rgb = Case("sphere.obj", "phong", "phong", "rgb", "two-coloured")
+    rgb_scene, _, rgb_target = case_problem(rgb)
+    gray = fitting.fit(str(dp.write_image(tmp_path / "rgb.jpg", np.asarray(rgb_target))), rgb_scene, model="gray")
+    assert gray.explained is False and gray.structure > 20, gray.structure  # measured 54
     rng = np.random.default_rng(3)
     noise = 0.01 * peak * rng.standard_normal(t.shape)
     h, w, _ = t.shape
@@ -430,10 +464,11 @@ def test_default_model_is_auto(monkeypatch):
     monkeypatch.setattr(fit_module, "_grid_start", lambda name, *a: grids.append(name) or original(name, *a))
     scene, truth, target = case_problem(SPHERE)
     r = fitting.fit(target, scene)
-    assert r.options["selected_by"] == "BIC" and len(r.candidates) == 4 and r.model == "gray"
+    assert r.options["selected_by"] == "BIC" and len(r.candidates) == 5 and r.model == "gray"
     assert r.success and max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-10
-    # The rungs above gray start from the rung below's h: only diffuse and gray run the start grid.
-    assert grids == ["diffuse", "gray"]
+    # The rungs above gray start from the rung below's h: only the two without h (one NNLS) and
+    # gray run the start grid.
+    assert grids == ["diffuse", "rgb-diffuse", "gray"]
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.01])
@@ -554,27 +589,31 @@ def test_partial_pixels_cover_every_footprint_that_crosses_a_silhouette():
         assert np.sum(got) <= 2.5 * np.sum(truth), (name, got.sum(), truth.sum())  # measured 1.7-2.1x
 
 
-def test_edge_pixels_are_left_out_of_a_fit_unless_kept():
-    """By default the fit counts no partial pixel (`masked_edges` of them); `edges="keep"` counts
-    every covered pixel. An antialiased matte target (`render(samples=4)`): inside the
-    silhouette its area means differ from the point-sampled model by the shading's curvature
-    (2.1e-4 of the peak on this 30-pixel sphere, over the default tolerance: so 1e-3 here);
-    with its edges left out it is explained and (ra, rd) recovered to 2e-3, with them kept
-    the edges' partial pixels leave 1.3e-2 of the peak and ra 27% off."""
-    from fitting._problem import partial_pixels
+def test_edge_pixels_are_left_out_of_an_antialiased_target():
+    """`edges="exclude"` counts no partial pixel (`masked_edges` of them), `"keep"` every covered
+    one, and the default `"auto"` keeps them in a point-sampled target (ours: the background next
+    to the silhouette is the far background, zero or noise) and leaves them out of an antialiased
+    one (`render(samples=4)`: the object bleeds into its background ring). The antialiased matte
+    target: inside the silhouette its area means differ from the point-sampled model by the
+    shading's curvature (2.1e-4 of the peak on this 30-pixel sphere, over the default tolerance:
+    so 1e-3 here); with its edges left out it is explained and (ra, rd) recovered to 2e-3, with
+    them kept the partial pixels leave 1.3e-2 of the peak and ra 27% off."""
+    from fitting._problem import bleeds, partial_pixels
 
     scene, truth, target = case_problem(SPHERE)
-    covered = np.asarray(dp.rasterize(scene).mask)
-    partial = partial_pixels(np.asarray(dp.rasterize(scene).depth))
-    out = fitting.fit(target, scene, model="gray")
+    frags = dp.rasterize(scene)
+    covered, partial = np.asarray(frags.mask), partial_pixels(np.asarray(frags.depth))
+    out = fitting.fit(target, scene, model="gray", edges="exclude")
     kept = fitting.fit(target, scene, model="gray", edges="keep")
+    auto = fitting.fit(_noisy(target, 0.01 * float(np.max(target)), 0), scene, model="gray")
     assert out.masked_edges == partial.sum() and out.num_residuals == 3 * (covered.sum() - partial.sum())
     assert kept.masked_edges == 0 and kept.num_residuals == 3 * covered.sum()
-    assert out.success and kept.success
+    assert auto.masked_edges == 0 and out.success and kept.success and auto.success
     matte = dict(ra=0.25, rd=0.6)
     smooth = np.asarray(dp.render(scene, dp.Material(rs=0.0, **matte), samples=4))
+    assert bleeds(smooth, covered) and not bleeds(np.asarray(target), covered)
     aa = fitting.fit(smooth, scene, model="diffuse", tolerance=1e-3)
-    assert aa.success and aa.explained and aa.systematic < 5e-4, aa.message
+    assert aa.masked_edges == partial.sum() and aa.success and aa.explained and aa.systematic < 5e-4, aa.message
     assert max(relative_errors(aa.params, matte).values()) < 5e-3, aa.params
     edged = fitting.fit(smooth, scene, model="diffuse", edges="keep", tolerance=1e-3)
     assert edged.explained is False and edged.systematic > 5e-3 and relative_errors(edged.params, matte)["ra"] > 0.1

@@ -32,6 +32,8 @@ def _random_material(rng, rung):
     h = rng.uniform(10, 60)
     if rung == "diffuse":
         return dp.Material(rng.uniform(0.1, 0.4), rng.uniform(0.3, 0.8), 0.0, 1.0)
+    if rung == "rgb-diffuse":
+        return dp.Material(_distinct(rng, 0.1, 0.4, 0.1), _distinct(rng, 0.3, 0.8, 0.15), 0.0, 1.0)
     if rung == "gray":
         return dp.Material(rng.uniform(0.1, 0.4), rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.8), h)
     ra, rd = _distinct(rng, 0.1, 0.4, 0.1), _distinct(rng, 0.3, 0.8, 0.15)
@@ -57,14 +59,14 @@ def test_rule_prefers_the_simpler_model_within_two():
 @pytest.mark.parametrize("rung", LADDER)
 def test_bic_chooses_the_true_rung(rung):
     mesh = dp.load_mesh(DATA / "sphere.obj")
-    rng = np.random.default_rng(["diffuse", "gray", "rgb-white-specular", "rgb"].index(rung))
+    rng = np.random.default_rng(["diffuse", "gray", "rgb-white-specular", "rgb", "rgb-diffuse"].index(rung))
     right, trials = 0, 20
     for _ in range(trials):
         scene = _random_scene(rng, mesh)
         target = _noisy(dp.render(scene, _random_material(rng, rung)), rng)
         r = fitting.fit(target, scene, model="auto")
         right += r.model == rung
-        assert sum(c["chosen"] for c in r.candidates) == 1 and len(r.candidates) == 4
+        assert sum(c["chosen"] for c in r.candidates) == 1 and len(r.candidates) == len(LADDER)
     assert right / trials >= 0.95, f"{rung}: {right}/{trials}"
 
 
