@@ -11,9 +11,9 @@ import numpy as np
 import trimesh
 
 OUT = pathlib.Path(__file__).resolve().parent / "meshes"
-# The bundled default scene's mesh ships inside the package, beside diffphong/data/default.toml.
+# The bundled default scene's mesh and the README's cylinder ship inside the package, beside default.toml.
 PACKAGE_DATA = pathlib.Path(__file__).resolve().parents[1] / "diffphong" / "data"
-PACKAGED = ("sphere",)
+PACKAGED = ("sphere", "cylinder")
 
 # trimesh builds solids of revolution around +z; a -90 degree turn about x takes +z to +y.
 Z_TO_Y = trimesh.transformations.rotation_matrix(-np.pi / 2, [1.0, 0.0, 0.0])

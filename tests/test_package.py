@@ -112,14 +112,14 @@ def test_no_import_cycle_between_files_at_module_level():
             visit(name, [])
 
 
-def test_wheel_holds_the_library_and_the_default_scene_only(tmp_path):
+def test_wheel_holds_the_library_and_its_data_only(tmp_path):
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
                     str(tmp_path), str(ROOT)], check=True, capture_output=True, timeout=600)
     (wheel,) = tmp_path.glob("diffphong-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert top == {"diffphong", "fitting"}
-    assert "diffphong/data/default.toml" in names and "diffphong/data/sphere.obj" in names
+    assert {"diffphong/data/default.toml", "diffphong/data/sphere.obj", "diffphong/data/cylinder.obj"} <= set(names)
     assert not [n for n in names if any(w in n for w in ("bench", "_gl", "stability", "tests/"))]
 
 
@@ -128,3 +128,25 @@ def test_the_fitter_uses_the_renderers_public_names():
     reach = {name: sorted(m for m in _imports(path, top_level_only=False) if m.startswith("diffphong._"))
              for name, path in _modules().items() if name.startswith("fitting.") and not name.startswith("fitting._cli")}
     assert {name: r for name, r in reach.items() if r} == {}
+
+
+def test_the_readmes_ten_lines_run_outside_the_checkout(tmp_path):
+    """The README's "API in ten lines", as written there, from a folder with no `data/` beside it:
+    its mesh is package data. It recovers the material it rendered (0.2, (0.7, 0.4, 0.3), 0.5, 30)."""
+    import re
+
+    block = re.search(r"## The API in ten lines\n\n```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    assert block is not None, "README.md has no 'The API in ten lines' python block"
+    code = block.group(1)
+    assert len([line for line in code.splitlines() if line.strip()]) <= 10
+    env = _clean_env()
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env,
+                            cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("model rgb, solver lm: success"), lines[0]
+    values = dict(re.findall(r"^\s*(\w+) = (\S+)  \+/-", result.stdout, re.M))
+    truth = {"ra_r": 0.2, "ra_g": 0.2, "ra_b": 0.2, "rd_r": 0.7, "rd_g": 0.4, "rd_b": 0.3,
+             "rs_r": 0.5, "rs_g": 0.5, "rs_b": 0.5, "h": 30.0}
+    assert {k: float(v) for k, v in values.items()} == pytest.approx(truth, rel=1e-5)
