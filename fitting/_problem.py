@@ -75,8 +75,15 @@ class Problem:
         return max(self.precision, rtol)
 
 
-def _load_target(t, index: int):
-    """`(image (H, W, 3) float, saturated (H, W) bool, Encoding)` from a path or an array."""
+def _name(kind: str, value, index: int) -> str:
+    """How errors name an input: `target photo.png` for a path, `target 0 (array)` for an array."""
+    if isinstance(value, (str, os.PathLike)):
+        return f"{kind} {os.fspath(value)}"
+    return f"{kind} {index} (array)"
+
+
+def _load_target(t, name: str):
+    """`(image (H, W, 3) float, saturated (H, W) bool, Encoding)` from a path or an array; `name` (`_name`) for errors."""
     if isinstance(t, (str, os.PathLike)):
         info = dp.read_image_info(t)
         saturated = info.saturated if info.ldr else np.zeros(info.image.shape[:2], bool)
@@ -85,36 +92,38 @@ def _load_target(t, index: int):
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=-1)
     if a.ndim != 3 or a.shape[-1] != 3:
-        raise FitError(f"target {index} must be an (H, W, 3) or (H, W) image, got shape {a.shape}")
+        raise FitError(f"{name} must be an (H, W, 3) or (H, W) image, got shape {a.shape}")
     if np.issubdtype(a.dtype, np.integer):
         # Integer arrays are LDR code values: decode sRGB, and the top code is saturated.
         top = np.iinfo(a.dtype).max
         return dp.srgb_to_linear(a / top), np.any(a == top, axis=-1), of_array(a)
     if not np.issubdtype(a.dtype, np.floating):
-        raise FitError(f"target {index} has unsupported dtype {a.dtype}")
+        raise FitError(f"{name} has unsupported dtype {a.dtype}")
     return a, np.zeros(a.shape[:2], bool), of_array(a)
 
 
-def _per_view(value, n: int, name: str, shapes) -> list:
-    """A mask/weights argument as one array (or None) per view, shape-checked."""
+def _per_view(value, n: int, name: str, shapes) -> tuple[list, list]:
+    """A mask/weights argument as one array (or None) per view, shape-checked, and their names (`_name`)."""
     if value is None:
-        return [None] * n
+        return [None] * n, [None] * n
     values = list(value) if isinstance(value, (list, tuple)) else [value] * n
     if len(values) != n:
         raise FitError(f"{name}: got {len(values)} for {n} target(s)")
-    out = []
+    out, labels = [], []
     for i, (v, (h, w)) in enumerate(zip(values, shapes)):
+        label = _name(name, v, i)
+        labels.append(label)
         if isinstance(v, (str, os.PathLike)):
             v = dp.read_image(v)
             v = v[..., 0] if name == "mask" else v
         v = np.asarray(v)
         if v.shape not in ((h, w), (h, w, 1), (h, w, 3)):
-            raise FitError(f"{name} {i} has shape {v.shape}; expected ({h}, {w}) or ({h}, {w}, 3) like its target")
+            raise FitError(f"{label} has shape {v.shape}; expected ({h}, {w}) or ({h}, {w}, 3) like its target")
         v = np.broadcast_to(v.reshape(h, w, -1), (h, w, 3)).astype(np.float64)
         if not np.all(np.isfinite(v)) or np.any(v < 0):
-            raise FitError(f"{name} {i} must be finite and non-negative")
+            raise FitError(f"{label} must be finite and non-negative")
         out.append(v)
-    return out
+    return out, labels
 
 
 def _bucket(n: int) -> int:
@@ -217,23 +226,25 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     for i, s in enumerate(scenes):
         if not isinstance(s, dp.Scene):
             raise FitError(f"scene {i} must be a diffphong.Scene, got {type(s).__name__}")
-    loaded = [_load_target(t, i) for i, t in enumerate(targets)]
-    for i, ((img, *_), s) in enumerate(zip(loaded, scenes)):
+    names = [_name("target", t, i) for i, t in enumerate(targets)]
+    loaded = [_load_target(t, name) for t, name in zip(targets, names)]
+    for name, (img, *_), s in zip(names, loaded, scenes):
         if img.shape[:2] != s.camera.shape:
-            raise FitError(f"target {i} is {img.shape[1]}x{img.shape[0]} but its camera renders {s.camera.width}x{s.camera.height}")
+            raise FitError(f"{name} is {img.shape[1]}x{img.shape[0]} but its camera renders {s.camera.width}x{s.camera.height}")
     shapes = [s.camera.shape for s in scenes]
-    masks = _per_view(mask, len(targets), "mask", shapes)
-    wts = _per_view(weights, len(targets), "weights", shapes)
+    masks, mask_names = _per_view(mask, len(targets), "mask", shapes)
+    wts, weight_names = _per_view(weights, len(targets), "weights", shapes)
     dtype = jnp.result_type(*(s.mesh.vertices.dtype for s in scenes), *(s.camera.eye.dtype for s in scenes))
     options = dp.RenderOptions(shading, specular, interpolation, two_sided)
     views, fragments, simple = [], [], True  # simple: every value of every counted pixel counts, with weight 1
-    for i, ((img, sat, encoding), scene, m, w) in enumerate(zip(loaded, scenes, masks, wts)):
+    for name, (img, sat, encoding), scene, m, w, by in zip(names, loaded, scenes, masks, wts,
+                                                          zip(mask_names, weight_names)):
         # `shared`: once per scene object for all the fits of a batched fit_many (fitting._batch).
         frags, covered = shared(("rasterize", id(scene)), lambda: _rasterized(scene))
         covered = np.asarray(covered)
         finite = np.isfinite(img)
         if not covered.any():
-            raise FitError(f"target {i}: the mesh covers no pixel of its camera's image")
+            raise FitError(f"{name}: the mesh covers no pixel of its camera's image")
         if w is None and m is None and finite.all():
             # The common case, per pixel: every counted pixel's three values count, with weight 1.
             pixels = np.flatnonzero(covered & ~sat)
@@ -247,7 +258,10 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
             pixels = np.flatnonzero(np.any(weight > 0, axis=-1).reshape(-1))
             weight, nonfinite = weight.reshape(-1, 3)[pixels], int(np.sum(~np.all(finite, axis=-1) & covered))
         if pixels.size == 0:
-            raise FitError(f"target {i}: the mask leaves no covered, finite, unsaturated pixel")
+            given = [b for b in by if b]
+            by = " and ".join(given) + (" leaves" if len(given) == 1 else " leave") if given else (
+                "its saturated and non-finite values leave")
+            raise FitError(f"{name}: {by} no covered, finite, unsaturated pixel")
         fragments.append(frags)
         views.append(View(scene=scene, target=img, pixels=pixels, weight=weight, saturated=int(np.sum(sat & covered)),
                           nonfinite=nonfinite, encoding=encoding))

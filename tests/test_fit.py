@@ -1,3 +1,5 @@
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -384,7 +386,7 @@ def test_gouraud_model_is_predicted_at_pixels_exactly():
         (dict(loss="l1"), "loss"),
         (dict(init=dict(ra=-1.0, rd=0.1, rs=0.1, h=2.0)), "ra"),
         (dict(init=dict(ra=0.1, rd=0.1, rs=0.1, h=0.5)), "h must"),
-        (dict(mask=np.ones((5, 5))), "mask 0 has shape"),
+        (dict(mask=np.ones((5, 5))), r"mask 0 \(array\) has shape"),
         (dict(mask=np.zeros((40, 40))), "no covered"),
         (dict(solver="varpro", loss="huber"), "varpro"),
     ],
@@ -408,6 +410,29 @@ def test_bad_targets_and_scenes():
     away = dp.Scene(scene.mesh, dp.Camera.look_at((0, 0, 3), (0, 0, 6), width=40, height=40), scene.lights, scene.ambient)
     with pytest.raises(fitting.FitError, match="covers no pixel"):
         fitting.fit(target, away, model="gray")
+
+
+def test_errors_name_the_targets_file_or_index(tmp_path):
+    """A target or mask given as a path is named by it, an array by its index (README: errors name the file)."""
+    scene, truth, target = case_problem(SPHERE)  # 40x40
+    small = dp.write_image(tmp_path / "small.exr", np.full((30, 40, 3), 0.5))
+    with pytest.raises(fitting.FitError, match=f"^target {re.escape(str(small))} is 40x30 but its camera renders 40x40$"):
+        fitting.fit(small, scene, model="gray")
+    with pytest.raises(fitting.FitError, match=r"^target 1 \(array\) is 40x30"):
+        fitting.fit([target, np.full((30, 40, 3), 0.5)], [scene, scene], model="gray")
+    with pytest.raises(fitting.FitError, match=r"^target 0 \(array\) must be an \(H, W, 3\)"):
+        fitting.fit(np.zeros((40, 40, 4)), scene, model="gray")
+    zeros = dp.write_image(tmp_path / "zeros.exr", np.zeros((40, 40, 3)))
+    path = dp.write_image(tmp_path / "target.exr", np.asarray(target))
+    with pytest.raises(fitting.FitError, match=f"^target {re.escape(str(path))}: mask {re.escape(str(zeros))} leaves no covered"):
+        fitting.fit(path, scene, model="gray", mask=zeros)
+    with pytest.raises(fitting.FitError, match=r"^target 1 \(array\): mask 1 \(array\) and weights 1 \(array\) leave"):
+        fitting.fit([target, target], scene, model="gray", mask=[np.ones((40, 40)), np.zeros((40, 40))],
+                    weights=np.ones((40, 40)))
+    with pytest.raises(fitting.FitError, match=f"^mask {re.escape(str(small))} has shape \\(30, 40\\)"):
+        fitting.fit(target, scene, model="gray", mask=small)
+    with pytest.raises(fitting.FitError, match=r"^weights 0 \(array\) must be finite"):
+        fitting.fit(target, scene, model="gray", weights=-np.ones((40, 40)))
 
 
 def test_reparametrisation_is_stable_and_inverts_exactly():
