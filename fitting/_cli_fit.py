@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     init = None if args.init is None else option_value("--init", lambda: dp.Material(*args.init))
     from ._progress import progress
 
-    label = "diffphong: fitting" + (" (choosing the model)" if "auto" in (args.model, args.shading, args.specular) else "")
+    label = "diffphong: fitting"  # model selection adds the candidate it is fitting: "gray (2 of 4)"
     # --verbose prints its own line per iteration: a progress line would interleave with it.
     with progress(label, enabled=not (args.quiet or args.verbose)):
         result = fit(

@@ -42,6 +42,7 @@ from ._batch import sharing
 from ._fit import fit_problem, solve_rtol
 from ._model import get_model
 from ._problem import build_problem
+from ._progress import stage
 from ._result import H_DIVERGED
 from ._verdict import ROUNDING
 
@@ -72,6 +73,8 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
     shadings = ("gouraud", "phong") if shading == "auto" else (shading,)
     speculars = ("phong", "blinn") if specular == "auto" else (specular,)
     throw = options.pop("throw")
+    # The specular form makes no difference without a specular term: diffuse is fitted once per shading.
+    total = len(shadings) * sum(not (name == "diffuse" and sp != speculars[0]) for sp in speculars for name in models)
     candidates, results = [], []
     with sharing():  # one rasterization (and terms per option set) for all the candidates
         for sh in shadings:
@@ -84,6 +87,8 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                 for name in models:
                     if name == "diffuse" and sp != speculars[0]:
                         continue  # no specular term: the specular form makes no difference
+                    label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
+                    stage(f"{label} ({len(candidates) + 1} of {total})")  # the progress line's, if one is shown
                     labels = dict(shading=sh, specular=sp, interpolation=geometry["interpolation"],
                                   two_sided=geometry["two_sided"])
                     r = fit_problem(problem, name, labels=labels, throw=False, start_h=below, **options)
@@ -92,7 +97,6 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                         below = r.params["h"]
                     k = get_model(name).num_params
                     rss = r.rmse**2 * r.num_residuals
-                    label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
                     candidates.append(dict(label=label, model=name, shading=sh, specular=sp, k=k, rss=rss,
                                            bic=_bic_of(max(r.rmse, floor), r.num_residuals, k), success=r.success, chosen=False))
                     results.append(r)

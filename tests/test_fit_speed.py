@@ -283,6 +283,27 @@ def test_progress_line_waits_and_is_cleared():
     assert "work ... " in stream.getvalue() and stream.getvalue().endswith("\r")
 
 
+def test_progress_line_shows_the_latest_stage_over_the_line_before():
+    import time
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    _progress.stage("nobody listens")  # outside a progress block: nothing happens
+    stream = Tty()
+    with _progress.progress("work", stream=stream, delay=0.0):
+        _progress.stage("a long stage name (1 of 2)")
+        time.sleep(0.3)
+        _progress.stage("short (2 of 2)")
+        time.sleep(0.3)
+    writes = stream.getvalue().split("\r")
+    first = next(w for w in writes if w.startswith("work a long stage name (1 of 2) ... "))
+    second = next(w for w in writes if w.startswith("work short (2 of 2) ... "))
+    assert len(second) == len(first)  # padded over the longer line before it
+    assert "nobody" not in stream.getvalue()
+
+
 @pytest.mark.parametrize("case", [Case("sphere.obj", "phong", "phong", "gray", "two-coloured", size=160),
                                   Case("sphere.obj", "gouraud", "blinn", "rgb", "two-coloured", size=160)],
                          ids=lambda c: c.id)

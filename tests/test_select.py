@@ -110,3 +110,21 @@ def test_gouraud_mismatch_is_reported_and_auto_shading_fixes_it():
     right = fitting.fit(target, scene, shading="auto", model="gray")
     assert right.options["shading"] == "phong" and right.explained and right.success and not right.warnings
     assert right.params["h"] == pytest.approx(30.0, rel=1e-6)
+
+
+def test_model_selection_names_each_candidate_to_the_progress_line():
+    """`fitting._progress.stage` hears each candidate as it starts, numbered against all of them: the
+    diffuse rung has no specular term and is fitted once, so the ladder with two specular forms is 7."""
+    from fitting._progress import reporting
+
+    mesh = dp.load_mesh(DATA / "sphere.obj")
+    rng = np.random.default_rng(5)
+    scene = _random_scene(rng, mesh)
+    target = _noisy(dp.render(scene, _random_material(rng, "gray")), rng)
+    heard = []
+    with reporting(heard.append):
+        r = fitting.fit(target, scene, model="auto", specular="auto")
+    assert heard == ["diffuse / phong (1 of 7)", "gray / phong (2 of 7)", "rgb-white-specular / phong (3 of 7)",
+                     "rgb / phong (4 of 7)", "gray / blinn (5 of 7)", "rgb-white-specular / blinn (6 of 7)",
+                     "rgb / blinn (7 of 7)"]
+    assert [c["label"] for c in r.candidates] == [h.split(" (")[0] for h in heard]
