@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         r = fit(t, loaded.scene, model=args.model, solver=args.solver, **loaded.options.as_dict())
         ok &= r.success
         print(f"\nfit of the {label} target: {'success' if r.success else 'FAILED ' + r.message}, {r.num_steps} steps,"
-              f" {r.compile_seconds:.2f} s compile + {r.run_seconds * 1e3:.1f} ms solve")
+              f" {r.timing()}")
         print(f"  {'param':>6} {'true':>10} {'recovered':>12} {'stderr':>10} {'rel. error':>10}")
         for name, value in zip(r.names, truth):
             got, se = r.params[name], r.stderr[name]

@@ -528,8 +528,9 @@ def fit(
     (spatially structured beyond the noise estimated from the target: `fitting._verdict`)
     returns `success=False`, `explained=False` and a message naming what to try.
 
-    **Returns:** a `FitResult`.
+    **Returns:** a `FitResult`; its `wall_seconds` is this call's, entry to return.
     """
+    entry = time.perf_counter()
     shading, specular, interpolation, two_sided = _render_options(
         options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
     dp.check_option("model", model, MODELS + ("auto",))
@@ -555,13 +556,15 @@ def fit(
     if "auto" in (model, shading, specular):
         from ._select import select
 
-        return select(targets, scenes, model=model, shading=shading, specular=specular, geometry=geometry,
-                      options=fit_options)
-    t0 = time.perf_counter()
-    problem = build_problem(targets, scenes, shading=shading, specular=specular, **geometry)
-    return fit_problem(problem, model, setup_seconds=time.perf_counter() - t0,
-                       labels=dict(shading=shading, specular=specular, interpolation=interpolation,
-                                   two_sided=two_sided), **fit_options)
+        result = select(targets, scenes, model=model, shading=shading, specular=specular, geometry=geometry,
+                        options=fit_options)
+    else:
+        t0 = time.perf_counter()
+        problem = build_problem(targets, scenes, shading=shading, specular=specular, **geometry)
+        result = fit_problem(problem, model, setup_seconds=time.perf_counter() - t0,
+                             labels=dict(shading=shading, specular=specular, interpolation=interpolation,
+                                         two_sided=two_sided), **fit_options)
+    return replace(result, wall_seconds=time.perf_counter() - entry)
 
 
 _NO_OPTIONS = dp.RenderOptions()  # `options=None`: the defaults

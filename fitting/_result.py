@@ -37,7 +37,11 @@ class FitResult:
     residuals that count), `correlation` (`k x k`, NaN for unidentifiable parameters),
     `condition_number` (of the column-normalised Jacobian), `identifiable` (name -> bool),
     `reasons` (name -> why not), `masked_saturated`, `masked_nonfinite` (pixel counts),
-    `model`, `solver`, `options`, `compile_seconds`, `run_seconds`, `setup_seconds`.
+    `model`, `solver`, `options`; times: `wall_seconds` (the whole `fitting.fit` call, entry to
+    return: every candidate of model selection, rasterisation and terms, compiles, solves and
+    verdicts; NaN for a result not returned by `fit`), and its parts `compile_seconds`
+    (compiling the solve), `run_seconds` (running it), `setup_seconds` (rasterisation, terms and
+    their compiles), each summed over every candidate under model selection.
     Goodness of fit (`fitting._verdict`): `explained` (False: the model does not explain the
     target, and `success` is False; None: too few pixels to judge), `noise_sigma` (the noise
     estimated from the target), `noise_ratio` (rmse / noise_sigma), `noise_correlation` (the
@@ -69,6 +73,7 @@ class FitResult:
     compile_seconds: float
     run_seconds: float
     setup_seconds: float
+    wall_seconds: float = float("nan")
     starts: int = 1
     starts_agreed: int = 1
     candidates: tuple = ()  # model selection: one dict per candidate (see fitting._select)
@@ -128,11 +133,18 @@ class FitResult:
     def to_json(self, indent: int = 2) -> str:
         return json.dumps(self.to_dict(), indent=indent)
 
+    def timing(self) -> str:
+        """The call's wall time and the parts of it spent compiling and running the solve, in words."""
+        parts = f"{self.compile_seconds:.2f} s compiling the solve{'s' if self.candidates else ''}" \
+                f" and {self.run_seconds * 1e3:.1f} ms solving"
+        if not np.isfinite(self.wall_seconds):
+            return parts
+        return f"{self.wall_seconds:.2f} s in all, of which {parts}"
+
     def summary(self) -> str:
         """A human-readable table of the parameters with standard errors."""
         lines = [f"model {self.model}, solver {self.solver}: {'success' if self.success else 'FAILED'}"
-                 f" ({self.message or 'converged'}), {self.num_steps} steps, rmse {self.rmse:.3g},"
-                 f" {self.compile_seconds:.2f} s compile + {self.run_seconds * 1e3:.1f} ms solve"]
+                 f" ({self.message or 'converged'}), {self.num_steps} steps, rmse {self.rmse:.3g}, {self.timing()}"]
         for n in self.names:
             err = self.stderr[n]
             e = f"+/- {err:.3g}" if np.isfinite(err) else "not identifiable: " + self.reasons.get(n, "")

@@ -34,6 +34,7 @@ model sits on the boundary rs = 0 of the gray model, where the usual asymptotics
 rule is validated on held-out pixels in tests/test_select.py.
 """
 
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -75,11 +76,13 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
     throw = options.pop("throw")
     # The specular form makes no difference without a specular term: diffuse is fitted once per shading.
     total = len(shadings) * sum(not (name == "diffuse" and sp != speculars[0]) for sp in speculars for name in models)
-    candidates, results = [], []
+    candidates, results, setup = [], [], 0.0
     with sharing():  # one rasterization (and terms per option set) for all the candidates
         for sh in shadings:
             for sp in speculars:
+                t0 = time.perf_counter()
                 problem = build_problem(targets, scenes, shading=sh, specular=sp, **geometry)
+                setup += time.perf_counter() - t0
                 # The verdict's rounding floor (fitting._result.diagnose's `eps`).
                 rtol = solve_rtol(options["solver"], options["rtol"], problem.target.dtype)
                 floor = ROUNDING * problem.resolution(rtol) * problem.peak
@@ -102,7 +105,9 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                     results.append(r)
     chosen = choose(candidates)
     candidates[chosen]["chosen"] = True
-    result = replace(results[chosen], candidates=tuple(candidates))
+    # The times are the whole selection's: what every candidate cost (`FitResult.timing`).
+    result = replace(results[chosen], candidates=tuple(candidates), setup_seconds=setup,
+                     compile_seconds=sum(r.compile_seconds for r in results), run_seconds=sum(r.run_seconds for r in results))
     result = replace(result, options={**result.options, "selected_by": "BIC"})
     if throw and not result.success:
         from ._problem import FitError

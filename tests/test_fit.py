@@ -179,6 +179,37 @@ def test_second_fit_does_not_retrace(monkeypatch):
     assert second.params["rd"] == pytest.approx(0.9 * first.params["rd"], rel=1e-6)
 
 
+def test_wall_time_covers_the_whole_call_and_its_parts(monkeypatch):
+    """`wall_seconds` is the whole `fit` call (within a timer around it), at least its parts; under model
+    selection the parts are summed over every candidate, and the summary prints the whole and the part."""
+    import time
+
+    from fitting import _select
+
+    fitted = []
+
+    def recording(*args, **kwargs):
+        fitted.append(_select_fit_problem(*args, **kwargs))
+        return fitted[-1]
+
+    _select_fit_problem = _select.fit_problem
+    monkeypatch.setattr(_select, "fit_problem", recording)
+    monkeypatch.setattr(fit_module, "_COMPILED", fit_module._LRU(32))  # every candidate compiles its solve
+    scene, truth, target = case_problem(SPHERE)
+    for model in ("gray", "auto"):
+        fitted.clear()
+        start = time.perf_counter()
+        r = fitting.fit(target, scene, model=model)
+        outer = time.perf_counter() - start
+        assert r.compile_seconds > 0
+        assert r.compile_seconds + r.run_seconds + r.setup_seconds <= r.wall_seconds <= outer
+        assert f", {r.wall_seconds:.2f} s in all, of which {r.compile_seconds:.2f} s compiling the solve" in r.summary()
+    assert len(fitted) == 4  # the ladder
+    assert r.compile_seconds == pytest.approx(sum(f.compile_seconds for f in fitted), rel=1e-12)
+    assert r.run_seconds == pytest.approx(sum(f.run_seconds for f in fitted), rel=1e-12)
+    assert np.isnan(fitted[0].wall_seconds)  # a result not returned by fit(): no wall time to give
+
+
 # Measured (sphere, 40x40, two lights, noise-free, float32, default solver, 2026-12-17, with the
 # twice-refined start and the stationary step evaluating no trial): max relative error 4.8e-7 at h = 1,
 # 4.8e-7 at 3, 5.0e-7 at 10, 2.9e-6 at 30, 1.3e-5 at 100, 4.7e-5 at 300, 1.3e-4 at 1000 (the start
