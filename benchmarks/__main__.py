@@ -18,6 +18,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="output folder (default bench-results/)")
     parser.add_argument("--docs", action="store_true", help="write into the repository's docs/")
     parser.add_argument("--force", action="store_true", help="replace results already in the output folder")
+    parser.add_argument("--charts", action="store_true",
+                        help="stability only: redraw the charts from the output folder's stability.csv, fitting nothing")
     return parser
 
 
@@ -27,7 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.what == "stability":
         from . import stability
 
-        check_outputs(out, stability.OUTPUTS, args.force)
+        if args.charts and not (out / "stability.csv").is_file():
+            raise SystemExit(f"benchmarks: error: --charts reads {out / 'stability.csv'}, which does not exist")
+        check_outputs(out, stability.CHARTS if args.charts else stability.OUTPUTS, args.force)
         args.out = out
         return stability.main(args)
     from . import _common, report

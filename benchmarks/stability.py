@@ -3,6 +3,7 @@
 Eight studies, each pinned by a test (named in the report): the basin of convergence of every
 solver, no highlight / rs = 0, ambient-diffuse confounding, Gouraud on coarse meshes, float32
 against float64, noise and interval calibration, LDR saturation, and Phong/Blinn mismatch.
+`--charts` redraws the charts from an output folder's stability.csv alone, fitting nothing.
 """
 
 import argparse
@@ -17,6 +18,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "meshes"
 TRUTH = dict(ra=0.25, rd=0.6, rs=0.45, h=25.0)
 SOLVERS = ("lm", "optimistix-lm", "dogleg", "gauss-newton", "bfgs", "varpro")
+STATUS = ("converged", "wrong minimum", "failed")  # a basin cell's, in stability.csv
 
 
 def _scene(mesh, size, eye=(0.6, 1.0, 2.8), lights=None):
@@ -62,7 +64,7 @@ def basin(quick: bool, rows: list, report: list, charts):
                         e = _err(r.params, TRUTH) if r.success else np.inf
                         status[i, j] = 0 if e < 1e-4 else (1 if r.success else 2)
                         rows.append(dict(study="basin", mesh=mesh_name, grid=grid_name, solver=solver, x=x, y=y,
-                                         status=["converged", "wrong minimum", "failed"][status[i, j]], error=e))
+                                         status=STATUS[status[i, j]], error=e))
                 table.append((mesh_name, grid_name, solver, *(np.mean(status == s) for s in range(3))))
                 charts.setdefault("basin", []).append((f"{mesh_name} {grid_name} {solver}", xs, ys, status))
     rng = np.random.default_rng(0)
@@ -154,7 +156,7 @@ def noise(quick: bool, rows: list, report: list, charts):
     trials = 5 if quick else 30
     lines = ["## 6. Noise and calibration\n\nGaussian noise, sigma relative to the peak; median of the max relative "
              f"error over {trials} trials and the coverage of the reported 95% intervals over all parameters "
-             "(tests/test_fit.py::test_intervals_are_calibrated_over_fifty_trials).\n",
+             "(tests/test_fit.py::test_intervals_are_calibrated_over_two_hundred_fits).\n",
              "| noise | median max error | 95% coverage |", "|---|---|---|"]
     med, cov = [], []
     for level in levels:
@@ -260,18 +262,28 @@ def _charts(charts, out: pathlib.Path):
 
     if "basin" in charts:
         panels = charts["basin"]
-        cols = len(SOLVERS)
-        rows = len(panels) // cols
-        fig, axes = plt.subplots(rows, cols, figsize=(2.0 * cols, 2.0 * rows), squeeze=False)
+        cols = min(len(SOLVERS), len(panels))  # a row per mesh and grid, a column per solver
+        rows = -(-len(panels) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(2.2 * cols, 2.3 * rows), squeeze=False)
         cmap = ListedColormap(["#4c9a2a", "#e6b422", "#c0392b"])
         for ax, (title, xs, ys, status) in zip(axes.ravel(), panels):
-            ax.imshow(status, cmap=cmap, vmin=0, vmax=2, origin="lower")
+            # Cells centred on the log-spaced starts, edges half a step away (in log).
+            edges = [np.exp(np.concatenate([[1.5 * np.log(v[0]) - 0.5 * np.log(v[1])],
+                                            (np.log(v[1:]) + np.log(v[:-1])) / 2,
+                                            [1.5 * np.log(v[-1]) - 0.5 * np.log(v[-2])]])) for v in (xs, ys)]
+            ax.pcolormesh(*edges, status, cmap=cmap, vmin=0, vmax=2)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            xname, yname = title.split()[1], title.split()[3]  # "<mesh> rs x h <solver>"
+            ax.plot(TRUTH[xname], TRUTH[yname], "wx", ms=5, mew=1.5)
+            ax.set_xlabel(f"start {xname}", fontsize=6, labelpad=1)
+            ax.set_ylabel(f"start {yname}", fontsize=6, labelpad=1)
+            ax.tick_params(labelsize=5, pad=1)
             ax.set_title(title, fontsize=6)
-            ax.set_xticks([])
-            ax.set_yticks([])
-        fig.suptitle("green: converged, yellow: wrong minimum, red: failed", fontsize=8)
+        fig.suptitle("starts of a gray fit (rs x h: ra = rd = 0.5; ra x rd: rs = 0.5, h = 10); green: converged,"
+                     " yellow: wrong minimum, red: failed; x: the truth", fontsize=8)
         fig.tight_layout()
-        fig.savefig(out / "stability-basin.png", dpi=80)
+        fig.savefig(out / "stability-basin.png", dpi=100)
         plt.close(fig)
     if "gouraud" in charts:
         faces, series = charts["gouraud"]
@@ -300,14 +312,48 @@ def _charts(charts, out: pathlib.Path):
         fig, ax = plt.subplots(figsize=(4.5, 3))
         ax.loglog(levels, med, "o-", label="median max relative error")
         ax.set_xlabel("noise sigma / peak")
+        ax.set_ylabel("median max relative error")
         ax2 = ax.twinx()
         ax2.semilogx(levels, cov, "s--", color="gray", label="95% coverage")
         ax2.set_ylim(0, 1.05)
-        ax.legend(fontsize=7, loc="upper left")
+        ax2.set_ylabel("coverage of the 95% intervals")
+        ax.legend(fontsize=7, loc="center right")
         ax2.legend(fontsize=7, loc="lower right")
         fig.tight_layout()
         fig.savefig(out / "stability-noise.png", dpi=90)
         plt.close(fig)
+
+
+def charts_from_csv(path: pathlib.Path) -> dict:
+    """The charts' data, as the studies gave it to `_charts`, read back from their `stability.csv`:
+    redrawing the charts needs no fit."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    charts: dict = {}
+    panels: dict = {}
+    for r in rows:
+        if r["study"] == "basin":
+            panels.setdefault(f"{r['mesh']} {r['grid']} {r['solver']}", []).append(r)
+    for title, cells in panels.items():
+        xs, ys = (sorted({float(c[k]) for c in cells}) for k in ("x", "y"))
+        status = np.zeros((len(ys), len(xs)), int)
+        for c in cells:
+            status[ys.index(float(c["y"])), xs.index(float(c["x"]))] = STATUS.index(c["status"])
+        charts.setdefault("basin", []).append((title, np.array(xs), np.array(ys), status))
+    noise = [r for r in rows if r["study"] == "noise"]
+    if noise:
+        charts["noise"] = tuple([float(r[k]) for r in noise] for k in ("noise", "median_error", "coverage"))
+    gouraud = [r for r in rows if r["study"] == "gouraud"]
+    if gouraud:
+        charts["gouraud"] = (list(dict.fromkeys(int(r["faces"]) for r in gouraud)),
+                             {k: [max(float(r["h_error"]), 1e-16) for r in gouraud if r["shading"] == k]
+                              for k in ("gouraud", "phong")})
+    precision = [r for r in rows if r["study"] == "precision"]
+    if precision:
+        charts["precision"] = (list(dict.fromkeys(float(r["h"]) for r in precision)),
+                               {k: [max(float(r["error"]), 1e-17) for r in precision if r["dtype"] == k]
+                                for k in ("float64", "float32")})
+    return charts
 
 
 def wrong_model(quick, rows, report, charts):
@@ -368,10 +414,14 @@ def run(out: pathlib.Path, quick: bool) -> pathlib.Path:
     return path
 
 
-OUTPUTS = ("stability.md", "stability.csv", "stability-basin.png", "stability-gouraud.png", "stability-precision.png",
-           "stability-noise.png")
+CHARTS = ("stability-basin.png", "stability-gouraud.png", "stability-precision.png", "stability-noise.png")
+OUTPUTS = ("stability.md", "stability.csv") + CHARTS
 
 
 def main(args: argparse.Namespace) -> int:
+    if getattr(args, "charts", False):
+        _charts(charts_from_csv(args.out / "stability.csv"), args.out)
+        print(f"redrew {', '.join(CHARTS)} in {args.out} from its stability.csv")
+        return 0
     print(f"wrote {run(args.out, args.quick)}")
     return 0

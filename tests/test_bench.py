@@ -115,3 +115,36 @@ def test_results_are_not_replaced_without_force(tmp_path):
         main(["stability", "--quick", "--out", str(tmp_path)])
     assert (tmp_path / "benchmarks.md").read_text() == "someone's results"
     assert (tmp_path / "stability.csv").read_text() == "someone's study"
+
+
+def test_stability_charts_are_redrawn_from_the_csv_alone(tmp_path):
+    """`python -m benchmarks stability --charts`: a basin panel's cells land where their starts are
+    (rows h, columns rs, ascending), from a hand-written stability.csv; the four charts are drawn."""
+    from benchmarks import stability
+    from benchmarks.__main__ import main
+
+    rows = [dict(study="basin", mesh="sphere", grid="rs x h", solver="lm", x=x, y=y, status=status)
+            for (x, y, status) in [(0.1, 1.0, "converged"), (1.0, 1.0, "failed"),
+                                   (0.1, 10.0, "wrong minimum"), (1.0, 10.0, "converged")]]
+    rows += [dict(study="noise", noise=n, median_error=e, coverage=c) for n, e, c in [(0.01, 0.02, 0.9), (0.1, 0.2, 0.95)]]
+    rows += [dict(study="gouraud", faces=f, shading=s, h_error=0.0) for f in (20, 80) for s in ("gouraud", "phong")]
+    rows += [dict(study="precision", h=h, dtype=d, error=1e-9) for h in (1.0, 10.0) for d in ("float64", "float32")]
+    keys = sorted({k for r in rows for k in r})
+    with open(tmp_path / "stability.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    charts = stability.charts_from_csv(tmp_path / "stability.csv")
+    ((title, xs, ys, status),) = charts["basin"]
+    assert title == "sphere rs x h lm" and list(xs) == [0.1, 1.0] and list(ys) == [1.0, 10.0]
+    assert status.tolist() == [[0, 2], [1, 0]]
+    assert charts["noise"] == ([0.01, 0.1], [0.02, 0.2], [0.9, 0.95])
+    assert charts["gouraud"] == ([20, 80], {"gouraud": [1e-16, 1e-16], "phong": [1e-16, 1e-16]})
+    (tmp_path / "stability-basin.png").write_text("someone's chart")
+    with pytest.raises(SystemExit, match="--force"):  # charts are results too
+        main(["stability", "--charts", "--out", str(tmp_path)])
+    assert main(["stability", "--charts", "--force", "--out", str(tmp_path)]) == 0
+    assert all((tmp_path / name).stat().st_size > 1000 for name in stability.CHARTS)
+    (tmp_path / "stability.csv").unlink()
+    with pytest.raises(SystemExit, match="stability.csv, which does not exist"):
+        main(["stability", "--charts", "--force", "--out", str(tmp_path)])
