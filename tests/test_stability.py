@@ -71,3 +71,25 @@ def test_float32_recovers_h_across_its_range(sphere, h):
     target = np.asarray(dp.render(scene, jax.tree.map(to32, dp.Material(**truth))))
     r = fitting.fit(target, scene, model="gray")
     assert r.success and _err(r.params, truth) < 2e-3
+
+
+def test_every_test_the_docs_cite_exists():
+    """docs/stability.md (and benchmarks/stability.py, which writes it), README.md and docs/*.md name
+    tests as `tests/FILE.py::NAME`: each must be a test function in that file."""
+    import ast
+    import pathlib
+    import re
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    sources = [root / "README.md", root / "benchmarks" / "stability.py", *sorted((root / "docs").glob("*.md"))]
+    cited = {(f.name, m.group(1), m.group(2)) for f in sources
+             for m in re.finditer(r"tests/(\w+\.py)::(\w+)", f.read_text())}
+    assert any(f == "stability.md" for f, _, _ in cited)  # the pattern still finds the report's citations
+    missing = []
+    for where, file, name in sorted(cited):
+        path = root / "tests" / file
+        names = {n.name for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.FunctionDef)} \
+            if path.is_file() else set()
+        if name not in names:
+            missing.append(f"{where} cites tests/{file}::{name}")
+    assert missing == []
