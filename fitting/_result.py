@@ -25,6 +25,9 @@ NO_HIGHLIGHT = 1e-4  # peak specular / peak diffuse below this: no highlight in 
 MAX_VIF = 1e8
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 H_DIVERGED = 1e4  # beyond the documented range 1..1000: a solve that ran off, not an answer
+# A coefficient whose term, lit head-on by the scene's brightest light (ra: by the ambient light),
+# would be this many times the target's peak: a flat valley's, not an answer (`in_range`).
+COEFFICIENT_RANGE = 100.0
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,16 @@ class FitResult:
     beyond the noise, relative to the target's peak), `tolerance` (the systematic residual below
     which no misfit is called), `outliers`.
     `images()` and `residual_images()` give the fitted and residual images per target.
+
+    **Range:** a success has finite parameters inside the model's range (`in_range`): h in
+    [1, 1e4] (the documented 1..1000 and a decade of margin), and every coefficient at most
+    `COEFFICIENT_RANGE` = 100 times the target's peak over its term's largest light (ra over the
+    ambient `Ia`, rd and rs over the brightest light's `Ii`, per channel, over all views): a material
+    that, lit head-on, would be 100 times brighter than anything in the target is a flat valley's
+    answer (h run off with rs growing to match), not a measurement. The check covers every
+    parameter, identifiable or not. An h reported not identifiable because rs ~ 0 is where the
+    solve left it, inside that range: any h there fits the image as well (its `stderr` is `inf`),
+    and `rs`, small or with an interval reaching 0, is the value at that h.
     """
 
     material: dp.Material | None
@@ -314,6 +327,31 @@ def _covariance(jtj, rss, m, keep):
         return None
 
 
+def in_range(theta, model: Model, problem) -> str:
+    """Why the physical parameters `theta` (in the target's units) are outside the model's range, or "" (`FitResult`)."""
+    theta = np.asarray(theta, np.float64)
+    if model.has_h and theta[-1] > H_DIVERGED:  # (h >= 1 by construction)
+        return (f"h diverged to {theta[-1]:.3g}, outside the model's range [1, {H_DIVERGED:g}]: the specular term vanished"
+                " from the model (a flat valley, not a minimum); a target with no highlight needs model='diffuse' (or"
+                " 'auto'); otherwise start closer (init=) or use several starts (starts=)")
+    scenes = [v.scene for v in problem.views]
+    ambient = np.max([np.asarray(s.ambient, np.float64) for s in scenes], axis=0)  # (3,)
+    light = np.max([np.max(np.asarray(s.lights.intensity, np.float64), axis=0) for s in scenes], axis=0)  # (3,)
+    n = model.num_linear
+    coefficients = (model.tie_matrix(np.float64) @ theta[:n]).reshape(3, 3)  # rows ra, rd, rs; columns RGB
+    heights = coefficients * np.stack([ambient, light, light])
+    ratio = heights / problem.peak
+    if np.all(ratio <= COEFFICIENT_RANGE):
+        return ""
+    kind, channel = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+    name = model.linear_names[model.tie[3 * kind + channel]]
+    lit = "the ambient light" if kind == 0 else "the brightest light"
+    hint = ("a target with no highlight needs model='diffuse' (or 'auto'); otherwise start closer (init=) or use several"
+            " starts (starts=)") if kind == 2 else "check the scene's light intensities and ambient"
+    return (f"{name} = {theta[model.tie[3 * kind + channel]]:.3g} is outside the model's range: lit head-on by {lit} it"
+            f" would be {ratio[kind, channel]:.3g} times the target's peak (at most {COEFFICIENT_RANGE:g}); {hint}")
+
+
 def stationarity(out, model: Model, problem, ignore=()) -> str:
     """Why the solution is not a (KKT) minimum, or "" if it is.
 
@@ -323,14 +361,10 @@ def stationarity(out, model: Model, problem, ignore=()) -> str:
     where the softplus flattens the loss. The test is scale-free: the cosine between the
     residual and each column. Parameters in `ignore` (those the image does not pin down, e.g.
     h when rs ~ 0) are not tested for the cosine: the loss along them is flat within the noise;
-    but an h past `H_DIVERGED` fails whether or not it is identifiable (a run-away start on a
-    specular-free target once reported h = 3e5, rs = 6e83 as a success).
+    `in_range` holds every parameter, those included, inside the model's range (a run-away start
+    on a specular-free target once reported h = 3e5, rs = 6e83 as a success).
     """
     theta = np.asarray(out.theta, np.float64)
-    if model.has_h and theta[-1] > H_DIVERGED:  # identifiable or not: such an h is never an answer
-        return (f"h diverged to {theta[-1]:.3g}: the specular term vanished from the model (a flat valley,"
-                " not a minimum); a target with no highlight needs model='diffuse' (or 'auto'); otherwise"
-                " start closer (init=) or use several starts (starts=)")
     dtype = np.asarray(problem.target).dtype
     rss = float(out.rss)
     scale = problem.peak / problem.scale  # the largest counted target value, in the solve's units
@@ -378,7 +412,10 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     if not finite:
         message = (message + "; " if message else "") + "the solve produced non-finite parameters"
     elif success:
-        stalled = stationarity(out, model, problem, ignore=[i for i in range(k) if names[i] in reasons])
+        # Identifiable or not, every parameter inside the model's range (in the target's units), then a minimum.
+        unit = np.r_[np.full(model.num_linear, problem.scale), np.ones(k - model.num_linear)]
+        stalled = (in_range(theta * unit, model, problem)
+                   or stationarity(out, model, problem, ignore=[i for i in range(k) if names[i] in reasons]))
         success, message = not stalled, stalled or message
     cov = _covariance(jtj, rss, m, cov_keep)
     keep = [i for i in cov_keep if names[i] not in reasons]

@@ -11,7 +11,7 @@ import fitting
 from fitting import _fit as fit_module
 from fitting._model import get_model, predict
 
-from helpers import Case, case_problem, case_truth, relative_errors
+from helpers import DATA, Case, case_problem, case_truth, relative_errors
 
 SPHERE = Case("sphere.obj", "phong", "phong", "gray", "two-coloured")
 
@@ -569,15 +569,70 @@ def test_compiled_solves_are_kept_in_a_bounded_cache():
     assert list(cache) == ["a", "d"]
 
 
-def test_a_run_away_h_is_never_a_success_even_when_unidentifiable():
-    """The stationarity rule (`fitting._result.stationarity`) on a solve that ran off to h = 3.3e5,
-    rs = 6.1e83 on a specular-free target (what `starts=8` once returned as a success): h is
-    unidentifiable there (rs ~ 0 relative to nothing), yet the answer is a failure, naming the fix."""
+def test_coefficients_outside_the_models_range_are_named():
+    """`in_range`: a coefficient times its term's largest light (ra: the ambient Ia; rd, rs: the brightest
+    Ii of any view, per channel) may reach 100 times the target's peak, no more."""
     from types import SimpleNamespace
 
-    from fitting._result import stationarity
+    from fitting._result import in_range
 
-    out = SimpleNamespace(theta=np.array([0.2, 0.5, 6.1e83, 3.3e5]), rss=1.0, grad=np.zeros(4), jtj=np.eye(4))
-    for ignore in ((), (3,), (2, 3)):
-        message = stationarity(out, get_model("gray"), problem=None, ignore=ignore)
-        assert message.startswith("h diverged to 3.3e+05") and "model='diffuse'" in message, ignore
+    def view(ambient, intensity):
+        return SimpleNamespace(scene=SimpleNamespace(ambient=np.asarray(ambient), lights=SimpleNamespace(
+            intensity=np.asarray(intensity))))
+
+    problem = SimpleNamespace(peak=0.8, views=[view([0.1] * 3, [[1.0, 0.2, 0.2], [0.3, 0.3, 0.3]])])
+    gray = get_model("gray")
+    assert in_range(np.array([0.2, 0.5, 80.0, 30.0]), gray, problem) == ""  # rs: 80 * 1.0 / 0.8 = 100, the limit
+    assert in_range(np.array([0.2, 0.5, 0.5, 1e4]), gray, problem) == ""  # h's range ends at 1e4
+    message = in_range(np.array([0.2, 0.5, 81.0, 30.0]), gray, problem)
+    assert message.startswith("rs = 81 is outside the model's range: lit head-on by the brightest light it would be"
+                              " 101 times the target's peak (at most 100)") and "model='diffuse'" in message
+    assert in_range(np.array([900.0, 0.5, 0.5, 30.0]), gray, problem).startswith("ra = 900 is outside")  # 0.1 * 900 / 0.8
+    rgb = get_model("rgb")  # ra_rgb, rd_rgb, rs_rgb, h
+    theta = np.array([0.1, 0.1, 0.1, 50.0, 300.0, 0.5, 0.5, 0.5, 0.5, 30.0])  # rd_g: 300 * 0.3 / 0.8 = 112.5
+    assert in_range(theta, rgb, problem).startswith("rd_g = 300 is outside the model's range: lit head-on by the"
+                                                    " brightest light it would be 112 times")
+    theta[4] = 260.0  # 97.5 in that view; a second, greener view's light makes it 260 * 0.5 / 0.8 = 162.5
+    assert in_range(theta, rgb, problem) == ""
+    problem.views.append(view([0.1] * 3, [[0.1, 0.5, 0.1]]))
+    assert "it would be 162 times" in in_range(theta, rgb, problem)
+
+
+def test_a_run_away_h_is_never_a_success_even_when_unidentifiable():
+    """The range rule (`fitting._result.in_range`) on a solve that ran off to h = 3.3e5, rs = 6.1e83 on
+    a specular-free target (what `starts=8` once returned as a success): whatever the identifiability
+    rules say of h there, the answer is outside the model's range, naming the fix."""
+    from fitting._result import in_range
+
+    message = in_range(np.array([0.2, 0.5, 6.1e83, 3.3e5]), get_model("gray"), problem=None)
+    assert message.startswith("h diverged to 3.3e+05, outside the model's range [1, 10000]") and "model='diffuse'" in message
+
+
+def _specular_free(seed: int, size: int = 64):
+    """The issue's run-away scenes: the bundled sphere, camera at distance 3 at a random azimuth and an
+    elevation of 0.1-0.7 rad, two lights at the eye plus N(0, 1.2) offsets, ra ~ U(0.1, 0.4),
+    rd ~ U(0.3, 0.8), rs = 0, 1% noise."""
+    rng = np.random.default_rng(seed)
+    theta, phi = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.7)
+    eye = 3.0 * np.array([np.cos(phi) * np.sin(theta), np.sin(phi), np.cos(phi) * np.cos(theta)])
+    camera = dp.Camera.look_at(eye, (0.0, 0.0, 0.0), fov_y=45.0, width=size, height=size)
+    lights = dp.PointLights(np.array([eye + rng.normal(0, 1.2, 3) for _ in range(2)]),
+                            np.array([rng.uniform(0.5, 1.0, 3), rng.uniform(0.2, 0.5, 3)]))
+    scene = dp.Scene(dp.load_mesh(DATA / "sphere.obj"), camera, lights, rng.uniform(0.05, 0.2))
+    target = np.asarray(dp.render(scene, dp.Material(rng.uniform(0.1, 0.4), rng.uniform(0.3, 0.8), 0.0, 1.0)))
+    return scene, target + 0.01 * target.max() * rng.standard_normal(target.shape)
+
+
+@pytest.mark.parametrize("seed", [52, 60, 69, 154])
+def test_specular_free_targets_are_never_a_success_with_absurd_parameters(seed):
+    """Seeds whose default fit runs off (h 3e4-8e4, rs up to 1e10, found over 200 seeds): with more starts
+    or steps, a success has h <= 1e4 and rs <= 1 (the truth is rs = 0), and an rs ~ 0 h is flagged."""
+    scene, target = _specular_free(seed)
+    for options in (dict(starts=8), dict(max_steps=2000)):
+        r = fitting.fit(target, scene, model="gray", **options)
+        assert np.all(np.isfinite(list(r.params.values())))
+        if r.success:
+            assert 1 <= r.params["h"] <= 1e4 and r.params["rs"] <= 1, (options, r.params)
+            assert not r.identifiable["h"] and r.reasons["h"].startswith("rs ~ 0"), (options, r.reasons)
+        else:
+            assert "h diverged" in r.message or "maximum number of steps" in r.message or "outside" in r.message, r.message
