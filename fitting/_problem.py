@@ -83,7 +83,7 @@ def _name(kind: str, value, index: int) -> str:
 
 
 def _load_target(t, name: str):
-    """`(image (H, W, 3) float, saturated (H, W) bool, Encoding)` from a path or an array; `name` (`_name`) for errors."""
+    """`(image (H, W, 3) float, saturated (H, W) bool, Encoding)` from a path or an array; errors say `name` (`_name`)."""
     if isinstance(t, (str, os.PathLike)):
         info = dp.read_image_info(t)
         saturated = info.saturated if info.ldr else np.zeros(info.image.shape[:2], bool)

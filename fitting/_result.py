@@ -328,12 +328,13 @@ def _covariance(jtj, rss, m, keep):
 
 
 def in_range(theta, model: Model, problem) -> str:
-    """Why the physical parameters `theta` (in the target's units) are outside the model's range, or "" (`FitResult`)."""
+    """Why the physical parameters `theta` (in the target's units) are outside the model's range (`FitResult`),
+    or "" if they are inside it."""
     theta = np.asarray(theta, np.float64)
     if model.has_h and theta[-1] > H_DIVERGED:  # (h >= 1 by construction)
-        return (f"h diverged to {theta[-1]:.3g}, outside the model's range [1, {H_DIVERGED:g}]: the specular term vanished"
-                " from the model (a flat valley, not a minimum); a target with no highlight needs model='diffuse' (or"
-                " 'auto'); otherwise start closer (init=) or use several starts (starts=)")
+        return (f"h diverged to {theta[-1]:.3g}, outside the model's range [1, {H_DIVERGED:g}]: the specular term"
+                " vanished from the model (a flat valley, not a minimum); a target with no highlight needs"
+                " model='diffuse' (or 'auto'); otherwise start closer (init=) or use several starts (starts=)")
     scenes = [v.scene for v in problem.views]
     ambient = np.max([np.asarray(s.ambient, np.float64) for s in scenes], axis=0)  # (3,)
     light = np.max([np.max(np.asarray(s.lights.intensity, np.float64), axis=0) for s in scenes], axis=0)  # (3,)
@@ -344,11 +345,11 @@ def in_range(theta, model: Model, problem) -> str:
     if np.all(ratio <= COEFFICIENT_RANGE):
         return ""
     kind, channel = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
-    name = model.linear_names[model.tie[3 * kind + channel]]
+    free = model.tie[3 * kind + channel]  # the model's coefficient behind that channel
     lit = "the ambient light" if kind == 0 else "the brightest light"
-    hint = ("a target with no highlight needs model='diffuse' (or 'auto'); otherwise start closer (init=) or use several"
-            " starts (starts=)") if kind == 2 else "check the scene's light intensities and ambient"
-    return (f"{name} = {theta[model.tie[3 * kind + channel]]:.3g} is outside the model's range: lit head-on by {lit} it"
+    hint = ("a target with no highlight needs model='diffuse' (or 'auto'); otherwise start closer (init=) or use"
+            " several starts (starts=)") if kind == 2 else "check the scene's light intensities and ambient"
+    return (f"{model.linear_names[free]} = {theta[free]:.3g} is outside the model's range: lit head-on by {lit} it"
             f" would be {ratio[kind, channel]:.3g} times the target's peak (at most {COEFFICIENT_RANGE:g}); {hint}")
 
 
@@ -404,6 +405,7 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
     rss, m = float(out.rss), problem.num_residuals
     finite = bool(np.all(np.isfinite(theta)))
     success = converged and finite
+    unit = np.r_[np.full(model.num_linear, problem.scale), np.ones(k - model.num_linear)]  # solve -> target units
     if finite:
         rss_diffuse = diffuse_rss(model, theta, jtj, out.grad, rss) if model.has_h else np.inf
         reasons, cov_keep = _unidentifiable(names, theta, jtj, rss, m, float(out.peak), model, rss_diffuse)
@@ -413,7 +415,6 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         message = (message + "; " if message else "") + "the solve produced non-finite parameters"
     elif success:
         # Identifiable or not, every parameter inside the model's range (in the target's units), then a minimum.
-        unit = np.r_[np.full(model.num_linear, problem.scale), np.ones(k - model.num_linear)]
         stalled = (in_range(theta * unit, model, problem)
                    or stationarity(out, model, problem, ignore=[i for i in range(k) if names[i] in reasons]))
         success, message = not stalled, stalled or message
@@ -445,8 +446,6 @@ def diagnose(out, model: Model, problem, *, cfg, compile_seconds, run_seconds, s
         if success:
             success, message = False, warnings[0]
     # Everything above is in the units of the solve (target / scale): scale back.
-    n = model.num_linear
-    unit = np.concatenate([np.full(n, problem.scale), np.ones(k - n)])
     theta, stderr = theta * unit, stderr * unit
     rmse = float(np.sqrt(rss / max(m, 1)) * problem.scale)
     with np.errstate(over="ignore"):  # a loss of 1e200-sized targets leaves float64: inf
