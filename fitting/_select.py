@@ -34,6 +34,7 @@ model sits on the boundary rs = 0 of the gray model, where the usual asymptotics
 rule is validated on held-out pixels in tests/test_select.py.
 """
 
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -42,6 +43,7 @@ from ._batch import sharing
 from ._fit import fit_problem, solve_rtol
 from ._model import get_model
 from ._problem import build_problem
+from ._progress import stage
 from ._result import H_DIVERGED
 from ._verdict import ROUNDING
 
@@ -92,11 +94,15 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
     shadings = ("gouraud", "phong") if shading == "auto" else (shading,)
     speculars = ("phong", "blinn") if specular == "auto" else (specular,)
     throw = options.pop("throw")
-    candidates, results = [], []
+    # The specular form makes no difference without a specular term: diffuse is fitted once per shading.
+    total = len(shadings) * sum(get_model(name).has_h or sp == speculars[0] for sp in speculars for name in models)
+    candidates, results, setup = [], [], 0.0
     with sharing():  # one rasterization (and terms per option set) for all the candidates
         for sh in shadings:
             for sp in speculars:
+                t0 = time.perf_counter()
                 problem = build_problem(targets, scenes, shading=sh, specular=sp, **geometry)
+                setup += time.perf_counter() - t0
                 # The verdict's rounding floor (fitting._result.diagnose's `eps`).
                 rtol = solve_rtol(options["solver"], options["rtol"], problem.target.dtype)
                 floor = ROUNDING * problem.resolution(rtol) * problem.peak
@@ -104,6 +110,8 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                 for name in models:
                     if not get_model(name).has_h and sp != speculars[0]:
                         continue  # no specular term: the specular form makes no difference
+                    label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
+                    stage(f"{label} ({len(candidates) + 1} of {total})")  # the progress line's, if one is shown
                     labels = dict(shading=sh, specular=sp, interpolation=geometry["interpolation"],
                                   two_sided=geometry["two_sided"])
                     r = fit_problem(problem, name, labels=labels, throw=False, start_h=below, **options)
@@ -112,14 +120,15 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                         below = r.params["h"]
                     k = get_model(name).num_params
                     rss = r.rmse**2 * r.num_residuals
-                    label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
                     candidates.append(dict(label=label, model=name, shading=sh, specular=sp, k=k, rss=rss,
                                            bic=_bic_of(max(r.rmse, floor), r.num_residuals, k), success=r.success, chosen=False,
                                            why=_why_not(r)))
                     results.append(r)
     chosen = choose(candidates)
     candidates[chosen]["chosen"] = True
-    result = replace(results[chosen], candidates=tuple(candidates))
+    # The times are the whole selection's: what every candidate cost (`FitResult.timing`).
+    result = replace(results[chosen], candidates=tuple(candidates), setup_seconds=setup,
+                     compile_seconds=sum(r.compile_seconds for r in results), run_seconds=sum(r.run_seconds for r in results))
     if not get_model(result.model).has_h and any(get_model(c["model"]).has_h for c in candidates):
         result = replace(result, warnings=result.warnings + (_no_highlight(candidates, chosen),))
     result = replace(result, options={**result.options, "selected_by": "BIC"})

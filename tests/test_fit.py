@@ -1,3 +1,5 @@
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -175,6 +177,37 @@ def test_second_fit_does_not_retrace(monkeypatch):
     assert isinstance(calls[0], fit_module.Solved) and calls[0].result.dtype == jnp.int32
     assert first.compile_seconds > 0 and second.compile_seconds == 0.0
     assert second.params["rd"] == pytest.approx(0.9 * first.params["rd"], rel=1e-6)
+
+
+def test_wall_time_covers_the_whole_call_and_its_parts(monkeypatch):
+    """`wall_seconds` is the whole `fit` call (within a timer around it), at least its parts; under model
+    selection the parts are summed over every candidate, and the summary prints the whole and the part."""
+    import time
+
+    from fitting import _select
+
+    fitted = []
+
+    def recording(*args, **kwargs):
+        fitted.append(_select_fit_problem(*args, **kwargs))
+        return fitted[-1]
+
+    _select_fit_problem = _select.fit_problem
+    monkeypatch.setattr(_select, "fit_problem", recording)
+    monkeypatch.setattr(fit_module, "_COMPILED", fit_module._LRU(32))  # every candidate compiles its solve
+    scene, truth, target = case_problem(SPHERE)
+    for model in ("gray", "auto"):
+        fitted.clear()
+        start = time.perf_counter()
+        r = fitting.fit(target, scene, model=model)
+        outer = time.perf_counter() - start
+        assert r.compile_seconds > 0
+        assert r.compile_seconds + r.run_seconds + r.setup_seconds <= r.wall_seconds <= outer
+        assert f", {r.wall_seconds:.2f} s in all, of which {r.compile_seconds:.2f} s compiling the solve" in r.summary()
+    assert len(fitted) == 4  # the ladder
+    assert r.compile_seconds == pytest.approx(sum(f.compile_seconds for f in fitted), rel=1e-12)
+    assert r.run_seconds == pytest.approx(sum(f.run_seconds for f in fitted), rel=1e-12)
+    assert np.isnan(fitted[0].wall_seconds)  # a result not returned by fit(): no wall time to give
 
 
 # Measured (sphere, 40x40, two lights, noise-free, float32, default solver, 2026-12-17, with the
@@ -418,7 +451,7 @@ def test_gouraud_model_is_predicted_at_pixels_exactly():
         (dict(loss="l1"), "loss"),
         (dict(init=dict(ra=-1.0, rd=0.1, rs=0.1, h=2.0)), "ra"),
         (dict(init=dict(ra=0.1, rd=0.1, rs=0.1, h=0.5)), "h must"),
-        (dict(mask=np.ones((5, 5))), "mask 0 has shape"),
+        (dict(mask=np.ones((5, 5))), r"mask 0 \(array\) has shape"),
         (dict(mask=np.zeros((40, 40))), "no covered"),
         (dict(solver="varpro", loss="huber"), "varpro"),
     ],
@@ -442,6 +475,29 @@ def test_bad_targets_and_scenes():
     away = dp.Scene(scene.mesh, dp.Camera.look_at((0, 0, 3), (0, 0, 6), width=40, height=40), scene.lights, scene.ambient)
     with pytest.raises(fitting.FitError, match="covers no pixel"):
         fitting.fit(target, away, model="gray")
+
+
+def test_errors_name_the_targets_file_or_index(tmp_path):
+    """A target or mask given as a path is named by it, an array by its index (README: errors name the file)."""
+    scene, truth, target = case_problem(SPHERE)  # 40x40
+    small = dp.write_image(tmp_path / "small.exr", np.full((30, 40, 3), 0.5))
+    with pytest.raises(fitting.FitError, match=f"^target {re.escape(str(small))} is 40x30 but its camera renders 40x40$"):
+        fitting.fit(small, scene, model="gray")
+    with pytest.raises(fitting.FitError, match=r"^target 1 \(array\) is 40x30"):
+        fitting.fit([target, np.full((30, 40, 3), 0.5)], [scene, scene], model="gray")
+    with pytest.raises(fitting.FitError, match=r"^target 0 \(array\) must be an \(H, W, 3\)"):
+        fitting.fit(np.zeros((40, 40, 4)), scene, model="gray")
+    zeros = dp.write_image(tmp_path / "zeros.exr", np.zeros((40, 40, 3)))
+    path = dp.write_image(tmp_path / "target.exr", np.asarray(target))
+    with pytest.raises(fitting.FitError, match=f"^target {re.escape(str(path))}: mask {re.escape(str(zeros))} leaves no covered"):
+        fitting.fit(path, scene, model="gray", mask=zeros)
+    with pytest.raises(fitting.FitError, match=r"^target 1 \(array\): mask 1 \(array\) and weights 1 \(array\) leave"):
+        fitting.fit([target, target], scene, model="gray", mask=[np.ones((40, 40)), np.zeros((40, 40))],
+                    weights=np.ones((40, 40)))
+    with pytest.raises(fitting.FitError, match=f"^mask {re.escape(str(small))} has shape \\(30, 40\\)"):
+        fitting.fit(target, scene, model="gray", mask=small)
+    with pytest.raises(fitting.FitError, match=r"^weights 0 \(array\) must be finite"):
+        fitting.fit(target, scene, model="gray", weights=-np.ones((40, 40)))
 
 
 def test_reparametrisation_is_stable_and_inverts_exactly():
@@ -548,18 +604,73 @@ def test_compiled_solves_are_kept_in_a_bounded_cache():
     assert list(cache) == ["a", "d"]
 
 
-def test_a_run_away_h_is_never_a_success_even_when_unidentifiable():
-    """The stationarity rule (`fitting._result.stationarity`) on a solve that ran off to h = 3.3e5,
-    rs = 6.1e83 on a specular-free target (what `starts=8` once returned as a success): h is
-    unidentifiable there (rs ~ 0 relative to nothing), yet the answer is a failure, naming the fix."""
+def test_coefficients_outside_the_models_range_are_named():
+    """`in_range`: a coefficient times its term's largest light (ra: the ambient Ia; rd, rs: the brightest
+    Ii of any view, per channel) may reach 100 times the target's peak, no more."""
     from types import SimpleNamespace
 
-    from fitting._result import stationarity
+    from fitting._result import in_range
 
-    out = SimpleNamespace(theta=np.array([0.2, 0.5, 6.1e83, 3.3e5]), rss=1.0, grad=np.zeros(4), jtj=np.eye(4))
-    for ignore in ((), (3,), (2, 3)):
-        message = stationarity(out, get_model("gray"), problem=None, ignore=ignore)
-        assert message.startswith("h diverged to 3.3e+05") and "model='diffuse'" in message, ignore
+    def view(ambient, intensity):
+        return SimpleNamespace(scene=SimpleNamespace(ambient=np.asarray(ambient), lights=SimpleNamespace(
+            intensity=np.asarray(intensity))))
+
+    problem = SimpleNamespace(peak=0.8, views=[view([0.1] * 3, [[1.0, 0.2, 0.2], [0.3, 0.3, 0.3]])])
+    gray = get_model("gray")
+    assert in_range(np.array([0.2, 0.5, 80.0, 30.0]), gray, problem) == ""  # rs: 80 * 1.0 / 0.8 = 100, the limit
+    assert in_range(np.array([0.2, 0.5, 0.5, 1e4]), gray, problem) == ""  # h's range ends at 1e4
+    message = in_range(np.array([0.2, 0.5, 81.0, 30.0]), gray, problem)
+    assert message.startswith("rs = 81 is outside the model's range: lit head-on by the brightest light it would be"
+                              " 101 times the target's peak (at most 100)") and "model='diffuse'" in message
+    assert in_range(np.array([900.0, 0.5, 0.5, 30.0]), gray, problem).startswith("ra = 900 is outside")  # 0.1 * 900 / 0.8
+    rgb = get_model("rgb")  # ra_rgb, rd_rgb, rs_rgb, h
+    theta = np.array([0.1, 0.1, 0.1, 50.0, 300.0, 0.5, 0.5, 0.5, 0.5, 30.0])  # rd_g: 300 * 0.3 / 0.8 = 112.5
+    assert in_range(theta, rgb, problem).startswith("rd_g = 300 is outside the model's range: lit head-on by the"
+                                                    " brightest light it would be 112 times")
+    theta[4] = 260.0  # 97.5 in that view; a second, greener view's light makes it 260 * 0.5 / 0.8 = 162.5
+    assert in_range(theta, rgb, problem) == ""
+    problem.views.append(view([0.1] * 3, [[0.1, 0.5, 0.1]]))
+    assert "it would be 162 times" in in_range(theta, rgb, problem)
+
+
+def test_a_run_away_h_is_never_a_success_even_when_unidentifiable():
+    """The range rule (`fitting._result.in_range`) on a solve that ran off to h = 3.3e5, rs = 6.1e83 on
+    a specular-free target (what `starts=8` once returned as a success): whatever the identifiability
+    rules say of h there, the answer is outside the model's range, naming the fix."""
+    from fitting._result import in_range
+
+    message = in_range(np.array([0.2, 0.5, 6.1e83, 3.3e5]), get_model("gray"), problem=None)
+    assert message.startswith("h diverged to 3.3e+05, outside the model's range [1, 10000]") and "model='diffuse'" in message
+
+
+def _specular_free(seed: int, size: int = 64):
+    """The issue's run-away scenes: the bundled sphere, camera at distance 3 at a random azimuth and an
+    elevation of 0.1-0.7 rad, two lights at the eye plus N(0, 1.2) offsets, ra ~ U(0.1, 0.4),
+    rd ~ U(0.3, 0.8), rs = 0, 1% noise."""
+    rng = np.random.default_rng(seed)
+    theta, phi = rng.uniform(0, 2 * np.pi), rng.uniform(0.1, 0.7)
+    eye = 3.0 * np.array([np.cos(phi) * np.sin(theta), np.sin(phi), np.cos(phi) * np.cos(theta)])
+    camera = dp.Camera.look_at(eye, (0.0, 0.0, 0.0), fov_y=45.0, width=size, height=size)
+    lights = dp.PointLights(np.array([eye + rng.normal(0, 1.2, 3) for _ in range(2)]),
+                            np.array([rng.uniform(0.5, 1.0, 3), rng.uniform(0.2, 0.5, 3)]))
+    scene = dp.Scene(dp.load_mesh(DATA / "sphere.obj"), camera, lights, rng.uniform(0.05, 0.2))
+    target = np.asarray(dp.render(scene, dp.Material(rng.uniform(0.1, 0.4), rng.uniform(0.3, 0.8), 0.0, 1.0)))
+    return scene, target + 0.01 * target.max() * rng.standard_normal(target.shape)
+
+
+@pytest.mark.parametrize("seed", [52, 60, 69, 154])
+def test_specular_free_targets_are_never_a_success_with_absurd_parameters(seed):
+    """Seeds whose default fit runs off (h 3e4-8e4, rs up to 1e10, found over 200 seeds): with more starts
+    or steps, a success has h <= 1e4 and rs <= 1 (the truth is rs = 0), and an rs ~ 0 h is flagged."""
+    scene, target = _specular_free(seed)
+    for options in (dict(starts=8), dict(max_steps=2000)):
+        r = fitting.fit(target, scene, model="gray", **options)
+        assert np.all(np.isfinite(list(r.params.values())))
+        if r.success:
+            assert 1 <= r.params["h"] <= 1e4 and r.params["rs"] <= 1, (options, r.params)
+            assert not r.identifiable["h"] and r.reasons["h"].startswith("rs ~ 0"), (options, r.reasons)
+        else:
+            assert "h diverged" in r.message or "maximum number of steps" in r.message or "outside" in r.message, r.message
 
 
 def test_partial_pixels_cover_every_footprint_that_crosses_a_silhouette():
