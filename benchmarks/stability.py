@@ -156,7 +156,7 @@ def noise(quick: bool, rows: list, report: list, charts):
     trials = 5 if quick else 30
     lines = ["## 6. Noise and calibration\n\nGaussian noise, sigma relative to the peak; median of the max relative "
              f"error over {trials} trials and the coverage of the reported 95% intervals over all parameters "
-             "(tests/test_fit.py::test_intervals_are_calibrated_over_two_hundred_fits).\n",
+             "(tests/test_fit.py::test_intervals_are_calibrated_per_parameter_over_a_thousand_fits).\n",
              "| noise | median max error | 95% coverage |", "|---|---|---|"]
     med, cov = [], []
     for level in levels:

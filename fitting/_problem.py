@@ -67,6 +67,8 @@ class Problem:
         below that are its rounding, not misfit.
         """
         dtypes = [self.target.dtype] + [v.target.dtype for v in self.views if np.issubdtype(v.target.dtype, np.floating)]
+        # float32 values held in a float64 array (`fitting._encoding`) are known as well as a float32 array's
+        dtypes += [np.dtype(np.float32) for v in self.views if v.encoding.kind == "float32"]
         return float(max(np.finfo(d).eps for d in dtypes))
 
     def resolution(self, rtol: float) -> float:

@@ -104,6 +104,29 @@ def test_opengl_agrees_on_interior_pixels(shading, specular, opengl_images):
     assert np.mean((theirs.max(axis=-1) > 0) == (face_id >= 0)) > 0.999
 
 
+@pytest.mark.parametrize("shading, specular", [("gouraud", "blinn"), ("phong", "phong")])
+def test_opengl_targets_are_explained_as_float32_and_as_float64(shading, specular, opengl_images):
+    """The peer's float32 render, fitted with the float64 scene at the right shading and
+    specular form: a success whether the array is float32 or the same values as float64 (the
+    verdict once failed the latter, structure 6.8e3 on the cow: a float32 lattice in a float64
+    array is now read as float32 precision), the material recovered."""
+    import trimesh
+
+    import diffphong as dp
+    import fitting
+    from benchmarks.render import MATERIAL, scene_at
+
+    tm = trimesh.creation.icosphere(subdivisions=3)
+    scene = scene_at(dp.Mesh(tm.vertices, tm.faces), 96, np.float64)
+    theirs = np.asarray(opengl_images[shading], np.float32)
+    ra, rd, rs, h = MATERIAL
+    for target in (theirs, theirs.astype(np.float64)):
+        r = fitting.fit(target, scene, model="rgb", shading=shading, specular=specular)
+        assert r.success and r.explained, (target.dtype, r.message)
+        assert r.structure < 0.05, r.structure  # measured 0.015 (Gouraud), 6.5e-4 (Phong), either dtype
+        assert r.params["h"] == pytest.approx(h, rel=1e-3) and r.params["rd_g"] == pytest.approx(rd[1], rel=1e-3)
+
+
 def test_results_are_not_replaced_without_force(tmp_path):
     from benchmarks.__main__ import main
 

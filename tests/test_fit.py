@@ -36,29 +36,29 @@ def test_one_percent_noise_truth_within_three_stderr(model):
     assert r.rmse == pytest.approx(sigma, rel=0.1)
 
 
-def _calibrated(z: np.ndarray) -> bool:
-    """Two-sided check of 95% intervals from the z-scores `(estimate - truth) / stderr`.
-
-    Coverage within [0.93, 0.97] and the rms z-score within [0.9, 1.1]: with 800 z-scores
-    the first's spread is ~0.008 and the second's ~0.025, and standard errors scaled by 0.8
-    (coverage 0.88, rms z 1.25) or 1.25 (0.99, 0.8) fail both.
-    """
-    coverage = float(np.mean(np.abs(z) <= 1.959964))
-    rms = float(np.sqrt(np.mean(z**2)))
-    return 0.93 <= coverage <= 0.97 and 0.9 <= rms <= 1.1
+COVERAGE_99 = (0.932, 0.966)  # the 99% binomial interval of 0.95 coverage at n = 1,000
 
 
-def test_intervals_are_calibrated_over_two_hundred_fits():
+def test_intervals_are_calibrated_per_parameter_over_a_thousand_fits():
+    """Each parameter's 95% interval (`params +/- 1.96 stderr`) holds the truth in a fraction of
+    1,000 seeded fits (24x24, 1% noise) inside the 99% binomial interval of 0.95 (0.932-0.966),
+    for every parameter on its own. The check has teeth: any one parameter's standard error
+    scaled by 0.8 (coverage ~0.88) or by 1.25 (~0.986) leaves it."""
     case = Case("sphere.obj", "phong", "phong", "gray", "two-coloured", size=24)
     scene, truth, target = case_problem(case)
     sigma = 0.01 * float(np.max(target))
     t = get_model("gray").theta_from_material(truth)
-    results = fitting.fit_many([(_noisy(target, sigma, 1000 + seed), scene) for seed in range(200)], model="gray")
+    results = fitting.fit_many([(_noisy(target, sigma, 1000 + seed), scene) for seed in range(1000)], model="gray")
     assert all(r.success and all(r.identifiable.values()) for r in results)
-    z = np.array([[(r.params[n] - v) / r.stderr[n] for n, v in zip(r.names, t)] for r in results]).ravel()
-    assert _calibrated(z), (np.mean(np.abs(z) <= 1.959964), np.sqrt(np.mean(z**2)))
-    # The check has teeth: the same fits with standard errors 20% too small or 25% too large fail it.
-    assert not _calibrated(z / 0.8) and not _calibrated(z / 1.25)
+    z = np.array([[(r.params[n] - v) / r.stderr[n] for n, v in zip(r.names, t)] for r in results])  # (1000, 4)
+
+    def covered(zk):
+        return float(np.mean(np.abs(zk) <= 1.959964))
+
+    lo, hi = COVERAGE_99
+    for k, name in enumerate(results[0].names):
+        assert lo <= covered(z[:, k]) <= hi, (name, covered(z[:, k]))
+        assert not lo <= covered(z[:, k] / 0.8) <= hi and not lo <= covered(z[:, k] / 1.25) <= hi, name
 
 
 def _plane_scene(eye, size=40):
@@ -210,12 +210,14 @@ def test_wall_time_covers_the_whole_call_and_its_parts(monkeypatch):
     assert np.isnan(fitted[0].wall_seconds)  # a result not returned by fit(): no wall time to give
 
 
-# Measured (sphere, 40x40, two lights, noise-free, float32, default solver, 2026-12-17, with the
-# twice-refined start and the stationary step evaluating no trial): max relative error 4.8e-7 at h = 1,
-# 4.8e-7 at 3, 5.0e-7 at 10, 2.9e-6 at 30, 1.3e-5 at 100, 4.7e-5 at 300, 1.3e-4 at 1000 (the start
-# grid holds h = 1000 exactly and the solve stops at once: the float32 normal equations of the
-# linear part then limit it).
-@pytest.mark.parametrize("h", [1.0, 3.0, 30.0, 300.0, 1000.0])
+# Measured (sphere, 40x40, two lights, noise-free, float32, default solver, 2026-12-18): max relative
+# error 4.8e-7 at h = 1, 1.2e-7 at 3, 2.7e-6 at 30, 4.7e-5 at 300, 1.3e-4 at 1000 (the start grid
+# holds h = 1000 exactly and the solve stops at once: the float32 normal equations of the linear
+# part then limit it). Each bound is about 3x its measured error (float32 rounding moves them).
+FLOAT32_ERROR = {1.0: 1.5e-6, 3.0: 1.5e-6, 30.0: 8e-6, 300.0: 1.5e-4, 1000.0: 4e-4}
+
+
+@pytest.mark.parametrize("h", sorted(FLOAT32_ERROR))
 def test_float32_fit(h):
     scene, _, _ = case_problem(SPHERE)
     to32 = lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
@@ -225,7 +227,7 @@ def test_float32_fit(h):
     r = fitting.fit(target, scene32, model="gray")
     error = max(relative_errors(r.params, truth).values())
     assert r.success and r.explained, r.message
-    assert error < 3e-4, error
+    assert error < FLOAT32_ERROR[h], error
 
 
 def test_float32_target_fitted_in_float64_is_explained():
