@@ -204,7 +204,7 @@ def test_wall_time_covers_the_whole_call_and_its_parts(monkeypatch):
         assert r.compile_seconds > 0
         assert r.compile_seconds + r.run_seconds + r.setup_seconds <= r.wall_seconds <= outer
         assert f", {r.wall_seconds:.2f} s in all, of which {r.compile_seconds:.2f} s compiling the solve" in r.summary()
-    assert len(fitted) == 4  # the ladder
+    assert len(fitted) == 5  # the ladder
     assert r.compile_seconds == pytest.approx(sum(f.compile_seconds for f in fitted), rel=1e-12)
     assert r.run_seconds == pytest.approx(sum(f.run_seconds for f in fitted), rel=1e-12)
     assert np.isnan(fitted[0].wall_seconds)  # a result not returned by fit(): no wall time to give
