@@ -116,7 +116,8 @@ def test_gouraud_mismatch_is_reported_and_auto_shading_fixes_it():
 
 def test_model_selection_names_each_candidate_to_the_progress_line():
     """`fitting._progress.stage` hears each candidate as it starts, numbered against all of them: the
-    diffuse rung has no specular term and is fitted once, so the ladder with two specular forms is 7."""
+    rungs without a specular term (diffuse, rgb-diffuse) are fitted once, so the ladder with two
+    specular forms is 8."""
     from fitting._progress import reporting
 
     mesh = dp.load_mesh(DATA / "sphere.obj")
@@ -126,7 +127,7 @@ def test_model_selection_names_each_candidate_to_the_progress_line():
     heard = []
     with reporting(heard.append):
         r = fitting.fit(target, scene, model="auto", specular="auto")
-    assert heard == ["diffuse / phong (1 of 7)", "gray / phong (2 of 7)", "rgb-white-specular / phong (3 of 7)",
-                     "rgb / phong (4 of 7)", "gray / blinn (5 of 7)", "rgb-white-specular / blinn (6 of 7)",
-                     "rgb / blinn (7 of 7)"]
+    assert heard == ["diffuse / phong (1 of 8)", "rgb-diffuse / phong (2 of 8)", "gray / phong (3 of 8)",
+                     "rgb-white-specular / phong (4 of 8)", "rgb / phong (5 of 8)", "gray / blinn (6 of 8)",
+                     "rgb-white-specular / blinn (7 of 8)", "rgb / blinn (8 of 8)"]
     assert [c["label"] for c in r.candidates] == [h.split(" (")[0] for h in heard]
