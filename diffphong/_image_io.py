@@ -187,6 +187,7 @@ def write_image(
     image: Float[np.ndarray, "H W 3"] | Float[np.ndarray, "H W"] | Float[np.ndarray, "H W 1"],
     *,
     bits: int | None = None,
+    quality: int | None = None,
 ) -> pathlib.Path:
     """Write a linear image to `path`, the format chosen by the extension; return `path` as a `Path`.
 
@@ -194,16 +195,18 @@ def write_image(
     - `path`: ends in `.exr` (float32, or half with `bits=16`), `.hdr` (RGBE: about 1% precision
       relative to a pixel's largest channel; negative values become 0), `.tif`/`.tiff` (float32, or
       sRGB-encoded integers with `bits=8` or `16`), `.png` (sRGB, 8-bit, or `bits=16`) or
-      `.jpg`/`.jpeg` (sRGB, 8-bit, quality 95, 4:4:4).
+      `.jpg`/`.jpeg` (sRGB, 8-bit, 4:4:4 chroma, quality 95 unless `quality` says otherwise).
     - `image`: `(H, W, 3)` RGB, or `(H, W)` / `(H, W, 1)` gray (written as RGB), linear values in any
       float dtype (numpy or JAX). Integer-coded outputs are clipped to [0, 1], sRGB-encoded and
       rounded to the nearest code value; float outputs keep values as they are.
     - `bits`: bits per channel; `None` for the format's default.
+    - `quality`: JPEG quality, an integer from 1 (smallest file) to 100; `None` for 95. JPEG only.
 
     The file is written to a hidden temporary in the same folder, fsynced and renamed over `path`,
     so a failed write leaves any existing file untouched.
 
-    **Raises:** `ImageError` for an unsupported extension, `bits` invalid for the format, a missing
+    **Raises:** `ImageError` for an unsupported extension, `bits` invalid for the format, `quality`
+    not an integer in 1..100 or given for a format other than JPEG, a missing
     output folder, an array that is not float, empty, or of the wrong shape, or NaN/Inf values for
     an integer-coded format or HDR.
     """
@@ -217,6 +220,12 @@ def write_image(
             f"cannot write {path}: bits={bits!r} is not valid for {ext}; "
             f"valid: {', '.join(map(str, valid_bits))}"
         )
+    jpeg = ext in (".jpg", ".jpeg")
+    if quality is not None:
+        if not jpeg:
+            raise ImageError(f"cannot write {path}: quality={quality!r} applies to JPEG files only (.jpg, .jpeg)")
+        if isinstance(quality, bool) or not isinstance(quality, (int, np.integer)) or not 1 <= quality <= 100:
+            raise ImageError(f"cannot write {path}: quality must be an integer from 1 to 100, got {quality!r}")
     if not path.parent.is_dir():
         raise ImageError(f"cannot write {path}: folder {path.parent} does not exist")
     if path.is_dir():
@@ -237,8 +246,8 @@ def write_image(
         typedesc = "half" if bits == 16 else "float"
     height, width, _ = pixels.shape
     spec = oiio.ImageSpec(width, height, 3, typedesc)
-    if ext in (".jpg", ".jpeg"):
-        spec.attribute("Compression", "jpeg:95")
+    if jpeg:
+        spec.attribute("Compression", f"jpeg:{95 if quality is None else int(quality)}")
         # No chroma subsampling: it smears colour across the sharp silhouettes of renders.
         spec.attribute("jpeg:subsampling", "4:4:4")
     with atomic_write(path) as tmp:

@@ -130,6 +130,31 @@ def test_jpeg_smooth(tmp_path):
     assert error.max() < 0.04 and error.mean() < 0.01
 
 
+def test_jpeg_quality(tmp_path):
+    # Measured on this noisy 32x32 image: sRGB rms error 0.0033 at quality 100, 0.017 at 95 (the
+    # default, byte-identical), 0.031 at 90, 0.042 at 75, 0.065 at 1; files 3117 to 678 bytes.
+    image = np.clip(0.3 + 0.05 * np.random.default_rng(0).standard_normal((32, 32, 3)), 0, 1)
+    errors, sizes = [], []
+    for q in (100, 95, 90, 75, 1):
+        path = write_image(tmp_path / f"q{q}.jpg", image, quality=q)
+        errors.append(np.sqrt(np.mean((linear_to_srgb(read_image(path)) - linear_to_srgb(image)) ** 2)))
+        sizes.append(path.stat().st_size)
+    assert np.all(np.diff(errors) > 0) and np.all(np.diff(sizes) < 0)
+    assert errors[0] < 0.006 and 0.01 < errors[1] < 0.025 and errors[-1] > 0.05
+    default = write_image(tmp_path / "default.jpg", image)
+    assert default.read_bytes() == (tmp_path / "q95.jpg").read_bytes()
+
+
+@pytest.mark.parametrize("name, quality, match", [
+    ("a.jpg", 0, "1 to 100"), ("a.jpg", 101, "1 to 100"), ("a.jpeg", 90.0, "1 to 100"), ("a.jpg", True, "1 to 100"),
+    ("a.jpg", "90", "1 to 100"), ("a.png", 90, "JPEG files only"), ("a.exr", 90, "JPEG files only"),
+])
+def test_invalid_quality(tmp_path, name, quality, match):
+    with pytest.raises(ImageError, match=match):
+        write_image(tmp_path / name, np.zeros((2, 2, 3)), quality=quality)
+    assert not (tmp_path / name).exists()
+
+
 @pytest.mark.parametrize("shape", [(8, 9), (8, 9, 1)])
 def test_gray_written_as_rgb(tmp_path, shape):
     gray = np.linspace(0, 2, 72).reshape(shape)
