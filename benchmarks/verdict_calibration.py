@@ -18,8 +18,8 @@ Rows on correctly modelled targets (flagged = a false alarm):
 - `mitsuba`: Mitsuba 3 (`scalar_rgb`, `direct`, `diffuse` BSDF of albedo rho, one `directional`
   emitter of irradiance E, box filter) of convex meshes (no cast shadows: the model has none),
   fitted with rd = rho / pi, a point light 1e5 away in the emitter's direction with intensity E,
-  no ambient. Its silhouette pixels are antialiased: they are left out by eroding our coverage
-  by one pixel (a hand-made mask, until the fitter leaves partial pixels out itself).
+  no ambient, default options: its silhouette pixels are antialiased, and the fitter leaves them
+  out itself (`edges="auto"`: the target bleeds into the background next to its silhouette).
 
 Misfit kinds (flagged = detected), each noise-free and at 1% on the same scenes: the key light
 moved 20 degrees about the object; another mesh of the set; an RGB target fitted gray; a
@@ -255,13 +255,6 @@ def _mitsuba(lib: Library, spec: Spec, seed: int) -> np.ndarray:
     return np.asarray(mi.render(scene, seed=seed), np.float64)
 
 
-def _eroded(mask: np.ndarray) -> np.ndarray:
-    """Pixels whose 3x3 neighbourhood is all covered."""
-    p = np.pad(mask, 1)
-    h, w = mask.shape
-    return np.all([p[i:i + h, j:j + w] for i in range(3) for j in range(3)], axis=0)
-
-
 @dataclass
 class Fit:
     row: str
@@ -291,7 +284,7 @@ def run_correct(lib: Library, row: str, spec: Spec, rng, tmp: pathlib.Path) -> F
     material = dp.Material(**spec.material)
     shading, specular, model = spec.config
     kw, ours = {}, None
-    if row.startswith("gl"):
+    if row.startswith("gl-"):  # not "glsl"
         gl = lib.opengl()
         target = gl.render(scene, material, "gouraud")
         target = target if row.endswith("f32") else target.astype(np.float64)
@@ -304,7 +297,6 @@ def run_correct(lib: Library, row: str, spec: Spec, rng, tmp: pathlib.Path) -> F
         target = _mitsuba(lib, spec, int(rng.integers(2**31)))
         if "rgb-diffuse" in fitting.MODELS:
             spec.config = ("phong", "phong", "rgb-diffuse")
-        kw["mask"] = _eroded(np.asarray(dp.rasterize(scene).mask))
         ours = dp.render(scene, material, shading="phong", specular="phong")
     else:
         clean = np.asarray(dp.render(scene, material, shading=shading, specular=specular), np.float64)
@@ -510,8 +502,8 @@ def write_docs(args, lines, lib: Library, wall: float):
         " kernel (0.375% per pixel after); `bin-1%` is 1% noise constant over 2x2 blocks. JPEG rows are 1%-noise"
         " renders written at that quality; PNG and EXR rows are noise-free renders through `write_image`."
         f" Mitsuba: {MITSUBA_SPP} samples a pixel, box filter, convex meshes ({', '.join(MITSUBA_MESHES)}), model"
-        f" `{'rgb-diffuse' if 'rgb-diffuse' in fitting.MODELS else 'diffuse'}`, the silhouette left out by a"
-        " one-pixel erosion of our coverage (a hand-made mask: the fitter does not yet leave partial pixels out).",
+        f" `{'rgb-diffuse' if 'rgb-diffuse' in fitting.MODELS else 'diffuse'}`, default options: the fitter leaves"
+        " the antialiased silhouette's pixels out itself (`edges=\"auto\"`).",
         "",
         "Each misfit kind's noise-free and 1% rows share their scenes. lambda = RSS of the noise-free target's best"
         " fit / sigma², sigma the 1% noise: what any test could at best detect; below lambda = 30 no verdict can"

@@ -40,7 +40,7 @@ def arguments(parser: argparse.ArgumentParser) -> None:
                              " where the target is antialiased)")
     parser.add_argument("--tolerance", type=float, default=None, metavar="FRACTION",
                         help="systematic residual (fraction of the target's peak) below which no misfit is called"
-                             " (default 1e-4)")
+                             " (default 1e-3)")
     parser.add_argument("--json", type=pathlib.Path, help="write the result as JSON (also when the fit fails)")
     parser.add_argument("--render", type=pathlib.Path, metavar="FITTED",
                         help="write the fitted image(s) (only for a successful fit, unless --force-output)")

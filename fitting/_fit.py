@@ -573,8 +573,9 @@ def fit(
       excludes them where the target bleeds into the background next to its silhouette
       (`fitting._problem.bleeds`: antialiased), and keeps them in a point-sampled target.
     - `tolerance`: the systematic residual, relative to the target's peak, below which the
-      verdict calls no misfit however significant (`fitting._verdict`); default 1e-4, above the
-      ~1e-7 by which float32 renderers (ours, OpenGL's) differ from the float64 model.
+      verdict calls no misfit however significant (`fitting._verdict`); default 1e-3, above the
+      ~1e-7 by which float32 renderers (ours, OpenGL's) differ from the float64 model and the
+      2-4e-4 by which an antialiased image's area means differ from point samples on a small object.
 
     `model="auto"` (and `shading="auto"`, `specular="auto"`) chooses by BIC among the
     candidates, see `fitting._select`. A fit whose residuals the model does not explain

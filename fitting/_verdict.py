@@ -50,9 +50,11 @@ the target to 0.04% of its peak").
 
 **Verdict.** The model does not explain the target when `structure > STRUCTURE_MAX` (= 2; its
 spread under noise is a few `1 / sqrt(m)` for `m` values) *and* `systematic > tolerance`
-(`DEFAULT_TOLERANCE` = 1e-4 of the peak, by default: a float32 render, ours or OpenGL's, differs
-from the float64 model by ~1e-7 of its peak; a Phong highlight fitted with Blinn's leaves 2e-3
-to 6e-3). With a robust loss, residuals beyond `OUTLIER` pixel deviations are left out (the
+(`DEFAULT_TOLERANCE` = 1e-3 of the peak, by default: a float32 render, ours or OpenGL's, differs
+from the float64 model by ~1e-7 of its peak; an antialiased image (a camera, Mitsuba) differs
+from the point-sampled model inside the silhouette too, by the shading's curvature over the
+pixel, 2e-4 to 4e-4 of the peak on a 30-pixel sphere; the misfits of the calibration, noise-free,
+leave 2.5e-3 (a Phong highlight fitted as Blinn) to 7e-2 (an RGB target fitted gray)). With a robust loss, residuals beyond `OUTLIER` pixel deviations are left out (the
 loss already treats them as outliers) and counted.
 
 **Limits.** Noise correlated over more than a pixel's gap (strong blurs, JPEG's 8x8 blocks)
@@ -65,7 +67,7 @@ from dataclasses import dataclass
 import numpy as np
 
 STRUCTURE_MAX = 2.0
-DEFAULT_TOLERANCE = 1e-4
+DEFAULT_TOLERANCE = 1e-3
 SPACING = 4
 CORRELATED = (4.0, 400.0)  # the box estimate over the white-noise one read as correlated noise between these
 ROUNDING = 64

@@ -235,7 +235,7 @@ def test_float32_target_fitted_in_float64_is_explained():
     scene, as float32 and as the same values in a float64 array (what a user with x64 on
     passes): explained both ways. The float64 array's values lie on float32's lattice, whose
     rounding (structured: 29 > 2 without it as a floor) is the noise floor, and the systematic
-    residual, ~3e-8 of the peak, is far under the default tolerance (1e-4) either way."""
+    residual, ~3e-8 of the peak, is far under the default tolerance (1e-3) either way."""
     scene, _, _ = case_problem(SPHERE)
     to32 = lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
     truth = dict(ra=0.25, rd=0.6, rs=0.45, h=35.0)
@@ -254,13 +254,13 @@ def test_float32_target_fitted_in_float64_is_explained():
 
 def test_tolerance_sets_the_size_of_a_misfit_worth_a_failure():
     """A Blinn highlight fitted as Phong, noise-free (40x40): significant (structure >> 2) and its
-    systematic residual 8.8e-3 of the peak; failed at the default tolerance (1e-4), explained
+    systematic residual 8.8e-3 of the peak; failed at the default tolerance (1e-3), explained
     with a tolerance above it, and the message gives both figures."""
     scene, truth, _ = case_problem(SPHERE)
     target = dp.render(scene, truth, shading="phong", specular="blinn")
     r = fitting.fit(target, scene, model="gray", specular="phong")
     assert not r.success and r.explained is False and r.structure > 5 and 3e-3 < r.systematic < 3e-2, r.systematic  # systematic 8.8e-3
-    assert f"{r.systematic:.2g} of the target's peak (tolerance 0.0001" in r.message
+    assert f"{r.systematic:.2g} of the target's peak (tolerance 0.001" in r.message
     lenient = fitting.fit(target, scene, model="gray", specular="phong", tolerance=2 * r.systematic)
     assert lenient.explained and lenient.systematic == pytest.approx(r.systematic, rel=1e-6)
 

@@ -47,19 +47,17 @@ def test_mitsuba_diffuse_fitted(tmp_path):
     target = _mitsuba_render(tmp_path / "ico.obj")
     cam = dp.Camera.look_at(EYE, (0.0, 0.0, 0.0), fov_y=50.0, width=SIZE, height=SIZE)
     scene = dp.Scene(mesh, cam, dp.PointLights(1e5 * LIGHT[None], IRRADIANCE), 0.0)
-    # Mitsuba averages each pixel over its area (box filter): silhouette pixels are partial. Leave
-    # them out by a one-pixel erosion of our coverage, until the fitter does so itself.
-    covered = np.pad(np.asarray(dp.rasterize(scene).mask), 1)
-    inner = np.all([covered[i : i + SIZE, j : j + SIZE] for i in range(3) for j in range(3)], axis=0)
-    # tolerance: the pixel-area average against our pixel-centre model leaves a smooth residual of
-    # 2-6e-4 of the peak inside (strongest one pixel in from the rim), above the default 1e-4,
-    # until the model can be supersampled (issue 23, item 6).
-    # Measured (seeds 0-4): systematic 3.5-4.1e-4, structure 11-14. model="auto" picks "diffuse"
-    # too, but compiles the ladder (a minute here): the test names the model to stay short.
-    r = fitting.fit(target, scene, model="diffuse", mask=inner, tolerance=1e-3)
+    # Default options, no mask: Mitsuba averages each pixel over its area (box filter), so the
+    # target bleeds into the background next to its silhouette and the fitter leaves the partial
+    # pixels out itself (edges="auto"). Inside, the pixel-area average against our pixel-centre
+    # model leaves a smooth residual of a few 1e-4 of the peak, under the default tolerance (1e-3).
+    # model="auto" picks "diffuse" too, but compiles the ladder (a minute here): the test names it.
+    r = fitting.fit(target, scene, model="diffuse")
     assert r.success, r.message
-    assert r.systematic < 1e-3
-    # Measured: rd 2.9-3.2e-4 below rho / pi (relative) over seeds 0-4: the same pixel-area bias,
-    # not sampling noise (its spread over seeds is 1e-5).
+    # Measured (2026-12-18, seed of _mitsuba_render): 368 edge pixels left out, systematic 2.2e-4,
+    # structure 5.9, rd 2.2e-4 below rho / pi.
+    assert r.masked_edges > 0 and r.systematic < 5e-4
+    # rd's bias is the same pixel-area one, not sampling noise (its spread over seeds is 1e-5):
+    # 2.9-3.2e-4 over seeds 0-4 with a hand-eroded mask, 2.2e-4 with the edges the fitter leaves out.
     assert abs(r.params["rd"] / (RHO / np.pi) - 1) < 6e-4
     assert r.params["ra"] < 1e-3 * r.params["rd"]  # no ambient in Mitsuba's scene
