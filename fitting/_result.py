@@ -166,8 +166,9 @@ class FitResult:
         if np.isfinite(self.structure):
             lines.append(f"  residuals: structure {self.structure:.3g} (about 1 for noise), rmse"
                          f" {self.noise_ratio:.3g} x the noise {self.noise_sigma:.3g} estimated from the target;"
-                         f" the model explains the target to {100 * self.systematic:.2g}% of its peak"
-                         f" (tolerance {100 * self.tolerance:.2g}%)")
+                         + (f" the model explains the target to {100 * self.systematic:.2g}% of its peak"
+                            if self.systematic > 0 else " no smooth residual beyond the noise")
+                         + f" (tolerance {100 * self.tolerance:.2g}% of the peak)")
         if self.starts > 1:
             lines.append(f"  {self.starts_agreed} of {self.starts} starts reached this solution")
         if self.candidates:
