@@ -97,7 +97,7 @@ def test_nnls_by_channel_blocks_matches_the_joint_enumeration(model_name):
 
     model, problem, _ = _problem(model_name, "phong")
     blocks = channel_blocks(model)
-    expected_blocks = {"rgb": 3}.get(model_name, 1)
+    expected_blocks = {"rgb": 3, "rgb-diffuse": 3}.get(model_name, 1)  # one (ra, rd[, rs]) block per channel
     assert len(blocks) == expected_blocks and sorted(i for b in blocks for i in b) == list(range(model.num_linear))
     rng = np.random.default_rng(1)
     dark = np.asarray(problem.target) * np.array([1.0, 0.2, 0.0]) + 0.3 * rng.random(problem.target.shape)
