@@ -132,16 +132,6 @@ def partial_pixels(depth: np.ndarray) -> np.ndarray:
     def at(dy, dx):
         return slice(2 + dy, 2 + dy + h), slice(2 + dx, 2 + dx + w)
 
-    def near(a: np.ndarray, r: int) -> np.ndarray:
-        """Pixels within `r` (Chebyshev) of a true pixel of `a` (H, W)."""
-        p = np.zeros((h + 4, w + 4), bool)
-        p[2:-2, 2:-2] = a
-        out = np.zeros((h, w), bool)
-        for dy in range(-r, r + 1):
-            for dx in range(-r, r + 1):
-                out |= p[at(dy, dx)]
-        return out
-
     jump = np.zeros((h, w), bool)
     with np.errstate(invalid="ignore"):
         for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
@@ -150,7 +140,19 @@ def partial_pixels(depth: np.ndarray) -> np.ndarray:
             before, after = np.abs(z0 - pad[at(-dy, -dx)]), np.abs(pad[at(2 * dy, 2 * dx)] - z1)
             found = np.isfinite(step) & (step > JUMP * np.fmax(before, after)) & (step > JUMP_DEPTH * np.minimum(z0, z1))
             jump |= found & (np.isfinite(before) | np.isfinite(after))  # not a sliver 2 pixels long
-    return covered & (near(~covered, 2) | near(jump, 1))
+    return covered & (_near(~covered, 2) | _near(jump, 1))
+
+
+def _near(a: np.ndarray, r: int) -> np.ndarray:
+    """Pixels within `r` (Chebyshev distance) of a true pixel of `a` `(H, W)` bool."""
+    h, w = a.shape
+    p = np.zeros((h + 2 * r, w + 2 * r), bool)
+    p[r : r + h, r : r + w] = a
+    out = np.zeros((h, w), bool)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            out |= p[dy : dy + h, dx : dx + w]
+    return out
 
 
 BLEED = 4.0  # standard errors of the far ring's mean
@@ -167,20 +169,9 @@ def bleeds(target: np.ndarray, covered: np.ndarray) -> bool:
     differs from the far one by more than `BLEED` standard errors (and rounding); also when
     there is no far ring to compare with (the object fills the image), where it cannot be told.
     """
-    h, w = covered.shape
-
-    def near(a: np.ndarray, r: int) -> np.ndarray:
-        p = np.zeros((h + 2 * r, w + 2 * r), bool)
-        p[r:-r, r:-r] = a
-        out = np.zeros((h, w), bool)
-        for dy in range(2 * r + 1):
-            for dx in range(2 * r + 1):
-                out |= p[dy : dy + h, dx : dx + w]
-        return out
-
     img = np.asarray(target, np.float64)
     ok = np.all(np.isfinite(img), axis=-1) & ~covered
-    ring, far = ok & near(covered, 1), ok & near(covered, 4) & ~near(covered, 2)
+    ring, far = ok & _near(covered, 1), ok & _near(covered, 4) & ~_near(covered, 2)
     if ring.sum() < 8 or far.sum() < 8:
         return True
     a, b = img[ring], img[far]
