@@ -41,6 +41,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from types import SimpleNamespace
 import zlib
 from dataclasses import dataclass, field
 
@@ -270,8 +271,15 @@ class Fit:
 
 
 def _fit(target, scene, config, **kw):
+    """The fit, or for a target the fitter refuses (e.g. constant on every pixel that counts: a
+    drawn scene that shows too little of its mesh) a stand-in counted under "other failures"."""
     shading, specular, model = config
-    return fitting.fit(target, scene, shading=shading, specular=specular, model=model, **kw)
+    try:
+        return fitting.fit(target, scene, shading=shading, specular=specular, model=model, **kw)
+    except fitting.FitError as e:
+        nan = float("nan")
+        return SimpleNamespace(explained=None, success=False, structure=nan, systematic=nan, noise_correlation=nan,
+                               rmse=nan, num_residuals=0, message=str(e))
 
 
 def _record(row, spec, r, **kw) -> Fit:
