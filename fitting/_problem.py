@@ -144,21 +144,30 @@ def partial_pixels(depth: np.ndarray) -> np.ndarray:
 
 
 def _near(a: np.ndarray, r: int) -> np.ndarray:
-    """Pixels within `r` (Chebyshev distance) of a true pixel of `a` `(H, W)` bool."""
+    """Pixels within `r` (Chebyshev distance) of a true pixel of `a` `(H, W)` bool: the square
+    dilation, as one along the rows and one along the columns."""
     h, w = a.shape
-    p = np.zeros((h + 2 * r, w + 2 * r), bool)
-    p[r : r + h, r : r + w] = a
+    p = np.zeros((h, w + 2 * r), bool)
+    p[:, r : r + w] = a
+    rows = np.zeros((h + 2 * r, w), bool)
+    for dx in range(2 * r + 1):
+        rows[r : r + h] |= p[:, dx : dx + w]
     out = np.zeros((h, w), bool)
     for dy in range(2 * r + 1):
-        for dx in range(2 * r + 1):
-            out |= p[dy : dy + h, dx : dx + w]
+        out |= rows[dy : dy + h]
     return out
 
 
 BLEED = 4.0  # standard errors of the far ring's mean
 
 
-def bleeds(target: np.ndarray, covered: np.ndarray) -> bool:
+def background_rings(covered: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The uncovered pixels touching the silhouette (8-neighbours of a covered pixel), and those
+    3-4 pixels out, as flat pixel indices: what `bleeds` compares."""
+    return np.flatnonzero(~covered & _near(covered, 1)), np.flatnonzero(_near(covered, 4) & ~_near(covered, 2))
+
+
+def bleeds(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) -> bool:
     """Whether the object bleeds into the background pixels next to it: a target averaged over
     each pixel's footprint (antialiased: a camera, most renderers), not point-sampled.
 
@@ -169,14 +178,14 @@ def bleeds(target: np.ndarray, covered: np.ndarray) -> bool:
     differs from the far one by more than `BLEED` standard errors (and rounding); also when
     there is no far ring to compare with (the object fills the image), where it cannot be told.
     """
-    img = np.asarray(target, np.float64)
-    ok = np.all(np.isfinite(img), axis=-1) & ~covered
-    ring, far = ok & _near(covered, 1), ok & _near(covered, 4) & ~_near(covered, 2)
-    if ring.sum() < 8 or far.sum() < 8:
+    ring, far = background_rings(covered) if rings is None else rings
+    flat = np.asarray(target).reshape(-1, np.shape(target)[-1])
+    a, b = (np.take(flat, m, axis=0).astype(np.float64) for m in (ring, far))  # the two rings' pixels only
+    a, b = a[np.all(np.isfinite(a), axis=-1)], b[np.all(np.isfinite(b), axis=-1)]
+    if len(a) < 8 or len(b) < 8:
         return True
-    a, b = img[ring], img[far]
     spread = np.sqrt(np.var(a, axis=0) / len(a) + np.var(b, axis=0) / len(b))  # the difference's standard error
-    scale = max(float(np.max(np.abs(img[np.all(np.isfinite(img), -1)]))), 1e-300)
+    scale = max(float(np.max(np.abs(a))), float(np.max(np.abs(b))), 1e-300)
     return bool(np.any(np.abs(a.mean(axis=0) - b.mean(axis=0)) > BLEED * spread + 1e-12 * scale))
 
 
@@ -296,6 +305,18 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
 _PARTIAL = _LRU(4)  # id(scene) -> (scene, partial pixels), as `_RASTERIZED`
 
 
+_RINGS = _LRU(4)  # id(scene) -> (scene, background_rings), as `_RASTERIZED`
+
+
+def _rings(scene, covered) -> tuple:
+    hit = _RINGS.lookup(id(scene))
+    if hit is not None and hit[0] is scene:
+        return hit[1]
+    out = background_rings(covered)
+    _RINGS[id(scene)] = (scene, out)
+    return out
+
+
 def _partial(scene, frags) -> np.ndarray:
     hit = _PARTIAL.lookup(id(scene))
     if hit is not None and hit[0] is scene:
@@ -339,7 +360,8 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
         if not covered.any():
             raise FitError(f"{name}: the mesh covers no pixel of its camera's image")
         edge, every = 0, covered
-        if edges == "exclude" or (edges == "auto" and bleeds(img, covered)):
+        rings = None if edges != "auto" else shared(("rings", id(scene)), lambda: _rings(scene, covered))
+        if edges == "exclude" or (edges == "auto" and bleeds(img, covered, rings)):
             partial = shared(("partial", id(scene)), lambda: _partial(scene, frags))
             if np.any(partial & covered) and not np.all(partial | ~covered):  # keep them where nothing else is
                 covered, edge = covered & ~partial, int(np.sum(partial & covered))
