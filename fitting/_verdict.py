@@ -19,7 +19,10 @@ of a 3x3 mean of the noise is estimated directly, one scale up, by the same robu
 3x3 boxes all count. Boxes 4 pixels apart are disjoint with a one-pixel gap, so for noise
 correlated over at most that (binning, demosaicing; a 3x3 blur's correlation at two pixels is
 1/36) the nine sums are independent and the response has deviation `6 sd(B)`:
-`var_box = (1.4826 median|N_4 * B| / 6)^2 / 81`, whatever the correlation inside a box. For
+`var_box = (1.4826 median|N_4 * B| / 6)^2 / 81`, whatever the correlation inside a box. Where
+that leaves fewer than `MIN_PIXELS` responses (an object of under ~20 pixels across: the taps
+span 11), taps `NARROW` = 3 apart (adjacent boxes, a 9-pixel span) are used instead: exact for
+noise correlated within a box, a little low for noise correlated across neighbours. For
 white noise it equals `sigma^2 / 9`; `noise_correlation = 9 var_box / sigma^2` (1 for white
 noise) is reported. A misfit leaks into it more than into `N` (its taps span 11 pixels: on a
 40-pixel object a moved highlight raises it to 2-3 over white noise, which halves the
@@ -69,6 +72,7 @@ import numpy as np
 STRUCTURE_MAX = 2.0
 DEFAULT_TOLERANCE = 1e-3
 SPACING = 4
+NARROW = 3  # the box estimate's taps where SPACING leaves fewer than MIN_PIXELS responses (small objects)
 CORRELATED = (4.0, 400.0)  # the box estimate over the white-noise one read as correlated noise between these
 ROUNDING = 64
 OUTLIER = 5.0
@@ -114,7 +118,7 @@ class Neighbourhoods:
     **Attributes:** `counted` (bool); `counts` (their 3x3 sums, `_box`); `full` (flat indices of
     the values whose whole 3x3 neighbourhood counts); `inverse` (`1 / counts` where counted, else 0);
     `num_counted`; `spaced` (flat indices of the values at which the nine 3x3 boxes `SPACING`
-    apart, of the dilated mask, all count in full).
+    apart, of the dilated mask, all count in full); `narrow` (the same `NARROW` apart).
     """
 
     counted: np.ndarray
@@ -123,24 +127,29 @@ class Neighbourhoods:
     inverse: np.ndarray
     num_counted: int
     spaced: np.ndarray
+    narrow: np.ndarray
 
     @classmethod
     def of(cls, counted: np.ndarray) -> "Neighbourhoods":
         counts = _box(counted.astype(np.float32))  # counts up to 9: exact
         inverse = np.where(counted, 1.0 / np.maximum(counts, 1).astype(np.float64), 0.0)
-        # The dilated mask's nine taps read nine full boxes exactly where its 3x3 sum of full-box
-        # indicators (with taps SPACING apart) is 9.
         whole = (counts == 9).astype(np.float32)
-        p, k = _pad(whole, SPACING), SPACING
-        n = p.shape[1] - 2 * k
-        rows = p[:, :n] + p[:, k : k + n] + p[:, 2 * k :]
-        n = p.shape[0] - 2 * k
-        taps = rows[:n] + rows[k : k + n] + rows[2 * k :]
-        return cls(counted, counts, np.flatnonzero(counts == 9), inverse, int(counted.sum()), np.flatnonzero(taps == 9))
+        return cls(counted, counts, np.flatnonzero(counts == 9), inverse, int(counted.sum()), _taps(whole, SPACING),
+                   _taps(whole, NARROW))
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.counted, self.counts, self.full, self.inverse, self.spaced))
+        return sum(a.nbytes for a in (self.counted, self.counts, self.full, self.inverse, self.spaced, self.narrow))
+
+
+def _taps(whole: np.ndarray, k: int) -> np.ndarray:
+    """Flat indices where the mask dilated by `k` reads nine full boxes: where the 3x3 sum, taps
+    `k` apart, of the full-box indicators `whole` is 9."""
+    p = _pad(whole, k)
+    n = p.shape[1] - 2 * k
+    rows = p[:, :n] + p[:, k : k + n] + p[:, 2 * k :]
+    n = p.shape[0] - 2 * k
+    return np.flatnonzero(rows[:n] + rows[k : k + n] + rows[2 * k :] == 9)
 
 
 def noise_sigma(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[float, int]:
@@ -160,8 +169,11 @@ def box_variance(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[
     """Robust variance of the noise's 3x3 mean, correlation within a box included, and how many
     responses it used: `(1.4826 median|N_SPACING * B| / 6)^2 / 81` over `Neighbourhoods.spaced`,
     `B` the 3x3 sums (NaN when there are none)."""
-    r = [np.take(_second_difference(_box(x), SPACING), nb.spaced) for x, nb in zip(values, near)]
-    r = np.abs(np.concatenate(r)) if r else np.zeros(0)
+    for k, at in ((SPACING, "spaced"), (NARROW, "narrow")):
+        r = [np.take(_second_difference(_box(x), k), getattr(nb, at)) for x, nb in zip(values, near)]
+        r = np.abs(np.concatenate(r)) if r else np.zeros(0)
+        if r.size >= MIN_PIXELS:
+            break
     if r.size == 0:
         return float("nan"), 0
     return (1.4826 * _median(r) / 6.0) ** 2 / 81.0, int(r.size)
