@@ -303,26 +303,16 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
 
 
 _PARTIAL = _LRU(4)  # id(scene) -> (scene, partial pixels), as `_RASTERIZED`
-
-
 _RINGS = _LRU(4)  # id(scene) -> (scene, background_rings), as `_RASTERIZED`
 
 
-def _rings(scene, covered) -> tuple:
-    hit = _RINGS.lookup(id(scene))
+def _of_scene(cache: _LRU, scene, make):
+    """`make()`, or what it gave this scene object before (kept in `cache`, matched by identity)."""
+    hit = cache.lookup(id(scene))
     if hit is not None and hit[0] is scene:
         return hit[1]
-    out = background_rings(covered)
-    _RINGS[id(scene)] = (scene, out)
-    return out
-
-
-def _partial(scene, frags) -> np.ndarray:
-    hit = _PARTIAL.lookup(id(scene))
-    if hit is not None and hit[0] is scene:
-        return hit[1]
-    out = partial_pixels(np.asarray(frags.depth))
-    _PARTIAL[id(scene)] = (scene, out)
+    out = make()
+    cache[id(scene)] = (scene, out)
     return out
 
 
@@ -360,9 +350,12 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
         if not covered.any():
             raise FitError(f"{name}: the mesh covers no pixel of its camera's image")
         edge, every = 0, covered
-        rings = None if edges != "auto" else shared(("rings", id(scene)), lambda: _rings(scene, covered))
+        rings = None
+        if edges == "auto":
+            rings = shared(("rings", id(scene)), lambda: _of_scene(_RINGS, scene, lambda: background_rings(covered)))
         if edges == "exclude" or (edges == "auto" and bleeds(img, covered, rings)):
-            partial = shared(("partial", id(scene)), lambda: _partial(scene, frags))
+            compute = lambda: partial_pixels(np.asarray(frags.depth))  # noqa: E731
+            partial = shared(("partial", id(scene)), lambda: _of_scene(_PARTIAL, scene, compute))
             if np.any(partial & covered) and not np.all(partial | ~covered):  # keep them where nothing else is
                 covered, edge = covered & ~partial, int(np.sum(partial & covered))
         if w is None and m is None and finite.all():
