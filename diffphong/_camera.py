@@ -145,28 +145,32 @@ class Camera(eqx.Module):
         s = normalize(jnp.cross(f, self.up))
         return s, jnp.cross(s, f), f
 
-    def to_pixels(self, points: Float[Array, "... 3"]) -> tuple[Array, Array, Array]:
+    def to_pixels(self, points: Float[Array, "... 3"], size=None) -> tuple[Array, Array, Array]:
         """Project world points to pixel coordinates.
+
+        `size`: `(width, height)` of the image in place of the camera's own (may be traced:
+        one program for images of any size, as `fitting`'s size classes run).
 
         **Returns:** `(x, y, w)`: continuous pixel coordinates (`x` along columns, `y` down
         the rows, pixel centres at `+0.5`) and the depth `w` along the forward axis (the
         clip-space w of OpenGL for a perspective camera).
         """
+        width, height = (self.width, self.height) if size is None else size
         s, u, f = self.frame()
         d = points - expand(self.eye, points.ndim)
         xs, ys, w = d @ s, d @ u, d @ f
         if self.projection == "perspective":
             t = jnp.tan(jnp.deg2rad(self.fov_y) / 2)
-            aspect = self.width / self.height
+            aspect = width / height
             safe_w = jnp.where(jnp.abs(w) > 1e-30, w, 1e-30)
             x_ndc = xs / (safe_w * t * aspect)
             y_ndc = ys / (safe_w * t)
         else:
             half = self.ortho_height / 2
-            x_ndc = xs / (half * self.width / self.height)
+            x_ndc = xs / (half * width / height)
             y_ndc = ys / half
-        x = (x_ndc + 1) * (self.width / 2)
-        y = (1 - y_ndc) * (self.height / 2)
+        x = (x_ndc + 1) * (width / 2)
+        y = (1 - y_ndc) * (height / 2)
         return x, y, w
 
     def view_direction(self, points: Float[Array, "... 3"]) -> Float[Array, "... 3"]:

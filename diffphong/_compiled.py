@@ -16,6 +16,7 @@ from jaxtyping import Array, Float, Int
 from ._errors import OptionError
 
 TARGET = "diffphong_zbuffer"
+CANVAS_TARGET = "diffphong_zbuffer_canvas"
 DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
@@ -51,6 +52,7 @@ def _register() -> None:
     if module is None:
         raise OptionError(missing_message())
     jax.ffi.register_ffi_target(TARGET, module.zbuffer, platform="cpu")
+    jax.ffi.register_ffi_target(CANVAS_TARGET, module.zbuffer_canvas, platform="cpu")
 
 
 def face_ids(
@@ -110,3 +112,37 @@ def face_ids(
         cull_backfaces=bool(cull_backfaces),
         threads=np.int32(threads),
     )
+
+
+def canvas_face_ids(
+    x: Float[Array, "V"],
+    y: Float[Array, "V"],
+    w: Float[Array, "V"],
+    faces: Int[Array, "F 3"],
+    near: Float[Array, ""],
+    size: Int[Array, "2"],
+    *,
+    capacity: int,
+    perspective: bool,
+    cull_backfaces: bool,
+    threads: int = 0,
+) -> Int[Array, "N"]:
+    """`face_ids` on a flat canvas: the image size comes as data, so one compiled program
+    serves every image of up to `capacity` pixels.
+
+    **Arguments:** as `face_ids`, with `size` `(2,)` int32 `(width, height)` (traced) in place of
+    the static `width`, `height`, and `capacity` (static) the canvas's pixels; an image of more
+    raises an error when the program runs.
+
+    **Returns:** `(capacity,)` int32: pixel `(i, j)`'s face id at `i * width + j`, `-1` on the
+    background and past the image's `width * height` pixels.
+    """
+    dtype = jnp.result_type(x, y, w)
+    if dtype not in DTYPES:
+        raise OptionError(f"the compiled z-buffer supports float32 and float64 coordinates, got {dtype}")
+    _register()
+    x, y, w = (jax.lax.stop_gradient(jnp.asarray(a, dtype)) for a in (x, y, w))
+    near = jax.lax.stop_gradient(jnp.asarray(near).astype(dtype))
+    call = jax.ffi.ffi_call(CANVAS_TARGET, jax.ShapeDtypeStruct((capacity,), jnp.int32), vmap_method="broadcast_all")
+    return call(x, y, w, jnp.asarray(faces, jnp.int32), near, jnp.asarray(size, jnp.int32),
+                perspective=bool(perspective), cull_backfaces=bool(cull_backfaces), threads=np.int32(threads))

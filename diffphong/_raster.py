@@ -76,12 +76,12 @@ def _edge_setup(x, y):
     return jnp.stack([ax, ay, dx, dy, sigma], axis=-1), top_left, area2
 
 
-def _face_boxes(x, y, w, camera: Camera, cull_backfaces: bool):
+def _face_boxes(x, y, w, camera: Camera, cull_backfaces: bool, size=None):
     edges, top_left, area2 = _edge_setup(x, y)
     valid = jnp.all(w > camera.near, axis=1) & (area2 != 0) & jnp.isfinite(area2)
     if cull_backfaces:
         valid &= area2 < 0  # counter-clockwise in y-up NDC is clockwise with rows going down
-    width, height = camera.width, camera.height
+    width, height = (camera.width, camera.height) if size is None else size
 
     def pixel_range(lo, hi, n):
         first = jnp.ceil(jnp.clip(lo - 0.5, -1.0, n)).astype(jnp.int32)
@@ -93,22 +93,26 @@ def _face_boxes(x, y, w, camera: Camera, cull_backfaces: bool):
     return edges, top_left, valid, (i0, i1, j0, j1)
 
 
-def _window_samples(scene: Scene, window: int, chunk: int, cull_backfaces: bool):
+def _window_samples(scene: Scene, window: int, chunk: int, cull_backfaces: bool, canvas=None):
     """The sample generator shared by the z-buffer and the coverage count.
+
+    `canvas`: `(size, capacity)` for a flat canvas (`canvas_face_ids`): the image's `(width,
+    height)` (int32, may be traced) and the canvas's pixels (static); `None`: the camera's image.
 
     **Returns:** `(total, samples)`: the number of windows, and a function mapping the
     index of a chunk's first window to `(pix, depth, face, inside)`, each
-    `(chunk * K * K,)`, with `pix = H * W` for samples outside the image or the face.
-    `depth` has the dtype of `Camera.to_pixels`' widest output.
+    `(chunk * K * K,)`, with `pix = H * W` (the capacity, on a canvas) for samples outside
+    the image or the face. `depth` has the dtype of `Camera.to_pixels`' widest output.
     """
     camera, faces = scene.camera, scene.mesh.faces
-    x, y, w = jax.tree.map(jax.lax.stop_gradient, camera.to_pixels(scene.mesh.vertices))
+    size, num_pixels = (None, camera.width * camera.height) if canvas is None else canvas
+    x, y, w = jax.tree.map(jax.lax.stop_gradient, camera.to_pixels(scene.mesh.vertices, _float_size(size, scene)))
     # Mixed inputs (a float32 eye, the default float64 up) give float64 x, y and float32 w:
     # one dtype for all three, so that the depth is the z-buffer's dtype (`_visibility`).
     dtype = jnp.result_type(x, y, w)
     x, y, w = x.astype(dtype), y.astype(dtype), w.astype(dtype)
     x, y, w = x[faces], y[faces], w[faces]
-    edges, top_left, valid, (i0, i1, j0, j1) = _face_boxes(x, y, w, camera, cull_backfaces)
+    edges, top_left, valid, (i0, i1, j0, j1) = _face_boxes(x, y, w, camera, cull_backfaces, size)
     k = window
     nx = jnp.where(j1 >= j0, (j1 - j0) // k + 1, 0)
     ny = jnp.where(i1 >= i0, (i1 - i0) // k + 1, 0)
@@ -124,7 +128,7 @@ def _window_samples(scene: Scene, window: int, chunk: int, cull_backfaces: bool)
             ends, wraps, f"the JAX rasterizer's {window}x{window} pixel windows over all faces number 2^31 or"
             " more, past its int32 counts: enable jax_enable_x64, pass a larger window=, or use backend='compiled'")
     num_faces = faces.shape[0]
-    num_pixels = camera.width * camera.height
+    width = camera.width if size is None else size[0]
     off_i, off_j = jnp.divmod(jnp.arange(k * k, dtype=jnp.int32), k)
     perspective = camera.projection == "perspective"
 
@@ -146,16 +150,25 @@ def _window_samples(scene: Scene, window: int, chunk: int, cull_backfaces: bool)
         wt = w[t][:, None]
         depth = 1 / jnp.sum(lam / wt, axis=-1) if perspective else jnp.sum(lam * wt, axis=-1)
         depth = jnp.where(inside, depth, jnp.inf).reshape(-1)
-        pix = jnp.where(inside, pi * camera.width + pj, num_pixels).reshape(-1)
+        pix = jnp.where(inside, pi * width + pj, num_pixels).reshape(-1)
         face = jnp.broadcast_to(t[:, None], inside.shape).reshape(-1).astype(jnp.int32)
         return pix, depth, face, inside.reshape(-1)
 
     return ends[-1], samples
 
 
-def _visibility(scene: Scene, window: int, chunk: int, cull_backfaces: bool) -> Int[Array, "H W"]:
+def _float_size(size, scene: Scene):
+    """A traced `(width, height)` as the vertices' float dtype (what `Camera.to_pixels` divides by), or `None`."""
+    if size is None:
+        return None
+    dtype = jnp.result_type(scene.mesh.vertices.dtype, scene.camera.eye.dtype)
+    return size[0].astype(dtype), size[1].astype(dtype)
+
+
+def _visibility(scene: Scene, window: int, chunk: int, cull_backfaces: bool, canvas=None) -> Int[Array, "H W"]:
+    """The z-buffer's face ids `(H, W)`, or `(capacity,)` on a canvas (`_window_samples`)."""
     camera = scene.camera
-    total, samples = _window_samples(scene, window, chunk, cull_backfaces)
+    total, samples = _window_samples(scene, window, chunk, cull_backfaces, canvas)
 
     def body(state):
         start, zbuf, fid = state
@@ -167,7 +180,7 @@ def _visibility(scene: Scene, window: int, chunk: int, cull_backfaces: bool) -> 
         fid = jnp.where(znew < zbuf, cand, jnp.minimum(fid, cand))
         return start + chunk, znew, fid
 
-    num_pixels = camera.width * camera.height
+    num_pixels = camera.width * camera.height if canvas is None else canvas[1]
     # The buffer holds the samples' depths exactly: a narrower one rounds them on the
     # scatter, and `depth == znew` then finds no winner.
     dtype = jnp.result_type(*jax.eval_shape(camera.to_pixels, scene.mesh.vertices))
@@ -175,7 +188,8 @@ def _visibility(scene: Scene, window: int, chunk: int, cull_backfaces: bool) -> 
     fid = jnp.full((num_pixels,), _NO_FACE, jnp.int32)
     init = (jnp.zeros((), total.dtype), zbuf, fid)
     _, _, fid = jax.lax.while_loop(lambda s: s[0] < total, body, init)
-    return jnp.where(fid == _NO_FACE, -1, fid).reshape(camera.height, camera.width)
+    fid = jnp.where(fid == _NO_FACE, -1, fid)
+    return fid if canvas is not None else fid.reshape(camera.height, camera.width)
 
 
 @eqx.filter_jit
@@ -306,7 +320,7 @@ def pixel_centres(camera: Camera, dtype) -> tuple[Array, Array]:
     return x, y
 
 
-def _face_coefficients(camera: Camera, mesh: Mesh) -> tuple[Array, ...]:
+def _face_coefficients(camera: Camera, mesh: Mesh, size=None) -> tuple[Array, ...]:
     """Per face, the nine numbers that make its fragments cheap at any pixel centre.
 
     With `u = px - x0`, `v = py - y0` (pixel centre relative to vertex 0), the edge functions
@@ -316,9 +330,9 @@ def _face_coefficients(camera: Camera, mesh: Mesh) -> tuple[Array, ...]:
     `a px + b py + c`, keeps the cancellation at the scale of the triangle, not of the image.
 
     **Returns:** `(x0, y0, a0, b0, a2, b2, k0, k1, k2)`, each `(F,)`: `k = 1 / w` per vertex
-    for a perspective camera, `k = w` for an orthographic one.
+    for a perspective camera, `k = w` for an orthographic one. `size`: `Camera.to_pixels`'.
     """
-    x, y, w = camera.to_pixels(mesh.vertices)
+    x, y, w = camera.to_pixels(mesh.vertices, size)
     # (3, F) rows: XLA's CPU gather is per element and fast only for 1-D index rows.
     x, y, w = (a.at[mesh.faces.T].get(mode="promise_in_bounds") for a in (x, y, w))
     area2 = (x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0])
@@ -413,6 +427,25 @@ def pixel_rays(camera: Camera, dtype) -> Float[Array, "3 P"]:
     return jnp.stack([f[i] + x_ndc * s[i] + y_ndc * up[i] for i in range(3)])
 
 
+def _weights(coef, px, py, covered, perspective: bool):
+    """Perspective-correct and screen-space barycentrics (3 rows each) and depth at pixel centres
+    `(px, py)` of faces whose `_face_coefficients` are `coef` (gathered per pixel); 0 (inf) where
+    not `covered`."""
+    x0, y0, a0, b0, a2, b2, k0, k1, k2 = coef
+    u, v = px - x0, py - y0
+    lam1, lam2 = a2 * v - b2 * u, a0 * v - b0 * u
+    lam = [jnp.where(covered, t, 0) for t in (1 - lam1 - lam2, lam1, lam2)]
+    if perspective:
+        q = [t * k for t, k in zip(lam, (k0, k1, k2))]
+        qsum = jnp.where(covered, q[0] + q[1] + q[2], 1)
+        bary = [jnp.where(covered, t / qsum, 0) for t in q]
+        depth = jnp.where(covered, 1 / qsum, jnp.inf)
+    else:
+        bary = lam
+        depth = jnp.where(covered, lam[0] * k0 + lam[1] * k1 + lam[2] * k2, jnp.inf)
+    return bary, lam, depth
+
+
 def _fragments(scene: Scene, face_id: Int[Array, "H W"]) -> Fragments:
     """Differentiable barycentrics and depth of the visible face at each pixel centre.
 
@@ -425,23 +458,62 @@ def _fragments(scene: Scene, face_id: Int[Array, "H W"]) -> Fragments:
     fid = face_id.reshape(-1)
     covered = fid >= 0
     safe = jnp.maximum(fid, 0)
-    x0, y0, a0, b0, a2, b2, k0, k1, k2 = (
-        c.at[safe].get(mode="promise_in_bounds") for c in _face_coefficients(camera, scene.mesh)
-    )
-    px, py = pixel_centres(camera, x0.dtype)
-    u, v = px.reshape(-1) - x0, py.reshape(-1) - y0
-    lam1, lam2 = a2 * v - b2 * u, a0 * v - b0 * u
-    lam = [jnp.where(covered, t, 0) for t in (1 - lam1 - lam2, lam1, lam2)]
-    if camera.projection == "perspective":
-        q = [t * k for t, k in zip(lam, (k0, k1, k2))]
-        qsum = jnp.where(covered, q[0] + q[1] + q[2], 1)
-        bary = [jnp.where(covered, t / qsum, 0) for t in q]
-        depth = jnp.where(covered, 1 / qsum, jnp.inf)
-    else:
-        bary = lam
-        depth = jnp.where(covered, lam[0] * k0 + lam[1] * k1 + lam[2] * k2, jnp.inf)
+    coef = tuple(c.at[safe].get(mode="promise_in_bounds") for c in _face_coefficients(camera, scene.mesh))
+    px, py = pixel_centres(camera, coef[0].dtype)
+    bary, lam, depth = _weights(coef, px.reshape(-1), py.reshape(-1), covered, camera.projection == "perspective")
 
     def field(rows):
         return jnp.stack(rows).T.reshape(*face_id.shape, 3)
 
     return Fragments(face_id=face_id, bary=field(bary), bary_screen=field(lam), depth=depth.reshape(face_id.shape))
+
+
+def canvas_face_ids(scene: Scene, size: Int[Array, "2"], capacity: int, *, backend: str = "auto",
+                    cull_backfaces: bool = False) -> Int[Array, "N"]:
+    """`rasterize`'s face ids on a flat canvas: one program for every image size up to `capacity` pixels.
+
+    The image is `size = (width, height)` (int32, may be traced) with the camera's other
+    parameters; its static `width`, `height` are not read. **Returns:** `(capacity,)` int32,
+    pixel `(i, j)`'s face at `i * width + j`, `-1` on the background and past the image.
+    """
+    check_option("backend", backend, BACKENDS)
+    size = jnp.asarray(size, jnp.int32)
+    window = 2 if scene.mesh.faces.shape[0] * 8 > capacity else 4
+    chunk = int(min(1 << 16, 1 << (max(scene.mesh.faces.shape[0], capacity // window**2, 1024) - 1).bit_length()))
+
+    def scatter(s):
+        return _visibility(s, window, chunk, cull_backfaces, (size, capacity))
+
+    def compiled(s):
+        x, y, w = s.camera.to_pixels(s.mesh.vertices, _float_size(size, s))
+        return _compiled.canvas_face_ids(x, y, w, s.mesh.faces, s.camera.near, size, capacity=capacity,
+                                         perspective=s.camera.projection == "perspective",
+                                         cull_backfaces=cull_backfaces)
+
+    dtype = jnp.result_type(scene.mesh.vertices.dtype, scene.camera.eye.dtype)
+    if backend == "jax" or (backend == "auto" and (not _compiled.available() or dtype not in _compiled.DTYPES)):
+        if backend == "auto" and not _compiled.available():
+            _warn_missing_kernel()
+        return scatter(scene)
+    if backend == "compiled":
+        if not _compiled.available():
+            raise OptionError(_compiled.missing_message() + "; or pass backend='jax'")
+        return compiled(scene)
+    return jax.lax.platform_dependent(scene, cpu=compiled, default=scatter)
+
+
+def pixel_fragments(scene: Scene, face: Int[Array, "P"], pixel: Int[Array, "P"], size: Int[Array, "2"]):
+    """The fragments of face `face` at flat pixel `pixel` (`i * width + j`) of an image of `size`
+    `(width, height)` (may be traced): `(bary (3, P), bary_screen (3, P), depth (P,))`, as
+    `rasterize` gives them there (`face < 0`: the background, zero weights and infinite depth)."""
+    camera = scene.camera
+    size = jnp.asarray(size, jnp.int32)
+    covered = face >= 0
+    safe = jnp.maximum(face, 0)
+    coef = tuple(c.at[safe].get(mode="promise_in_bounds")
+                 for c in _face_coefficients(camera, scene.mesh, _float_size(size, scene)))
+    row, col = jnp.divmod(pixel, size[0])
+    dtype = coef[0].dtype
+    bary, lam, depth = _weights(coef, col.astype(dtype) + 0.5, row.astype(dtype) + 0.5, covered,
+                                camera.projection == "perspective")
+    return jnp.stack(bary), jnp.stack(lam), depth

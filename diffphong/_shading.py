@@ -146,15 +146,19 @@ def vertex_geometry(scene: Scene, options: RenderOptions, flip: bool = False):
 
 
 def point_geometry(
-    scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions
+    scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions, facing=None
 ) -> tuple[Float[Array, "M P"], Float[Array, "M P"]]:
-    """Phong shading's terms at `P` pixels: position and normal interpolated, the normal renormalised."""
+    """Phong shading's terms at `P` pixels: position and normal interpolated, the normal renormalised.
+
+    `facing`: `front_facing(scene)`, where the caller has it (two-sided shading reads it).
+    """
     mesh = scene.mesh
     attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T  # (6, V)
     both = interpolate_points(attr, mesh.faces, face, bary)
     position, normal = both[:3], unit(both[3:])
     if options.two_sided:
-        normal = jnp.where(front_facing(scene)[face][None], normal, -normal)
+        facing = front_facing(scene) if facing is None else facing
+        normal = jnp.where(facing[face][None], normal, -normal)
     return geometry(position, normal, view_points(scene.camera, position), scene.lights.position, options.specular)
 
 

@@ -13,6 +13,7 @@
 //   near     (...)        the camera's near distance
 // Attributes: perspective (bool), cull_backfaces (bool), threads (int32, 0 = one per core).
 // Result: face_id (..., H, W) int32, -1 on the background.
+// (`DiffphongZBufferCanvas` below: the same with the size as data and a flat canvas result.)
 
 #include <Python.h>
 
@@ -26,6 +27,7 @@
 #include <string>
 #include <system_error>
 #include <thread>
+#include <utility>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -396,9 +398,10 @@ int choose_threads(int32_t requested, int64_t height, int64_t width, int64_t fac
 template <typename T>
 ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, const T* near, int32_t* out,
                    int64_t batch, int64_t num_vertices, int64_t num_faces, int64_t height, int64_t width,
-                   bool perspective, bool cull, int32_t threads) {
+                   bool perspective, bool cull, int32_t threads, int64_t stride = -1) {
   const int nthreads = choose_threads(threads, height, width, num_faces);
   const int64_t num_pixels = height * width;
+  if (stride < 0) stride = num_pixels;
   const int64_t num_bands = (height + kBandRows - 1) / kBandRows;
   std::vector<Face<T>> tris;
   std::vector<int32_t> rows0, rows1;
@@ -422,7 +425,8 @@ ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, con
     const T* yb = y + b * num_vertices;
     const T* wb = w + b * num_vertices;
     const int32_t* fb = faces + b * num_faces * 3;
-    int32_t* ids = out + b * num_pixels;
+    int32_t* ids = out + b * stride;
+    std::fill(ids + num_pixels, ids + stride, -1);  // a canvas's pixels past the image
     std::atomic<int64_t> bad_face{-1};
     std::atomic<bool> unfilled{false};
     ffi::Error error = parallel(nthreads, [&](int t) {
@@ -541,7 +545,89 @@ ffi::Error ZBufferImpl(ffi::AnyBuffer x, ffi::AnyBuffer y, ffi::AnyBuffer w, ffi
   return ffi::Error::InvalidArgument("diffphong z-buffer: coordinates must be float32 or float64");
 }
 
+// The canvas form: the image's size comes as data, `size` (..., 2) = (width, height), and the
+// result is a flat canvas (..., N), N >= width * height: pixel (i, j) at i * width + j, -1 past
+// the image. One compiled program then serves every image size up to N pixels.
+ffi::Error ZBufferCanvasImpl(ffi::AnyBuffer x, ffi::AnyBuffer y, ffi::AnyBuffer w, ffi::Buffer<ffi::S32> faces,
+                             ffi::AnyBuffer near, ffi::Buffer<ffi::S32> size, ffi::ResultBuffer<ffi::S32> out,
+                             bool perspective, bool cull_backfaces, int32_t threads) {
+  const auto out_dims = out->dimensions();
+  const auto x_dims = x.dimensions();
+  const auto f_dims = faces.dimensions();
+  const auto s_dims = size.dimensions();
+  if (out_dims.size() < 1 || x_dims.size() != out_dims.size() || f_dims.size() != out_dims.size() + 1 ||
+      near.dimensions().size() + 1 != out_dims.size() || s_dims.size() != out_dims.size() || s_dims.back() != 2 ||
+      f_dims.back() != 3) {
+    return ffi::Error::InvalidArgument(
+        "diffphong z-buffer: expected x, y, w (..., V), faces (..., F, 3), near (...), size (..., 2), result (..., N)");
+  }
+  const size_t nb = out_dims.size() - 1;
+  const int64_t batch = product(out_dims, 0, nb), capacity = out_dims[nb];
+  for (size_t k = 0; k < nb; ++k) {
+    if (x_dims[k] != out_dims[k] || f_dims[k] != out_dims[k] || near.dimensions()[k] != out_dims[k] ||
+        s_dims[k] != out_dims[k]) {
+      return ffi::Error::InvalidArgument("diffphong z-buffer: inputs disagree on the batch axes");
+    }
+  }
+  const auto dtype = x.element_type();
+  if (y.element_type() != dtype || w.element_type() != dtype || near.element_type() != dtype ||
+      y.element_count() != x.element_count() || w.element_count() != x.element_count()) {
+    return ffi::Error::InvalidArgument("diffphong z-buffer: x, y, w and near must share one dtype and shape");
+  }
+  if (dtype != ffi::DataType::F32 && dtype != ffi::DataType::F64) {
+    return ffi::Error::InvalidArgument("diffphong z-buffer: coordinates must be float32 or float64");
+  }
+  const int64_t num_vertices = x_dims.back(), num_faces = f_dims[nb];
+  if (num_faces > std::numeric_limits<int32_t>::max()) {
+    return ffi::Error::InvalidArgument("diffphong z-buffer: too many faces for int32 ids");
+  }
+  const int32_t* sizes = size.typed_data();
+  try {
+    for (int64_t b = 0; b < batch; ++b) {
+      const int64_t width = sizes[2 * b], height = sizes[2 * b + 1];
+      if (height <= 0 || width <= 0 || height * width > capacity) {
+        return ffi::Error::InvalidArgument("diffphong z-buffer: an image of " + std::to_string(width) + " x " +
+                                           std::to_string(height) + " pixels does not fit a canvas of " +
+                                           std::to_string(capacity));
+      }
+      int32_t* ids = out->typed_data() + b * capacity;
+      const int32_t* fb = faces.typed_data() + b * num_faces * 3;
+      ffi::Error error = ffi::Error::Success();
+      if (dtype == ffi::DataType::F32) {
+        const int64_t o = b * num_vertices;
+        error = zbuffer<float>(x.typed_data<float>() + o, y.typed_data<float>() + o, w.typed_data<float>() + o, fb,
+                               near.typed_data<float>() + b, ids, 1, num_vertices, num_faces, height, width,
+                               perspective, cull_backfaces, threads, capacity);
+      } else {
+        const int64_t o = b * num_vertices;
+        error = zbuffer<double>(x.typed_data<double>() + o, y.typed_data<double>() + o, w.typed_data<double>() + o,
+                                fb, near.typed_data<double>() + b, ids, 1, num_vertices, num_faces, height, width,
+                                perspective, cull_backfaces, threads, capacity);
+      }
+      if (error.failure()) return error;
+    }
+  } catch (const std::bad_alloc&) {
+    return ffi::Error(ffi::ErrorCode::kResourceExhausted, "diffphong z-buffer: out of memory");
+  } catch (const std::exception& e) {
+    return ffi::Error::Internal(std::string("diffphong z-buffer: ") + e.what());
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffphongZBufferCanvas, ZBufferCanvasImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Attr<bool>("perspective")
+                                  .Attr<bool>("cull_backfaces")
+                                  .Attr<int32_t>("threads"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffphongZBuffer, ZBufferImpl,
                               ffi::Ffi::Bind()
@@ -563,11 +649,15 @@ static PyModuleDef zbuffer_module = {PyModuleDef_HEAD_INIT, "_zbuffer",
 PyMODINIT_FUNC PyInit__zbuffer(void) {
   PyObject* module = PyModule_Create(&zbuffer_module);
   if (module == nullptr) return nullptr;
-  PyObject* capsule = PyCapsule_New(reinterpret_cast<void*>(&DiffphongZBuffer), nullptr, nullptr);
-  if (capsule == nullptr || PyModule_AddObject(module, "zbuffer", capsule) < 0) {
-    Py_XDECREF(capsule);
-    Py_DECREF(module);
-    return nullptr;
+  const std::pair<const char*, void*> handlers[] = {{"zbuffer", reinterpret_cast<void*>(&DiffphongZBuffer)},
+                                                    {"zbuffer_canvas", reinterpret_cast<void*>(&DiffphongZBufferCanvas)}};
+  for (const auto& [name, handler] : handlers) {
+    PyObject* capsule = PyCapsule_New(handler, nullptr, nullptr);
+    if (capsule == nullptr || PyModule_AddObject(module, name, capsule) < 0) {
+      Py_XDECREF(capsule);
+      Py_DECREF(module);
+      return nullptr;
+    }
   }
   return module;
 }

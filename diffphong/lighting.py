@@ -9,6 +9,8 @@ has one definition in the project.
   gathers; `front_facing` which faces face the camera.
 - `light_sum`, `diffuse_sum`, `specular_sum`, `specular_sum_and_derivative`, `combine`: the
   terms combined with the light intensities and the material; `radiance` the whole model; `safe_pow`.
+- `canvas_face_ids`, `pixel_fragments`: visibility and fragments for an image size given as data
+  (a flat canvas), so that one compiled program serves a class of image sizes.
 """
 
 from ._lighting import (
@@ -21,6 +23,7 @@ from ._lighting import (
     specular_sum as specular_sum,
     specular_sum_and_derivative as specular_sum_and_derivative,
 )
+from ._raster import canvas_face_ids as canvas_face_ids, pixel_fragments as pixel_fragments
 from ._shading import (
     face_geometry as face_geometry,
     front_facing as front_facing,
