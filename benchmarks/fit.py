@@ -334,6 +334,7 @@ def per_iteration(level: Level, p: Problem, rows: list[dict]) -> None:
     import diffphong as dp
     from fitting._model import get_model, predict
     from fitting._problem import build_problem
+    from fitting._tiles import tile_rows
 
     mat = material(TRUTH["gray"])
     fragments = dp.rasterize(p.scene)
@@ -347,8 +348,10 @@ def per_iteration(level: Level, p: Problem, rows: list[dict]) -> None:
     t = measure(lambda: fn(theta, problem.terms).block_until_ready(), level.repeats, level.budget_s)
     rows.append(p.row(bench="eval", method="predict", fit_rows=problem.rows, **t))
     j = problem.terms.base.shape[0]
+    # An lm step reads the tiles that hold rows (fitting._tiles), not the whole class's buffer.
+    worked = int(problem.terms.tiles) * tile_rows(problem.rows) if problem.terms.tiles is not None else problem.rows
     rows.append(p.row(bench="bytes", method="shade", bytes=p.size**2 * (4 + 24 + 24)))
-    rows.append(p.row(bench="bytes", method="lm-iteration", bytes=problem.rows * (3 + 3 + 3 * j + j + 3 + 3) * 8))
+    rows.append(p.row(bench="bytes", method="lm-iteration", bytes=worked * (3 + 3 + 3 * j + j + 3 + 3) * 8))
 
 
 def bandwidth(level: Level, rows: list[dict]) -> None:

@@ -13,7 +13,8 @@
   a new, equal scene object each call (nothing reused); two rounds of the default's calls (back
   to back, as a study's loop calls it) alternate with two of scipy's solves.
 - **Iteration**: one step of the default solver (`fitting._closed_form.ClosedFormLM.step`,
-  jitted alone) against one evaluation of the model image (`fitting._model.predict`).
+  jitted alone) against one evaluation of the model image over the same rows
+  (`fitting._closed_form.model_image_of`).
 - **fit_many**: fits per second of `fitting.fit_many(...)` with `batch="serial"` (the default),
   `batch="threads"` and `batch="vmap"` against as many `fit` calls one after another
   (`benchmarks.fit_many_throughput`); the goal's verdict reads the faster mode.
@@ -108,10 +109,10 @@ def iteration(repeats: int) -> dict:
 
     import diffphong as dp
 
-    from fitting._closed_form import ClosedFormLM, normal_in_y
-    from fitting._model import from_physical, get_model, predict
+    from fitting._closed_form import ClosedFormLM, model_image_of, normal_in_y
+    from fitting._model import from_physical, get_model
     from fitting._problem import build_problem
-    from fitting._terms import log_base
+    from fitting._tiles import tile_rows
 
     from .fit import Problem
 
@@ -123,13 +124,14 @@ def iteration(repeats: int) -> dict:
     y = from_physical(model, theta)
     # As the fit's solve passes them: no weights for a problem whose counted values all have weight 1.
     sqrt_w = None if problem.unit_weight else jnp.sqrt(problem.weight)
-    args = (problem.terms, log_base(problem.terms), problem.target, sqrt_w, jnp.asarray(0.01))
+    args = (problem.terms, problem.target, sqrt_w, jnp.asarray(0.01))
     solver = ClosedFormLM(rtol=1e-10, atol=1e-14, normal=normal_in_y(model))
     state = solver.init(None, y, args, {}, None, None, frozenset())
     # Both compiled as the fit compiles its programs (diffphong.jit: diffphong's XLA options).
     step = dp.jit(lambda y, state, args: solver.step(None, y, args, {}, state, frozenset())[:2])
     state = jax.block_until_ready(step(y, state, args)[1])  # past the first (zero) step
-    image = dp.jit(lambda terms, theta: predict(model, terms, theta))
+    # The model image over the same rows as the step's pass: the tiles of the problem's class that hold rows.
+    image = dp.jit(lambda terms, theta: model_image_of(model, terms, theta))
     calls = {"step": lambda: step(y, state, args), "image": lambda: image(problem.terms, theta)}
     times: dict = {name: [] for name in calls}
     for call in calls.values():
@@ -139,7 +141,8 @@ def iteration(repeats: int) -> dict:
             t = time.perf_counter()
             jax.block_until_ready(call())
             times[name].append(time.perf_counter() - t)
-    return dict(step=statistics.median(times["step"]), image=statistics.median(times["image"]), rows=problem.terms.rows)
+    rows = int(problem.terms.tiles) * tile_rows(problem.terms.rows)
+    return dict(step=statistics.median(times["step"]), image=statistics.median(times["image"]), rows=rows)
 
 
 def memory() -> dict:

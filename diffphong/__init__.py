@@ -52,8 +52,10 @@ from ._shading import (
 
 from . import lighting as lighting
 from ._budget import (
+    DEFAULT_BUDGET as DEFAULT_PROGRAM_BUDGET,
     bounded as bounded,
     bounded_programs as bounded_programs,
+    compile_wall_seconds as compile_wall_seconds,
     live_programs as live_programs,
     on_release as on_release,
     program_budget as program_budget,

@@ -10,22 +10,32 @@ with more than the budget created since the last release, JAX's caches (`jax.cle
 and the project's are released together. Repeated calls of known shapes compile nothing, so they
 never move the count: the warm path stays warm.
 
-The default, 128, keeps the released set at 128 x 107-146 = 14-19k mappings, under a third of
-65,530 with room for the programs of the call in progress (4-5 for a one-model fit, a few dozen
-for an auto ladder) and the libraries' own (~500); their code costs ~6 MB of memory each, so
-~0.8 GB at most. The budget must be larger than one call's programs, else every call releases
-what it compiled and the next call of the same shape compiles again.
+The default, 256, keeps the released set at 256 x 85-146 = 22-37k mappings (85 a program measured
+over a soak of varied fits, `python -m benchmarks soak`; 146 for the largest of the fitter's
+programs), under 60% of 65,530 with room for the programs of the call in progress (4-5 for a
+one-model fit, a few dozen for an auto ladder) and the libraries' own (~500); their code and
+buffers cost ~6 MB of memory each, so ~1.5 GB at most. Since a fit's programs are compiled per
+size class (`fitting._tiles`), a study's working set is bounded by its options, not its image
+sizes: the soak's (2 meshes, 1-2 lights, 2 shadings, 2 specular forms, 4 models, 2 solvers, images
+to 256²) holds ~270 programs. The budget must be larger than one call's programs, else every call
+releases what it compiled and the next call of the same shape compiles again; a study whose
+working set passes it compiles again what it released (raise it with `set_program_budget`).
 """
 
+import collections
 import contextlib
 import functools
 import threading
+import time
 
 import jax
 
-DEFAULT_BUDGET = 128
+DEFAULT_BUDGET = 256
 _WAIT_SECONDS = 10.0
 _COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"  # one per executable made, cache hits too
+# Tracing, lowering and XLA's compile: the phases of making a program, whose wall time a call reports.
+_PHASES = (_COMPILE_EVENT, "/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration")
+_INTERVALS: collections.deque = collections.deque(maxlen=1 << 16)  # (start, end) of each phase, perf_counter seconds
 
 _state = dict(budget=DEFAULT_BUDGET, created=0, listening=False, in_flight=0, pending=False)
 _lock = threading.Condition()
@@ -34,7 +44,7 @@ _RELEASERS: list = []  # the project's caches of programs, each a function that 
 
 
 def set_program_budget(n: int) -> None:
-    """Keep at most about `n` compiled programs alive in this process (default 128).
+    """Keep at most about `n` compiled programs alive in this process (default 256).
 
     When a call of `render`, `fitting.fit` or one fit of `fitting.fit_many` starts or ends with
     more than `n` executables created since the last release, every cached program is released
@@ -55,7 +65,7 @@ def set_program_budget(n: int) -> None:
 
 
 def program_budget() -> int:
-    """The budget `set_program_budget` set (default 128)."""
+    """The budget `set_program_budget` set (default 256)."""
     return _state["budget"]
 
 
@@ -93,6 +103,26 @@ def _release() -> None:
 def _count(event: str, duration: float, **kwargs) -> None:
     if event == _COMPILE_EVENT:
         _state["created"] += 1  # under the GIL; an off-by-one race costs nothing here
+    if event in _PHASES:
+        now = time.perf_counter()
+        _INTERVALS.append((now - duration, now))
+
+
+def compile_wall_seconds(since: float, until: float) -> float:
+    """The wall time within `[since, until]` (`time.perf_counter()` seconds) during which JAX was
+    tracing, lowering or compiling a program in any thread (overlapping phases counted once).
+
+    JAX reports each phase's duration as it ends (`jax.monitoring`); phases nest (a program
+    traced inside another's trace) and overlap (a compile in another thread), so the union of
+    their intervals is taken. Counted once a diffphong call or `set_program_budget` has run.
+    """
+    spans = sorted((max(a, since), min(b, until)) for a, b in list(_INTERVALS) if b > since and a < until)
+    total, end = 0.0, since
+    for a, b in spans:
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
 
 
 def _listen() -> None:

@@ -55,8 +55,11 @@ _budget.on_release(lambda: _LOADED.clear())
 # XLA's CPU fusion emitters (jaxlib 0.10's default) compile the fitter's programs 1.3-1.7x slower
 # than its older loop emitters, and run them no faster: from as fast to 1.3x slower in our runs
 # (`python -m benchmarks.compiler_options`; docs/fit-goals.md has one). So diffphong's fitting
-# programs are compiled with the loop emitters; see `compiler_options`.
-CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+# programs are compiled with the loop emitters; see `compiler_options`. And in one piece: XLA splits
+# a module's code into parts it generates in parallel, each of which takes memory mappings of its
+# own: a fit's programs held 154 mappings each split (the default), 85 in one piece, compiled as
+# fast on 2 cores (`diffphong._budget`: the mappings are what bound a long process).
+CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_parallel_codegen_split_count": 1}
 
 
 def program_dir() -> pathlib.Path | None:
@@ -220,12 +223,13 @@ def _export(fun, in_tree, leaves):
     # diffphong's own FFI kernel (the z-buffer) may be in a program: JAX exports only the custom
     # calls it vouches for, so this one is allowed by name, and registered before a later
     # process runs the program (`_uses_zbuffer`).
-    checks = [jax.export.DisabledSafetyCheck.custom_call(_compiled.TARGET)]
+    checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in (_compiled.TARGET, _compiled.CANVAS_TARGET)]
     return jax.export.export(jax.jit(flat), disabled_checks=checks)(*avals), out_tree[0]
 
 
 def _uses_zbuffer(exp) -> bool:
-    return _compiled.TARGET in exp.mlir_module()
+    module = exp.mlir_module()
+    return _compiled.TARGET in module or _compiled.CANVAS_TARGET in module
 
 
 class _NotData(Exception):

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 import jax
 import numpy as np
 
-from diffphong import compiler_options, on_release
+from diffphong import DEFAULT_PROGRAM_BUDGET, compiler_options, on_release
 
 _STATE: contextvars.ContextVar = contextvars.ContextVar("fitting_batch", default=None)
 MODES = ("serial", "vmap", "map")
@@ -113,7 +113,7 @@ def batched(name: str, static, fun, args: tuple):
 
 
 _PROGRAMS: dict = {}  # the batched programs, the oldest dropped past _PROGRAMS_MAX
-_PROGRAMS_MAX = 32
+_PROGRAMS_MAX = DEFAULT_PROGRAM_BUDGET  # as `fitting._fit._COMPILED`: the program budget bounds them first
 on_release(lambda: _PROGRAMS.clear())  # with JAX's caches, when the program budget is passed
 
 

@@ -26,13 +26,14 @@ from diffphong.lighting import light_sum
 from ._bounds import settled_at_bounds
 from ._linear import assemble, products, spd_solve
 from ._model import Model, softplus, softplus_inverse
-from ._terms import LogBase, Terms
+from ._terms import LogBase, Terms, log_base
 
 
 def model_image_parts(model: Model, terms: Terms, logb: LogBase, theta):
     """`(c, power, spec, image)` at physical `theta`: the per-channel coefficients `(3, 3)` (rows
     ra, rd, rs), `B^h` `(J, P)` (None without h), `S(h)` and the model image `(3, P)` (`S` zeros
-    without h). The exponentials of one pass over the pixels, without the Jacobian's products."""
+    without h). The exponentials of one pass over the pixels, without the Jacobian's products.
+    Untiled: `model_image_of` is the pass over a problem's rows."""
     c = model.coefficients(theta[: model.num_linear])
     if model.has_h:
         power = logb.power(theta[-1])
@@ -43,30 +44,54 @@ def model_image_parts(model: Model, terms: Terms, logb: LogBase, theta):
     return c, power, spec, image
 
 
-def evaluate(model: Model, terms: Terms, logb: LogBase, target, sqrt_w, theta, robust: Callable | None = None):
-    """The residual and its normal equations at physical parameters `theta`, in one pass.
+def model_image_of(model: Model, terms: Terms, theta):
+    """The model image `(3, P)` at physical `theta`, over the tiles of `terms` that hold rows."""
 
-    **Arguments:** `target`, `sqrt_w`: `(P, 3)`; `sqrt_w=None`: every row counts with weight 1
-    or is zero padding (terms and target zero: a zero residual), so no weight is applied;
-    `robust`: an element-wise map of the weighted residuals (the robust loss, `None` for least squares).
+    def one(t):
+        return (model_image_parts(model, t, log_base(t), theta)[3],), (), ()
 
-    **Returns:** `(r, gram, grad, image, spec)`: the (robust) weighted residuals `(3, P)`
-    (channels first), `J^T J` `(k, k)` and `J^T r` `(k,)` with `J = dr/dtheta`, the model
-    image `(3, P)` and `S(h)` `(3, P)` (zeros without h).
+    return terms.untile(terms.over_rows(one)[0][0])
+
+
+def evaluate(model: Model, terms: Terms, target, sqrt_w, theta, robust: Callable | None = None, *,
+             image: bool = True):
+    """The residual and its normal equations at physical parameters `theta`, in one pass (tile by
+    tile over the rows that hold data, where `terms` are tiled: `Terms.over_rows`).
+
+    **Arguments:** `target`, `sqrt_w`: `(P, 3)`; `sqrt_w=None`: every
+    row counts with weight 1 or is zero padding (terms and target zero: a zero residual), so no
+    weight is applied; `robust`: an element-wise map of the weighted residuals (the robust loss,
+    `None` for least squares); `image`: whether to return the model image.
+
+    **Returns:** `(r, gram, grad, image, peak)`: the (robust) weighted residuals `(3, P)`
+    (channels first; tile-major where `terms` are tiled: `Terms.untile` makes them `(3, P)`),
+    `J^T J` `(k, k)` and `J^T r` `(k,)` with `J = dr/dtheta`, the model
+    image `(3, P)` (`None` without `image`) and the largest `S(h)` of a counted value (0 without h).
     """
-    c, power, spec, image = model_image_parts(model, terms, logb, theta)
-    if model.has_h:
-        kinds = [terms.ambient, terms.diffuse, spec, light_sum(terms.coef, power * logb.log) * c[2][:, None]]
-    else:
-        kinds = [terms.ambient, terms.diffuse]
-    w = None if sqrt_w is None else sqrt_w.T
-    r = image - target.T if w is None else w * (image - target.T)
-    if robust is not None:
-        r, slope = jax.jvp(robust, (r,), (jnp.ones_like(r),))  # element-wise: the diagonal of its derivative
-        w = slope if w is None else w * slope
-    cols = kinds if w is None else [x * w for x in kinds]  # the Jacobian's per-channel columns
-    gram, grad = assemble(model, *products(cols, r))
-    return r, gram, grad, image, spec
+
+    def one(t, target, sqrt_w):
+        c, power, spec, img = model_image_parts(model, t, log_base(t), theta)
+        if model.has_h:
+            kinds = [t.ambient, t.diffuse, spec, light_sum(t.coef, power * t.log) * c[2][:, None]]
+        else:
+            kinds = [t.ambient, t.diffuse]
+        w = None if sqrt_w is None else sqrt_w.T
+        r = img - target.T if w is None else w * (img - target.T)
+        # Padding rows have zero terms, so S there is 0 <= every counted S.
+        peak = jnp.max(spec if w is None else jnp.where(w > 0, spec, 0))
+        if robust is not None:
+            r, slope = jax.jvp(robust, (r,), (jnp.ones_like(r),))  # element-wise: the diagonal of its derivative
+            w = slope if w is None else w * slope
+        cols = kinds if w is None else [x * w for x in kinds]  # the Jacobian's per-channel columns
+        if terms.tiles is not None:
+            # Materialised once for the tile's products and its write into the residual buffer
+            # (else XLA computes it again inside the write's fusion: ~1.3x the pass here).
+            r = jax.lax.optimization_barrier(r)
+        return (r, img) if image else (r,), products(cols, r), (peak,)
+
+    rows, sums, (peak,) = terms.over_rows(one, target, sqrt_w)
+    gram, grad = assemble(model, *sums)
+    return rows[0], gram, grad, terms.untile(rows[1]) if image else None, peak
 
 
 class _State(eqx.Module):
@@ -207,20 +232,18 @@ def _loss(r) -> jax.Array:
 def normal_in_y(model: Model, robust: Callable | None = None):
     """`normal(y, args)` for `ClosedFormLM` in the softplus coordinates of `fitting._model`.
 
-    `args = (terms, logb, target, sqrt_w, scale)` (`sqrt_w=None`: unit weights, as `evaluate`);
+    `args = (terms, target, sqrt_w, scale)` (`sqrt_w=None`: unit weights, as `evaluate`);
     `robust(r, scale)` maps the weighted residuals element-wise (`None`: least squares). Its
     `aux` is `(J^T J, J^T r, peak S)` in the physical parameters (what the fit reports; the
     solver's own are in `y`), with the largest `S(h)` of a counted value (0 without h).
     """
 
     def normal(y, args):
-        terms, logb, target, sqrt_w, scale = args
+        terms, target, sqrt_w, scale = args
         theta = softplus(y)
         theta = theta.at[-1].add(1.0) if model.has_h else theta
         rho = None if robust is None else (lambda r: robust(r, scale))
-        r, gram, grad, _, spec = evaluate(model, terms, logb, target, sqrt_w, theta, rho)
-        # Padding rows have zero terms, so S there is 0 <= every counted S.
-        peak = jnp.max(spec if sqrt_w is None else jnp.where(sqrt_w.T > 0, spec, 0))
+        r, gram, grad, _, peak = evaluate(model, terms, target, sqrt_w, theta, rho, image=False)
         slope = jax.nn.sigmoid(y)  # d theta / d y
         return r, gram * jnp.outer(slope, slope), grad * slope, (gram, grad, peak)
 

@@ -177,7 +177,6 @@ def _solve(terms, target, weight, theta0, consts, *, cfg: _Config) -> Solved:
 
     bound_tol = _bound_tol(target.dtype)
     spec_idx = tuple(i for i, name in enumerate(model.names) if name.startswith("rs"))
-    logb = log_base(terms)
     if cfg.solver == "lm":
         # LM on the normal equations in closed form, one pass over the pixels a step.
         robust = None if cfg.loss == "l2" else (lambda r, s: _robust(r, cfg.loss, s))
@@ -194,7 +193,7 @@ def _solve(terms, target, weight, theta0, consts, *, cfg: _Config) -> Solved:
     if varpro and not model.has_h:
         y, result, steps = y0, optx.RESULTS.successful, jnp.asarray(0)
     else:
-        args = (terms, logb, target, None if cfg.unit_weight else sqrt_w, scale)
+        args = (terms, target, None if cfg.unit_weight else sqrt_w, scale)
         sol = optx.least_squares(lambda y, _: residual(y, None), solver, y0, args, options=options,
                                  max_steps=cfg.max_steps, throw=False)
         y, result, steps = sol.value, sol.result, sol.stats["num_steps"]
@@ -203,7 +202,7 @@ def _solve(terms, target, weight, theta0, consts, *, cfg: _Config) -> Solved:
             normal = (sol.state.aux, sol.state.residual)
 
     theta = theta_of(y)
-    return _answer(model, cfg, terms, logb, target, weight, scale, theta, _result_code(result), jnp.asarray(steps),
+    return _answer(model, cfg, terms, target, weight, scale, theta, _result_code(result), jnp.asarray(steps),
                    normal)
 
 
@@ -226,12 +225,19 @@ def _residual_of(model: Model, cfg: _Config, terms, target, weight, scale):
 
 
 def _loss_of(model: Model, cfg: _Config, terms, target, weight, scale):
-    """`theta -> 0.5 sum rho(r)` of the weighted residuals (`_residual_of`)."""
-    residual = _residual_of(model, cfg, terms, target, weight, scale)
-    return lambda theta: 0.5 * jnp.sum(residual(theta) ** 2)
+    """`theta -> 0.5 sum rho(r)` of the weighted residuals (`_residual_of`'s), over the tiles that hold rows."""
+
+    def loss(theta):
+        def one(t, target, weight):
+            r = _robust(jnp.sqrt(weight) * (predict(model, t, theta) - target), cfg.loss, scale)
+            return (), (0.5 * jnp.sum(r * r),), ()
+
+        return terms.over_rows(one, target, weight)[1][0]
+
+    return loss
 
 
-def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, theta, result, steps,
+def _answer(model: Model, cfg: _Config, terms, target, weight, scale, theta, result, steps,
             normal=None) -> Solved:
     """The `Solved` at `theta`: everything the diagnostics read, from one closed-form pass there.
 
@@ -239,15 +245,16 @@ def _answer(model: Model, cfg: _Config, terms, logb, target, weight, scale, thet
     the solve has them (its last accepted pass, `normal_in_y`): then no pass is made with unit
     weights (the image is `r + target`), and one for the image alone otherwise.
     """
-    from ._closed_form import evaluate, model_image_parts
+    from ._closed_form import evaluate, model_image_of
 
     counted = weight.T > 0  # terms are channels-first, (3, P)
     if normal is None:
-        r, jtj, grad, image, spec = evaluate(model, terms, logb, target, jnp.sqrt(weight), theta)
-        spec_peak = jnp.max(jnp.where(counted, spec, 0))
+        r, jtj, grad, image, spec_peak = evaluate(model, terms, target, jnp.sqrt(weight), theta)
+        r = terms.untile(r)
     else:
         (jtj, grad, spec_peak), r = normal
-        image = r + target.T if cfg.unit_weight else model_image_parts(model, terms, logb, theta)[3]
+        r = terms.untile(r)
+        image = r + target.T if cfg.unit_weight else model_image_of(model, terms, theta)
     loss = 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
     if model.has_h:
         peak = spec_peak / jnp.maximum(jnp.max(jnp.where(counted, terms.diffuse, 0)), 1e-300)
@@ -302,10 +309,10 @@ def _finished(terms, target, weight, consts, theta, result, steps, *, cfg: _Conf
     robust = None if cfg.loss == "l2" else (lambda r: _robust(r, cfg.loss, scale))
 
     def polish(th):
-        return _polish(th, model, lambda t: evaluate(model, terms, logb, target, jnp.sqrt(weight), t, robust)[1:3], loss_of)
+        return _polish(th, model, lambda t: evaluate(model, terms, target, jnp.sqrt(weight), t, robust)[1:3], loss_of)
 
     theta = jax.lax.cond(jnp.any(_held(theta, model)), polish, lambda th: th, theta)
-    return _answer(model, cfg, terms, logb, target, weight, scale, theta, result, steps)
+    return _answer(model, cfg, terms, target, weight, scale, theta, result, steps)
 
 
 def _lm_verbose(model: Model):
@@ -405,22 +412,25 @@ def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol, profile=None
     n = model.num_linear
     xs, _ = candidates
     near_zero, near_one = _near_bound(theta, model, bound_tol)
-    best, best_loss = theta, loss_of(theta)
     options = [(jnp.concatenate([xs[0], theta[n:]]), near_zero)]
     if model.has_h:
         one = jnp.ones((1,), theta.dtype)
         options.append((jnp.concatenate([xs[1], one]), near_one))
     if profile is not None:
         options.append((jnp.concatenate([profile[0], profile[1][None]]), near_one))
-    for cand, eligible in options:
-        cand_loss = loss_of(cand)
+    # Every loss in one pass over the pixels (vmapped: one loop in the program, not one per candidate).
+    losses = jax.vmap(loss_of)(jnp.stack([theta] + [cand for cand, _ in options]))
+    best, best_loss = theta, losses[0]
+    for (cand, eligible), cand_loss in zip(options, losses[1:]):
         take = eligible & jnp.all(jnp.isfinite(cand)) & (cand_loss < best_loss)
         best, best_loss = jnp.where(take, cand, best), jnp.where(take, cand_loss, best_loss)
     return best
 
 
-# A compiled solve holds its executable (a few MB): a long session of varied fits must not keep them all.
-_COMPILED = _LRU(32)
+# A compiled solve holds its executable (a few MB). The program budget (`diffphong.set_program_budget`)
+# bounds what a long session keeps; this bound only backs it up, and is as large: a smaller one evicts
+# solves of a study's working set, which then compile again (each counted against the budget).
+_COMPILED = _LRU(dp.DEFAULT_PROGRAM_BUDGET)
 dp.on_release(lambda: _COMPILED.clear())  # with JAX's caches, when the program budget is passed
 
 
@@ -619,7 +629,8 @@ def fit(
         result = fit_problem(problem, model, setup_seconds=time.perf_counter() - t0,
                              labels=dict(shading=shading, specular=specular, interpolation=interpolation,
                                          two_sided=two_sided), **fit_options)
-    return replace(result, wall_seconds=time.perf_counter() - entry)
+    end = time.perf_counter()
+    return replace(result, wall_seconds=end - entry, compile_wall_seconds=dp.compile_wall_seconds(entry, end))
 
 
 _NO_OPTIONS = dp.RenderOptions()  # `options=None`: the defaults

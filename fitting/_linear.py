@@ -101,13 +101,19 @@ def _columns(model: Model, terms: Terms, h, logb: LogBase | None = None) -> jax.
 def normal_equations(model: Model, terms: Terms, target, weight, h, logb: LogBase | None = None):
     """`(G, g, c)`: `G = A^T W A` `(n, n)`, `g = A^T W b` `(n,)`, `c = b^T W b`; `target`, `weight` `(P, 3)`.
 
-    One variadic pass over the pixels (`products`), 2.6x faster here than the einsums.
-    `logb` (`log_base(terms)`): given where one problem is solved at many h.
+    One variadic pass over the pixels (`products`), 2.6x faster here than the einsums (tile by
+    tile where `terms` are tiled: `Terms.over_rows`). `logb` (`log_base(terms)`, or `None`): given
+    where one problem is solved at many h, the powers are taken from the terms' logarithm.
     """
-    sqrt_w = jnp.sqrt(weight).T
-    cols = _columns(model, terms, h, logb)[: 3 if model.has_h else 2]
-    gram, rhs = assemble(model, *products([c * sqrt_w for c in cols], sqrt_w * target.T))
-    return gram, rhs, jnp.sum(weight * target * target)
+
+    def one(t, target, weight):
+        sqrt_w = jnp.sqrt(weight).T
+        cols = _columns(model, t, h, None if logb is None else log_base(t))[: 3 if model.has_h else 2]
+        return (), (*products([c * sqrt_w for c in cols], sqrt_w * target.T), jnp.sum(weight * target * target)), ()
+
+    _, (gram_c, rhs_c, const), _ = terms.over_rows(one, target, weight)
+    gram, rhs = assemble(model, gram_c, rhs_c)
+    return gram, rhs, const
 
 
 def _subsets(n: int) -> np.ndarray:
@@ -290,7 +296,7 @@ BRIGHT = 0.95  # a specular base at least this: a highlight row, which the start
 def start_sample(bright: np.ndarray, weight: np.ndarray, rows: int = GRID_ROWS):
     """The rows the start grid scores, for problems of more than `2 rows` rows (host arrays).
 
-    Every k-th row (about `rows` of them) and at most `rows / 4` highlight rows (`bright`
+    `rows` rows evenly spaced and at most `rows / 4` highlight rows (`bright`
     `(P,)`: specular base >= `BRIGHT`, which decide h) that count (`weight` `(P, 3)`), evenly
     spaced among them. The start
     only has to land in the optimum's basin; the solve then uses every pixel.
@@ -300,7 +306,7 @@ def start_sample(bright: np.ndarray, weight: np.ndarray, rows: int = GRID_ROWS):
     p = bright.shape[0]
     if p <= 2 * rows:
         return None
-    strided = np.arange(0, p, p // rows)
+    strided = (np.arange(rows, dtype=np.int64) * p // rows).astype(np.int32)  # exactly `rows`: one program for all sizes
     extra = rows // 4
     highlight = np.flatnonzero(bright)
     counts = np.take(weight, highlight, axis=0) > 0
@@ -355,7 +361,7 @@ def grid_start(model: Model, terms: Terms, target, weight, grid: np.ndarray, row
     def round_(_, carry):
         h, delta, x_best, h_best, rss_best = carry
         centre = jnp.clip(h, hs[0] * jnp.exp(delta), hs[-1] * jnp.exp(-delta))
-        points = centre * jnp.exp(offsets * delta)
+        points = jnp.clip(centre * jnp.exp(offsets * delta), hs[0], hs[-1])  # the ends' products round either way
         x, r = scores(points)
         i = jnp.argmin(r)
         better = r[i] < rss_best

@@ -13,11 +13,13 @@ import numpy as np
 import diffphong as dp
 from diffphong import exported
 from diffphong import jit
+from diffphong.lighting import canvas_face_ids, pixel_fragments
 
 from ._batch import recorded, shared
 from ._encoding import FLOAT64, Encoding, of_array, of_file
 from ._linear import BRIGHT, start_sample
-from ._terms import Terms, select_rows, shading_terms
+from ._terms import Terms, pixel_terms, scene_geometry, select_rows
+from ._tiles import over_tiles, row_class, rows_slice, tile_rows, tiles_for, untile
 
 
 class FitError(dp.DiffPhongError):
@@ -213,14 +215,6 @@ def _per_view(value, n: int, name: str, shapes) -> tuple[list, list]:
     return out, labels
 
 
-def _bucket(n: int) -> int:
-    """Round a row count up to 1 of 8 sizes per octave, so that fits of similar size share a compilation."""
-    if n <= 64:
-        return 64
-    step = 1 << max((n - 1).bit_length() - 3, 0)
-    return -(-n // step) * step
-
-
 class _LRU(OrderedDict):
     """A dict that keeps only its `maxsize` most recently used entries; safe to share between
     threads (`fit_many(batch="threads")`): read entries with `lookup`."""
@@ -257,7 +251,7 @@ class _LRU(OrderedDict):
 # object renders the same fragments; entries are matched by identity and keep their scene alive,
 # hence the small bound, in entries and in bytes.
 _REUSE_BYTES = 16 << 20  # a 512² fit's; larger ones are not kept
-_RASTERIZED = _LRU(4)  # id(scene) -> (scene, (fragments, covered))
+_RASTERIZED = _LRU(4)  # id(scene) -> (scene, Raster)
 _TERMS: dict = {}  # "last" -> (scenes, static, local, view_of, terms)
 
 
@@ -265,31 +259,72 @@ def _nbytes(tree) -> int:
     return sum(getattr(x, "nbytes", 0) for x in jax.tree.leaves(tree))
 
 
-def _rasterized(scene):
-    """`_rasterize(scene)` (a stored program), or what it gave this scene object before."""
+def canonical(scene: dp.Scene) -> dp.Scene:
+    """The scene with its camera's (static) image size set to 1 x 1: the fit's programs take the
+    size as data (`Raster.size`), so that scenes of every image size share their programs."""
+    c = scene.camera
+    camera = dp.Camera(c.eye, c.target, c.up, c.fov_y, 1, 1, c.projection, c.ortho_height, c.near)
+    return dp.Scene(scene.mesh, camera, scene.lights, scene.ambient)
+
+
+@dataclass(frozen=True)
+class Raster:
+    """A view's rasterization for a fit: its face ids on the host (`(H, W)`, -1 on the background),
+    its depth on the device (a flat canvas, `_rasterize`), the canonical scene and the size."""
+
+    face_id: np.ndarray
+    depth: jax.Array
+    scene: dp.Scene  # `canonical`
+    size: np.ndarray  # (2,) int32: (width, height)
+
+    @property
+    def covered(self) -> np.ndarray:
+        return self.face_id >= 0
+
+    def depth_image(self) -> np.ndarray:
+        """The depth `(H, W)` (`inf` on the background)."""
+        h, w = self.face_id.shape
+        return np.asarray(self.depth)[: h * w].reshape(h, w)
+
+
+def _rasterized(scene) -> Raster:
+    """`_rasterize` of the scene (a stored program of its size class), or what it gave this scene object before."""
     hit = _RASTERIZED.lookup(id(scene))
     if hit is not None and hit[0] is scene:
         return hit[1]
-    out = exported("rasterize", _rasterize, (scene,))(scene)
+    h, w = scene.camera.shape
+    capacity = row_class(h * w)  # the canvas: the same classes as the rows (`fitting._tiles`)
+    size = np.asarray([w, h], np.int32)
+    args = (canonical(scene), size, np.int32(tiles_for(h * w, capacity)))
+    face_id, depth = exported("rasterize", partial(_rasterize, capacity=capacity), args, static=capacity)(*args)
+    out = Raster(np.asarray(face_id)[: h * w].reshape(h, w), depth, args[0], size)
     if _nbytes(out) <= _REUSE_BYTES:
         _RASTERIZED[id(scene)] = (scene, out)
     return out
 
 
-def _terms_reused(fragments, scenes, local, view_of, options, dtype) -> tuple:
-    """`_terms_at` (a stored program): the terms and highlight rows, or what the last call gave
-    for the same scene objects, options and row layout (the same counted pixels)."""
+def _terms_reused(rasters, local, view_of, tiles: int, options, dtype) -> tuple:
+    """`_terms_at` (a stored program): the terms (tiled: `tiles` of their class's tiles hold rows)
+    and highlight rows, or what the last call gave for the same rasterizations, options and row
+    layout (the same counted pixels)."""
     static = (options, str(dtype))
     hit = _TERMS.get("last")
-    if (hit is not None and len(hit[0]) == len(scenes) and all(a is b for a, b in zip(hit[0], scenes))
+    if (hit is not None and len(hit[0]) == len(rasters) and all(a is b for a, b in zip(hit[0], rasters))
             and hit[1] == static and np.array_equal(hit[2], local) and np.array_equal(hit[3], view_of)):
         return hit[4]
-    args = (tuple(fragments), tuple(scenes), local, view_of)
+    count = np.int32(tiles)
+    face = np.empty_like(local)
+    for v, r in enumerate(rasters):  # each row's face, gathered here from the host's face ids
+        mine = view_of == v
+        face[mine] = r.face_id.reshape(-1)[local[mine]]
+    face[view_of < 0] = rasters[0].face_id.reshape(-1)[local[0]]
+    args = (tuple(r.scene for r in rasters), np.stack([r.size for r in rasters]), face, local, view_of, count)
     terms_at = partial(_terms_at, options=options, dtype=jnp.dtype(dtype))
-    out = exported("terms", terms_at, args, static=static)(*args)
+    terms, bright = exported("terms", terms_at, args, static=static)(*args)
+    out = Terms(terms.ambient, terms.diffuse, terms.coef, terms.base, terms.log, jax.device_put(count)), bright
     _TERMS.pop("last", None)
     if _nbytes(out) <= _REUSE_BYTES:
-        _TERMS["last"] = (tuple(scenes), static, local, view_of, out)
+        _TERMS["last"] = (tuple(rasters), static, local, view_of, out)
     return out
 
 
@@ -340,12 +375,12 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     wts, weight_names = _per_view(weights, len(targets), "weights", shapes)
     dtype = jnp.result_type(*(s.mesh.vertices.dtype for s in scenes), *(s.camera.eye.dtype for s in scenes))
     options = dp.RenderOptions(shading, specular, interpolation, two_sided)
-    views, fragments, simple = [], [], True  # simple: every value of every counted pixel counts, with weight 1
+    views, rasters, simple = [], [], True  # simple: every value of every counted pixel counts, with weight 1
     for name, (img, sat, encoding), scene, m, w, by in zip(names, loaded, scenes, masks, wts,
                                                           zip(mask_names, weight_names)):
         # `shared`: once per scene object for all the fits of a batched fit_many (fitting._batch).
-        frags, covered = shared(("rasterize", id(scene)), lambda: _rasterized(scene))
-        covered = np.asarray(covered)
+        raster = shared(("rasterize", id(scene)), lambda: _rasterized(scene))
+        covered = raster.covered
         finite = np.isfinite(img)
         if not covered.any():
             raise FitError(f"{name}: the mesh covers no pixel of its camera's image")
@@ -354,7 +389,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
         if edges == "auto":
             rings = shared(("rings", id(scene)), lambda: _of_scene(_RINGS, scene, lambda: background_rings(covered)))
         if edges == "exclude" or (edges == "auto" and bleeds(img, covered, rings)):
-            compute = lambda: partial_pixels(np.asarray(frags.depth))  # noqa: E731
+            compute = lambda: partial_pixels(raster.depth_image())  # noqa: E731
             partial = shared(("partial", id(scene)), lambda: _of_scene(_PARTIAL, scene, compute))
             if np.any(partial & covered) and not np.all(partial | ~covered):  # keep them where nothing else is
                 covered, edge = covered & ~partial, int(np.sum(partial & covered))
@@ -375,7 +410,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
             by = " and ".join(given) + (" leaves" if len(given) == 1 else " leave") if given else (
                 "its saturated and non-finite values leave")
             raise FitError(f"{name}: {by} no covered, finite, unsaturated pixel")
-        fragments.append(frags)
+        rasters.append(raster)
         views.append(View(scene=scene, target=img, pixels=pixels, weight=weight, saturated=int(np.sum(sat & every)),
                           nonfinite=nonfinite, encoding=encoding, edges=edge))
     values = np.concatenate([np.take(v.target.reshape(-1, 3), v.pixels, axis=0) for v in views])
@@ -392,14 +427,15 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     scale = float(2.0 ** np.round(np.log2(peak)))
     # Values that do not count (a NaN/Inf channel beside finite ones) are zeroed, not scaled.
     values = values / scale if simple else np.where(wcat > 0, np.nan_to_num(values), 0) / scale
-    rows = _bucket(int(wcat.shape[0]))
+    # The rows of the problem's size class: every problem of the class runs the same programs (`fitting._tiles`).
+    rows = row_class(int(wcat.shape[0]))
     # The terms at the counted pixels only, gathered on the device: the image's other pixels are
     # never shaded, and nothing per pixel comes to the host and back.
     local, view_of = _row_layout(views, rows)
-    stacked, bright = _terms_reused(fragments, scenes, local, view_of, options, dtype)
+    stacked, bright = _terms_reused(rasters, local, view_of, tiles_for(int(wcat.shape[0]), rows), options, dtype)
     # Cast on the host and device_put: jnp.asarray of host data compiles a copy program.
     target, weight = _padded(values, rows, dtype), _padded(wcat, rows, dtype)
-    sample = start_sample(np.asarray(bright), weight)
+    sample = start_sample(np.asarray(bright)[: wcat.shape[0]], weight[: wcat.shape[0]])
     if sample is not None:
         at, used = sample
         sample = (np.take(target, at, axis=0, out=_aligned(at.shape + (3,), dtype)),
@@ -454,11 +490,20 @@ def put_rows(out: np.ndarray, pixels: np.ndarray, rows: np.ndarray) -> None:
     out.view(row).reshape(-1)[pixels] = rows.view(row).reshape(-1)
 
 
-@jit
-def _rasterize(scene):
-    """Fragments and coverage in one program (`Fragments.mask` alone would be an eager op)."""
-    frags = dp.rasterize(scene)
-    return frags, frags.mask
+@jit(static_argnames="capacity")
+def _rasterize(scene, size, tiles, *, capacity: int):
+    """A view's face ids and depth on a flat canvas of `capacity` pixels (`diffphong`'s
+    `canvas_face_ids`, `pixel_fragments`; the depth over the `tiles` tiles that hold the image):
+    one program for every image size of a class. `scene`: `canonical`; `size`: `(width, height)`."""
+    face_id = canvas_face_ids(scene, size, capacity)
+    tile = tile_rows(capacity)
+
+    def one(start):
+        pixel = start + jnp.arange(tile, dtype=jnp.int32)
+        return (pixel_fragments(scene, rows_slice(face_id, start, tile, 0), pixel, size)[2],), (), ()
+
+    (depth,), _, _ = over_tiles(one, tiles, tile, capacity)
+    return face_id, untile(depth)
 
 
 def _row_layout(views, rows: int):
@@ -478,19 +523,34 @@ def _row_layout(views, rows: int):
 
 
 @jit(filter=True)
-def _terms_at(fragments, scenes, local, view_of, options: dp.RenderOptions, dtype) -> tuple[Terms, jax.Array]:
+def _terms_at(scenes, sizes, face, local, view_of, tiles, options: dp.RenderOptions, dtype) -> tuple[Terms, jax.Array]:
     """The views' terms stacked row by row (`_row_layout`), zero on the padding, in `dtype`; and
     which rows are highlight rows (`(P,)` bool: a specular base >= `_linear.BRIGHT`).
 
-    Every view is shaded at all rows (each at its own pixels, elsewhere at its first one) and
-    the rows of other views discarded: one program for any number of views, whose shapes are
-    the bucketed row count's.
+    `scenes` (`canonical`) with their image `sizes` `(V, 2)`; per row, its face `face` and pixel
+    `local` in its view `view_of`. Computed tile by tile over the `tiles` tiles that hold rows
+    (`fitting._tiles`), the per-face and per-vertex geometry once: every view is shaded at all
+    rows of a tile (each at its own pixels, elsewhere at its first one) and the rows of other
+    views discarded. One program for any number of rows of a size class and any image sizes.
     """
-    out = None
-    for v, (frags, scene) in enumerate(zip(fragments, scenes)):
-        mine = view_of == v
-        t = shading_terms(frags, scene, jnp.where(mine, local, local[jnp.argmax(mine)]), options)
-        out = t if out is None else select_rows(mine, t, out)
-    out = jax.tree.map(lambda x: jnp.where(view_of >= 0, x, 0).astype(dtype), out)
-    out = Terms(out.ambient, out.diffuse, out.coef, out.base)  # the log of the padded base, in dtype
-    return out, jnp.max(out.base, axis=0) >= BRIGHT
+    geometry = [scene_geometry(scene, options) for scene in scenes]
+    first = [jnp.argmax(view_of == v) for v in range(len(scenes))]
+    capacity = local.shape[0]
+    tile = tile_rows(capacity)
+    screen = options.interpolation == "screen"
+
+    def one(start):
+        at, which, faces = (rows_slice(x, start, tile, 0) for x in (local, view_of, face))
+        out = None
+        for v, scene in enumerate(scenes):
+            mine = which == v
+            f, p = jnp.where(mine, faces, face[first[v]]), jnp.where(mine, at, local[first[v]])
+            bary, lam, _ = pixel_fragments(scene, f, p, sizes[v])
+            t = pixel_terms(geometry[v], scene, f, lam if screen else bary, options)
+            out = t if out is None else select_rows(mine, t, out)
+        out = jax.tree.map(lambda x: jnp.where(which >= 0, x, 0).astype(dtype), out)
+        return (out.ambient, out.diffuse, out.coef, out.base, jnp.max(out.base, axis=0) >= BRIGHT), (), ()
+
+    rows, _, _ = over_tiles(one, tiles, tile, capacity)
+    rows = [untile(x) for x in rows]
+    return Terms(*rows[:4]), rows[4]  # the log of the padded base, in dtype (LOG_ZERO past the last tile too)

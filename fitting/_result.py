@@ -42,9 +42,11 @@ class FitResult:
     `reasons` (name -> why not), `masked_saturated`, `masked_nonfinite`, `masked_edges` (pixel counts),
     `model`, `solver`, `options`; times: `wall_seconds` (the whole `fitting.fit` call, entry to
     return: every candidate of model selection, rasterisation and terms, compiles, solves and
-    verdicts; NaN for a result not returned by `fit`), and its parts `compile_seconds`
-    (compiling the solve), `run_seconds` (running it), `setup_seconds` (rasterisation, terms and
-    their compiles), each summed over every candidate under model selection.
+    verdicts; NaN for a result not returned by `fit`), `compile_wall_seconds` (the part of it in
+    which JAX traced, lowered or compiled any program, in any thread: `diffphong.compile_wall_seconds`),
+    and the parts `compile_seconds` (compiling the solve), `run_seconds` (running it),
+    `setup_seconds` (rasterisation, terms and their compiles), each summed over every candidate
+    under model selection.
     Goodness of fit (`fitting._verdict`): `explained` (False: the model does not explain the
     target, and `success` is False; None: too few pixels to judge), `noise_sigma` (the noise
     estimated from the target), `noise_ratio` (rmse / noise_sigma), `noise_correlation` (the
@@ -87,6 +89,7 @@ class FitResult:
     run_seconds: float
     setup_seconds: float
     wall_seconds: float = float("nan")
+    compile_wall_seconds: float = float("nan")
     starts: int = 1
     starts_agreed: int = 1
     candidates: tuple = ()  # model selection: one dict per candidate (see fitting._select)
@@ -153,7 +156,8 @@ class FitResult:
                 f" and {self.run_seconds * 1e3:.1f} ms solving"
         if not np.isfinite(self.wall_seconds):
             return parts
-        return f"{self.wall_seconds:.2f} s in all, of which {parts}"
+        every = f" ({self.compile_wall_seconds:.2f} s compiling in all)" if np.isfinite(self.compile_wall_seconds) else ""
+        return f"{self.wall_seconds:.2f} s in all, of which {parts}{every}"
 
     def summary(self) -> str:
         """A human-readable table of the parameters with standard errors."""

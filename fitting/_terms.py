@@ -22,6 +22,8 @@ from jaxtyping import Array, Float
 import diffphong as dp
 from diffphong.lighting import diffuse_sum, face_geometry, front_facing, pixel_samples, point_geometry, vertex_geometry
 
+from ._tiles import over_tiles, rows_slice, tile_rows, untile
+
 
 # ln B where B = 0: exp(h LOG_ZERO) is exactly 0 for every h >= 1 (in float32 too), and so is
 # its product with LOG_ZERO (the h derivative), with no mask.
@@ -39,7 +41,9 @@ class Terms(eqx.Module):
     **Attributes:** `ambient` `(3, P)` = A, `diffuse` `(3, P)` = D, `coef` `(J, 3, P)` = C,
     `base` `(J, P)` = B (all zero on padding columns), and `log` `(J, P)` = ln B (`LOG_ZERO` where
     B = 0), computed from `base` unless given: a fit's terms are computed once per scene, its
-    solves take a power `B^h` per pass from this logarithm.
+    solves take a power `B^h` per pass from this logarithm. `tiles` (an int32 scalar, or
+    `None`): for the rows of a size class (`fitting._tiles`), how many of its `TILES` tiles
+    hold rows; passes over the rows then loop over those tiles only. `None`: one pass over all.
     """
 
     ambient: Float[Array, "3 P"]
@@ -47,23 +51,53 @@ class Terms(eqx.Module):
     coef: Float[Array, "J 3 P"]
     base: Float[Array, "J P"]
     log: Float[Array, "J P"]
+    tiles: jax.Array | None
 
-    def __init__(self, ambient, diffuse, coef, base, log=None):
+    def __init__(self, ambient, diffuse, coef, base, log=None, tiles=None):
         self.ambient, self.diffuse, self.coef, self.base = ambient, diffuse, coef, base
         self.log = _log_of(base) if log is None else log
+        self.tiles = tiles
 
     @property
     def rows(self) -> int:
         """`P`, the number of pixels (the model image has `P` rows of RGB)."""
         return self.base.shape[-1]
 
+    def _rows(self) -> tuple:
+        return self.ambient, self.diffuse, self.coef, self.base, self.log
+
     def take(self, pixels) -> "Terms":
-        """The terms at the given pixel indices (along the last axis)."""
-        return Terms(*(x[..., pixels] for x in (self.ambient, self.diffuse, self.coef, self.base, self.log)))
+        """The terms at the given pixel indices (along the last axis), untiled."""
+        return Terms(*(x[..., pixels] for x in self._rows()))
+
+    def rows_slice(self, start, size: int) -> "Terms":
+        """The terms of rows `start .. start + size` (`start` may be traced), untiled."""
+        return Terms(*(jax.lax.dynamic_slice_in_dim(x, start, size, axis=x.ndim - 1) for x in self._rows()))
 
     def astype(self, dtype) -> "Terms":
         """The terms in `dtype`, `log` taken again from the cast `base`."""
-        return Terms(*(x.astype(dtype) for x in (self.ambient, self.diffuse, self.coef, self.base)))
+        return Terms(*(x.astype(dtype) for x in (self.ambient, self.diffuse, self.coef, self.base)), tiles=self.tiles)
+
+    def over_rows(self, fn, *rows_first):
+        """`fn(terms, *rows_first)` over all rows: in one pass where `tiles` is `None`, else tile by
+        tile (`fitting._tiles.over_tiles`) over the tiles that hold rows.
+
+        `rows_first`: `(P, ...)` arrays (or `None`) sliced with the terms. `fn` returns `(rows,
+        sums, peaks)` as `over_tiles` reads them (rows on the last axis); tiled, the rows come
+        back tile-major (`untile` makes them `(..., P)`).
+        """
+        if self.tiles is None:
+            return fn(self, *rows_first)
+        tile = tile_rows(self.rows)
+
+        def piece(start):
+            return fn(self.rows_slice(start, tile), *(rows_slice(x, start, tile, 0) for x in rows_first))
+
+        return over_tiles(piece, self.tiles, tile, self.rows)
+
+    def untile(self, x):
+        """Rows as `over_rows` returned them, as `(..., P)` row-major."""
+        return x if self.tiles is None else untile(x)
 
 
 class LogBase(eqx.Module):
@@ -95,17 +129,34 @@ def shading_terms(fragments: dp.Fragments, scene: dp.Scene, pixels, options: dp.
     Evaluates exactly what `diffphong.shade` evaluates with `options`, split at the material.
     """
     face, bary = pixel_samples(fragments, options.interpolation)
-    face, bary = face[pixels], bary[:, pixels]
-    intensity = scene.lights.intensity[:, :, None]  # (M, 3, 1)
+    return pixel_terms(scene_geometry(scene, options), scene, face[pixels], bary[:, pixels], options)
+
+
+def scene_geometry(scene: dp.Scene, options: dp.RenderOptions) -> tuple:
+    """The per-face or per-vertex part of `shading_terms` (flat: each face's `(n_dot_l, base)`;
+    Gouraud: each vertex's, front and back, and which faces face the camera; Phong: which faces
+    face the camera where two-sided), computed once for any number of pixel tiles."""
     if options.shading == "flat":
-        n_dot_l, base = face_geometry(scene, options)
-        return _terms(n_dot_l[:, face], base[:, face], intensity, scene.ambient)
+        return face_geometry(scene, options)
     if options.shading == "phong":
-        n_dot_l, base = point_geometry(scene, face, bary, options)
-        return _terms(n_dot_l, base, intensity, scene.ambient)
+        return (front_facing(scene),) if options.two_sided else ()
     front = vertex_geometry(scene, options)
     back = vertex_geometry(scene, options, flip=True) if options.two_sided else None
-    facing = front_facing(scene)[face][None]
+    return front, back, front_facing(scene) if options.two_sided else None
+
+
+def pixel_terms(geometry: tuple, scene: dp.Scene, face, bary, options: dp.RenderOptions) -> Terms:
+    """`shading_terms` at points of faces `face` `(P,)` with barycentrics `bary` `(3, P)` (those of
+    `options.interpolation`), from the per-scene part `geometry` (`scene_geometry`)."""
+    intensity = scene.lights.intensity[:, :, None]  # (M, 3, 1)
+    if options.shading == "flat":
+        n_dot_l, base = geometry
+        return _terms(n_dot_l[:, face], base[:, face], intensity, scene.ambient)
+    if options.shading == "phong":
+        n_dot_l, base = point_geometry(scene, face, bary, options, facing=geometry[0] if geometry else None)
+        return _terms(n_dot_l, base, intensity, scene.ambient)
+    front, back, facing = geometry
+    facing = None if facing is None else facing[face][None]
     n_dot_l, base, coef = [], [], []
     for k in range(3):  # one block of M terms per triangle corner: j = k M + i
         vertex = scene.mesh.faces[face, k]

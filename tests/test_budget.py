@@ -83,10 +83,10 @@ def test_renders_of_many_sizes_keep_at_most_the_budget_alive(budget, compiles):
 
 
 def test_fits_of_many_sizes_keep_at_most_the_budget_alive_and_repeats_stay_warm(budget, compiles):
-    sizes = (16, 20, 24)
+    sizes = (16, 72, 140)  # three size classes of pixels and of rows (`fitting._tiles`)
     targets = {s: np.asarray(dp.render(_scene(s), TRUTH)) for s in sizes}
     scenes = {s: _scene(s) for s in sizes}
-    budget(8)  # one gray fit makes 4-5 programs: three sizes pass the budget
+    budget(8)  # one gray fit of a new class makes 4-5 programs: three classes pass the budget
     base = _baseline()
     start = compiles.n
     for s in sizes:
@@ -95,7 +95,7 @@ def test_fits_of_many_sizes_keep_at_most_the_budget_alive_and_repeats_stay_warm(
         gc.collect()
         assert dp.live_programs() - base <= 8, s
     assert compiles.n - start > 8
-    fitting.fit(targets[24], scenes[24], model="gray")
+    fitting.fit(targets[140], scenes[140], model="gray")
     before = compiles.n
-    again = fitting.fit(targets[24], scenes[24], model="gray")
+    again = fitting.fit(targets[140], scenes[140], model="gray")
     assert compiles.n == before and again.success  # a repeated fit of a known shape compiles nothing

@@ -46,8 +46,8 @@ def test_normal_equations_match_jacfwd_of_the_model_image(model_name, shading):
 
     jac = jax.jacfwd(residual)(theta)
     r_ref = residual(theta)
-    r, gram, grad, image, _ = evaluate(model, terms, log_base(terms), target, sqrt_w, theta)
-    np.testing.assert_allclose(r.reshape(-1), r_ref, rtol=1e-12, atol=1e-14)
+    r, gram, grad, image, _ = evaluate(model, terms, target, sqrt_w, theta)
+    np.testing.assert_allclose(terms.untile(r).reshape(-1), r_ref, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(image, _reference_image(model, terms, theta), rtol=1e-12, atol=1e-14)
     scale = np.max(np.abs(jac.T @ jac))
     np.testing.assert_allclose(gram, jac.T @ jac, rtol=1e-12, atol=1e-13 * scale)
@@ -62,11 +62,11 @@ def test_the_unweighted_pass_of_a_unit_weight_problem_matches_the_weighted_one(m
     padding) gives: the padding's zero terms and target leave a zero residual there."""
     model, problem, theta = _problem(model_name, "phong", size=25)
     assert problem.unit_weight and problem.rows > problem.num_residuals // 3  # padding rows present
-    terms, target, logb = problem.terms, problem.target, log_base(problem.terms)
+    terms, target = problem.terms, problem.target
     robust = None if loss is None else (lambda r: _robust(r, loss, 0.02))
-    weighted = evaluate(model, terms, logb, target, jnp.sqrt(problem.weight), theta, robust)
-    unweighted = evaluate(model, terms, logb, target, None, theta, robust)
-    for name, a, b in zip(("r", "gram", "grad", "image", "spec"), unweighted, weighted):
+    weighted = evaluate(model, terms, target, jnp.sqrt(problem.weight), theta, robust)
+    unweighted = evaluate(model, terms, target, None, theta, robust)
+    for name, a, b in zip(("r", "gram", "grad", "image", "peak"), unweighted, weighted):
         np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15 * np.max(np.abs(b)), err_msg=name)
 
 
@@ -83,8 +83,8 @@ def test_robust_normal_equations_in_solver_coordinates_match_jacfwd(loss):
     y = jnp.log(jnp.expm1(theta.at[-1].add(-1.0)))  # softplus^-1 of theta (h - 1 for h)
     jac = jax.jacfwd(residual)(y)
     rho = lambda r, s: _robust(r, loss, s)  # noqa: E731
-    r, gram, grad, _ = normal_in_y(model, rho)(y, (terms, log_base(terms), target, sqrt_w, scale))
-    np.testing.assert_allclose(r.reshape(-1), residual(y), rtol=1e-12, atol=1e-14)
+    r, gram, grad, _ = normal_in_y(model, rho)(y, (terms, target, sqrt_w, scale))
+    np.testing.assert_allclose(terms.untile(r).reshape(-1), residual(y), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(gram, jac.T @ jac, rtol=1e-11, atol=1e-13 * np.max(np.abs(jac.T @ jac)))
     np.testing.assert_allclose(grad, jac.T @ residual(y), rtol=1e-11, atol=1e-13 * np.max(np.abs(grad)))
 
@@ -130,12 +130,11 @@ def test_diffuse_rss_from_the_normal_equations_matches_the_pixel_nnls(model_name
     rng = np.random.default_rng(2)
     dark = np.asarray(problem.target) * np.array([1.0, 0.2, 0.0]) + 0.3 * rng.random(problem.target.shape)
     diffuse_only = jnp.asarray([not n.startswith("rs") for n in model.linear_names])
-    logb = log_base(problem.terms)
     zeros = 0
     for target in (problem.target, jnp.asarray(dark * (np.asarray(problem.weight) > 0))):
         for at in (theta, theta * np.r_[np.full(model.num_linear, 1.3), 0.5]):
             at = jnp.asarray(at)
-            r, jtj, grad, _, _ = evaluate(model, problem.terms, logb, target, jnp.sqrt(problem.weight), at)
+            r, jtj, grad, _, _ = evaluate(model, problem.terms, target, jnp.sqrt(problem.weight), at)
             got = diffuse_rss(model, np.asarray(at), np.asarray(jtj), np.asarray(grad), float(jnp.sum(r * r)))
             eqs = normal_equations(model, problem.terms, target, problem.weight, at[-1])
             x, expected = nnls(*eqs, diffuse_only)

@@ -322,7 +322,7 @@ def test_sampled_start_reaches_the_optimum_of_the_all_pixel_start(case):
     scene, _, target = case_problem(case)
     kw = dict(shading=case.shading, specular=case.specular)
     problem = build_problem(target, scene, interpolation="perspective", two_sided=False, mask=None, weights=None, **kw)
-    assert problem.rows > 2 * GRID_ROWS  # the sample is in use (fitting._linear.start_sample)
+    assert sum(v.pixels.size for v in problem.views) > 2 * GRID_ROWS  # the sample is in use (fitting._linear.start_sample)
     model = get_model(case.model)
     # The old start: NNLS at each h of the grid, scored on every pixel.
     fits = [solve_linear(model, problem.terms, problem.target, problem.weight, jnp.asarray(h)) for h in H_GRID]
@@ -385,7 +385,6 @@ def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(mode
     from fitting import _fit
     from fitting._model import get_model
     from fitting._problem import build_problem
-    from fitting._terms import log_base
 
     with jax.enable_x64(True):
         scene = case_scene(CASE, load_case_mesh(CASE))
@@ -402,7 +401,7 @@ def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(mode
         consts = np.asarray([0.02, 100 * np.finfo(np.float64).eps * problem.weighted_peak])
         args = (problem.terms, problem.target, problem.weight, theta0, consts)
         out = jax.jit(lambda *a: _fit._solve(*a, cfg=cfg))(*args)
-        ref = jax.jit(lambda t, x: _fit._answer(model, cfg, t, log_base(t), problem.target, problem.weight,
+        ref = jax.jit(lambda t, x: _fit._answer(model, cfg, t, problem.target, problem.weight,
                                                 jnp.asarray(0.02), x, out.result, out.steps))(problem.terms, out.theta)
     assert int(out.steps) > 1
     # J^T r at an optimum is a sum that cancels to its rounding: it is compared against the size
@@ -415,8 +414,9 @@ def test_the_answer_from_the_solvers_last_pass_matches_a_pass_at_the_answer(mode
 
 
 def test_start_sample_takes_strided_rows_and_evenly_spaced_counted_highlights():
-    """`fitting._linear.start_sample` against the rule written out: every `P // rows`-th row,
-    then `rows / 4` of the bright rows with a counted value (a row with no weight is left out),
+    """`fitting._linear.start_sample` against the rule written out: `rows` rows `i P // rows`
+    (exactly `rows` of them, for any `P`: one start program for every size), then `rows / 4` of
+    the bright rows with a counted value (a row with no weight is left out),
     evenly spaced among them, or all of them with the unused slots not counting; small
     problems are not sampled."""
     from fitting._linear import start_sample
@@ -428,7 +428,8 @@ def test_start_sample_takes_strided_rows_and_evenly_spaced_counted_highlights():
     weight[7] = 0  # a bright row that does not count
     weight[300] = (0, 0.5, 0)  # one counted value is enough
     pixels, used = start_sample(bright, weight, rows)
-    strided = list(range(0, p, p // rows))
+    strided = [i * p // rows for i in range(rows)]
+    assert len(strided) == rows and len(set(strided)) == rows
     counted = [5, 300, 301, 302, 303, 640, 641, 642, 643, 700, 701, 702, 703, 704, 705, 706, 900, 901, 902]
     highlight = [counted[i] for i in (0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 13, 14, 15, 16, 17)]  # i * 19 // 16
     assert pixels.tolist() == strided + highlight and used.all()
