@@ -9,9 +9,11 @@ from ._common import BENCH_OUTPUTS, REPO, check_outputs
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
-    parser.add_argument("what", nargs="?", default="all", choices=["render", "fit", "all", "stability"],
+    parser.add_argument("what", nargs="?", default="all", choices=["render", "fit", "all", "stability", "soak", "sizes"],
                         help="render/fit/all: speed against peers (docs/benchmarks.md); stability: where methods "
-                        "fail (docs/stability.md). Default all")
+                        "fail (docs/stability.md); soak: many varied fits in one process (docs/soak.md); sizes: one "
+                        "study over image sizes 32²-1024² (docs/sizes.md); these two have their own options "
+                        "(`python -m benchmarks soak --help`). Default all")
     parser.add_argument("--quick", action="store_true", help="a reduced run of about a minute")
     parser.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)  # seconds: the test suite's run
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"),
@@ -24,6 +26,15 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["soak"]:  # its own options (`benchmarks.soak`)
+        from . import soak
+
+        return soak.main(argv[1:])
+    if argv[:1] == ["sizes"]:  # its own options (`benchmarks.size_study`)
+        from . import size_study
+
+        return size_study.main(argv[1:])
     args = _parser().parse_args(argv)
     out = REPO / "docs" if args.docs else args.out
     if args.what == "stability":
