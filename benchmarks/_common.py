@@ -191,6 +191,14 @@ def main(args: argparse.Namespace, out: pathlib.Path) -> int:
 BENCH_OUTPUTS = ("benchmarks.md", "benchmarks.csv")
 
 
+def output_folder(args, names) -> pathlib.Path:
+    """The folder a run writes `names` to (`--docs`: the repository's docs/, else `--out`), refused
+    where it holds them already unless `--force` (`check_outputs`)."""
+    out = REPO / "docs" if args.docs else args.out
+    check_outputs(out, names, args.force)
+    return out
+
+
 def check_outputs(out: pathlib.Path, names, force: bool) -> None:
     """Refuse to replace existing results in `out` unless `force`: they may be someone's only copy."""
     existing = [n for n in names if (out / n).exists()]

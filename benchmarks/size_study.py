@@ -19,7 +19,7 @@ import time
 import jax
 import numpy as np
 
-from ._common import REPO, check_outputs, machine, write_csv
+from ._common import machine, output_folder, write_csv
 from .soak import target_of
 
 OUTPUTS = ("sizes.csv", "sizes.md")
@@ -110,8 +110,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.fits < 0:
         raise SystemExit("benchmarks sizes: error: --fits must be at least 0")
-    out = REPO / "docs" if args.docs else args.out
-    check_outputs(out, OUTPUTS, args.force)
+    out = output_folder(args, OUTPUTS)
     rows = run(args)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out / "sizes.csv")

@@ -28,7 +28,7 @@ import time
 import jax
 import numpy as np
 
-from ._common import REPO, check_outputs, machine, write_csv
+from ._common import REPO, machine, output_folder, write_csv
 
 OUTPUTS = ("soak.csv", "soak.md", "soak.png")
 MESHES = ("sphere.obj", "cylinder.obj")
@@ -242,8 +242,7 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     if args.fits < 1 or args.every < 1 or args.max_size < 32:
         raise SystemExit("benchmarks soak: error: --fits and --every must be positive, --max-size at least 32")
-    out = REPO / "docs" if args.docs else args.out
-    check_outputs(out, OUTPUTS, args.force)
+    out = output_folder(args, OUTPUTS)
     samples = run(args)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(samples, out / "soak.csv")

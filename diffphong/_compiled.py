@@ -55,6 +55,18 @@ def _register() -> None:
     jax.ffi.register_ffi_target(CANVAS_TARGET, module.zbuffer_canvas, platform="cpu")
 
 
+def _operands(x, y, w, near) -> tuple:
+    """The kernel's coordinate operands in one float dtype, without gradients (the kernel registered)."""
+    dtype = jnp.result_type(x, y, w)
+    if dtype not in DTYPES:
+        raise OptionError(f"the compiled z-buffer supports float32 and float64 coordinates, got {dtype}")
+    _register()
+    x, y, w = (jax.lax.stop_gradient(jnp.asarray(a, dtype)) for a in (x, y, w))
+    # near is an array leaf of the camera, so it is an operand, not an attribute: new values
+    # then reuse the compiled program, and vmap over cameras works.
+    return x, y, w, jax.lax.stop_gradient(jnp.asarray(near).astype(dtype))
+
+
 def face_ids(
     x: Float[Array, "V"],
     y: Float[Array, "V"],
@@ -87,14 +99,7 @@ def face_ids(
 
     **Returns:** `(H, W)` int32 face ids, `-1` on the background.
     """
-    dtype = jnp.result_type(x, y, w)
-    if dtype not in DTYPES:
-        raise OptionError(f"the compiled z-buffer supports float32 and float64 coordinates, got {dtype}")
-    _register()
-    x, y, w = (jax.lax.stop_gradient(jnp.asarray(a, dtype)) for a in (x, y, w))
-    # near is an array leaf of the camera, so it is an operand, not an attribute: new values
-    # then reuse the compiled program, and vmap over cameras works.
-    near = jax.lax.stop_gradient(jnp.asarray(near).astype(dtype))
+    x, y, w, near = _operands(x, y, w, near)
     call = jax.ffi.ffi_call(
         TARGET,
         jax.ShapeDtypeStruct((height, width), jnp.int32),
@@ -137,12 +142,7 @@ def canvas_face_ids(
     **Returns:** `(capacity,)` int32: pixel `(i, j)`'s face id at `i * width + j`, `-1` on the
     background and past the image's `width * height` pixels.
     """
-    dtype = jnp.result_type(x, y, w)
-    if dtype not in DTYPES:
-        raise OptionError(f"the compiled z-buffer supports float32 and float64 coordinates, got {dtype}")
-    _register()
-    x, y, w = (jax.lax.stop_gradient(jnp.asarray(a, dtype)) for a in (x, y, w))
-    near = jax.lax.stop_gradient(jnp.asarray(near).astype(dtype))
+    x, y, w, near = _operands(x, y, w, near)
     call = jax.ffi.ffi_call(CANVAS_TARGET, jax.ShapeDtypeStruct((capacity,), jnp.int32), vmap_method="broadcast_all")
     return call(x, y, w, jnp.asarray(faces, jnp.int32), near, jnp.asarray(size, jnp.int32),
                 perspective=bool(perspective), cull_backfaces=bool(cull_backfaces), threads=np.int32(threads))

@@ -181,3 +181,16 @@ class KillsWorker:
         import os
 
         return (os._exit, (3,))
+
+
+class CompileCounter:
+    """Executables JAX makes (compiled or loaded) from now on, counted by a `jax.monitoring` listener."""
+
+    def __init__(self):
+        import jax
+
+        self.n = 0
+        jax.monitoring.register_event_duration_secs_listener(self._on)
+
+    def _on(self, event, duration, **kwargs):
+        self.n += event == "/jax/core/compile/backend_compile_duration"

@@ -2,33 +2,21 @@
 
 import gc
 
-import jax
 import numpy as np
 import pytest
 
 import diffphong as dp
 import fitting
 
-from helpers import Case, case_scene, load_case_mesh
+from helpers import Case, CompileCounter, case_scene, load_case_mesh
 
 CASE = Case("sphere.obj", "phong", "phong", "gray", "one-white")
 TRUTH = dp.Material(ra=0.2, rd=0.6, rs=0.5, h=20.0)
 
 
-class _Compiles:
-    """Executables JAX makes (compiled or loaded), counted by this test's own listener."""
-
-    def __init__(self):
-        self.n = 0
-        jax.monitoring.register_event_duration_secs_listener(self._on)
-
-    def _on(self, event, duration, **kwargs):
-        self.n += event == "/jax/core/compile/backend_compile_duration"
-
-
 @pytest.fixture(scope="module")
 def compiles():
-    return _Compiles()
+    return CompileCounter()
 
 
 @pytest.fixture

@@ -20,7 +20,7 @@ from fitting._linear import normal_equations
 from fitting._model import get_model
 from fitting._terms import Terms
 
-from helpers import Case, case_scene, load_case_mesh
+from helpers import Case, CompileCounter, case_scene, load_case_mesh
 
 CASE = Case("sphere.obj", "phong", "phong", "gray", "one-white")
 TRUTH = dp.Material(ra=0.2, rd=0.6, rs=0.5, h=20.0)
@@ -144,17 +144,8 @@ def test_tiled_passes_equal_one_pass_over_every_row(model_name):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
 
 
-class _Compiles:
-    def __init__(self):
-        self.n = 0
-        jax.monitoring.register_event_duration_secs_listener(self._on)
-
-    def _on(self, event, duration, **kwargs):
-        self.n += event == "/jax/core/compile/backend_compile_duration"
-
-
 def test_a_new_size_of_a_known_class_compiles_nothing():
-    compiles = _Compiles()
+    compiles = CompileCounter()
     mesh = load_case_mesh(CASE)
     results = []
     for k, (w, h) in enumerate([(100, 100), (97, 121), (120, 104)]):  # one class of pixels and of rows

@@ -7,19 +7,13 @@ import diffphong as dp
 import fitting
 
 from benchmarks import soak
+from helpers import CompileCounter
 
 
 def test_150_varied_fits_stay_within_the_budget_and_plateau():
     meshes = {name: dp.load_mesh(soak.REPO / "diffphong" / "data" / name) for name in soak.MESHES[:1]}
     rng = np.random.default_rng(7)
-    made = [0]
-
-    def count(event, duration, **kwargs):
-        made[0] += event == "/jax/core/compile/backend_compile_duration"
-
-    import jax
-
-    jax.monitoring.register_event_duration_secs_listener(count)
+    made = CompileCounter()
     dp.release_programs()
     base = dp.live_programs()
     samples, failed = [], 0
@@ -39,7 +33,7 @@ def test_150_varied_fits_stay_within_the_budget_and_plateau():
             pass
         assert dp.live_programs() - base <= dp.program_budget()
         if i % 10 == 9:
-            samples.append((i + 1, soak._maps(), soak._rss_mb(), made[0]))
+            samples.append((i + 1, soak._maps(), soak._rss_mb(), made.n))
     # 150 sizes between 12 and 63 pixels a side, 2 models, 2 modes: compiled per size that would be
     # hundreds of programs; per size class (two of pixels, two of rows at most here) a few dozen.
     # (measured: 28 executables, of which 26 by the 20th fit; no fit failed)
