@@ -212,16 +212,16 @@ def coverage_count(
     return counts.reshape(scene.camera.height, scene.camera.width)
 
 
-def _chunk_size(scene: Scene, window: int) -> int:
+def _chunk_size(scene: Scene, window: int, pixels: int | None = None) -> int:
     # Windows per loop iteration: enough for a typical frame in one pass, bounded in memory.
-    pixels = scene.camera.width * scene.camera.height
+    pixels = scene.camera.width * scene.camera.height if pixels is None else pixels
     want = max(scene.mesh.faces.shape[0], pixels // window**2, 1024)
     return int(min(1 << 16, 1 << (want - 1).bit_length()))
 
 
-def _default_window(scene: Scene) -> int:
+def _default_window(scene: Scene, pixels: int | None = None) -> int:
     # Meshes with many triangles per pixel have tiny triangles: small windows waste less.
-    pixels = scene.camera.width * scene.camera.height
+    pixels = scene.camera.width * scene.camera.height if pixels is None else pixels
     return 2 if scene.mesh.faces.shape[0] * 8 > pixels else 4
 
 
@@ -247,7 +247,7 @@ def _warn_missing_kernel() -> None:
     warnings.warn(
         _compiled.missing_message() + "; rasterize(backend='auto') uses the slower pure-JAX path",
         RuntimeWarning,
-        stacklevel=4,
+        stacklevel=5,  # the caller of rasterize, through _either and _face_id
     )
 
 
@@ -261,6 +261,11 @@ def _face_id(scene: Scene, backend: str, window: int | None, cull_backfaces: boo
     def compiled(s):
         return _visibility_compiled(s, cull_backfaces)
 
+    return _either(scene, backend, scatter, compiled)
+
+
+def _either(scene: Scene, backend: str, scatter, compiled):
+    """`compiled(scene)` (the C++ kernel) or `scatter(scene)` (the JAX path), as `backend` chooses (`rasterize`)."""
     if backend == "jax":
         return scatter(scene)
     dtype = jnp.result_type(scene.mesh.vertices.dtype, scene.camera.eye.dtype)
@@ -478,11 +483,10 @@ def canvas_face_ids(scene: Scene, size: Int[Array, "2"], capacity: int, *, backe
     """
     check_option("backend", backend, BACKENDS)
     size = jnp.asarray(size, jnp.int32)
-    window = 2 if scene.mesh.faces.shape[0] * 8 > capacity else 4
-    chunk = int(min(1 << 16, 1 << (max(scene.mesh.faces.shape[0], capacity // window**2, 1024) - 1).bit_length()))
+    window = _default_window(scene, capacity)
 
     def scatter(s):
-        return _visibility(s, window, chunk, cull_backfaces, (size, capacity))
+        return _visibility(s, window, _chunk_size(s, window, capacity), cull_backfaces, (size, capacity))
 
     def compiled(s):
         x, y, w = s.camera.to_pixels(s.mesh.vertices, _float_size(size, s))
@@ -490,16 +494,7 @@ def canvas_face_ids(scene: Scene, size: Int[Array, "2"], capacity: int, *, backe
                                          perspective=s.camera.projection == "perspective",
                                          cull_backfaces=cull_backfaces)
 
-    dtype = jnp.result_type(scene.mesh.vertices.dtype, scene.camera.eye.dtype)
-    if backend == "jax" or (backend == "auto" and (not _compiled.available() or dtype not in _compiled.DTYPES)):
-        if backend == "auto" and not _compiled.available():
-            _warn_missing_kernel()
-        return scatter(scene)
-    if backend == "compiled":
-        if not _compiled.available():
-            raise OptionError(_compiled.missing_message() + "; or pass backend='jax'")
-        return compiled(scene)
-    return jax.lax.platform_dependent(scene, cpu=compiled, default=scatter)
+    return _either(scene, backend, scatter, compiled)
 
 
 def pixel_fragments(scene: Scene, face: Int[Array, "P"], pixel: Int[Array, "P"], size: Int[Array, "2"]):
