@@ -215,13 +215,13 @@ def _solver_start(model: Model, theta) -> jax.Array:
 
 
 def _residual_of(model: Model, cfg: _Config, terms, target, weight, scale):
-    """`theta -> ` the (robust) weighted residuals `(3 P,)`, from the model image."""
-    sqrt_w = jnp.sqrt(weight)
+    """`theta -> ` the (robust) weighted residuals `(3 P,)`, from the model image (one pass over every row)."""
+    return lambda theta: _residuals(model, cfg, terms, target, weight, scale, theta).reshape(-1)
 
-    def residual(theta):
-        return _robust((sqrt_w * (predict(model, terms, theta) - target)).reshape(-1), cfg.loss, scale)
 
-    return residual
+def _residuals(model: Model, cfg: _Config, terms, target, weight, scale, theta):
+    """The (robust) weighted residuals `(P, 3)` of `terms`' rows at `theta`."""
+    return _robust(jnp.sqrt(weight) * (predict(model, terms, theta) - target), cfg.loss, scale)
 
 
 def _loss_of(model: Model, cfg: _Config, terms, target, weight, scale):
@@ -229,7 +229,7 @@ def _loss_of(model: Model, cfg: _Config, terms, target, weight, scale):
 
     def loss(theta):
         def one(t, target, weight):
-            r = _robust(jnp.sqrt(weight) * (predict(model, t, theta) - target), cfg.loss, scale)
+            r = _residuals(model, cfg, t, target, weight, scale, theta)
             return (), (0.5 * jnp.sum(r * r),), ()
 
         return terms.over_rows(one, target, weight)[1][0]
