@@ -2,7 +2,8 @@
 
 Renders a `Scene` the way `render(..., shading="gouraud", specular="blinn")` does, with
 OpenGL 1.x lighting: `glShadeModel(GL_SMOOTH)`, one `GL_LIGHTi` per point light (diffuse =
-specular = Ii, ambient 0, no attenuation), `GL_LIGHT_MODEL_AMBIENT = Ia`,
+specular = Ii, ambient 0, `GL_CONSTANT/LINEAR/QUADRATIC_ATTENUATION` = the light's
+`attenuation` (kc, kl, kq)), `GL_LIGHT_MODEL_AMBIENT = Ia`,
 `GL_LIGHT_MODEL_LOCAL_VIEWER`, one-sided lighting, and the material (GL_AMBIENT = ra,
 GL_DIFFUSE = rd, GL_SPECULAR = rs, GL_SHININESS = h <= 128). `"flat"` is `GL_FLAT` (the
 provoking vertex's colour: OpenGL's flat model, not ours) and `"phong"` a small GLSL
@@ -41,6 +42,7 @@ uniform vec3 eye;
 uniform vec3 ambient;
 uniform vec3 light_position[8];
 uniform vec3 light_intensity[8];
+uniform vec3 light_attenuation[8];
 uniform int num_lights;
 uniform vec3 ra;
 uniform vec3 rd;
@@ -53,11 +55,15 @@ void main() {
     vec3 e = normalize(eye - position);
     vec3 colour = ambient * ra;
     for (int i = 0; i < num_lights; ++i) {
-        vec3 l = normalize(light_position[i] - position);
+        vec3 offset = light_position[i] - position;
+        float d = length(offset);
+        vec3 k = light_attenuation[i];
+        vec3 l = offset / d;
         float nl = dot(n, l);
         if (nl > 0.0) {
             float re = max(dot(2.0 * nl * n - l, e), 0.0);
-            colour += light_intensity[i] * (rd * nl + rs * (re > 0.0 ? pow(re, h) : 0.0));
+            float falloff = 1.0 / (k.x + k.y * d + k.z * d * d);
+            colour += falloff * light_intensity[i] * (rd * nl + rs * (re > 0.0 ? pow(re, h) : 0.0));
         }
     }
     gl_FragColor = vec4(colour, 1.0);
@@ -225,6 +231,7 @@ class GLRenderer:
         ambient = np.asarray(scene.ambient, np.float64)
         position = np.asarray(lights.position, np.float64)
         intensity = np.asarray(lights.intensity, np.float64)
+        attenuation = np.asarray(lights.attenuation, np.float64)
         ra, rd, rs = (np.broadcast_to(np.asarray(x, np.float64), (3,)) for x in (material.ra, material.rd, material.rs))
         h = float(np.asarray(material.h))
         if shading == "phong":
@@ -235,6 +242,7 @@ class GLRenderer:
             GL.glUniform3f(loc("ambient"), *ambient)
             GL.glUniform3fv(loc("light_position"), len(position), position.astype(np.float32))
             GL.glUniform3fv(loc("light_intensity"), len(position), intensity.astype(np.float32))
+            GL.glUniform3fv(loc("light_attenuation"), len(position), attenuation.astype(np.float32))
             GL.glUniform1i(loc("num_lights"), len(position))
             for name, value in (("ra", ra), ("rd", rd), ("rs", rs)):
                 GL.glUniform3f(loc(name), *value)
@@ -252,16 +260,16 @@ class GLRenderer:
         GL.glLightModeli(GL.GL_LIGHT_MODEL_COLOR_CONTROL, GL.GL_SINGLE_COLOR)
         for i in range(8):
             GL.glDisable(GL.GL_LIGHT0 + i)
-        for i, (p, c) in enumerate(zip(position, intensity)):
+        for i, (p, c, k) in enumerate(zip(position, intensity, attenuation)):
             light = GL.GL_LIGHT0 + i
             GL.glEnable(light)
             GL.glLightfv(light, GL.GL_POSITION, [*p, 1.0])  # transformed by the view matrix loaded above
             GL.glLightfv(light, GL.GL_AMBIENT, [0.0, 0.0, 0.0, 1.0])
             GL.glLightfv(light, GL.GL_DIFFUSE, [*c, 1.0])
             GL.glLightfv(light, GL.GL_SPECULAR, [*c, 1.0])
-            GL.glLightf(light, GL.GL_CONSTANT_ATTENUATION, 1.0)
-            GL.glLightf(light, GL.GL_LINEAR_ATTENUATION, 0.0)
-            GL.glLightf(light, GL.GL_QUADRATIC_ATTENUATION, 0.0)
+            GL.glLightf(light, GL.GL_CONSTANT_ATTENUATION, float(k[0]))
+            GL.glLightf(light, GL.GL_LINEAR_ATTENUATION, float(k[1]))
+            GL.glLightf(light, GL.GL_QUADRATIC_ATTENUATION, float(k[2]))
             GL.glLightf(light, GL.GL_SPOT_CUTOFF, 180.0)
         GL.glDisable(GL.GL_COLOR_MATERIAL)
         face = GL.GL_FRONT_AND_BACK

@@ -18,6 +18,7 @@ SPECULAR = {"flat": "blinn", "gouraud": "blinn", "phong": "phong"}
 METHOD = {"compiled": "diffphong", "jax": "diffphong (jax path)"}  # "diffphong": the default, the compiled kernel on CPU
 LIGHTS = ([[2.0, 2.0, 3.0], [-3.0, 1.0, 1.0]], [[0.8, 0.7, 0.6], [0.3, 0.35, 0.5]])
 MATERIAL = (0.2, (0.6, 0.5, 0.3), 0.4, 30.0)
+ATTENUATION = (0.5, 0.2, 0.1)  # (kc, kl, kq) of the falloff check: d ~ 2.5-3.8 here, so each term counts
 
 
 def meshes(spec: tuple, notes: list[str]):
@@ -39,14 +40,15 @@ def meshes(spec: tuple, notes: list[str]):
             yield f"icosphere-{item}", Mesh(np.asarray(tm.vertices, np.float32), tm.faces)
 
 
-def scene_at(mesh, size: int, dtype=np.float32):
-    """Our benchmark scene: the mesh in front of a gluLookAt camera, two coloured lights, Ia = 0.1."""
+def scene_at(mesh, size: int, dtype=np.float32, attenuation=(1.0, 0.0, 0.0)):
+    """Our benchmark scene: the mesh in front of a gluLookAt camera, two coloured lights, Ia = 0.1
+    (`attenuation`: both lights' falloff; default none)."""
     from diffphong import Camera
     from diffphong import PointLights, Scene
 
     f = lambda x: np.asarray(x, dtype)  # noqa: E731
     camera = Camera(f((0.3, 0.5, 2.8)), f((0, 0, 0)), f((0, 1, 0)), f(45.0), size, size)
-    return Scene(mesh, camera, PointLights(f(LIGHTS[0]), f(LIGHTS[1])), f(0.1))
+    return Scene(mesh, camera, PointLights(f(LIGHTS[0]), f(LIGHTS[1]), f(attenuation)), f(0.1))
 
 
 def interior(face_id: np.ndarray) -> np.ndarray:
@@ -118,19 +120,25 @@ def run(level: Level, rows: list[dict], notes: list[str]) -> str | None:
                     if shading in ("gouraud", "phong"):
                         ours = np.asarray(render(scene, material, shading=shading, specular=spec))
                         rows.append(_check(base, shading, spec, ours, gl.draw(), face_id))
+                        lit = scene_at(mesh, size, attenuation=ATTENUATION)  # GL_*_ATTENUATION against our falloff
+                        gl.setup(lit, material, shading)
+                        ours = np.asarray(render(lit, material, shading=shading, specular=spec))
+                        rows.append(_check(base, shading, spec, ours, gl.draw(), face_id, ATTENUATION))
                 progress.step(f"{name} {size}² {shading}")
     progress.close()
     return mesa
 
 
-def _check(base: dict, shading: str, specular: str, ours: np.ndarray, theirs: np.ndarray, face_id: np.ndarray) -> dict:
+def _check(base: dict, shading: str, specular: str, ours: np.ndarray, theirs: np.ndarray, face_id: np.ndarray,
+           attenuation=None) -> dict:
     tol = CHECK_TOLERANCE if shading == "gouraud" else PHONG_TOLERANCE
     inner = interior(face_id)
     diff = np.abs(ours.astype(np.float64) - theirs.astype(np.float64)).max(axis=-1)
     covered_ours, covered_gl = face_id >= 0, theirs.max(axis=-1) > 0
     worst = float(diff[inner].max()) if inner.any() else float("nan")
     return dict(
-        base, bench="check", method="diffphong vs opengl", shading=shading, specular=specular,
+        base, bench="check", shading=shading, specular=specular,
+        method="diffphong vs opengl" + ("" if attenuation is None else f", attenuation {attenuation}"),
         interior_pixels=int(inner.sum()), max_abs_diff=worst,
         coverage_mismatch=int(np.sum(covered_ours != covered_gl)),
         tolerance=tol, passed=bool(worst <= tol) if inner.any() else None,

@@ -147,9 +147,32 @@ def material_arg(text: str):
     return values
 
 
+def attenuation_arg(text: str):
+    """`argparse` type of `--attenuation`: three numbers `kc,kl,kq`."""
+    parts = text.split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        values = []
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"expected three numbers kc,kl,kq, e.g. 0,0,1 (inverse square); got {text!r}")
+    return values
+
+
+def with_attenuation(scene, values):
+    """`scene` with every light's attenuation set to `--attenuation`'s `values` `(kc, kl, kq)`."""
+    import numpy as np
+
+    from ._scene import PointLights, Scene
+
+    lights = option_value("--attenuation", lambda: PointLights(
+        scene.lights.position, scene.lights.intensity, np.asarray(values, np.float64)))
+    return Scene(scene.mesh, scene.camera, lights, scene.ambient)
+
+
 def add_render_options(parser: argparse.ArgumentParser) -> None:
-    """Declare `--shading`, `--specular`, `--interpolation`, `--two-sided`, `--width`, `--height`
-    and `--material`, each overriding the scene file (defaults `None`: use the file's)."""
+    """Declare `--shading`, `--specular`, `--interpolation`, `--two-sided`, `--width`, `--height`,
+    `--attenuation` and `--material`, each overriding the scene file (defaults `None`: use the file's)."""
     from ._constants import INTERPOLATIONS, SHADINGS, SPECULARS
 
     g = parser.add_argument_group("rendering (overrides the scene file)")
@@ -159,6 +182,8 @@ def add_render_options(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--two-sided", action="store_true", default=None, help="light back faces too")
     g.add_argument("--width", type=int, metavar="W", help="image width in pixels")
     g.add_argument("--height", type=int, metavar="H", help="image height in pixels")
+    g.add_argument("--attenuation", type=attenuation_arg, metavar="KC,KL,KQ",
+                   help="every light's falloff 1/(kc + kl d + kq d^2), e.g. 0,0,1 (else the file's; default 1,0,0: none)")
     g.add_argument("--material", type=material_arg, metavar="RA,RD,RS,H",
                    help="gray material coefficients, e.g. 0.2,0.6,0.5,30 (else the file's [material])")
 
@@ -192,6 +217,9 @@ def scene_from_args(args: argparse.Namespace):
 
     loaded = load_scene(args.scene)
     scene = loaded.scene
+    if args.attenuation is not None:
+        scene = with_attenuation(scene, args.attenuation)
+        loaded = loaded._replace(scene=scene)
     if args.width is not None or args.height is not None:
         c = scene.camera
         width = c.width if args.width is None else args.width

@@ -1,10 +1,12 @@
 """The Phong illumination model, split at the material, in structure-of-arrays layout.
 
-    I = Ia ra + rd D + rs S(h),   D = sum_i Ii max(N.L_i, 0),   S(h) = sum_i Ii c_i^h
+    I = Ia ra + rd D + rs S(h),   D = sum_i Ii w_i max(N.L_i, 0),   S(h) = sum_i Ii w_i c_i^h
 
 per RGB channel, with `c_i = max(R_i.E, 0)`, `R_i = 2 (N.L_i) N - L_i` (Phong) or
 `c_i = max(N.H_i, 0)`, `H_i = normalize(L_i + E)` (Blinn, OpenGL's fixed-function
-lighting), and `c_i = 0` wherever `N.L_i <= 0`.
+lighting), and `c_i = 0` wherever `N.L_i <= 0`. `w_i` is light i's weight at the point: its
+falloff `1 / (kc + kl d + kq d^2)` (`falloff`; 1 with the default attenuation `(1, 0, 0)`), a
+material-independent factor like the geometry.
 
 `geometry` is the material-independent part at points; `diffuse_sum`, `specular_sum` and
 `combine` bring in the light intensities and the material `(ra, rd, rs, h)`. The renderer
@@ -68,6 +70,27 @@ def geometry(
     return n_dot_l, jnp.where(n_dot_l > 0, jnp.maximum(base, 0), 0)
 
 
+def falloff(
+    position: Float[Array, "3 P"], light_position: Float[Array, "M 3"], attenuation: Float[Array, "M 3"]
+) -> Float[Array, "M P"]:
+    """Each light's distance falloff at `P` points: `1 / (kc + kl d + kq d^2)`, `d = |light - point|`.
+
+    `attenuation` holds `(kc, kl, kq)` per light (OpenGL's constant, linear and quadratic
+    attenuation); `(1, 0, 0)` gives exactly 1. Differentiable in the positions and the
+    coefficients (the distance is floored at 1e-15, so a point at the light stays finite).
+    """
+    offset = light_position.T[:, :, None] - position[:, None, :]  # (3, M, P)
+    d2 = jnp.maximum(_dot(offset, offset), 1e-30)
+    kc, kl, kq = (attenuation[:, k][:, None] for k in range(3))
+    return 1 / (kc + kl * jnp.sqrt(d2) + kq * d2)
+
+
+def light_coefficients(intensity: Float[Array, "M 3"], weight: Float[Array, "M P"] | None) -> Float[Array, "M 3 #P"]:
+    """`C_i = Ii w_i` per channel and point, `(M, 3, P)` (`(M, 3, 1)` where `weight` is `None`: all 1)."""
+    coef = intensity[:, :, None]
+    return coef if weight is None else coef * weight[:, None, :]
+
+
 def light_sum(coef: Float[Array, "J 3 #P"], x: Float[Array, "J P"]) -> Float[Array, "3 P"]:
     """`sum_j coef_j x_j` per channel: the sum over lights (or light-corner pairs), unrolled."""
     out = coef[0] * x[0][None]
@@ -128,7 +151,13 @@ def radiance(
     rd: Float[Array, "3"],
     rs: Float[Array, "3"],
     h: ArrayLike,
+    weight: Float[Array, "M P"] | None = None,
 ) -> Float[Array, "3 P"]:
-    """The model's RGB intensity `(3, P)` from the terms of `geometry`, lights `Ii` `(M, 3)` and `Ia` `(3,)`."""
+    """The model's RGB intensity `(3, P)` from the terms of `geometry`, lights `Ii` `(M, 3)`, `Ia` `(3,)`
+    and each light's weight at each point `(M, P)` (its `falloff`; `None`: 1)."""
     coef = intensity[:, :, None]
-    return combine(ambient[:, None], diffuse_sum(coef, n_dot_l), specular_sum(coef, base, h), ra, rd, rs)
+    if weight is None:
+        return combine(ambient[:, None], diffuse_sum(coef, n_dot_l), specular_sum(coef, base, h), ra, rd, rs)
+    # The weight (> 0) scales each light's (M, P) terms, not its (M, 3, P) coefficients: a third of the products.
+    diffuse = diffuse_sum(coef, n_dot_l * weight)
+    return combine(ambient[:, None], diffuse, light_sum(coef, safe_pow(base, h) * weight), ra, rd, rs)

@@ -45,12 +45,19 @@ class PointLights(eqx.Module):
     - `position`: `(M, 3)` world-space positions.
     - `intensity`: `(M, 3)` RGB intensities `Ii` (a `(M,)` input is white light, broadcast
       to RGB).
+    - `attenuation`: `(M, 3)` distance falloff `(kc, kl, kq)` per light: light i reaches a
+      point at distance d with `Ii / (kc + kl d + kq d^2)` (OpenGL's `GL_CONSTANT_ATTENUATION`,
+      `GL_LINEAR_ATTENUATION`, `GL_QUADRATIC_ATTENUATION`). A `(3,)` input applies to every
+      light. The default `(1, 0, 0)` is no falloff (the seed's model); `(0, 0, 1)` is the
+      inverse-square law of a physical point light (Mitsuba's `point` emitter). Each must be
+      finite and >= 0, not all three 0.
     """
 
     position: Float[Array, "M 3"]
     intensity: Float[Array, "M 3"]
+    attenuation: Float[Array, "M 3"]
 
-    def __init__(self, position: ArrayLike, intensity: ArrayLike = 1.0):
+    def __init__(self, position: ArrayLike, intensity: ArrayLike = 1.0, attenuation: ArrayLike = (1.0, 0.0, 0.0)):
         try:
             position, intensity = _as_float(position), _as_float(intensity)
         except (TypeError, ValueError) as e:
@@ -78,10 +85,45 @@ class PointLights(eqx.Module):
             if not np.all(np.isfinite(i)) or np.any(i < 0):
                 raise LightError("light intensities must be finite and non-negative")
         self.position, self.intensity = position, intensity
+        self.attenuation = _attenuation(attenuation, m, position.dtype)
 
     @property
     def num_lights(self) -> int:
         return self.position.shape[0]
+
+
+def attenuation_problem(values: np.ndarray) -> str:
+    """What is wrong with host attenuation values `(..., 3)` (`(kc, kl, kq)` rows), or "" if nothing."""
+    if not np.all(np.isfinite(values)) or np.any(values < 0):
+        return f"(kc, kl, kq) must be finite and >= 0, got {values.tolist()}"
+    if np.any(np.all(values.reshape(-1, 3) == 0, axis=1)):
+        return ("(kc, kl, kq) must not be all 0 (no light would reach any point); (1, 0, 0) is no falloff,"
+                " (0, 0, 1) the inverse-square law")
+    return ""
+
+
+def _attenuation(attenuation, m: int, dtype) -> Float[Array, "M 3"]:
+    """`PointLights.attenuation` as `(M, 3)`: host values checked and given the positions' dtype
+    (so a float32 scene renders in float32); a traced or device array taken as given."""
+    if isinstance(attenuation, (jax.Array, jax.core.Tracer)):
+        a = attenuation
+    else:
+        try:
+            a = np.asarray(attenuation)
+            if a.dtype.kind not in "biuf":
+                raise TypeError(f"dtype {a.dtype} is not numeric")
+        except (TypeError, ValueError) as e:
+            raise LightError(f"light attenuation must be numbers (kc, kl, kq): {e}") from e
+    if a.shape not in ((3,), (m, 3)):
+        raise LightError(f"light attenuation must have shape (3,) (kc, kl, kq for every light) or ({m}, 3) for"
+                         f" {m} light(s), got {a.shape}")
+    problem = attenuation_problem(np.asarray(a)) if _concrete(a) else ""
+    if problem:
+        raise LightError(f"light attenuation {problem}")
+    if isinstance(a, np.ndarray):
+        a = np.broadcast_to(a.astype(dtype), (m, 3))
+        return _to_device(a)[0]
+    return a if a.shape == (m, 3) else jnp.broadcast_to(a, (m, 3))
 
 
 class Material(eqx.Module):

@@ -5,6 +5,8 @@ The format (`ambient` is a top-level key, so it comes before the first table):
 
 ```toml
 ambient = 0.1                   # optional, default 0; scalar or RGB
+attenuation = [1.0, 0.0, 0.0]   # optional: every light's falloff 1 / (kc + kl d + kq d^2), default
+                                # [1, 0, 0] (none); [0, 0, 1] is the inverse-square law
 
 [mesh]
 path = "../meshes/sphere.obj"   # relative to this file
@@ -29,6 +31,7 @@ intensity = [1.0, 0.9, 0.8]     # optional, default 1; scalar or RGB
 [[lights]]
 position = [-3.0, 1.0, 1.0]
 intensity = 0.4
+attenuation = [0.0, 0.0, 1.0]   # optional: this light's own [kc, kl, kq], over the top-level one
 
 [material]                      # optional; ra and rd required, rs default 0, h default 1
 ra = 0.3                        # each of ra, rd, rs: scalar or RGB
@@ -60,13 +63,13 @@ from ._constants import INTERPOLATIONS, MAX_PIXELS, PROJECTIONS, SHADINGS, SPECU
 from ._errors import DiffPhongError, SceneFileError, check_option
 from ._mesh_io import load_mesh
 from ._options import RenderOptions
-from ._scene import Material, PointLights, Scene
+from ._scene import Material, PointLights, Scene, attenuation_problem
 
 _KEYS = {
-    "": ("ambient", "mesh", "camera", "lights", "material", "render"),
+    "": ("ambient", "attenuation", "mesh", "camera", "lights", "material", "render"),
     "mesh": ("path", "crease_angle", "normalize"),
     "camera": ("eye", "target", "up", "fov_y", "width", "height", "projection", "ortho_height", "near"),
-    "lights": ("position", "intensity"),
+    "lights": ("position", "intensity", "attenuation"),
     "material": ("ra", "rd", "rs", "h"),
     "render": ("shading", "specular", "interpolation", "two_sided"),
 }
@@ -260,13 +263,19 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
         raise r.error("no [[lights]]: at least one point light is required")
     if not isinstance(lights, list) or not lights or not all(isinstance(t, dict) for t in lights):
         raise r.error(f"lights must be an array of tables [[lights]], got {_describe(lights)}")
-    positions, intensities = [], []
+    every = r.get(data, "", "attenuation", _vector3, default=[1.0, 0.0, 0.0])
+    positions, intensities, attenuations = [], [], []
     for i, light in enumerate(lights):
         where = f"lights[{i}]"
         r.check_keys(light, where, _KEYS["lights"])
         positions.append(r.get(light, where, "position", _vector3, required=True))
         intensities.append(r.get(light, where, "intensity", _rgb, default=[1.0] * 3))
-    point_lights = _build(r, "[lights]", lambda: PointLights(np.array(positions), np.array(intensities)))
+        attenuations.append(r.get(light, where, "attenuation", _vector3, default=every))
+        problem = attenuation_problem(np.array(attenuations[-1]))
+        if problem:
+            raise r.error(f"{where}.attenuation {problem}")
+    point_lights = _build(r, "[lights]", lambda: PointLights(
+        np.array(positions), np.array(intensities), np.array(attenuations)))
 
     ambient = r.get(data, "", "ambient", _rgb, default=[0.0] * 3)
     scene = _build(r, "", lambda: Scene(mesh, camera, point_lights, np.array(ambient)))

@@ -1,8 +1,9 @@
 """Attribute interpolation and the three shading modes, on the lighting model of `_lighting`.
 
-    I = Ia ra + sum_i Ii (rd max(L_i.N, 0) + rs max(R_i.E, 0)^h),   R_i = 2 (N.L_i) N - L_i
+    I = Ia ra + sum_i Ii w_i (rd max(L_i.N, 0) + rs max(R_i.E, 0)^h),   R_i = 2 (N.L_i) N - L_i
 
-with the specular term zero wherever N.L_i <= 0. Products are element-wise over RGB.
+with the specular term zero wherever N.L_i <= 0 and `w_i` light i's falloff
+`1 / (kc + kl d + kq d^2)` at the shaded point (1 by default). Products are element-wise over RGB.
 Internally pixels (and vertices, faces) lie along the last axis: `(C, P)`, as `_lighting`.
 """
 
@@ -16,7 +17,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._budget import bounded
 from ._camera import Camera
 from ._errors import OptionError, check_option
-from ._lighting import geometry, radiance, safe_pow, unit  # noqa: F401 (safe_pow: re-exported)
+from ._lighting import falloff, geometry, radiance, safe_pow, unit  # noqa: F401 (safe_pow: re-exported)
 from ._mesh import face_normals
 from ._options import (  # noqa: F401
     INTERPOLATIONS,
@@ -51,6 +52,7 @@ def light_geometry(
 
     **Returns:** `(n_dot_l, base)`, each `(..., M)`: `N.L_i` (unclamped) and the base of
     the specular power, `max(R_i.E, 0)` or `max(N.H_i, 0)`, set to 0 where `N.L_i <= 0`.
+    The lights' distance falloff is a separate factor: `diffphong.lighting.falloff`.
     """
     batch = position.shape[:-1]
     n_dot_l, base = geometry(_flat(position), _flat(normal), _flat(view), lights.position, specular)
@@ -65,10 +67,11 @@ def illuminate(
     material: Material,
     specular: Literal["phong", "blinn"] = "phong",
 ) -> Float[Array, "*B 3"]:
-    """The Phong model at points with unit `normal` and unit `view` direction E: `(..., 3)` RGB."""
-    n_dot_l, base = geometry(_flat(position), _flat(normal), _flat(view), scene.lights.position, specular)
+    """The Phong model at points with unit `normal` and unit `view` direction E: `(..., 3)` RGB
+    (each light's falloff included)."""
+    n_dot_l, base, weight = _point_terms(_flat(position), _flat(normal), _flat(view), scene.lights, specular)
     m = material
-    colour = radiance(n_dot_l, base, scene.lights.intensity, scene.ambient, m.ra, m.rd, m.rs, m.h)
+    colour = radiance(n_dot_l, base, scene.lights.intensity, scene.ambient, m.ra, m.rd, m.rs, m.h, weight)
     return colour.T.reshape(position.shape)
 
 
@@ -128,27 +131,37 @@ def front_facing(scene: Scene) -> Bool[Array, "F"]:
     return jnp.sum(face_normals(v, f) * scene.camera.view_direction(centroid), axis=-1) > 0
 
 
-def face_geometry(scene: Scene, options: RenderOptions) -> tuple[Float[Array, "M F"], Float[Array, "M F"]]:
-    """Flat shading's terms: `geometry` at each face centroid with the face normal."""
+def _point_terms(position, normal, view, lights: PointLights, specular) -> tuple:
+    """`(n_dot_l, base, weight)` `(M, P)` at points `(3, P)`: `geometry`, and each light's weight there (its
+    `falloff`). The three are what the model needs of a point besides the material."""
+    n_dot_l, base = geometry(position, normal, view, lights.position, specular)
+    return n_dot_l, base, falloff(position, lights.position, lights.attenuation)
+
+
+def face_geometry(scene: Scene, options: RenderOptions) -> tuple[Float[Array, "M F"], ...]:
+    """Flat shading's terms `(n_dot_l, base, weight)`: `geometry` and the lights' falloff at each face
+    centroid, with the face normal."""
     v, f = scene.mesh.vertices, scene.mesh.faces
     centroid = jnp.mean(v[f], axis=1)
     normal = face_normals(v, f)
     if options.two_sided:
         normal = jnp.where(front_facing(scene)[:, None], normal, -normal)
     centroid = centroid.T
-    return geometry(centroid, normal.T, view_points(scene.camera, centroid), scene.lights.position, options.specular)
+    return _point_terms(centroid, normal.T, view_points(scene.camera, centroid), scene.lights, options.specular)
 
 
 def vertex_geometry(scene: Scene, options: RenderOptions, flip: bool = False):
-    """Gouraud shading's terms: `geometry` at the vertices with the vertex normals (negated if `flip`)."""
+    """Gouraud shading's terms `(n_dot_l, base, weight)` at the vertices, with the vertex normals (negated
+    if `flip`): the seed computes Gouraud intensities at the vertices, falloff included."""
     v, n = scene.mesh.vertices.T, scene.mesh.vertex_normals.T
-    return geometry(v, -n if flip else n, view_points(scene.camera, v), scene.lights.position, options.specular)
+    return _point_terms(v, -n if flip else n, view_points(scene.camera, v), scene.lights, options.specular)
 
 
 def point_geometry(
     scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions, facing=None
-) -> tuple[Float[Array, "M P"], Float[Array, "M P"]]:
-    """Phong shading's terms at `P` pixels: position and normal interpolated, the normal renormalised.
+) -> tuple[Float[Array, "M P"], ...]:
+    """Phong shading's terms `(n_dot_l, base, weight)` at `P` pixels: position and normal interpolated,
+    the normal renormalised, the falloff at the interpolated position.
 
     `facing`: `front_facing(scene)`, where the caller has it (two-sided shading reads it).
     """
@@ -159,7 +172,7 @@ def point_geometry(
     if options.two_sided:
         facing = front_facing(scene) if facing is None else facing
         normal = jnp.where(facing[face][None], normal, -normal)
-    return geometry(position, normal, view_points(scene.camera, position), scene.lights.position, options.specular)
+    return _point_terms(position, normal, view_points(scene.camera, position), scene.lights, options.specular)
 
 
 @eqx.filter_jit
@@ -200,7 +213,8 @@ def shade(
     m, lights, ambient = material, scene.lights, scene.ambient
 
     def colour(terms):
-        return radiance(*terms, lights.intensity, ambient, m.ra, m.rd, m.rs, m.h)
+        n_dot_l, base, weight = terms
+        return radiance(n_dot_l, base, lights.intensity, ambient, m.ra, m.rd, m.rs, m.h, weight)
 
     face, bary = pixel_samples(fragments, opts.interpolation)
     if opts.shading == "flat":
@@ -231,7 +245,8 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
     m, lights, camera, mesh, faces = material, scene.lights, scene.camera, scene.mesh, scene.mesh.faces
 
     def colour(terms):
-        return radiance(*terms, lights.intensity, scene.ambient, m.ra, m.rd, m.rs, m.h)
+        n_dot_l, base, weight = terms
+        return radiance(n_dot_l, base, lights.intensity, scene.ambient, m.ra, m.rd, m.rs, m.h, weight)
 
     def interpolate(corners):
         interpolant = face_interpolant(camera, mesh, corners, opts.interpolation == "perspective")
@@ -264,7 +279,7 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
             both = jnp.stack(interpolate(corners)[0])
             position, normal = both[:3], both[3:]
             view = view_points(camera, position)
-        image = colour(geometry(position, unit(normal), view, lights.position, opts.specular))
+        image = colour(_point_terms(position, unit(normal), view, lights, opts.specular))
     image = jnp.where((face_id >= 0).reshape(1, -1), image, 0)
     return image.T.reshape(face_id.shape + (3,))
 

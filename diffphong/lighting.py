@@ -5,8 +5,10 @@ once (e.g. `fitting`) uses them instead of reaching into private modules, so the
 has one definition in the project.
 
 - `face_geometry`, `vertex_geometry`, `point_geometry`: the material-independent terms
-  `(n_dot_l, base)` of flat, Gouraud and Phong shading; `pixel_samples` the pixels' corner
+  `(n_dot_l, base, weight)` of flat, Gouraud and Phong shading; `pixel_samples` the pixels' corner
   gathers; `front_facing` which faces face the camera.
+- `falloff`: each light's distance falloff `1 / (kc + kl d + kq d^2)` at points, the weight
+  `w_i` that `light_coefficients` folds into the intensities.
 - `light_sum`, `diffuse_sum`, `specular_sum`, `specular_sum_and_derivative`, `combine`: the
   terms combined with the light intensities and the material; `radiance` the whole model; `safe_pow`.
 - `canvas_face_ids`, `pixel_fragments`: visibility and fragments for an image size given as data
@@ -16,7 +18,9 @@ has one definition in the project.
 from ._lighting import (
     combine as combine,
     diffuse_sum as diffuse_sum,
+    falloff as falloff,
     geometry as geometry,
+    light_coefficients as light_coefficients,
     light_sum as light_sum,
     radiance as radiance,
     safe_pow as safe_pow,

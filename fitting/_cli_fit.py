@@ -8,7 +8,7 @@ input, before any work is done and with nothing written.
 import argparse
 import pathlib
 
-from diffphong._cli import material_arg, option_value, render_options
+from diffphong._cli import attenuation_arg, material_arg, option_value, render_options, with_attenuation
 
 EXIT_NOT_A_SUCCESS = 1
 
@@ -26,6 +26,8 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--specular", choices=SPECULARS + ("auto",), help="default: the scene file's, else phong")
     parser.add_argument("--interpolation", choices=INTERPOLATIONS)
     parser.add_argument("--two-sided", action="store_true", default=None)
+    parser.add_argument("--attenuation", type=attenuation_arg, metavar="KC,KL,KQ",
+                        help="every light's falloff 1/(kc + kl d + kq d^2) (default: the scene file's, else none)")
     parser.add_argument("--model", choices=MODELS + ("auto",), default="auto",
                         help="material model (default auto: the ladder diffuse, gray, rgb-white-specular, rgb, "
                         "chosen by BIC: no more parameters than the image supports)")
@@ -78,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
     from ._fit import fit
 
     loaded = [dp.load_scene(s) for s in args.scene]
+    if args.attenuation is not None:
+        loaded = [s._replace(scene=with_attenuation(s.scene, args.attenuation)) for s in loaded]
     inputs = [*args.targets, *args.scene, *(args.mask or []), *(s.mesh_path for s in loaded)]
     outs = _outputs(args.render, len(args.targets))
     written = [*outs, *([args.json] if args.json else [])]

@@ -349,7 +349,7 @@ def in_range(theta, model: Model, problem) -> str:
                 " model='diffuse' (or 'auto'); otherwise start closer (init=) or use several starts (starts=)")
     scenes = [v.scene for v in problem.views]
     ambient = np.max([np.asarray(s.ambient, np.float64) for s in scenes], axis=0)  # (3,)
-    light = np.max([np.max(np.asarray(s.lights.intensity, np.float64), axis=0) for s in scenes], axis=0)  # (3,)
+    light = np.max([_brightest(s) for s in scenes], axis=0)  # (3,)
     n = model.num_linear
     coefficients = (model.tie_matrix(np.float64) @ theta[:n]).reshape(3, 3)  # rows ra, rd, rs; columns RGB
     heights = coefficients * np.stack([ambient, light, light])
@@ -363,6 +363,19 @@ def in_range(theta, model: Model, problem) -> str:
             " several starts (starts=)") if kind == 2 else "check the scene's light intensities and ambient"
     return (f"{model.linear_names[free]} = {theta[free]:.3g} is outside the model's range: lit head-on by {lit} it"
             f" would be {ratio[kind, channel]:.3g} times the target's peak (at most {COEFFICIENT_RANGE:g}); {hint}")
+
+
+def _brightest(scene) -> np.ndarray:
+    """The most light `(3,)` any light brings to the mesh: its intensity times its largest falloff over the
+    vertices (no falloff: the intensity)."""
+    intensity = np.asarray(scene.lights.intensity, np.float64)  # (M, 3)
+    attenuation = np.asarray(scene.lights.attenuation, np.float64)
+    if np.all(attenuation == (1.0, 0.0, 0.0)):
+        return np.max(intensity, axis=0)
+    v = np.asarray(scene.mesh.vertices, np.float64)
+    d = np.linalg.norm(np.asarray(scene.lights.position, np.float64)[:, None] - v[None], axis=-1)  # (M, V)
+    reach = 1 / (attenuation[:, :1] + attenuation[:, 1:2] * d + attenuation[:, 2:] * d**2)
+    return np.max(intensity * np.max(reach, axis=1)[:, None], axis=0)
 
 
 def stationarity(out, model: Model, problem, ignore=()) -> str:

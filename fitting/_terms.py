@@ -5,9 +5,10 @@ For every covered pixel p and channel c the rendered image is
     I_cp = A_cp ra_c + D_cp rd_c + rs_c S_cp(h),   S_cp(h) = sum_j C_jcp B_jp^h
 
 where A = Ia, D = sum_j C_j max(N.L_j, 0), and the `J` specular terms are one per light
-for phong/flat shading (C = Ii, B = max(R_i.E, 0) or max(N.H_i, 0), 0 where N.L_i <= 0) and
-one per light and triangle corner for Gouraud shading (C = w_k Ii, B the base at vertex
-k, w_k the interpolation weight), since Gouraud interpolates intensities linearly.
+for phong/flat shading (C = Ii f_i, B = max(R_i.E, 0) or max(N.H_i, 0), 0 where N.L_i <= 0,
+f_i the light's falloff at the shaded point) and one per light and triangle corner for Gouraud
+shading (C = b_k Ii f_ik, B and f at vertex k, b_k the interpolation weight), since Gouraud
+interpolates intensities linearly.
 
 The geometric terms come from `diffphong`'s lighting module (`geometry`, `diffuse_sum`)
 through the same per-face, per-vertex and per-pixel functions `diffphong.shade` uses, and
@@ -20,7 +21,15 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 import diffphong as dp
-from diffphong.lighting import diffuse_sum, face_geometry, front_facing, pixel_samples, point_geometry, vertex_geometry
+from diffphong.lighting import (
+    diffuse_sum,
+    face_geometry,
+    front_facing,
+    light_coefficients,
+    pixel_samples,
+    point_geometry,
+    vertex_geometry,
+)
 
 from ._tiles import over_tiles, rows_slice, tile_rows, untile
 
@@ -116,7 +125,7 @@ def log_base(terms: Terms) -> LogBase:
 
 
 def _terms(n_dot_l, base, coef, ambient) -> Terms:
-    """Terms from per-pixel geometry `(J, P)` and coefficients `(J, 3, P)`."""
+    """Terms from per-pixel geometry `(J, P)` and coefficients `(J, 3, P)` (or `(J, 3, 1)`)."""
     p = base.shape[-1]
     coef = jnp.broadcast_to(coef, (base.shape[0], 3, p))
     amb = jnp.broadcast_to(ambient[:, None], (3, p))
@@ -133,7 +142,7 @@ def shading_terms(fragments: dp.Fragments, scene: dp.Scene, pixels, options: dp.
 
 
 def scene_geometry(scene: dp.Scene, options: dp.RenderOptions) -> tuple:
-    """The per-face or per-vertex part of `shading_terms` (flat: each face's `(n_dot_l, base)`;
+    """The per-face or per-vertex part of `shading_terms` (flat: each face's `(n_dot_l, base, weight)`;
     Gouraud: each vertex's, front and back, and which faces face the camera; Phong: which faces
     face the camera where two-sided), computed once for any number of pixel tiles."""
     if options.shading == "flat":
@@ -148,25 +157,25 @@ def scene_geometry(scene: dp.Scene, options: dp.RenderOptions) -> tuple:
 def pixel_terms(geometry: tuple, scene: dp.Scene, face, bary, options: dp.RenderOptions) -> Terms:
     """`shading_terms` at points of faces `face` `(P,)` with barycentrics `bary` `(3, P)` (those of
     `options.interpolation`), from the per-scene part `geometry` (`scene_geometry`)."""
-    intensity = scene.lights.intensity[:, :, None]  # (M, 3, 1)
+    intensity = scene.lights.intensity
     if options.shading == "flat":
-        n_dot_l, base = geometry
-        return _terms(n_dot_l[:, face], base[:, face], intensity, scene.ambient)
+        n_dot_l, base, weight = (x[:, face] for x in geometry)
+        return _terms(n_dot_l, base, light_coefficients(intensity, weight), scene.ambient)
     if options.shading == "phong":
-        n_dot_l, base = point_geometry(scene, face, bary, options, facing=geometry[0] if geometry else None)
-        return _terms(n_dot_l, base, intensity, scene.ambient)
+        n_dot_l, base, weight = point_geometry(scene, face, bary, options, facing=geometry[0] if geometry else None)
+        return _terms(n_dot_l, base, light_coefficients(intensity, weight), scene.ambient)
     front, back, facing = geometry
     facing = None if facing is None else facing[face][None]
     n_dot_l, base, coef = [], [], []
     for k in range(3):  # one block of M terms per triangle corner: j = k M + i
         vertex = scene.mesh.faces[face, k]
-        nl_k, base_k = (x[:, vertex] for x in front)
-        if back is not None:
+        nl_k, base_k, weight_k = (x[:, vertex] for x in front)
+        if back is not None:  # the falloff is the same seen from either side
             nl_k = jnp.where(facing, nl_k, back[0][:, vertex])
             base_k = jnp.where(facing, base_k, back[1][:, vertex])
         n_dot_l.append(nl_k)
         base.append(base_k)
-        coef.append(intensity * bary[k][None, None])
+        coef.append(light_coefficients(intensity, bary[k][None] * weight_k))
     return _terms(jnp.concatenate(n_dot_l), jnp.concatenate(base), jnp.concatenate(coef), scene.ambient)
 
 

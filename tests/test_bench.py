@@ -60,16 +60,17 @@ import sys, numpy as np, trimesh, jax
 jax.config.update("jax_enable_x64", True)
 import diffphong as dp
 from benchmarks.gl import GLRenderer, GLUnavailable
-from benchmarks.render import MATERIAL, scene_at
+from benchmarks.render import ATTENUATION, MATERIAL, scene_at
 try:
     gl = GLRenderer()
 except GLUnavailable as e:
     print(f"unavailable: {e}")
     sys.exit(0)
 tm = trimesh.creation.icosphere(subdivisions=3)
-scene = scene_at(dp.Mesh(tm.vertices, tm.faces), 96, np.float64)
-for shading in ("gouraud", "phong"):
-    np.save(f"{sys.argv[1]}/{shading}.npy", gl.render(scene, dp.Material(*MATERIAL), shading))
+for falloff in ((1.0, 0.0, 0.0), ATTENUATION):
+    scene = scene_at(dp.Mesh(tm.vertices, tm.faces), 96, np.float64, falloff)
+    for shading in ("gouraud", "phong"):
+        np.save(f"{sys.argv[1]}/{shading}{falloff}.npy", gl.render(scene, dp.Material(*MATERIAL), shading))
 """
 
 
@@ -82,21 +83,28 @@ def opengl_images(tmp_path_factory):
     assert run.returncode == 0, run.stderr[-3000:]
     if run.stdout.startswith("unavailable"):
         pytest.skip(f"OpenGL {run.stdout.strip()}")
-    return {shading: np.load(folder / f"{shading}.npy") for shading in ("gouraud", "phong")}
+    from benchmarks.render import ATTENUATION
+
+    return {(shading, falloff): np.load(folder / f"{shading}{falloff}.npy")
+            for shading in ("gouraud", "phong") for falloff in ((1.0, 0.0, 0.0), ATTENUATION)}
 
 
+@pytest.mark.parametrize("falloff", [(1.0, 0.0, 0.0), "ATTENUATION"])
 @pytest.mark.parametrize("shading, specular", [("gouraud", "blinn"), ("phong", "phong")])
-def test_opengl_agrees_on_interior_pixels(shading, specular, opengl_images):
+def test_opengl_agrees_on_interior_pixels(shading, specular, falloff, opengl_images):
+    """Our render against OpenGL's, without falloff and with `GL_CONSTANT/LINEAR/QUADRATIC_ATTENUATION`
+    = `benchmarks.render.ATTENUATION` (the falloff then dims the image by 3.5-5x: a check that it is there)."""
     import trimesh
 
     import diffphong as dp
-    from benchmarks.render import MATERIAL, scene_at
+    from benchmarks.render import ATTENUATION, MATERIAL, scene_at
 
+    falloff = ATTENUATION if falloff == "ATTENUATION" else falloff
     tm = trimesh.creation.icosphere(subdivisions=3)
-    scene = scene_at(dp.Mesh(tm.vertices, tm.faces), 96, np.float64)
+    scene = scene_at(dp.Mesh(tm.vertices, tm.faces), 96, np.float64, falloff)
     material = dp.Material(*MATERIAL)
     ours = np.asarray(dp.render(scene, material, shading=shading, specular=specular))
-    theirs = opengl_images[shading]
+    theirs = opengl_images[shading, falloff]
     face_id = np.asarray(dp.rasterize(scene).face_id)
     inner = interior(face_id)
     assert inner.sum() > 500
@@ -118,7 +126,7 @@ def test_opengl_targets_are_explained_as_float32_and_as_float64(shading, specula
 
     tm = trimesh.creation.icosphere(subdivisions=3)
     scene = scene_at(dp.Mesh(tm.vertices, tm.faces), 96, np.float64)
-    theirs = np.asarray(opengl_images[shading], np.float32)
+    theirs = np.asarray(opengl_images[shading, (1.0, 0.0, 0.0)], np.float32)
     ra, rd, rs, h = MATERIAL
     for target in (theirs, theirs.astype(np.float64)):
         r = fitting.fit(target, scene, model="rgb", shading=shading, specular=specular)
