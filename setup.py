@@ -55,6 +55,7 @@ class OptionalBuildExt(build_ext):
 
 
 setup(
-    ext_modules=[Extension("diffphong._zbuffer", ["diffphong/_zbuffer.cc"], language="c++")],
+    ext_modules=[Extension("diffphong._zbuffer", ["diffphong/_zbuffer.cc", "diffphong/_visibility.cc"],
+                           depends=["diffphong/_threads.h"], language="c++")],
     cmdclass={"build_ext": OptionalBuildExt},
 )

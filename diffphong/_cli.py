@@ -171,7 +171,7 @@ def with_attenuation(scene, values):
 
 
 def add_render_options(parser: argparse.ArgumentParser) -> None:
-    """Declare `--shading`, `--specular`, `--interpolation`, `--two-sided`, `--width`, `--height`,
+    """Declare `--shading`, `--specular`, `--interpolation`, `--two-sided`, `--shadows`, `--width`, `--height`,
     `--attenuation` and `--material`, each overriding the scene file (defaults `None`: use the file's)."""
     from ._constants import INTERPOLATIONS, SHADINGS, SPECULARS
 
@@ -180,6 +180,7 @@ def add_render_options(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--specular", choices=SPECULARS, help="specular term: R.E (phong) or N.H (blinn)")
     g.add_argument("--interpolation", choices=INTERPOLATIONS, help="attribute interpolation")
     g.add_argument("--two-sided", action="store_true", default=None, help="light back faces too")
+    g.add_argument("--shadows", action="store_true", default=None, help="cast shadows (the mesh blocks its lights)")
     g.add_argument("--width", type=int, metavar="W", help="image width in pixels")
     g.add_argument("--height", type=int, metavar="H", help="image height in pixels")
     g.add_argument("--attenuation", type=attenuation_arg, metavar="KC,KL,KQ",

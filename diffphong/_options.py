@@ -26,6 +26,10 @@ class RenderOptions(eqx.Module):
       (linear in pixel coordinates: the seed's scanline rule).
     - `two_sided`: flip the normal of faces seen from behind (OpenGL's
       `GL_LIGHT_MODEL_TWO_SIDE`); one-sided by default, as OpenGL.
+    - `shadows`: cast shadows: each light's contribution at a shaded point is kept only where
+      the segment to the light meets no triangle of the mesh (`diffphong._visibility`: the rule,
+      the shadow-ray origins of each shading mode, the self-intersection offset). Off by
+      default (the seed's model: lights shine through the mesh).
 
     Invalid values raise `OptionError` listing the valid ones.
     """
@@ -34,15 +38,17 @@ class RenderOptions(eqx.Module):
     specular: str = eqx.field(default="phong", static=True)
     interpolation: str = eqx.field(default="perspective", static=True)
     two_sided: bool = eqx.field(default=False, static=True)
+    shadows: bool = eqx.field(default=False, static=True)
 
     def __check_init__(self):
         check_option("shading", self.shading, SHADINGS)
         check_option("specular", self.specular, SPECULARS)
         check_option("interpolation", self.interpolation, INTERPOLATIONS)
         check_option("two_sided", self.two_sided, (False, True))
+        check_option("shadows", self.shadows, (False, True))
 
     def as_dict(self) -> dict:
-        """The four options as keyword arguments (`render(scene, material, **options.as_dict())`)."""
+        """The options as keyword arguments (`render(scene, material, **options.as_dict())`)."""
         return as_dict(self)
 
     def replace(self, **changes) -> "RenderOptions":
@@ -50,7 +56,7 @@ class RenderOptions(eqx.Module):
         return replaced(self, **changes)
 
 
-FIELDS = ("shading", "specular", "interpolation", "two_sided")
+FIELDS = ("shading", "specular", "interpolation", "two_sided", "shadows")
 
 
 # The bodies of `RenderOptions.as_dict` and `.replace`, as functions for this module's own use:

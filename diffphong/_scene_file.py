@@ -44,6 +44,7 @@ shading = "phong"               # "flat", "gouraud" or "phong"
 specular = "phong"              # "phong" or "blinn"
 interpolation = "perspective"   # "perspective" or "screen"
 two_sided = false
+shadows = false                 # cast shadows: the mesh blocks its lights (default false)
 ```
 
 Every problem raises `SceneFileError` with a message that starts with the file's path and names the
@@ -71,7 +72,7 @@ _KEYS = {
     "camera": ("eye", "target", "up", "fov_y", "width", "height", "projection", "ortho_height", "near"),
     "lights": ("position", "intensity", "attenuation"),
     "material": ("ra", "rd", "rs", "h"),
-    "render": ("shading", "specular", "interpolation", "two_sided"),
+    "render": ("shading", "specular", "interpolation", "two_sided", "shadows"),
 }
 _RENDER_CHOICES = {"shading": SHADINGS, "specular": SPECULARS, "interpolation": INTERPOLATIONS}
 
@@ -294,5 +295,6 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
     if t is not None:
         options = {key: r.option(t, "render", key, valid) for key, valid in _RENDER_CHOICES.items()}
         options["two_sided"] = r.get(t, "render", "two_sided", _boolean)
+        options["shadows"] = r.get(t, "render", "shadows", _boolean)
         options = {k: v for k, v in options.items() if v is not None}
     return LoadedScene(scene, material, RenderOptions(**options), path, mesh_path)

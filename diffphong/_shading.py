@@ -19,6 +19,7 @@ from ._camera import Camera
 from ._errors import OptionError, check_option
 from ._lighting import falloff, geometry, radiance, safe_pow, unit  # noqa: F401 (safe_pow: re-exported)
 from ._mesh import face_normals
+from ._visibility import lifted, visibility
 from ._options import (  # noqa: F401
     INTERPOLATIONS,
     SHADINGS,
@@ -26,7 +27,7 @@ from ._options import (  # noqa: F401
     RenderOptions,
     resolve_options,
 )
-from ._raster import Fragments, _face_id, face_interpolant, interpolate_faces, pixel_rays
+from ._raster import Fragments, _face_id, _fragments, face_interpolant, interpolate_faces, pixel_rays
 from ._scene import Material, PointLights, Scene
 
 
@@ -131,48 +132,79 @@ def front_facing(scene: Scene) -> Bool[Array, "F"]:
     return jnp.sum(face_normals(v, f) * scene.camera.view_direction(centroid), axis=-1) > 0
 
 
-def _point_terms(position, normal, view, lights: PointLights, specular) -> tuple:
+def _point_terms(position, normal, view, lights: PointLights, specular, shadow=None) -> tuple:
     """`(n_dot_l, base, weight)` `(M, P)` at points `(3, P)`: `geometry`, and each light's weight there (its
-    `falloff`). The three are what the model needs of a point besides the material."""
+    `falloff`, times its visibility where `shadow` is given). The three are what the model needs of a
+    point besides the material.
+
+    `shadow`: `None` (no shadows), or `(origin (3, P), skip (P,), covered (P,) or None, mesh, backend)`
+    for `diffphong._visibility.visibility`, cast only where the light faces the normal (and `covered`).
+    """
     n_dot_l, base = geometry(position, normal, view, lights.position, specular)
-    return n_dot_l, base, falloff(position, lights.position, lights.attenuation)
+    weight = falloff(position, lights.position, lights.attenuation)
+    if shadow is not None:
+        origin, skip, covered, mesh, backend = shadow
+        active = n_dot_l > 0 if covered is None else (n_dot_l > 0) & covered[None]
+        weight = weight * visibility(origin, lights.position, mesh.vertices, mesh.faces, skip, active, backend)
+    return n_dot_l, base, weight
 
 
-def face_geometry(scene: Scene, options: RenderOptions) -> tuple[Float[Array, "M F"], ...]:
-    """Flat shading's terms `(n_dot_l, base, weight)`: `geometry` and the lights' falloff at each face
-    centroid, with the face normal."""
+def face_geometry(scene: Scene, options: RenderOptions, backend: str = "auto") -> tuple[Float[Array, "M F"], ...]:
+    """Flat shading's terms `(n_dot_l, base, weight)`: `geometry` and the lights' falloff (and, with
+    `options.shadows`, visibility from the centroid, its own face skipped) at each face centroid,
+    with the face normal. `backend`: the visibility's (`diffphong._visibility.visibility`)."""
     v, f = scene.mesh.vertices, scene.mesh.faces
     centroid = jnp.mean(v[f], axis=1)
     normal = face_normals(v, f)
     if options.two_sided:
         normal = jnp.where(front_facing(scene)[:, None], normal, -normal)
     centroid = centroid.T
-    return _point_terms(centroid, normal.T, view_points(scene.camera, centroid), scene.lights, options.specular)
+    shadow = None
+    if options.shadows:
+        shadow = (centroid, jnp.arange(f.shape[0], dtype=jnp.int32), None, scene.mesh, backend)
+    return _point_terms(centroid, normal.T, view_points(scene.camera, centroid), scene.lights, options.specular, shadow)
 
 
-def vertex_geometry(scene: Scene, options: RenderOptions, flip: bool = False):
+def vertex_geometry(scene: Scene, options: RenderOptions, flip: bool = False, backend: str = "auto"):
     """Gouraud shading's terms `(n_dot_l, base, weight)` at the vertices, with the vertex normals (negated
-    if `flip`): the seed computes Gouraud intensities at the vertices, falloff included."""
+    if `flip`): the seed computes Gouraud intensities at the vertices, falloff (and, with
+    `options.shadows`, visibility from the vertex) included."""
     v, n = scene.mesh.vertices.T, scene.mesh.vertex_normals.T
-    return _point_terms(v, -n if flip else n, view_points(scene.camera, v), scene.lights, options.specular)
+    shadow = None
+    if options.shadows:
+        shadow = (v, jnp.full(v.shape[1:], -1, jnp.int32), None, scene.mesh, backend)
+    return _point_terms(v, -n if flip else n, view_points(scene.camera, v), scene.lights, options.specular, shadow)
 
 
 def point_geometry(
-    scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions, facing=None
+    scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions, facing=None,
+    covered=None, backend: str = "auto",
 ) -> tuple[Float[Array, "M P"], ...]:
     """Phong shading's terms `(n_dot_l, base, weight)` at `P` pixels: position and normal interpolated,
     the normal renormalised, the falloff at the interpolated position.
 
-    `facing`: `front_facing(scene)`, where the caller has it (two-sided shading reads it).
+    `facing`: `front_facing(scene)`, where the caller has it (two-sided shading reads it). With
+    `options.shadows`, visibility from each point lifted off its face (`diffphong._visibility.lifted`,
+    towards the side it is shaded from), its own face skipped, cast where `covered` `(P,)` (default all).
     """
     mesh = scene.mesh
     attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T  # (6, V)
     both = interpolate_points(attr, mesh.faces, face, bary)
     position, normal = both[:3], unit(both[3:])
+    sign = None
     if options.two_sided:
         facing = front_facing(scene) if facing is None else facing
-        normal = jnp.where(facing[face][None], normal, -normal)
-    return _point_terms(position, normal, view_points(scene.camera, position), scene.lights, options.specular)
+        sign = jnp.where(facing[face], 1, -1).astype(normal.dtype)[None]
+        normal = normal * sign
+    shadow = None
+    if options.shadows:
+        corners = [jnp.take(mesh.vertices.T, mesh.faces[face, k], axis=1, mode="clip") for k in range(3)]
+        normals = [jnp.take(mesh.vertex_normals.T, mesh.faces[face, k], axis=1, mode="clip") for k in range(3)]
+        if sign is not None:
+            normals = [n * sign for n in normals]
+        origin = lifted(position, corners, normals, bary)
+        shadow = (origin, face.astype(jnp.int32), covered, mesh, backend)
+    return _point_terms(position, normal, view_points(scene.camera, position), scene.lights, options.specular, shadow)
 
 
 @eqx.filter_jit
@@ -186,6 +218,8 @@ def shade(
     two_sided: bool | None = None,
     *,
     shading: Literal["flat", "gouraud", "phong"] | None = None,
+    shadows: bool | None = None,
+    backend: Literal["auto", "compiled", "jax"] = "auto",
 ) -> Float[Array, "H W 3"]:
     """Shade rasterised fragments with the Phong model.
 
@@ -206,10 +240,14 @@ def shade(
     - `interpolation`: `"perspective"` (default) or `"screen"` (the seed's scanlines).
     - `two_sided`: flip the normal of faces seen from behind (OpenGL's
       `GL_LIGHT_MODEL_TWO_SIDE`); one-sided by default, as OpenGL.
+    - `shadows`: cast shadows (`RenderOptions.shadows`; off by default). Visibility is tested per
+      pixel for Phong shading, at the vertices for Gouraud, at the face centroid for flat
+      (`diffphong._visibility`), by the compiled kernel or the pure-JAX path as `backend` says.
 
     **Returns:** `(H, W, 3)` linear RGB, unclamped, 0 on the background.
     """
-    opts = resolve_options(options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
+    opts = resolve_options(options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided,
+                           shadows=shadows)
     m, lights, ambient = material, scene.lights, scene.ambient
 
     def colour(terms):
@@ -218,15 +256,15 @@ def shade(
 
     face, bary = pixel_samples(fragments, opts.interpolation)
     if opts.shading == "flat":
-        image = jnp.take(colour(face_geometry(scene, opts)), face, axis=1, mode="clip")
+        image = jnp.take(colour(face_geometry(scene, opts, backend)), face, axis=1, mode="clip")
     elif opts.shading == "gouraud":
         faces = scene.mesh.faces
-        image = interpolate_points(colour(vertex_geometry(scene, opts)), faces, face, bary)
+        image = interpolate_points(colour(vertex_geometry(scene, opts, backend=backend)), faces, face, bary)
         if opts.two_sided:
-            back = interpolate_points(colour(vertex_geometry(scene, opts, flip=True)), faces, face, bary)
+            back = interpolate_points(colour(vertex_geometry(scene, opts, flip=True, backend=backend)), faces, face, bary)
             image = jnp.where(front_facing(scene)[face][None], image, back)
     else:
-        image = colour(point_geometry(scene, face, bary, opts))
+        image = colour(point_geometry(scene, face, bary, opts, covered=fragments.mask.reshape(-1), backend=backend))
     image = jnp.where(fragments.mask.reshape(1, -1), image, 0)
     return image.T.reshape(fragments.face_id.shape + (3,))
 
@@ -296,6 +334,7 @@ def render(
     cull_backfaces: bool = False,
     *,
     shading: Literal["flat", "gouraud", "phong"] | None = None,
+    shadows: bool | None = None,
     backend: Literal["auto", "compiled", "jax"] = "auto",
     samples: int = 1,
 ) -> Float[Array, "H W 3"]:
@@ -307,8 +346,9 @@ def render(
     `options` and the shading keywords are as in `shade` (the older positional order
     `render(scene, material, shading, specular, interpolation, two_sided, cull_backfaces)`
     still works); `cull_backfaces` and `backend` (`"auto"`, `"compiled"` or `"jax"`) are passed
-    to `rasterize`. Differentiable with respect to the material, the lights, and (inside faces)
-    vertex positions and the camera. Jit-compiled (`equinox.filter_jit`: the options are
+    to `rasterize` (and, with `shadows=True`, to the visibility test: `shade`). Differentiable with
+    respect to the material, the lights, and (inside faces) vertex positions and the camera; cast
+    shadows are a hard 0/1 with no derivative, so a moving shadow edge is not in the gradient. Jit-compiled (`equinox.filter_jit`: the options are
     static); calls with same-shaped scenes reuse one compilation.
 
     `samples=k` (static) antialiases: each pixel is the mean of a `k x k` grid of point samples
@@ -317,12 +357,19 @@ def render(
     """
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
         raise OptionError(f"samples must be a positive integer (k for k x k samples a pixel), got {samples!r}")
-    opts = resolve_options(options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
+    opts = resolve_options(options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided,
+                           shadows=shadows)
+
+    def draw(s: Scene):
+        face_id = _face_id(s, backend, None, cull_backfaces)
+        if opts.shadows:  # the shadow rays' origins need each pixel's barycentrics: the fragments' path
+            return shade(_fragments(s, face_id), s, material, opts, backend=backend)
+        return _shade_faces(face_id, s, material, opts)
+
     if samples == 1:
-        return _shade_faces(_face_id(scene, backend, None, cull_backfaces), scene, material, opts)
+        return draw(scene)
     k, cam = int(samples), scene.camera
     fine = Camera(cam.eye, cam.target, cam.up, cam.fov_y, cam.width * k, cam.height * k, cam.projection,
                   cam.ortho_height, cam.near)
-    big = Scene(scene.mesh, fine, scene.lights, scene.ambient)
-    image = _shade_faces(_face_id(big, backend, None, cull_backfaces), big, material, opts)
+    image = draw(Scene(scene.mesh, fine, scene.lights, scene.ambient))
     return image.reshape(cam.height, k, cam.width, k, image.shape[-1]).mean(axis=(1, 3))

@@ -30,9 +30,11 @@
 #include <utility>
 #include <vector>
 
+#include "_threads.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
+using diffphong::parallel;
 
 namespace {
 
@@ -353,37 +355,6 @@ void draw_band(const BandWork& b, const Face<T>* faces, const int32_t* list, int
   draw_band_generic<T, kPerspective>(b, faces, list, n, z, ids);
 }
 
-// Runs work(0) .. work(n - 1) on n threads; work whose thread cannot be started runs on this
-// one, which changes nothing in the result since the work is shared out by index or counter.
-// An exception never leaves a thread (that would terminate the process): it comes back as
-// an error, after every thread has been joined.
-template <typename Fn>
-ffi::Error parallel(int n, const Fn& work) {
-  std::atomic<int> failed{0};  // 1: out of memory, 2: anything else
-  const auto guarded = [&](int t) noexcept {
-    try {
-      work(t);
-    } catch (const std::bad_alloc&) {
-      failed.store(1);
-    } catch (...) {
-      failed.store(2);
-    }
-  };
-  std::vector<std::thread> pool;
-  int started = 1;
-  try {
-    pool.reserve(n - 1);  // so that emplace_back cannot reallocate (and throw) mid-way
-    for (; started < n; ++started) pool.emplace_back(guarded, started);
-  } catch (...) {  // no thread to be had (system_error) or no memory for one
-  }
-  guarded(0);
-  for (int t = started; t < n; ++t) guarded(t);
-  for (auto& th : pool) th.join();
-  if (failed.load() == 1) return ffi::Error(ffi::ErrorCode::kResourceExhausted, "diffphong z-buffer: out of memory");
-  if (failed.load() == 2) return ffi::Error::Internal("diffphong z-buffer: a worker thread failed");
-  return ffi::Error::Success();
-}
-
 int choose_threads(int32_t requested, int64_t height, int64_t width, int64_t faces) {
   const int64_t bands = (height + kBandRows - 1) / kBandRows;
   int64_t n = requested;
@@ -450,7 +421,7 @@ ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, con
       for (int64_t band = 0; band < num_bands; ++band) {
         if (fill[band] != start[band + 1]) unfilled.store(true);
       }
-    });
+    }, "diffphong z-buffer");
     if (error.failure()) return error;
     if (bad_face.load() >= 0) {
       return ffi::Error::InvalidArgument("diffphong z-buffer: face " + std::to_string(bad_face.load()) +
@@ -477,7 +448,7 @@ ffi::Error zbuffer(const T* x, const T* y, const T* w, const int32_t* faces, con
           }
         }
       }
-    });
+    }, "diffphong z-buffer");
     if (error.failure()) return error;
   }
   return ffi::Error::Success();
@@ -641,8 +612,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffphongZBuffer, ZBufferImpl,
                                   .Attr<bool>("cull_backfaces")
                                   .Attr<int32_t>("threads"));
 
+// The shadow-ray kernel, defined in _visibility.cc and built into this same module.
+XLA_FFI_DECLARE_HANDLER_SYMBOL(DiffphongVisibility);
+
 // The Python side: a module whose `zbuffer` attribute is the handler as a PyCapsule, the
-// form `jax.ffi.register_ffi_target` takes.
+// form `jax.ffi.register_ffi_target` takes (and `zbuffer_canvas`, `visibility` alike).
 static PyModuleDef zbuffer_module = {PyModuleDef_HEAD_INIT, "_zbuffer",
                                      "The C++ z-buffer of diffphong as an XLA FFI handler capsule.", -1};
 
@@ -650,7 +624,8 @@ PyMODINIT_FUNC PyInit__zbuffer(void) {
   PyObject* module = PyModule_Create(&zbuffer_module);
   if (module == nullptr) return nullptr;
   const std::pair<const char*, void*> handlers[] = {{"zbuffer", reinterpret_cast<void*>(&DiffphongZBuffer)},
-                                                    {"zbuffer_canvas", reinterpret_cast<void*>(&DiffphongZBufferCanvas)}};
+                                                    {"zbuffer_canvas", reinterpret_cast<void*>(&DiffphongZBufferCanvas)},
+                                                    {"visibility", reinterpret_cast<void*>(&DiffphongVisibility)}};
   for (const auto& [name, handler] : handlers) {
     PyObject* capsule = PyCapsule_New(handler, nullptr, nullptr);
     if (capsule == nullptr || PyModule_AddObject(module, name, capsule) < 0) {

@@ -11,6 +11,8 @@ has one definition in the project.
   `w_i` that `light_coefficients` folds into the intensities.
 - `light_sum`, `diffuse_sum`, `specular_sum`, `specular_sum_and_derivative`, `combine`: the
   terms combined with the light intensities and the material; `radiance` the whole model; `safe_pow`.
+- `visibility`, `lifted`: cast shadows (whether a light reaches a point, the shadow-ray origin of a
+  point lifted off its flat face; the rule is in `diffphong._visibility`).
 - `canvas_face_ids`, `pixel_fragments`: visibility and fragments for an image size given as data
   (a flat canvas), so that one compiled program serves a class of image sizes.
 """
@@ -28,6 +30,7 @@ from ._lighting import (
     specular_sum_and_derivative as specular_sum_and_derivative,
 )
 from ._raster import canvas_face_ids as canvas_face_ids, pixel_fragments as pixel_fragments
+from ._visibility import lifted as lifted, visibility as visibility
 from ._shading import (
     face_geometry as face_geometry,
     front_facing as front_facing,

@@ -26,6 +26,8 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--specular", choices=SPECULARS + ("auto",), help="default: the scene file's, else phong")
     parser.add_argument("--interpolation", choices=INTERPOLATIONS)
     parser.add_argument("--two-sided", action="store_true", default=None)
+    parser.add_argument("--shadows", action="store_true", default=None,
+                        help="cast shadows: the mesh blocks its lights (default: the scene file's, else off)")
     parser.add_argument("--attenuation", type=attenuation_arg, metavar="KC,KL,KQ",
                         help="every light's falloff 1/(kc + kl d + kq d^2) (default: the scene file's, else none)")
     parser.add_argument("--model", choices=MODELS + ("auto",), default="auto",
@@ -65,6 +67,7 @@ def _as_flags(text: str) -> str:
     """The library's hints in the command line's own terms: `shading='auto'` -> `--shading auto`."""
     import re
 
+    text = text.replace("shadows=True", "--shadows")
     return re.sub(r"\b(model|shading|specular|solver|starts|init|tolerance)=(?:'([\w.-]+)'|([\w.-]+))",
                   lambda m: f"--{m.group(1)} {m.group(2) or m.group(3)}", re.sub(r"\((init|starts)=\)", r"(--\1)", text))
 

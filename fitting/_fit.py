@@ -508,6 +508,7 @@ def fit(
     specular: str | None = None,
     interpolation: str | None = None,
     two_sided: bool | None = None,
+    shadows: bool | None = None,
     model: str = "auto",
     solver="lm",
     init=None,
@@ -541,9 +542,9 @@ def fit(
       arrays of sRGB code values, or paths read with `diffphong.read_image_info` (LDR
       files are decoded to linear and their pixels at the top code value are masked).
     - `scenes`: one `diffphong.Scene`, or one per target (views/lightings fitted jointly).
-    - `options`: a `diffphong.RenderOptions` (shading, specular, interpolation, two_sided),
+    - `options`: a `diffphong.RenderOptions` (shading, specular, interpolation, two_sided, shadows),
       e.g. the one `diffphong.load_scene` returns; default `RenderOptions()`.
-    - `shading`, `specular`, `interpolation`, `two_sided`: the same options as keywords,
+    - `shading`, `specular`, `interpolation`, `two_sided`, `shadows`: the same options as keywords,
       as `diffphong.shade`. Beside `options`, a keyword that disagrees with it raises
       `OptionError` naming it; `shading="auto"` and `specular="auto"` (choose by BIC, below)
       are the exception: they replace that one field of `options`.
@@ -595,8 +596,8 @@ def fit(
     **Returns:** a `FitResult`; its `wall_seconds` is this call's, entry to return.
     """
     entry = time.perf_counter()
-    shading, specular, interpolation, two_sided = _render_options(
-        options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided)
+    shading, specular, interpolation, two_sided, shadows = _render_options(
+        options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided, shadows=shadows)
     dp.check_option("model", model, MODELS + ("auto",))
     solver = _check_solver(solver)
     dp.check_option("loss", loss, LOSSES)
@@ -617,7 +618,8 @@ def fit(
     fit_options = dict(solver=solver, init=init, loss=loss, loss_scale=loss_scale, max_steps=max_steps, rtol=rtol,
                        atol=atol, verbose=verbose, throw=throw, starts=starts, seed=seed, tolerance=float(tolerance))
     dp.check_option("edges", edges, ("auto", "exclude", "keep"))
-    geometry = dict(interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights, edges=edges)
+    geometry = dict(interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights, edges=edges,
+                    shadows=shadows)
     if "auto" in (model, shading, specular):
         from ._select import select
 
@@ -628,7 +630,7 @@ def fit(
         problem = build_problem(targets, scenes, shading=shading, specular=specular, **geometry)
         result = fit_problem(problem, model, setup_seconds=time.perf_counter() - t0,
                              labels=dict(shading=shading, specular=specular, interpolation=interpolation,
-                                         two_sided=two_sided), **fit_options)
+                                         two_sided=two_sided, shadows=shadows), **fit_options)
     end = time.perf_counter()
     return replace(result, wall_seconds=end - entry, compile_wall_seconds=dp.compile_wall_seconds(entry, end))
 
@@ -637,7 +639,7 @@ _NO_OPTIONS = dp.RenderOptions()  # `options=None`: the defaults
 
 
 def _render_options(options, **keywords) -> tuple:
-    """`(shading, specular, interpolation, two_sided)` from `options` and the keywords (`None`: not given).
+    """`(shading, specular, interpolation, two_sided, shadows)` from `options` and the keywords (`None`: not given).
 
     As `diffphong`'s rule for `render`: a keyword that disagrees with `options` raises
     `OptionError` naming it. `"auto"` (shading, specular) is the fitter's own value, which a
@@ -662,7 +664,7 @@ def _render_options(options, **keywords) -> tuple:
     # from an instance (~0.05 ms each here, which every fit would pay). replace() validates
     # two_sided too, and returns one shared instance per distinct value.
     resolved = {**dp.RenderOptions.as_dict(dp.RenderOptions.replace(options, **given)), **auto}
-    return resolved["shading"], resolved["specular"], resolved["interpolation"], resolved["two_sided"]
+    return tuple(resolved[name] for name in ("shading", "specular", "interpolation", "two_sided", "shadows"))
 
 
 def _message(out: Solved) -> str:

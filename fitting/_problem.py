@@ -329,12 +329,12 @@ def _terms_reused(rasters, local, view_of, tiles: int, options, dtype) -> tuple:
 
 
 def build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights,
-                  edges="auto") -> Problem:
+                  edges="auto", shadows=False) -> Problem:
     # Inside a batched fit_many, a fit replayed after its batch reuses the problem it built.
-    return recorded(("build_problem", shading, specular, interpolation, two_sided, edges),
+    return recorded(("build_problem", shading, specular, interpolation, two_sided, edges, shadows),
                     lambda: _build_problem(targets, scenes, shading=shading, specular=specular,
                                            interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights,
-                                           edges=edges))
+                                           edges=edges, shadows=shadows))
 
 
 _PARTIAL = _LRU(4)  # id(scene) -> (scene, partial pixels), as `_RASTERIZED`
@@ -352,7 +352,7 @@ def _of_scene(cache: _LRU, scene, make):
 
 
 def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights,
-                   edges="auto") -> Problem:
+                   edges="auto", shadows=False) -> Problem:
     single = not isinstance(targets, (list, tuple))
     targets = [targets] if single else list(targets)
     if not targets:
@@ -374,7 +374,7 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
     masks, mask_names = _per_view(mask, len(targets), "mask", shapes)
     wts, weight_names = _per_view(weights, len(targets), "weights", shapes)
     dtype = jnp.result_type(*(s.mesh.vertices.dtype for s in scenes), *(s.camera.eye.dtype for s in scenes))
-    options = dp.RenderOptions(shading, specular, interpolation, two_sided)
+    options = dp.RenderOptions(shading, specular, interpolation, two_sided, shadows)
     views, rasters, simple = [], [], True  # simple: every value of every counted pixel counts, with weight 1
     for name, (img, sat, encoding), scene, m, w, by in zip(names, loaded, scenes, masks, wts,
                                                           zip(mask_names, weight_names)):
@@ -546,7 +546,7 @@ def _terms_at(scenes, sizes, face, local, view_of, tiles, options: dp.RenderOpti
             mine = which == v
             f, p = jnp.where(mine, faces, face[first[v]]), jnp.where(mine, at, local[first[v]])
             bary, lam, _ = pixel_fragments(scene, f, p, sizes[v])
-            t = pixel_terms(geometry[v], scene, f, lam if screen else bary, options)
+            t = pixel_terms(geometry[v], scene, f, lam if screen else bary, options, covered=mine & (which >= 0))
             out = t if out is None else select_rows(mine, t, out)
         out = jax.tree.map(lambda x: jnp.where(which >= 0, x, 0).astype(dtype), out)
         return (out.ambient, out.diffuse, out.coef, out.base, jnp.max(out.base, axis=0) >= BRIGHT), (), ()

@@ -113,7 +113,7 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                     label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
                     stage(f"{label} ({len(candidates) + 1} of {total})")  # the progress line's, if one is shown
                     labels = dict(shading=sh, specular=sp, interpolation=geometry["interpolation"],
-                                  two_sided=geometry["two_sided"])
+                                  two_sided=geometry["two_sided"], shadows=geometry["shadows"])
                     r = fit_problem(problem, name, labels=labels, throw=False, start_h=below, **options)
                     # Its h, if the image pinned it down (the verdict may still say the model is too simple).
                     if name in WARM and r.identifiable.get("h") and 1 <= r.params["h"] <= H_DIVERGED:

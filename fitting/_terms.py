@@ -138,7 +138,8 @@ def shading_terms(fragments: dp.Fragments, scene: dp.Scene, pixels, options: dp.
     Evaluates exactly what `diffphong.shade` evaluates with `options`, split at the material.
     """
     face, bary = pixel_samples(fragments, options.interpolation)
-    return pixel_terms(scene_geometry(scene, options), scene, face[pixels], bary[:, pixels], options)
+    return pixel_terms(scene_geometry(scene, options), scene, face[pixels], bary[:, pixels], options,
+                       covered=fragments.mask.reshape(-1)[pixels])
 
 
 def scene_geometry(scene: dp.Scene, options: dp.RenderOptions) -> tuple:
@@ -154,15 +155,17 @@ def scene_geometry(scene: dp.Scene, options: dp.RenderOptions) -> tuple:
     return front, back, front_facing(scene) if options.two_sided else None
 
 
-def pixel_terms(geometry: tuple, scene: dp.Scene, face, bary, options: dp.RenderOptions) -> Terms:
+def pixel_terms(geometry: tuple, scene: dp.Scene, face, bary, options: dp.RenderOptions, covered=None) -> Terms:
     """`shading_terms` at points of faces `face` `(P,)` with barycentrics `bary` `(3, P)` (those of
-    `options.interpolation`), from the per-scene part `geometry` (`scene_geometry`)."""
+    `options.interpolation`), from the per-scene part `geometry` (`scene_geometry`). `covered` `(P,)`:
+    the points whose terms are kept (shadow rays are cast there only; default all)."""
     intensity = scene.lights.intensity
     if options.shading == "flat":
         n_dot_l, base, weight = (x[:, face] for x in geometry)
         return _terms(n_dot_l, base, light_coefficients(intensity, weight), scene.ambient)
     if options.shading == "phong":
-        n_dot_l, base, weight = point_geometry(scene, face, bary, options, facing=geometry[0] if geometry else None)
+        n_dot_l, base, weight = point_geometry(scene, face, bary, options, facing=geometry[0] if geometry else None,
+                                               covered=covered)
         return _terms(n_dot_l, base, light_coefficients(intensity, weight), scene.ambient)
     front, back, facing = geometry
     facing = None if facing is None else facing[face][None]

@@ -258,6 +258,8 @@ def misfit_message(stats: dict, model: str, options: dict) -> str:
         tries.append("shading='auto' (a Gouraud-shaded target needs shading='gouraud')")
     if options.get("specular") != "auto":
         tries.append("specular='auto' (Phong vs Blinn highlights)")
+    if options.get("shadows") is False:
+        tries.append("shadows=True where the mesh blocks a light from parts of itself (cast shadows)")
     tries.append("check the scene: camera, lights, mesh and ambient must be those of the target")
     return (f"the model does not explain the target: its residuals are spatially structured"
             f" (structure {stats['structure']:.3g} > {STRUCTURE_MAX:g}) and their systematic part is"

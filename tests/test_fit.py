@@ -613,9 +613,12 @@ def test_coefficients_outside_the_models_range_are_named():
 
     from fitting._result import in_range
 
-    def view(ambient, intensity):
-        return SimpleNamespace(scene=SimpleNamespace(ambient=np.asarray(ambient), lights=SimpleNamespace(
-            intensity=np.asarray(intensity))))
+    def view(ambient, intensity, attenuation=(1.0, 0.0, 0.0)):
+        m = len(intensity)
+        lights = SimpleNamespace(intensity=np.asarray(intensity), position=np.tile([[0.0, 0.0, 2.0]], (m, 1)),
+                                 attenuation=np.tile(attenuation, (m, 1)))
+        mesh = SimpleNamespace(vertices=np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0]]))
+        return SimpleNamespace(scene=SimpleNamespace(ambient=np.asarray(ambient), lights=lights, mesh=mesh))
 
     problem = SimpleNamespace(peak=0.8, views=[view([0.1] * 3, [[1.0, 0.2, 0.2], [0.3, 0.3, 0.3]])])
     gray = get_model("gray")
@@ -633,6 +636,10 @@ def test_coefficients_outside_the_models_range_are_named():
     assert in_range(theta, rgb, problem) == ""
     problem.views.append(view([0.1] * 3, [[0.1, 0.5, 0.1]]))
     assert "it would be 162 times" in in_range(theta, rgb, problem)
+    # With falloff, the light that reaches the mesh: inverse square from 2 away (its nearest vertex) is 1/4.
+    far = SimpleNamespace(peak=0.8, views=[view([0.1] * 3, [[1.0, 0.2, 0.2], [0.3, 0.3, 0.3]], (0.0, 0.0, 1.0))])
+    assert in_range(np.array([0.2, 0.5, 320.0, 30.0]), gray, far) == ""  # 320 * 1.0 / 4 / 0.8 = 100
+    assert "it would be 101 times" in in_range(np.array([0.2, 0.5, 324.0, 30.0]), gray, far)
 
 
 def test_a_run_away_h_is_never_a_success_even_when_unidentifiable():

@@ -1,0 +1,328 @@
+// Cast shadows on the CPU: an XLA FFI handler that tests, for every shadow ray, whether the
+// segment from its origin to a light meets a triangle of the mesh. Behind
+// `diffphong.lighting.visibility(backend="compiled")`; `_visibility.py` holds the rule and the
+// pure-JAX path, which computes the same test triangle by triangle.
+//
+// The triangle test is Moller-Trumbore's, written exactly as `_visibility._hits` writes it
+// (build with -ffp-contract=off so that no multiply-add becomes an FMA): a ray from o along
+// d = light - o hits face f when det = e1.(d x e2) != 0, u = (o - v0).(d x e2) / det >= 0,
+// v = d.((o - v0) x e1) / det >= 0, u + v <= 1, and t = e2.((o - v0) x e1) / det lies in
+// (t_min, 1), t_min = offset / |d|; face `skip` (the shaded point's own) never counts.
+// A bounding volume hierarchy (median splits of the centroids along the longest axis, boxes
+// padded well past rounding) only decides which faces a ray is tested against.
+//
+// Inputs:
+//   origin   (P, 3)  float32 or float64 (one dtype for the four float inputs)
+//   light    (M, 3)
+//   vertices (V, 3)
+//   faces    (F, 3)  int32
+//   skip     (P,)    int32, the face each ray ignores (-1: none)
+//   active   (M, P)  uint8, 0 where the ray need not be cast (the light does not face the point)
+//   offset   ()      hits closer than this distance to the origin do not count
+// Attribute: threads (int32, 0 = one per core).
+// Result: visible (M, P) uint8: 1 where light m reaches point p (and the ray is active), else 0.
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <string>
+#include <vector>
+
+#include "_threads.h"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int kLeafSize = 4;
+constexpr int64_t kRaysPerTask = 256;
+
+struct Box {
+  double lo[3], hi[3];
+};
+
+struct Node {
+  Box box;
+  int32_t left;   // inner: the left child (the right one is left + 1); leaf: -1
+  int32_t first;  // leaf: first index into `order`
+  int32_t count;  // leaf: how many
+};
+
+template <typename T>
+struct Mesh {
+  const T* v;
+  const int32_t* f;
+  int64_t num_faces;
+  const T* corner(int64_t face, int k) const { return v + 3 * static_cast<int64_t>(f[3 * face + k]); }
+};
+
+template <typename T>
+struct Bvh {
+  std::vector<Node> nodes;
+  std::vector<int32_t> order;
+};
+
+template <typename T>
+Box face_box(const Mesh<T>& mesh, int64_t face) {
+  Box b;
+  for (int a = 0; a < 3; ++a) {
+    b.lo[a] = std::numeric_limits<double>::infinity();
+    b.hi[a] = -std::numeric_limits<double>::infinity();
+  }
+  for (int k = 0; k < 3; ++k) {
+    const T* p = mesh.corner(face, k);
+    for (int a = 0; a < 3; ++a) {
+      b.lo[a] = std::min(b.lo[a], static_cast<double>(p[a]));
+      b.hi[a] = std::max(b.hi[a], static_cast<double>(p[a]));
+    }
+  }
+  return b;
+}
+
+void grow(Box& into, const Box& b) {
+  for (int a = 0; a < 3; ++a) {
+    into.lo[a] = std::min(into.lo[a], b.lo[a]);
+    into.hi[a] = std::max(into.hi[a], b.hi[a]);
+  }
+}
+
+Box empty_box() {
+  Box b;
+  for (int a = 0; a < 3; ++a) {
+    b.lo[a] = std::numeric_limits<double>::infinity();
+    b.hi[a] = -std::numeric_limits<double>::infinity();
+  }
+  return b;
+}
+
+// Median splits: O(F log F), a few milliseconds for 100k faces. Each face's box and centre travel
+// with it (`Item`), so every pass over a node's faces reads contiguous memory. `pad` widens every
+// box so that rounding in the triangle test can never accept a hit its box excluded.
+struct Item {
+  Box box;
+  double centre[3];
+  int32_t face;
+};
+
+template <typename T>
+Bvh<T> build(const Mesh<T>& mesh, double pad) {
+  Bvh<T> bvh;
+  std::vector<Item> items(mesh.num_faces);
+  for (int64_t i = 0; i < mesh.num_faces; ++i) {
+    Item& it = items[i];
+    it.box = face_box(mesh, i);
+    for (int a = 0; a < 3; ++a) it.centre[a] = 0.5 * (it.box.lo[a] + it.box.hi[a]);
+    it.face = static_cast<int32_t>(i);
+  }
+  bvh.nodes.reserve(2 * (mesh.num_faces / kLeafSize + 1));
+  struct Task {
+    int32_t node, first, count;
+  };
+  bvh.nodes.push_back(Node{});
+  std::vector<Task> stack{{0, 0, static_cast<int32_t>(mesh.num_faces)}};
+  while (!stack.empty()) {
+    const Task task = stack.back();
+    stack.pop_back();
+    Box box = empty_box(), centres = empty_box();
+    for (int32_t i = task.first; i < task.first + task.count; ++i) {
+      const Item& it = items[i];
+      grow(box, it.box);
+      grow(centres, Box{{it.centre[0], it.centre[1], it.centre[2]}, {it.centre[0], it.centre[1], it.centre[2]}});
+    }
+    for (int a = 0; a < 3; ++a) {
+      box.lo[a] -= pad;
+      box.hi[a] += pad;
+    }
+    int axis = 0;
+    for (int a = 1; a < 3; ++a) {
+      if (centres.hi[a] - centres.lo[a] > centres.hi[axis] - centres.lo[axis]) axis = a;
+    }
+    bvh.nodes[task.node].box = box;
+    if (task.count <= kLeafSize || !(centres.hi[axis] > centres.lo[axis])) {
+      bvh.nodes[task.node].left = -1;
+      bvh.nodes[task.node].first = task.first;
+      bvh.nodes[task.node].count = task.count;
+      continue;
+    }
+    const int32_t half = task.count / 2;
+    Item* begin = items.data() + task.first;
+    std::nth_element(begin, begin + half, begin + task.count, [axis](const Item& a, const Item& b) {
+      return a.centre[axis] < b.centre[axis] || (a.centre[axis] == b.centre[axis] && a.face < b.face);
+    });
+    const int32_t left = static_cast<int32_t>(bvh.nodes.size());
+    bvh.nodes[task.node].left = left;
+    bvh.nodes.push_back(Node{});
+    bvh.nodes.push_back(Node{});
+    stack.push_back({left, task.first, half});
+    stack.push_back({left + 1, task.first + half, task.count - half});
+  }
+  bvh.order.resize(mesh.num_faces);
+  for (int64_t i = 0; i < mesh.num_faces; ++i) bvh.order[i] = items[i].face;
+  return bvh;
+}
+
+// Whether the segment o + t d, t in [0, 1], meets the box (the slab test in double precision;
+// the box is padded, so a conservative answer near its faces is harmless).
+bool meets(const Box& b, const double o[3], const double inv[3]) {
+  double near = 0.0, far = 1.0;
+  for (int a = 0; a < 3; ++a) {
+    if (std::isinf(inv[a])) {  // the segment is parallel to this slab
+      if (o[a] < b.lo[a] || o[a] > b.hi[a]) return false;
+      continue;
+    }
+    double t0 = (b.lo[a] - o[a]) * inv[a], t1 = (b.hi[a] - o[a]) * inv[a];
+    if (t0 > t1) std::swap(t0, t1);
+    near = std::max(near, t0);
+    far = std::min(far, t1);
+    if (near > far) return false;
+  }
+  return true;
+}
+
+// The Moller-Trumbore test, operation for operation as `_visibility._hits`.
+template <typename T>
+bool hits(const Mesh<T>& mesh, int64_t face, const T o[3], const T d[3], T t_min) {
+  const T* a = mesh.corner(face, 0);
+  const T* b = mesh.corner(face, 1);
+  const T* c = mesh.corner(face, 2);
+  const T e1[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
+  const T e2[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
+  const T p[3] = {d[1] * e2[2] - d[2] * e2[1], d[2] * e2[0] - d[0] * e2[2], d[0] * e2[1] - d[1] * e2[0]};
+  const T det = e1[0] * p[0] + e1[1] * p[1] + e1[2] * p[2];
+  if (det == T(0)) return false;
+  const T s[3] = {o[0] - a[0], o[1] - a[1], o[2] - a[2]};
+  const T q[3] = {s[1] * e1[2] - s[2] * e1[1], s[2] * e1[0] - s[0] * e1[2], s[0] * e1[1] - s[1] * e1[0]};
+  const T u = (s[0] * p[0] + s[1] * p[1] + s[2] * p[2]) / det;
+  const T v = (d[0] * q[0] + d[1] * q[1] + d[2] * q[2]) / det;
+  const T t = (e2[0] * q[0] + e2[1] * q[1] + e2[2] * q[2]) / det;
+  return u >= T(0) && v >= T(0) && u + v <= T(1) && t > t_min && t < T(1);
+}
+
+template <typename T>
+bool occluded(const Mesh<T>& mesh, const Bvh<T>& bvh, const T o[3], const T l[3], int32_t skip, T offset,
+              std::vector<int32_t>& stack) {
+  const T d[3] = {l[0] - o[0], l[1] - o[1], l[2] - o[2]};
+  const T t_min = offset / std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+  const double od[3] = {double(o[0]), double(o[1]), double(o[2])};
+  const double inv[3] = {1.0 / double(d[0]), 1.0 / double(d[1]), 1.0 / double(d[2])};
+  stack.clear();
+  stack.push_back(0);
+  while (!stack.empty()) {
+    const Node& node = bvh.nodes[stack.back()];
+    stack.pop_back();
+    if (!meets(node.box, od, inv)) continue;
+    if (node.left >= 0) {
+      stack.push_back(node.left);
+      stack.push_back(node.left + 1);
+      continue;
+    }
+    for (int32_t i = node.first; i < node.first + node.count; ++i) {
+      const int32_t face = bvh.order[i];
+      if (face != skip && hits(mesh, face, o, d, t_min)) return true;
+    }
+  }
+  return false;
+}
+
+int choose_threads(int32_t requested, int64_t rays) {
+  int64_t n = requested;
+  if (n <= 0) {
+    if (rays < 4 * kRaysPerTask) return 1;
+    n = std::max(1u, std::thread::hardware_concurrency());
+  }
+  return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(n, (rays + kRaysPerTask - 1) / kRaysPerTask)));
+}
+
+template <typename T>
+ffi::Error visibility(const T* origin, const T* light, const T* vertices, const int32_t* faces, const int32_t* skip,
+                      const uint8_t* active, T offset, uint8_t* out, int64_t num_points, int64_t num_lights,
+                      int64_t num_vertices, int64_t num_faces, int32_t threads) {
+  for (int64_t i = 0; i < 3 * num_faces; ++i) {
+    if (faces[i] < 0 || faces[i] >= num_vertices) {
+      return ffi::Error::InvalidArgument("diffphong visibility: a face index is outside the vertices");
+    }
+  }
+  std::fill(out, out + num_points * num_lights, uint8_t(0));
+  if (num_faces == 0 || num_points == 0) {
+    for (int64_t i = 0; i < num_points * num_lights; ++i) out[i] = active[i] ? 1 : 0;
+    return ffi::Error::Success();
+  }
+  const Mesh<T> mesh{vertices, faces, num_faces};
+  double scale = 0.0;
+  for (int64_t i = 0; i < 3 * num_vertices; ++i) scale = std::max(scale, std::abs(double(vertices[i])));
+  const double pad = 64.0 * std::numeric_limits<T>::epsilon() * (scale + 1.0);
+  const Bvh<T> bvh = build(mesh, pad);
+  const int64_t rays = num_points * num_lights;
+  std::atomic<int64_t> next{0};
+  return diffphong::parallel(choose_threads(threads, rays), [&](int) {
+    std::vector<int32_t> stack;
+    stack.reserve(128);
+    for (;;) {
+      const int64_t begin = next.fetch_add(kRaysPerTask);
+      if (begin >= rays) break;
+      const int64_t end = std::min(rays, begin + kRaysPerTask);
+      for (int64_t r = begin; r < end; ++r) {
+        if (!active[r]) continue;
+        const int64_t m = r / num_points, p = r % num_points;
+        out[r] = occluded(mesh, bvh, origin + 3 * p, light + 3 * m, skip[p], offset, stack) ? 0 : 1;
+      }
+    }
+  }, "diffphong visibility");
+}
+
+ffi::Error VisibilityImpl(ffi::AnyBuffer origin, ffi::AnyBuffer light, ffi::AnyBuffer vertices,
+                          ffi::Buffer<ffi::S32> faces, ffi::Buffer<ffi::S32> skip, ffi::Buffer<ffi::U8> active,
+                          ffi::AnyBuffer offset, ffi::ResultBuffer<ffi::U8> out, int32_t threads) {
+  const auto o_dims = origin.dimensions(), l_dims = light.dimensions(), v_dims = vertices.dimensions();
+  const auto f_dims = faces.dimensions(), s_dims = skip.dimensions(), a_dims = active.dimensions();
+  if (o_dims.size() != 2 || o_dims[1] != 3 || l_dims.size() != 2 || l_dims[1] != 3 || v_dims.size() != 2 ||
+      v_dims[1] != 3 || f_dims.size() != 2 || f_dims[1] != 3 || s_dims.size() != 1 || s_dims[0] != o_dims[0] ||
+      a_dims.size() != 2 || a_dims[0] != l_dims[0] || a_dims[1] != o_dims[0] || offset.dimensions().size() != 0) {
+    return ffi::Error::InvalidArgument(
+        "diffphong visibility: expected origin (P, 3), light (M, 3), vertices (V, 3), faces (F, 3), skip (P,),"
+        " active (M, P), offset ()");
+  }
+  const auto dtype = origin.element_type();
+  if (light.element_type() != dtype || vertices.element_type() != dtype || offset.element_type() != dtype) {
+    return ffi::Error::InvalidArgument("diffphong visibility: origin, light, vertices and offset must share one dtype");
+  }
+  const int64_t P = o_dims[0], M = l_dims[0], V = v_dims[0], F = f_dims[0];
+  if (F > std::numeric_limits<int32_t>::max() / 2) {
+    return ffi::Error::InvalidArgument("diffphong visibility: too many faces for int32 ids");
+  }
+  try {
+    if (dtype == ffi::DataType::F32) {
+      return visibility<float>(origin.typed_data<float>(), light.typed_data<float>(), vertices.typed_data<float>(),
+                               faces.typed_data(), skip.typed_data(), active.typed_data(),
+                               *offset.typed_data<float>(), out->typed_data(), P, M, V, F, threads);
+    }
+    if (dtype == ffi::DataType::F64) {
+      return visibility<double>(origin.typed_data<double>(), light.typed_data<double>(),
+                                vertices.typed_data<double>(), faces.typed_data(), skip.typed_data(),
+                                active.typed_data(), *offset.typed_data<double>(), out->typed_data(), P, M, V, F,
+                                threads);
+    }
+  } catch (const std::bad_alloc&) {
+    return ffi::Error(ffi::ErrorCode::kResourceExhausted, "diffphong visibility: out of memory");
+  } catch (const std::exception& e) {
+    return ffi::Error::Internal(std::string("diffphong visibility: ") + e.what());
+  }
+  return ffi::Error::InvalidArgument("diffphong visibility: coordinates must be float32 or float64");
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffphongVisibility, VisibilityImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::U8>>()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Ret<ffi::Buffer<ffi::U8>>()
+                                  .Attr<int32_t>("threads"));

@@ -1,0 +1,234 @@
+"""Cast shadows (issue 25, item 2): visibility against a slow numpy ray caster, the compiled kernel
+against the pure-JAX path, each shading mode's shadow-ray origins, convex meshes, gradients, the fit."""
+
+import numpy as np
+import pytest
+import trimesh
+from jax.test_util import check_grads
+
+import diffphong as dp
+import fitting
+from diffphong import _compiled, lighting
+
+LIGHTS = dp.PointLights([[1.0, 4.0, 1.5], [-3.0, 1.5, 2.0]], [[1.0, 0.9, 0.8], [0.35, 0.3, 0.45]])
+MATERIAL = dp.Material(0.2, (0.6, 0.5, 0.4), 0.4, 30.0)
+SHADOWS = dp.RenderOptions(shadows=True)
+needs_kernel = pytest.mark.skipif(not _compiled.available(), reason="the compiled kernel is not built here")
+
+
+def _sphere_over_plane():
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    n = 13  # a 12 x 12 grid of quads: vertices and faces in the shadow too (Gouraud, flat)
+    x, z = np.meshgrid(np.linspace(-3, 3, n), np.linspace(-3, 3, n))
+    grid = np.stack([x.ravel(), np.full(n * n, -1.2), z.ravel()], axis=1)
+    k = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None]).ravel()
+    faces = np.concatenate([np.stack([k, k + n, k + 1], 1), np.stack([k + 1, k + n, k + n + 1], 1)])
+    return trimesh.util.concatenate([sphere, trimesh.Trimesh(grid, faces, process=False)])
+
+
+def _tee():
+    """A "T" of two boxes: a post and a bar across its top, which shades the post."""
+    post = trimesh.creation.box((0.4, 2.0, 0.4))
+    bar = trimesh.creation.box((2.0, 0.4, 0.8))
+    bar.apply_translation((0, 1.2, 0))
+    return trimesh.util.concatenate([post, bar])
+
+
+SCENES = {
+    "sphere-over-plane": _sphere_over_plane,
+    "torus": lambda: trimesh.creation.torus(1.0, 0.35, major_sections=24, minor_sections=12).apply_transform(
+        trimesh.transformations.rotation_matrix(0.7, (1, 0, 0))),
+    "tee": _tee,
+}
+
+
+def _scene(tm: trimesh.Trimesh, size: int = 56, crease: float | None = None) -> dp.Scene:
+    mesh = dp.Mesh(np.asarray(tm.vertices, np.float64), np.asarray(tm.faces), crease_angle=crease)
+    camera = dp.Camera.look_at(eye=(0.5, 1.8, 4.5), target=(0, 0, 0), fov_y=50, width=size, height=size)
+    return dp.Scene(mesh, camera, LIGHTS, 0.1)
+
+
+def _blocked_by_hand(origins, skips, light, vertices, faces, offset) -> np.ndarray:
+    """The slow reference: each segment origin -> light against every triangle (numpy float64,
+    Moller-Trumbore), hits nearer than `offset` to the origin and the point's own face not counted."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    e1, e2 = b - a, c - a
+    out = np.zeros(len(origins), bool)
+    for i, (o, skip) in enumerate(zip(origins, skips)):
+        d = light - o
+        p = np.cross(d, e2)
+        det = np.einsum("fk,fk->f", e1, p)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = o - a
+            u = np.einsum("fk,fk->f", s, p) / det
+            q = np.cross(s, e1)
+            v = (q @ d) / det
+            t = np.einsum("fk,fk->f", e2, q) / det
+            hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > offset / np.linalg.norm(d)) & (t < 1)
+        if skip >= 0:
+            hit[skip] = False
+        out[i] = hit.any()
+    return out
+
+
+def _reference_points(scene: dp.Scene, shading: str):
+    """Shadow-ray origins, own faces and shading normals of a mode, written out with numpy from the
+    module's rule: Phong at each covered pixel (lifted to the vertex tangent planes), Gouraud at the
+    vertices, flat at the face centroids."""
+    mesh = scene.mesh
+    v, f, vn = (np.asarray(x, np.float64) for x in (mesh.vertices, mesh.faces, mesh.vertex_normals))
+    f = f.astype(int)
+    if shading == "gouraud":
+        return v, -np.ones(len(v), int), vn, None
+    if shading == "flat":
+        centroid = v[f].mean(axis=1)
+        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        return centroid, np.arange(len(f)), n / np.linalg.norm(n, axis=1, keepdims=True), None
+    frags = dp.rasterize(scene)
+    covered = np.asarray(frags.face_id).reshape(-1) >= 0
+    face = np.asarray(frags.face_id).reshape(-1)[covered]
+    bary = np.asarray(frags.bary).reshape(-1, 3)[covered]
+    corners, normals = v[f[face]], vn[f[face]]  # (P, 3, 3)
+    p = np.einsum("pk,pkc->pc", bary, corners)
+    below = np.einsum("pkc,pkc->pk", corners - p[:, None], normals)
+    origin = p + np.einsum("pk,pkc->pc", bary * np.maximum(below, 0), normals)
+    n = np.einsum("pk,pkc->pc", bary, normals)
+    return origin, face, n / np.linalg.norm(n, axis=1, keepdims=True), covered
+
+
+def _ours(scene: dp.Scene, shading: str, backend: str = "auto", options=SHADOWS, n_dot_l: bool = False):
+    """Our visibility `(M, P)` at the mode's points (the weight with no falloff is the visibility), and
+    with `n_dot_l` the terms' `N.L` there too."""
+    options = options.replace(shading=shading)
+    if shading == "gouraud":
+        terms = lighting.vertex_geometry(scene, options, backend=backend)
+    elif shading == "flat":
+        terms = lighting.face_geometry(scene, options, backend)
+    else:
+        frags = dp.rasterize(scene)
+        face, bary = lighting.pixel_samples(frags)
+        covered = np.asarray(frags.face_id).reshape(-1) >= 0
+        terms = lighting.point_geometry(scene, face, bary, options, covered=frags.mask.reshape(-1), backend=backend)
+        terms = [np.asarray(t)[:, covered] for t in terms]
+    return (np.asarray(terms[2]), np.asarray(terms[0])) if n_dot_l else np.asarray(terms[2])
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+@pytest.mark.parametrize("shading", ["phong", "gouraud", "flat"])
+def test_visibility_matches_the_ray_caster(name, shading):
+    scene = _scene(SCENES[name]())
+    origin, skip, normal, _ = _reference_points(scene, shading)
+    v = np.asarray(scene.mesh.vertices, np.float64)
+    offset = 1e-5 * np.linalg.norm(v.max(axis=0) - v.min(axis=0))
+    ours = _ours(scene, shading)
+    agree, total, shadowed = 0, 0, 0
+    for m, light in enumerate(np.asarray(LIGHTS.position)):
+        faces_light = np.einsum("pc,pc->p", normal, light - origin) > 0
+        want = faces_light & ~_blocked_by_hand(origin, skip, light, v, np.asarray(scene.mesh.faces), offset)
+        got = ours[m] > 0
+        active = faces_light  # where the light does not face the normal, the model's terms are 0 either way
+        agree += int(np.sum((want == got) & active))
+        total += int(np.sum(active))
+        shadowed += int(np.sum(active & ~want))
+    assert shadowed >= max(3, 0.02 * total), (name, shading, shadowed, total)  # the scene does shadow itself
+    assert agree >= 0.999 * total, (agree, total)  # measured: every one agrees
+
+
+@needs_kernel
+@pytest.mark.parametrize("name", list(SCENES))
+def test_the_compiled_kernel_and_the_jax_path_agree(name):
+    scene = _scene(SCENES[name]())
+    for shading in ("phong", "gouraud", "flat"):
+        a, b = _ours(scene, shading, "compiled"), _ours(scene, shading, "jax")
+        assert np.sum(a != b) <= 2, (shading, int(np.sum(a != b)))  # measured: identical
+
+
+@pytest.mark.parametrize("mesh", ["sphere.obj", "cylinder.obj"])
+def test_a_convex_mesh_casts_no_shadow_on_itself(mesh):
+    """Every shadow ray of the bundled (convex) meshes reaches its light, in each mode, the terminator
+    points included (a plain test from the flat faces shadows 0.5-1.4% of the icosphere's pixels)."""
+    loaded = dp.load_mesh(dp.DEFAULT_SCENE.with_name(mesh), crease_angle=30 if mesh == "cylinder.obj" else None)
+    camera = dp.Camera.look_at(eye=(0.3, 1.2, 3.2), target=(0, 0, 0), fov_y=45, width=96, height=96)
+    grazing = dp.PointLights([[3.0, 0.2, -1.0], [-2.0, 2.5, 0.5]], [[1.0, 1.0, 1.0], [0.5, 0.5, 0.5]])
+    scene = dp.Scene(loaded, camera, grazing, 0.1)
+    for shading in ("phong", "gouraud", "flat"):
+        (lit, n_dot_l), plain = _ours(scene, shading, n_dot_l=True), _ours(scene, shading, options=dp.RenderOptions())
+        faces_light = n_dot_l > 0
+        assert faces_light.sum() > (1000 if shading == "phong" else 50)
+        assert np.all(plain == 1) and np.all(lit[faces_light] == 1), shading  # no falloff: the weight is 1 where lit
+        a = np.asarray(dp.render(scene, MATERIAL, shading=shading))
+        b = np.asarray(dp.render(scene, MATERIAL, shading=shading, shadows=True))
+        assert np.abs(a - b).max() <= 1e-13  # the fragments' path and the face-id path round differently
+    if mesh == "sphere.obj":  # the control: from the flat faces' own points, the terminator shadows itself
+        frags = dp.rasterize(scene)
+        face, bary = lighting.pixel_samples(frags)
+        m = scene.mesh
+        position = sum(bary[k][None] * m.vertices.T[:, m.faces[face, k]] for k in range(3))
+        n_dot_l = lighting.point_geometry(scene, face, bary, dp.RenderOptions())[0]
+        active = (n_dot_l > 0) & frags.mask.reshape(-1)[None]
+        plain = lighting.visibility(position, grazing.position, m.vertices, m.faces, face, active)
+        assert int(np.sum(np.asarray(active) & (np.asarray(plain) == 0))) > 20  # measured 62 of 2,573
+
+
+def test_each_mode_shadows_where_its_points_are():
+    """On the sphere over the plane: Phong darkens the plane's pixels inside the shadow, Gouraud and
+    flat follow their vertices and centroids, and the sphere's top stays lit in every mode."""
+    scene = _scene(_sphere_over_plane(), size=64)
+    one = dp.Scene(scene.mesh, scene.camera, dp.PointLights([[0.0, 5.0, 0.0]], 1.0), 0.0)  # straight above
+    frags = dp.rasterize(one)
+    face = np.asarray(frags.face_id)
+    on_plane = face >= len(trimesh.creation.icosphere(subdivisions=2).faces)
+    assert on_plane.sum() > 500
+    for shading in ("phong", "gouraud", "flat"):
+        plain = np.asarray(dp.render(one, MATERIAL, shading=shading)).sum(-1)
+        lit = np.asarray(dp.render(one, MATERIAL, shading=shading, shadows=True)).sum(-1)
+        dark = on_plane & (lit < plain - 1e-9)
+        if shading == "phong":
+            assert dark.sum() > 50  # the disc under the sphere
+        else:  # the grid's vertices and centroids under the sphere are shadowed, and with them their faces
+            assert dark.sum() > 20, shading
+        top = (~on_plane) & (face >= 0) & (plain > np.percentile(plain[face >= 0], 90))
+        assert top.sum() > 5 and np.allclose(lit[top], plain[top], rtol=1e-13, atol=0), shading
+
+
+def test_gradients_with_shadows_are_exact_for_material_intensity_and_falloff():
+    scene = _scene(_tee(), size=32)
+
+    def image_sum(ra, rd, rs, h, intensity, attenuation):
+        lights = dp.PointLights(LIGHTS.position, intensity, attenuation)
+        s = dp.Scene(scene.mesh, scene.camera, lights, scene.ambient)
+        return dp.render(s, dp.Material(ra, rd, rs, h), shading="phong", shadows=True).sum()
+
+    import jax.numpy as jnp
+
+    args = (jnp.float64(0.2), jnp.asarray([0.6, 0.5, 0.4]), jnp.float64(0.4), jnp.float64(20.0),
+            jnp.asarray(LIGHTS.intensity), jnp.asarray([[0.5, 0.2, 0.1], [1.0, 0.1, 0.05]]))
+    check_grads(image_sum, args, order=1, modes=["rev"], atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.parametrize("shading", ["phong", "gouraud"])
+def test_a_shadowed_target_needs_shadows_in_the_fit(shading):
+    scene = _scene(_tee(), size=64, crease=30)
+    target = np.asarray(dp.render(scene, MATERIAL, shading=shading, shadows=True))
+    r = fitting.fit(target, scene, shading=shading, shadows=True, model="rgb")
+    assert r.success, r.message
+    assert r.params["h"] == pytest.approx(30.0, rel=1e-6) and r.params["rd_g"] == pytest.approx(0.5, rel=1e-7)
+    assert r.options["shadows"] is True
+    miss = fitting.fit(target, scene, shading=shading, model="rgb")
+    assert not miss.success and not miss.explained
+    assert any("shadows=True" in text for text in (miss.message, *miss.warnings)), (miss.message, miss.warnings)
+
+
+def test_shadows_in_the_scene_file_and_on_the_command_line(tmp_path):
+    from diffphong._cli import main
+    from test_scene_file import write_scene
+
+    path = write_scene(tmp_path, extra="[material]\nra = 0.1\nrd = 0.6\nrs = 0.3\nh = 20.0\n[render]\nshadows = true")
+    assert dp.load_scene(path).options.shadows is True
+    out = tmp_path / "x.exr"
+    assert main(["render", str(path), "-o", str(out)]) == 0
+    bad = write_scene(tmp_path, extra="[render]\nshadows = 'yes'", name="bad.toml")
+    with pytest.raises(dp.SceneFileError, match="render.shadows must be"):
+        dp.load_scene(bad)
+    with pytest.raises(dp.OptionError, match="shadows"):
+        dp.RenderOptions(shadows="yes")
