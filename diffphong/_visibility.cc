@@ -8,8 +8,10 @@
 // d = light - o hits face f when det = e1.(d x e2) != 0, u = (o - v0).(d x e2) / det >= 0,
 // v = d.((o - v0) x e1) / det >= 0, u + v <= 1, and t = e2.((o - v0) x e1) / det lies in
 // (t_min, 1), t_min = offset / |d|; face `skip` (the shaded point's own) never counts.
-// A bounding volume hierarchy (median splits of the centroids along the longest axis, boxes
-// padded well past rounding) only decides which faces a ray is tested against.
+// Which faces a ray is tested against is decided by a grid over the mesh as projected from its
+// light (`LightGrid`), or where that does not apply by a bounding volume hierarchy (median splits
+// of the centroids along the longest axis); both are padded well past rounding, so neither changes
+// the answer of the exact test.
 //
 // Inputs:
 //   origin   (P, 3)  float32 or float64 (one dtype for the four float inputs)
@@ -236,6 +238,148 @@ int choose_threads(int32_t requested, int64_t rays) {
   return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(n, (rays + kRaysPerTask - 1) / kRaysPerTask)));
 }
 
+// The faces as seen from one light: a central projection from the light onto a plane in front of it,
+// and a grid over the projected mesh whose cells list the faces whose projected bounding boxes
+// (padded well past rounding) meet them. All points of a segment from a point to the light project
+// to the point's own projection, and a face in front of the light projects to the triangle of its
+// projected corners; so a face that meets the segment lists the point's cell, and the exact test
+// runs against that cell's faces only. It holds where the whole mesh lies in front of the light
+// (`ok`); elsewhere (a light inside the mesh's bounding box, or beside it at a wide angle) the
+// bounding volume hierarchy answers.
+struct LightGrid {
+  bool ok = false;
+  double light[3], right[3], up[3], forward[3];
+  double u0 = 0, v0 = 0, su = 0, sv = 0, pad = 0;  // cell (i, j) = floor((u - u0) su), floor((v - v0) sv)
+  int64_t cells = 0;                               // per side
+  std::vector<int32_t> start, faces;
+
+  bool project(const double d[3], double& u, double& v, double& z) const {
+    z = d[0] * forward[0] + d[1] * forward[1] + d[2] * forward[2];
+    if (!(z > 0)) return false;
+    u = (d[0] * right[0] + d[1] * right[1] + d[2] * right[2]) / z;
+    v = (d[0] * up[0] + d[1] * up[1] + d[2] * up[2]) / z;
+    return true;
+  }
+  int64_t cell(double x, double x0, double scale) const {
+    const double c = std::floor((x - x0) * scale);
+    return static_cast<int64_t>(std::min<double>(std::max<double>(c, 0.0), double(cells - 1)));
+  }
+};
+
+template <typename T>
+LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
+  LightGrid g;
+  double lo[3], hi[3];
+  for (int a = 0; a < 3; ++a) {
+    g.light[a] = double(l[a]);
+    lo[a] = std::numeric_limits<double>::infinity();
+    hi[a] = -std::numeric_limits<double>::infinity();
+  }
+  for (int64_t i = 0; i < num_vertices; ++i) {
+    for (int a = 0; a < 3; ++a) {
+      lo[a] = std::min(lo[a], double(mesh.v[3 * i + a]));
+      hi[a] = std::max(hi[a], double(mesh.v[3 * i + a]));
+    }
+  }
+  double f[3], norm = 0;
+  for (int a = 0; a < 3; ++a) {
+    f[a] = 0.5 * (lo[a] + hi[a]) - g.light[a];
+    norm += f[a] * f[a];
+  }
+  norm = std::sqrt(norm);
+  if (!(norm > 0) || !std::isfinite(norm)) return g;
+  for (int a = 0; a < 3; ++a) g.forward[a] = f[a] / norm;
+  int least = 0;  // the axis least aligned with forward seeds the frame
+  for (int a = 1; a < 3; ++a) {
+    if (std::abs(g.forward[a]) < std::abs(g.forward[least])) least = a;
+  }
+  double seed[3] = {0, 0, 0};
+  seed[least] = 1;
+  const double* F = g.forward;
+  double r[3] = {F[1] * seed[2] - F[2] * seed[1], F[2] * seed[0] - F[0] * seed[2], F[0] * seed[1] - F[1] * seed[0]};
+  const double rn = std::sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
+  for (int a = 0; a < 3; ++a) g.right[a] = r[a] / rn;
+  const double* R = g.right;
+  g.up[0] = R[1] * F[2] - R[2] * F[1];
+  g.up[1] = R[2] * F[0] - R[0] * F[2];
+  g.up[2] = R[0] * F[1] - R[1] * F[0];
+  // Every corner well in front of the light, within a field of view the plane can hold.
+  std::vector<double> uv(2 * num_vertices);
+  double umin = std::numeric_limits<double>::infinity(), umax = -umin, vmin = umin, vmax = -umin, zmin = umin;
+  for (int64_t i = 0; i < num_vertices; ++i) {
+    const double d[3] = {double(mesh.v[3 * i]) - g.light[0], double(mesh.v[3 * i + 1]) - g.light[1],
+                         double(mesh.v[3 * i + 2]) - g.light[2]};
+    double z;
+    if (!g.project(d, uv[2 * i], uv[2 * i + 1], z)) return g;
+    zmin = std::min(zmin, z);
+    umin = std::min(umin, uv[2 * i]);
+    umax = std::max(umax, uv[2 * i]);
+    vmin = std::min(vmin, uv[2 * i + 1]);
+    vmax = std::max(vmax, uv[2 * i + 1]);
+  }
+  if (!(zmin > 1e-3 * norm) || !(umax - umin < 100) || !(vmax - vmin < 100)) return g;
+  g.pad = 64.0 * std::numeric_limits<T>::epsilon() * (1.0 + std::max({std::abs(umin), std::abs(umax), std::abs(vmin),
+                                                                        std::abs(vmax)}));
+  g.cells = std::max<int64_t>(8, std::min<int64_t>(2048, static_cast<int64_t>(1.0 * std::sqrt(double(mesh.num_faces)))));
+  g.u0 = umin - g.pad;
+  g.v0 = vmin - g.pad;
+  g.su = double(g.cells) / (umax - umin + 2 * g.pad);
+  g.sv = double(g.cells) / (vmax - vmin + 2 * g.pad);
+  // Bin each face to the cells its padded projected box meets: count, prefix sums, fill in face order.
+  std::vector<int64_t> box(4 * mesh.num_faces);
+  g.start.assign(g.cells * g.cells + 1, 0);
+  for (int64_t face = 0; face < mesh.num_faces; ++face) {
+    double a0 = std::numeric_limits<double>::infinity(), a1 = -a0, b0 = a0, b1 = -a0;
+    for (int k = 0; k < 3; ++k) {
+      const int64_t i = mesh.f[3 * face + k];
+      a0 = std::min(a0, uv[2 * i]);
+      a1 = std::max(a1, uv[2 * i]);
+      b0 = std::min(b0, uv[2 * i + 1]);
+      b1 = std::max(b1, uv[2 * i + 1]);
+    }
+    int64_t* c = &box[4 * face];
+    c[0] = g.cell(a0 - g.pad, g.u0, g.su);
+    c[1] = g.cell(a1 + g.pad, g.u0, g.su);
+    c[2] = g.cell(b0 - g.pad, g.v0, g.sv);
+    c[3] = g.cell(b1 + g.pad, g.v0, g.sv);
+    for (int64_t j = c[2]; j <= c[3]; ++j) {
+      for (int64_t i = c[0]; i <= c[1]; ++i) ++g.start[j * g.cells + i + 1];
+    }
+  }
+  for (int64_t i = 0; i < g.cells * g.cells; ++i) g.start[i + 1] += g.start[i];
+  if (g.start.back() > std::numeric_limits<int32_t>::max()) return LightGrid{};
+  g.faces.resize(g.start.back());
+  std::vector<int32_t> fill(g.start.begin(), g.start.end() - 1);
+  for (int64_t face = 0; face < mesh.num_faces; ++face) {
+    const int64_t* c = &box[4 * face];
+    for (int64_t j = c[2]; j <= c[3]; ++j) {
+      for (int64_t i = c[0]; i <= c[1]; ++i) g.faces[fill[j * g.cells + i]++] = static_cast<int32_t>(face);
+    }
+  }
+  g.ok = true;
+  return g;
+}
+
+// Whether the segment from `o` to the grid's light meets a face of the point's cell (the exact test).
+template <typename T>
+bool occluded(const Mesh<T>& mesh, const LightGrid& g, const T o[3], const T l[3], int32_t skip, T offset) {
+  const double d[3] = {double(o[0]) - g.light[0], double(o[1]) - g.light[1], double(o[2]) - g.light[2]};
+  double u, v, z;
+  if (!g.project(d, u, v, z)) return false;  // behind the light's plane: every face is in front of it
+  if (u < g.u0 - g.pad || v < g.v0 - g.pad || (u - g.u0) * g.su > double(g.cells) + 1 ||
+      (v - g.v0) * g.sv > double(g.cells) + 1) {
+    return false;  // outside every face's projection
+  }
+  const int64_t c = g.cell(v, g.v0, g.sv) * g.cells + g.cell(u, g.u0, g.su);
+  const T dir[3] = {l[0] - o[0], l[1] - o[1], l[2] - o[2]};
+  const T t_min = offset / std::sqrt(dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]);
+  for (int32_t k = g.start[c]; k < g.start[c + 1]; ++k) {
+    const int32_t face = g.faces[k];
+    if (face != skip && hits(mesh, face, o, dir, t_min)) return true;
+  }
+  return false;
+}
+
 template <typename T>
 ffi::Error visibility(const T* origin, const T* light, const T* vertices, const int32_t* faces, const int32_t* skip,
                       const uint8_t* active, T offset, uint8_t* out, int64_t num_points, int64_t num_lights,
@@ -251,10 +395,22 @@ ffi::Error visibility(const T* origin, const T* light, const T* vertices, const 
     return ffi::Error::Success();
   }
   const Mesh<T> mesh{vertices, faces, num_faces};
-  double scale = 0.0;
-  for (int64_t i = 0; i < 3 * num_vertices; ++i) scale = std::max(scale, std::abs(double(vertices[i])));
-  const double pad = 64.0 * std::numeric_limits<T>::epsilon() * (scale + 1.0);
-  const Bvh<T> bvh = build(mesh, pad);
+  std::vector<LightGrid> grids(num_lights);
+  std::atomic<int64_t> next_light{0};
+  // One light's grid per thread (each is a few milliseconds for 100k faces).
+  const int builders = static_cast<int>(std::min<int64_t>(num_lights, choose_threads(threads, num_faces * num_lights)));
+  ffi::Error error = diffphong::parallel(builders, [&](int) {
+    for (int64_t m; (m = next_light.fetch_add(1)) < num_lights;) grids[m] = light_grid(mesh, num_vertices, light + 3 * m);
+  }, "diffphong visibility");
+  if (error.failure()) return error;
+  bool need_bvh = false;
+  for (const LightGrid& g : grids) need_bvh |= !g.ok;
+  Bvh<T> bvh;
+  if (need_bvh) {
+    double scale = 0.0;
+    for (int64_t i = 0; i < 3 * num_vertices; ++i) scale = std::max(scale, std::abs(double(vertices[i])));
+    bvh = build(mesh, 64.0 * std::numeric_limits<T>::epsilon() * (scale + 1.0));
+  }
   const int64_t rays = num_points * num_lights;
   std::atomic<int64_t> next{0};
   return diffphong::parallel(choose_threads(threads, rays), [&](int) {
@@ -267,7 +423,10 @@ ffi::Error visibility(const T* origin, const T* light, const T* vertices, const 
       for (int64_t r = begin; r < end; ++r) {
         if (!active[r]) continue;
         const int64_t m = r / num_points, p = r % num_points;
-        out[r] = occluded(mesh, bvh, origin + 3 * p, light + 3 * m, skip[p], offset, stack) ? 0 : 1;
+        const T* o = origin + 3 * p;
+        const bool blocked = grids[m].ok ? occluded(mesh, grids[m], o, light + 3 * m, skip[p], offset)
+                                         : occluded(mesh, bvh, o, light + 3 * m, skip[p], offset, stack);
+        out[r] = blocked ? 0 : 1;
       }
     }
   }, "diffphong visibility");

@@ -34,6 +34,9 @@ def _tee():
     return trimesh.util.concatenate([post, bar])
 
 
+# A third light per scene inside the mesh's bounding box (outside its solids): there the kernel's grid
+# from the light does not apply and its bounding volume hierarchy answers.
+INSIDE = {"sphere-over-plane": (1.5, -0.5, 1.0), "torus": (0.0, 0.0, 0.0), "tee": (0.7, 0.4, 0.3)}
 SCENES = {
     "sphere-over-plane": _sphere_over_plane,
     "torus": lambda: trimesh.creation.torus(1.0, 0.35, major_sections=24, minor_sections=12).apply_transform(
@@ -42,10 +45,14 @@ SCENES = {
 }
 
 
-def _scene(tm: trimesh.Trimesh, size: int = 56, crease: float | None = None) -> dp.Scene:
+def _scene(tm: trimesh.Trimesh, size: int = 56, crease: float | None = None, inside=None) -> dp.Scene:
     mesh = dp.Mesh(np.asarray(tm.vertices, np.float64), np.asarray(tm.faces), crease_angle=crease)
     camera = dp.Camera.look_at(eye=(0.5, 1.8, 4.5), target=(0, 0, 0), fov_y=50, width=size, height=size)
-    return dp.Scene(mesh, camera, LIGHTS, 0.1)
+    lights = LIGHTS
+    if inside is not None:
+        lights = dp.PointLights(np.concatenate([np.asarray(LIGHTS.position), [inside]]),
+                                np.concatenate([np.asarray(LIGHTS.intensity), [[0.5, 0.5, 0.5]]]))
+    return dp.Scene(mesh, camera, lights, 0.1)
 
 
 def _blocked_by_hand(origins, skips, light, vertices, faces, offset) -> np.ndarray:
@@ -116,13 +123,13 @@ def _ours(scene: dp.Scene, shading: str, backend: str = "auto", options=SHADOWS,
 @pytest.mark.parametrize("name", list(SCENES))
 @pytest.mark.parametrize("shading", ["phong", "gouraud", "flat"])
 def test_visibility_matches_the_ray_caster(name, shading):
-    scene = _scene(SCENES[name]())
+    scene = _scene(SCENES[name](), inside=INSIDE[name])
     origin, skip, normal, _ = _reference_points(scene, shading)
     v = np.asarray(scene.mesh.vertices, np.float64)
     offset = 1e-5 * np.linalg.norm(v.max(axis=0) - v.min(axis=0))
     ours = _ours(scene, shading)
     agree, total, shadowed = 0, 0, 0
-    for m, light in enumerate(np.asarray(LIGHTS.position)):
+    for m, light in enumerate(np.asarray(scene.lights.position)):
         faces_light = np.einsum("pc,pc->p", normal, light - origin) > 0
         want = faces_light & ~_blocked_by_hand(origin, skip, light, v, np.asarray(scene.mesh.faces), offset)
         got = ours[m] > 0
@@ -137,7 +144,7 @@ def test_visibility_matches_the_ray_caster(name, shading):
 @needs_kernel
 @pytest.mark.parametrize("name", list(SCENES))
 def test_the_compiled_kernel_and_the_jax_path_agree(name):
-    scene = _scene(SCENES[name]())
+    scene = _scene(SCENES[name](), inside=INSIDE[name])
     for shading in ("phong", "gouraud", "flat"):
         a, b = _ours(scene, shading, "compiled"), _ours(scene, shading, "jax")
         assert np.sum(a != b) <= 2, (shading, int(np.sum(a != b)))  # measured: identical
