@@ -9,10 +9,11 @@ from ._common import BENCH_OUTPUTS, REPO, check_outputs
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
-    parser.add_argument("what", nargs="?", default="all", choices=["render", "fit", "all", "stability", "soak", "sizes"],
+    parser.add_argument("what", nargs="?", default="all", choices=["render", "fit", "all", "stability", "soak", "sizes", "shadows"],
                         help="render/fit/all: speed against peers (docs/benchmarks.md); stability: where methods "
                         "fail (docs/stability.md); soak: many varied fits in one process (docs/soak.md); sizes: one "
-                        "study over image sizes 32²-1024² (docs/sizes.md); these two have their own options "
+                        "study over image sizes 32²-1024² (docs/sizes.md); shadows: what cast shadows and falloff cost, beside "
+                        "Mitsuba 3 (docs/shadows.md); these three have their own options "
                         "(`python -m benchmarks soak --help`). Default all")
     parser.add_argument("--quick", action="store_true", help="a reduced run of about a minute")
     parser.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)  # seconds: the test suite's run
@@ -31,6 +32,10 @@ def main(argv: list[str] | None = None) -> int:
         from . import soak
 
         return soak.main(argv[1:])
+    if argv[:1] == ["shadows"]:  # its own options (`benchmarks.shadows`)
+        from . import shadows
+
+        return shadows.main(argv[1:])
     if argv[:1] == ["sizes"]:  # its own options (`benchmarks.size_study`)
         from . import size_study
 

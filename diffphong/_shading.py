@@ -92,10 +92,18 @@ def interpolate_points(
     One gather per triangle corner brings all `C` attributes at once; gathering the three
     corners separately, not as one `(P, 3, C)` block, is ~10x faster on CPU (measured).
     """
-    out = jnp.zeros((attr.shape[0], face.shape[0]), jnp.result_type(attr, bary))
+    return _blend(_corner_values(attr, faces, face), bary)
+
+
+def _corner_values(attr: Float[Array, "C V"], faces: Int[Array, "F 3"], face: Int[Array, "P"]) -> tuple:
+    """The attributes `(C, P)` at each of the three corners of the faces `face`."""
+    return tuple(jnp.take(attr, jnp.take(faces[:, k], face, mode="clip"), axis=1, mode="clip") for k in range(3))
+
+
+def _blend(corners: tuple, bary: Float[Array, "3 P"]) -> Float[Array, "C P"]:
+    out = jnp.zeros(corners[0].shape, jnp.result_type(corners[0], bary))
     for k in range(3):
-        vertex = jnp.take(faces[:, k], face, mode="clip")
-        out = out + bary[k][None] * jnp.take(attr, vertex, axis=1, mode="clip")
+        out = out + bary[k][None] * corners[k]
     return out
 
 
@@ -189,7 +197,8 @@ def point_geometry(
     """
     mesh = scene.mesh
     attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T  # (6, V)
-    both = interpolate_points(attr, mesh.faces, face, bary)
+    corners = _corner_values(attr, mesh.faces, face)  # gathered once, for the point and its shadow ray's origin
+    both = _blend(corners, bary)
     position, normal = both[:3], unit(both[3:])
     sign = None
     if options.two_sided:
@@ -198,11 +207,8 @@ def point_geometry(
         normal = normal * sign
     shadow = None
     if options.shadows:
-        corners = [jnp.take(mesh.vertices.T, mesh.faces[face, k], axis=1, mode="clip") for k in range(3)]
-        normals = [jnp.take(mesh.vertex_normals.T, mesh.faces[face, k], axis=1, mode="clip") for k in range(3)]
-        if sign is not None:
-            normals = [n * sign for n in normals]
-        origin = lifted(position, corners, normals, bary)
+        normals = [c[3:] if sign is None else c[3:] * sign for c in corners]
+        origin = lifted(position, [c[:3] for c in corners], normals, bary)
         shadow = (origin, face.astype(jnp.int32), covered, mesh, backend)
     return _point_terms(position, normal, view_points(scene.camera, position), scene.lights, options.specular, shadow)
 

@@ -1,0 +1,186 @@
+"""Cast shadows and falloff: what they cost in a render and in a fit (issue 25), beside Mitsuba 3.
+
+    python -m benchmarks shadows [--repeats 7] [--out DIR | --docs] [--force]
+
+Renders the Stanford bunny (from ../shared/meshes; an icosphere over a plane where it is absent)
+standing on a plane, lit by two point lights with inverse-square falloff, at 512² and 1024²,
+Gouraud and Phong shading, without and with `shadows=True` (float32, the default backend: the
+compiled kernels on the CPU), and the same scene with Mitsuba 3's `direct` integrator (`scalar_rgb`,
+one sample a pixel, two `point` emitters, a `diffuse` BSDF) where the `mitsuba` package imports.
+Then fits (model "rgb", float64) of a shadowed target with and without shadows in the model,
+warm. Every time is the median of `--repeats` calls after a warm-up call. Writes `shadows.md`
+and `shadows.csv` to the output folder.
+"""
+
+import argparse
+import datetime
+import pathlib
+import platform
+import statistics
+import time
+
+import numpy as np
+
+from ._common import REPO, SHARED, check_outputs
+
+OUTPUTS = ("shadows.md", "shadows.csv")
+LIGHTS = ([[1.5, 3.0, 2.0], [-2.5, 2.0, 1.0]], [[9.0, 8.0, 7.0], [3.0, 3.5, 4.5]])
+EYE, TARGET, FOV = (0.4, 1.2, 3.4), (0.0, -0.2, 0.0), 40.0
+
+
+def _median(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def _mesh(notes: list):
+    """The bunny (normalised) on a plane of two triangles, or an icosphere on it where the bunny is absent."""
+    import trimesh
+
+    path = SHARED / "stanford-bunny.obj"
+    if path.exists():
+        import diffphong as dp
+
+        m = dp.load_mesh(path).normalized()
+        body, name = trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.faces), process=False), "stanford-bunny"
+    else:
+        notes.append(f"{path} is absent: an icosphere (subdivisions 5) stands in for the bunny.")
+        body, name = trimesh.creation.icosphere(subdivisions=5), "icosphere-5"
+    floor = float(body.vertices[:, 1].min())
+    plane = trimesh.Trimesh([[-3, floor, -3], [3, floor, -3], [3, floor, 3], [-3, floor, 3]], [[0, 2, 1], [0, 3, 2]],
+                            process=False)
+    return name, trimesh.util.concatenate([body, plane])
+
+
+def _scene(tm, size: int, dtype):
+    import diffphong as dp
+
+    mesh = dp.Mesh(np.asarray(tm.vertices, dtype), np.asarray(tm.faces))
+    camera = dp.Camera.look_at(eye=np.asarray(EYE, dtype), target=np.asarray(TARGET, dtype), fov_y=FOV, width=size,
+                               height=size)
+    lights = dp.PointLights(np.asarray(LIGHTS[0], dtype), np.asarray(LIGHTS[1], dtype), np.asarray((0, 0, 1), dtype))
+    return dp.Scene(mesh, camera, lights, np.asarray(0.05, dtype))
+
+
+def _mitsuba_seconds(tm, size: int, repeats: int, folder: pathlib.Path):
+    """Mitsuba's direct-lighting render of the scene, one sample a pixel (s), or None where it does not import."""
+    try:
+        import mitsuba as mi
+    except ImportError:
+        return None
+    mi.set_variant("scalar_rgb")
+    obj = folder / "shadows-mesh.obj"
+    v, f = np.asarray(tm.vertices), np.asarray(tm.faces) + 1
+    with open(obj, "w") as out:
+        out.writelines(f"v {a:.9g} {b:.9g} {c:.9g}\n" for a, b, c in v)
+        out.writelines(f"f {a} {b} {c}\n" for a, b, c in f)
+    emitters = {f"light{i}": {"type": "point", "position": p, "intensity": {"type": "rgb", "value": c}}
+                for i, (p, c) in enumerate(zip(*LIGHTS))}
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "direct"},
+        "sensor": {"type": "perspective", "fov": FOV, "fov_axis": "y",
+                   "to_world": mi.ScalarTransform4f().look_at(origin=list(EYE), target=list(TARGET), up=[0, 1, 0]),
+                   "sampler": {"type": "independent", "sample_count": 1},
+                   "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "box"}}},
+        "shape": {"type": "obj", "filename": str(obj), "bsdf": {"type": "diffuse"}},
+        **emitters,
+    })
+    obj.unlink()
+    return _median(lambda: mi.render(scene, spp=1), max(1, repeats // 2))
+
+
+def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
+    import jax
+
+    import diffphong as dp
+    import fitting
+
+    name, tm = _mesh(notes)
+    material = dp.Material(0.2, (0.6, 0.5, 0.4), 0.3, 30.0)
+    rows = []
+    for size in (512, 1024):
+        scene = _scene(tm, size, np.float32)
+        for shading in ("gouraud", "phong"):
+            base = dict(bench="render", scene=name, faces=int(len(tm.faces)), size=size, shading=shading)
+            plain = _median(lambda: dp.render(scene, material, shading=shading).block_until_ready(), repeats)  # noqa: B023
+            lit = _median(lambda: dp.render(scene, material, shading=shading, shadows=True).block_until_ready(), repeats)  # noqa: B023
+            rows.append(dict(base, method="diffphong", plain_s=plain, shadows_s=lit, ratio=lit / plain))
+        mitsuba = _mitsuba_seconds(tm, size, repeats, folder)
+        if mitsuba is not None:
+            rows.append(dict(bench="render", scene=name, faces=int(len(tm.faces)), size=size, shading="-",
+                             method="mitsuba direct 1 spp", shadows_s=mitsuba))
+    with jax.enable_x64(True):
+        scene = _scene(tm, 256, np.float64)
+        for shading in ("gouraud", "phong"):
+            target = np.asarray(dp.render(scene, material, shading=shading, shadows=True))
+            times = {}
+            for shadows in (False, True):
+                fitting.fit(target, scene, shading=shading, model="rgb", shadows=shadows)  # compile, terms
+                times[shadows] = _median(lambda: fitting.fit(target, _fresh(scene), shading=shading, model="rgb",  # noqa: B023
+                                                             shadows=shadows), repeats)  # noqa: B023
+            r = fitting.fit(target, scene, shading=shading, model="rgb", shadows=True)
+            rows.append(dict(bench="fit", scene=name, faces=int(len(tm.faces)), size=256, shading=shading,
+                             method="fitting.fit rgb", plain_s=times[False], shadows_s=times[True],
+                             ratio=times[True] / times[False], success=r.success, h=r.params["h"]))
+    return rows
+
+
+def _fresh(scene):
+    """An equal scene as a new object: the fit computes its terms (rasterization, visibility) again."""
+    import diffphong as dp
+
+    return dp.Scene(scene.mesh, scene.camera, scene.lights, scene.ambient)
+
+
+def _write(rows: list[dict], out: pathlib.Path, notes: list, repeats: int) -> None:
+    import csv
+
+    keys = sorted({k for r in rows for k in r})
+    with open(out / "shadows.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, keys)
+        w.writeheader()
+        w.writerows(rows)
+    ms = lambda s: f"{1e3 * s:.1f}" if s is not None else "-"  # noqa: E731
+    lines = [f"# Cast shadows and falloff: cost (`python -m benchmarks shadows`, {datetime.date.today()})", "",
+             f"Machine: {platform.processor() or platform.machine()}, {platform.system()}; medians of {repeats} calls after"
+             " a warm-up. Scene: the mesh on a plane, two point lights with inverse-square falloff.", ""]
+    lines += ["## Render (float32; ms)", "", "| scene | faces | size | shading | no shadows | shadows | ratio |",
+              "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["bench"] == "render" and r["method"] == "diffphong":
+            lines.append(f"| {r['scene']} | {r['faces']} | {r['size']}² | {r['shading']} | {ms(r['plain_s'])} |"
+                         f" {ms(r['shadows_s'])} | {r['ratio']:.2f}x |")
+    for r in rows:
+        if r["bench"] == "render" and r["method"] != "diffphong":
+            lines.append(f"| {r['scene']} | {r['faces']} | {r['size']}² | Mitsuba 3 `direct`, 1 spp | - |"
+                         f" {ms(r['shadows_s'])} | - |")
+    lines += ["", "## Fit (float64, model rgb, 256², warm, a fresh scene object each call: terms included; ms)", "",
+              "| shading | no shadows | shadows | ratio | success, h |", "|---|---|---|---|---|"]
+    for r in rows:
+        if r["bench"] == "fit":
+            lines.append(f"| {r['shading']} | {ms(r['plain_s'])} | {ms(r['shadows_s'])} | {r['ratio']:.2f}x |"
+                         f" {r['success']}, {r['h']:.6g} |")
+    lines += ["", *notes]
+    (out / "shadows.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks shadows", description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"))
+    parser.add_argument("--docs", action="store_true", help="write into the repository's docs/")
+    parser.add_argument("--force", action="store_true", help="replace results already in the output folder")
+    args = parser.parse_args(argv)
+    out = REPO / "docs" if args.docs else args.out
+    check_outputs(out, OUTPUTS, args.force)
+    out.mkdir(parents=True, exist_ok=True)
+    notes: list[str] = []
+    rows = measure(args.repeats, out, notes)
+    _write(rows, out, notes, args.repeats)
+    print((out / "shadows.md").read_text())
+    return 0
