@@ -279,7 +279,8 @@ def _corners(attr: Float[Array, "C V"], faces: Int[Array, "F 3"]) -> tuple[Float
     return tuple(jnp.take(attr, faces[:, k], axis=1, mode="clip") for k in range(3))
 
 
-def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, opts: RenderOptions) -> Float[Array, "H W 3"]:
+def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, opts: RenderOptions,
+                 backend: str = "auto") -> Float[Array, "H W 3"]:
     """`shade(rasterize(scene), ...)` from the face ids alone, for `render`.
 
     Gouraud colours and Phong positions and normals are interpolated by `face_interpolant`'s
@@ -298,11 +299,12 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
 
     face = jnp.maximum(face_id, 0).reshape(-1)
     if opts.shading == "flat":
-        image = jnp.take(colour(face_geometry(scene, opts)), face, axis=1, mode="clip")
+        image = jnp.take(colour(face_geometry(scene, opts, backend)), face, axis=1, mode="clip")
     elif opts.shading == "gouraud":
-        corners = _corners(colour(vertex_geometry(scene, opts)), faces)
+        corners = _corners(colour(vertex_geometry(scene, opts, backend=backend)), faces)
         if opts.two_sided:
-            front, back = front_facing(scene)[None], _corners(colour(vertex_geometry(scene, opts, flip=True)), faces)
+            front = front_facing(scene)[None]
+            back = _corners(colour(vertex_geometry(scene, opts, flip=True, backend=backend)), faces)
             corners = tuple(jnp.where(front, c, b) for c, b in zip(corners, back))
         image = jnp.stack(interpolate(corners)[0])
     else:
@@ -368,9 +370,9 @@ def render(
 
     def draw(s: Scene):
         face_id = _face_id(s, backend, None, cull_backfaces)
-        if opts.shadows:  # the shadow rays' origins need each pixel's barycentrics: the fragments' path
+        if opts.shadows and opts.shading == "phong":  # each pixel's shadow ray origin needs its barycentrics
             return shade(_fragments(s, face_id), s, material, opts, backend=backend)
-        return _shade_faces(face_id, s, material, opts)
+        return _shade_faces(face_id, s, material, opts, backend)
 
     if samples == 1:
         return draw(scene)

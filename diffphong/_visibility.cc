@@ -249,8 +249,11 @@ int choose_threads(int32_t requested, int64_t rays) {
 struct LightGrid {
   bool ok = false;
   double light[3], right[3], up[3], forward[3];
-  double u0 = 0, v0 = 0, su = 0, sv = 0, pad = 0;  // cell (i, j) = floor((u - u0) su), floor((v - v0) sv)
-  int64_t cells = 0;                               // per side
+  // Cell boundaries along u and v at quantiles of the projected vertices, so that a small dense mesh
+  // on a large plane still gets cells its own size; column i holds [ub[i], ub[i + 1]).
+  std::vector<double> ub, vb;
+  double pad = 0;
+  int64_t cells = 0;  // per side
   std::vector<int32_t> start, faces;
 
   bool project(const double d[3], double& u, double& v, double& z) const {
@@ -260,9 +263,11 @@ struct LightGrid {
     v = (d[0] * up[0] + d[1] * up[1] + d[2] * up[2]) / z;
     return true;
   }
-  int64_t cell(double x, double x0, double scale) const {
-    const double c = std::floor((x - x0) * scale);
-    return static_cast<int64_t>(std::min<double>(std::max<double>(c, 0.0), double(cells - 1)));
+  // The column (or row) of x, clamped to the grid: monotone in x, so a face's box from its low corner's
+  // cell to its high corner's holds the cell of every point inside it.
+  int64_t cell(double x, const std::vector<double>& bounds) const {
+    const auto at = std::upper_bound(bounds.begin() + 1, bounds.end() - 1, x);
+    return static_cast<int64_t>(at - (bounds.begin() + 1));
   }
 };
 
@@ -321,10 +326,16 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
   g.pad = 64.0 * std::numeric_limits<T>::epsilon() * (1.0 + std::max({std::abs(umin), std::abs(umax), std::abs(vmin),
                                                                         std::abs(vmax)}));
   g.cells = std::max<int64_t>(8, std::min<int64_t>(2048, static_cast<int64_t>(1.0 * std::sqrt(double(mesh.num_faces)))));
-  g.u0 = umin - g.pad;
-  g.v0 = vmin - g.pad;
-  g.su = double(g.cells) / (umax - umin + 2 * g.pad);
-  g.sv = double(g.cells) / (vmax - vmin + 2 * g.pad);
+  for (int axis = 0; axis < 2; ++axis) {
+    std::vector<double> x(num_vertices);
+    for (int64_t i = 0; i < num_vertices; ++i) x[i] = uv[2 * i + axis];
+    std::sort(x.begin(), x.end());
+    std::vector<double>& bounds = axis == 0 ? g.ub : g.vb;
+    bounds.resize(g.cells + 1);
+    for (int64_t k = 0; k <= g.cells; ++k) bounds[k] = x[std::min<int64_t>(num_vertices - 1, k * num_vertices / g.cells)];
+    bounds.front() -= g.pad;
+    bounds.back() += g.pad;
+  }
   // Bin each face to the cells its padded projected box meets: count, prefix sums, fill in face order.
   std::vector<int64_t> box(4 * mesh.num_faces);
   g.start.assign(g.cells * g.cells + 1, 0);
@@ -338,10 +349,10 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
       b1 = std::max(b1, uv[2 * i + 1]);
     }
     int64_t* c = &box[4 * face];
-    c[0] = g.cell(a0 - g.pad, g.u0, g.su);
-    c[1] = g.cell(a1 + g.pad, g.u0, g.su);
-    c[2] = g.cell(b0 - g.pad, g.v0, g.sv);
-    c[3] = g.cell(b1 + g.pad, g.v0, g.sv);
+    c[0] = g.cell(a0 - g.pad, g.ub);
+    c[1] = g.cell(a1 + g.pad, g.ub);
+    c[2] = g.cell(b0 - g.pad, g.vb);
+    c[3] = g.cell(b1 + g.pad, g.vb);
     for (int64_t j = c[2]; j <= c[3]; ++j) {
       for (int64_t i = c[0]; i <= c[1]; ++i) ++g.start[j * g.cells + i + 1];
     }
@@ -366,11 +377,10 @@ bool occluded(const Mesh<T>& mesh, const LightGrid& g, const T o[3], const T l[3
   const double d[3] = {double(o[0]) - g.light[0], double(o[1]) - g.light[1], double(o[2]) - g.light[2]};
   double u, v, z;
   if (!g.project(d, u, v, z)) return false;  // behind the light's plane: every face is in front of it
-  if (u < g.u0 - g.pad || v < g.v0 - g.pad || (u - g.u0) * g.su > double(g.cells) + 1 ||
-      (v - g.v0) * g.sv > double(g.cells) + 1) {
+  if (u < g.ub.front() || u > g.ub.back() || v < g.vb.front() || v > g.vb.back()) {
     return false;  // outside every face's projection
   }
-  const int64_t c = g.cell(v, g.v0, g.sv) * g.cells + g.cell(u, g.u0, g.su);
+  const int64_t c = g.cell(v, g.vb) * g.cells + g.cell(u, g.ub);
   const T dir[3] = {l[0] - o[0], l[1] - o[1], l[2] - o[2]};
   const T t_min = offset / std::sqrt(dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]);
   for (int32_t k = g.start[c]; k < g.start[c + 1]; ++k) {

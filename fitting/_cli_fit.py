@@ -26,8 +26,9 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--specular", choices=SPECULARS + ("auto",), help="default: the scene file's, else phong")
     parser.add_argument("--interpolation", choices=INTERPOLATIONS)
     parser.add_argument("--two-sided", action="store_true", default=None)
-    parser.add_argument("--shadows", action="store_true", default=None,
-                        help="cast shadows: the mesh blocks its lights (default: the scene file's, else off)")
+    parser.add_argument("--shadows", nargs="?", const=True, default=None, choices=(True, "auto"), metavar="auto",
+                        help="cast shadows: the mesh blocks its lights; '--shadows auto' adds them only where the"
+                        " fit without them does not explain the target (default: the scene file's, else off)")
     parser.add_argument("--attenuation", type=attenuation_arg, metavar="KC,KL,KQ",
                         help="every light's falloff 1/(kc + kl d + kq d^2) (default: the scene file's, else none)")
     parser.add_argument("--model", choices=MODELS + ("auto",), default="auto",

@@ -544,7 +544,10 @@ def fit(
     - `scenes`: one `diffphong.Scene`, or one per target (views/lightings fitted jointly).
     - `options`: a `diffphong.RenderOptions` (shading, specular, interpolation, two_sided, shadows),
       e.g. the one `diffphong.load_scene` returns; default `RenderOptions()`.
-    - `shading`, `specular`, `interpolation`, `two_sided`, `shadows`: the same options as keywords,
+    - `shading`, `specular`, `interpolation`, `two_sided`, `shadows`: the same options as keywords
+      (`shadows="auto"`: fitted without cast shadows, and again with them only where the first fit does
+      not explain the target; the result's `options["shadows"]` says which it used and
+      `options["shadows_selected"]` why),
       as `diffphong.shade`. Beside `options`, a keyword that disagrees with it raises
       `OptionError` naming it; `shading="auto"` and `specular="auto"` (choose by BIC, below)
       are the exception: they replace that one field of `options`.
@@ -596,6 +599,9 @@ def fit(
     **Returns:** a `FitResult`; its `wall_seconds` is this call's, entry to return.
     """
     entry = time.perf_counter()
+    if isinstance(shadows, str) and shadows == "auto":
+        return _shadows_auto(entry, targets, scenes, options, **{
+            k: v for k, v in locals().items() if k not in ("entry", "targets", "scenes", "options", "shadows")})
     shading, specular, interpolation, two_sided, shadows = _render_options(
         options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided, shadows=shadows)
     dp.check_option("model", model, MODELS + ("auto",))
@@ -633,6 +639,26 @@ def fit(
                                          two_sided=two_sided, shadows=shadows), **fit_options)
     end = time.perf_counter()
     return replace(result, wall_seconds=end - entry, compile_wall_seconds=dp.compile_wall_seconds(entry, end))
+
+
+def _shadows_auto(entry, targets, scenes, options, **keywords) -> FitResult:
+    """`fit(..., shadows="auto")`: the seed's model first; cast shadows only where it does not explain the
+    target (DESIGN.md's sequential rule), kept where that fit is a success. A scene whose shadows change
+    no counted pixel (a convex mesh) is explained, or not, alike either way: it is never fitted twice."""
+    throw = keywords.pop("throw")
+    first = fit(targets, scenes, options, shadows=False, throw=False, **keywords)
+    chosen, why = first, "without: the model without them explains the target"
+    if not first.success and first.explained is False:
+        second = fit(targets, scenes, options, shadows=True, throw=False, **keywords)
+        if second.success:
+            chosen, why = second, "with: the model without them does not explain the target, with them it does"
+        else:
+            why = "without: the model does not explain the target with them either"
+    if throw and not chosen.success:
+        raise FitError(f"fit failed: {chosen.message}")
+    end = time.perf_counter()
+    return replace(chosen, options={**chosen.options, "shadows_selected": f"auto, {why}"}, wall_seconds=end - entry,
+                   compile_wall_seconds=dp.compile_wall_seconds(entry, end))
 
 
 _NO_OPTIONS = dp.RenderOptions()  # `options=None`: the defaults

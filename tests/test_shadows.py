@@ -239,3 +239,15 @@ def test_shadows_in_the_scene_file_and_on_the_command_line(tmp_path):
         dp.load_scene(bad)
     with pytest.raises(dp.OptionError, match="shadows"):
         dp.RenderOptions(shadows="yes")
+
+
+def test_shadows_auto_adds_them_only_where_the_model_without_them_fails():
+    tee = _scene(_tee(), size=64, crease=30)
+    target = np.asarray(dp.render(tee, MATERIAL, shading="phong", shadows=True))
+    r = fitting.fit(target, tee, shading="phong", shadows="auto", model="rgb")
+    assert r.success and r.options["shadows"] is True and r.options["shadows_selected"].startswith("auto, with:")
+    assert r.params["h"] == pytest.approx(30.0, rel=1e-6)
+    ball = dp.Scene(dp.load_mesh(dp.DEFAULT_SCENE.with_name("sphere.obj")), tee.camera, LIGHTS, 0.1)  # convex
+    target = np.asarray(dp.render(ball, MATERIAL, shading="phong", shadows=True))
+    r = fitting.fit(target, ball, shading="phong", shadows="auto", model="rgb")
+    assert r.success and r.options["shadows"] is False and r.options["shadows_selected"].startswith("auto, without:")
