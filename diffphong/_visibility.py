@@ -142,9 +142,11 @@ def visibility(
 
     **Arguments:** `origin` `(3, P)` (from `lifted`, or the vertices or face centroids); the
     lights; the mesh; `skip` `(P,)` the face each ray ignores (its own, -1 for none); `active`
-    `(M, P)` which rays to cast (others read 0); `backend`: `"compiled"` (the C++ kernel with a
-    bounding volume hierarchy, CPU), `"jax"` (every ray against every face: exact, for GPU/TPU and
-    installs without a compiler) or `"auto"` (the kernel where it is built and the backend is the CPU).
+    `(M, P)` which rays to cast (others read 0); `backend`: `"compiled"` (the C++ kernel, CPU: each ray
+    against the faces of its cell of a grid over the mesh as projected from its light, or a bounding
+    volume hierarchy where the mesh is not all in front of the light), `"jax"` (every ray against
+    every face: exact, for GPU/TPU and installs without a compiler) or `"auto"` (the kernel where it
+    is built and the backend is the CPU). Both apply the same test with the same arithmetic.
     No gradient flows through the result.
     """
     if backend not in BACKENDS:

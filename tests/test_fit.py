@@ -588,8 +588,10 @@ def test_render_options_value_and_conflicting_keywords():
     with pytest.raises(dp.OptionError, match="options must be"):
         fitting.fit(target, scene, "phong")
     # "auto" (the fitter's own value) replaces that field; agreeing keywords are fine.
-    assert _render_options(options, shading="auto", specular="phong", interpolation=None, two_sided=None) == (
-        "auto", "phong", "perspective", False)
+    assert _render_options(options, shading="auto", specular="phong", interpolation=None, two_sided=None,
+                           shadows=None) == ("auto", "phong", "perspective", False, False)
+    assert _render_options(None, shading=None, specular=None, interpolation=None, two_sided=None,
+                           shadows=True)[-1] is True
     with pytest.raises(dp.OptionError, match="unknown shading 'glossy'; valid: .*'auto'"):
         _render_options(None, shading="glossy", specular=None, interpolation=None, two_sided=None)
 

@@ -53,7 +53,7 @@ def test_default_scene_values():
     np.testing.assert_allclose(scene.ambient, [0.1] * 3)
     assert loaded.material.to_dict() == {"ra": 0.25, "rd": [0.7, 0.45, 0.3], "rs": 0.6, "h": 35.0}
     assert loaded.options.as_dict() == {"shading": "phong", "specular": "phong", "interpolation": "perspective",
-                              "two_sided": False}
+                              "two_sided": False, "shadows": False}
     assert loaded.path == dp.DEFAULT_SCENE
     assert loaded.mesh_path.resolve() == (dp.DEFAULT_SCENE.parent / "sphere.obj").resolve()
     # The package's copy of the generated sphere is the repository's (data/make_meshes.py writes both).
