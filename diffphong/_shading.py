@@ -19,7 +19,7 @@ from ._camera import Camera
 from ._errors import OptionError, check_option
 from ._lighting import falloff, geometry, radiance, safe_pow, unit  # noqa: F401 (safe_pow: re-exported)
 from ._mesh import face_normals
-from ._visibility import lifted, visibility
+from ._visibility import lifted_visibility, visibility
 from ._options import (  # noqa: F401
     INTERPOLATIONS,
     SHADINGS,
@@ -27,7 +27,7 @@ from ._options import (  # noqa: F401
     RenderOptions,
     resolve_options,
 )
-from ._raster import Fragments, _face_id, _fragments, face_interpolant, interpolate_faces, pixel_rays
+from ._raster import Fragments, _face_id, face_interpolant, interpolate_faces, pixel_rays
 from ._scene import Material, PointLights, Scene
 
 
@@ -92,18 +92,10 @@ def interpolate_points(
     One gather per triangle corner brings all `C` attributes at once; gathering the three
     corners separately, not as one `(P, 3, C)` block, is ~10x faster on CPU (measured).
     """
-    return _blend(_corner_values(attr, faces, face), bary)
-
-
-def _corner_values(attr: Float[Array, "C V"], faces: Int[Array, "F 3"], face: Int[Array, "P"]) -> tuple:
-    """The attributes `(C, P)` at each of the three corners of the faces `face`."""
-    return tuple(jnp.take(attr, jnp.take(faces[:, k], face, mode="clip"), axis=1, mode="clip") for k in range(3))
-
-
-def _blend(corners: tuple, bary: Float[Array, "3 P"]) -> Float[Array, "C P"]:
-    out = jnp.zeros(corners[0].shape, jnp.result_type(corners[0], bary))
+    out = jnp.zeros((attr.shape[0], face.shape[0]), jnp.result_type(attr, bary))
     for k in range(3):
-        out = out + bary[k][None] * corners[k]
+        vertex = jnp.take(faces[:, k], face, mode="clip")
+        out = out + bary[k][None] * jnp.take(attr, vertex, axis=1, mode="clip")
     return out
 
 
@@ -145,16 +137,28 @@ def _point_terms(position, normal, view, lights: PointLights, specular, shadow=N
     `falloff`, times its visibility where `shadow` is given). The three are what the model needs of a
     point besides the material.
 
-    `shadow`: `None` (no shadows), or `(origin (3, P), skip (P,), covered (P,) or None, mesh, backend)`
-    for `diffphong._visibility.visibility`, cast only where the light faces the normal (and `covered`).
+    `shadow`: `None` (no shadows), or `(visible, covered)`: `visible(active)` the lights' visibility
+    `(M, P)` (`diffphong._visibility`) with rays cast where `active`: the light faces the normal (and
+    the point is `covered` `(P,)`, unless that is `None`).
     """
     n_dot_l, base = geometry(position, normal, view, lights.position, specular)
     weight = falloff(position, lights.position, lights.attenuation)
     if shadow is not None:
-        origin, skip, covered, mesh, backend = shadow
-        active = n_dot_l > 0 if covered is None else (n_dot_l > 0) & covered[None]
-        weight = weight * visibility(origin, lights.position, mesh.vertices, mesh.faces, skip, active, backend)
+        visible, covered = shadow
+        weight = weight * visible(n_dot_l > 0 if covered is None else (n_dot_l > 0) & covered[None])
     return n_dot_l, base, weight
+
+
+def _point_shadow(scene: Scene, face, bary, flip, covered, backend: str) -> tuple:
+    """`_point_terms`' shadow of Phong shading's points: faces `face`, barycentrics `bary`, lifted off their
+    face (normals negated where `flip`: shaded from behind)."""
+    m, lights = scene.mesh, scene.lights
+    flip = jnp.zeros(face.shape, bool) if flip is None else flip
+
+    def visible(active):
+        return lifted_visibility(face, bary, flip, lights.position, m.vertices, m.vertex_normals, m.faces, active, backend)
+
+    return visible, covered
 
 
 def face_geometry(scene: Scene, options: RenderOptions, backend: str = "auto") -> tuple[Float[Array, "M F"], ...]:
@@ -169,7 +173,8 @@ def face_geometry(scene: Scene, options: RenderOptions, backend: str = "auto") -
     centroid = centroid.T
     shadow = None
     if options.shadows:
-        shadow = (centroid, jnp.arange(f.shape[0], dtype=jnp.int32), None, scene.mesh, backend)
+        own = jnp.arange(f.shape[0], dtype=jnp.int32)
+        shadow = (lambda active: visibility(centroid, scene.lights.position, v, f, own, active, backend), None)
     return _point_terms(centroid, normal.T, view_points(scene.camera, centroid), scene.lights, options.specular, shadow)
 
 
@@ -180,7 +185,8 @@ def vertex_geometry(scene: Scene, options: RenderOptions, flip: bool = False, ba
     v, n = scene.mesh.vertices.T, scene.mesh.vertex_normals.T
     shadow = None
     if options.shadows:
-        shadow = (v, jnp.full(v.shape[1:], -1, jnp.int32), None, scene.mesh, backend)
+        none = jnp.full(v.shape[1:], -1, jnp.int32)
+        shadow = (lambda active: visibility(v, scene.lights.position, v.T, scene.mesh.faces, none, active, backend), None)
     return _point_terms(v, -n if flip else n, view_points(scene.camera, v), scene.lights, options.specular, shadow)
 
 
@@ -197,19 +203,14 @@ def point_geometry(
     """
     mesh = scene.mesh
     attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T  # (6, V)
-    corners = _corner_values(attr, mesh.faces, face)  # gathered once, for the point and its shadow ray's origin
-    both = _blend(corners, bary)
+    both = interpolate_points(attr, mesh.faces, face, bary)
     position, normal = both[:3], unit(both[3:])
-    sign = None
+    flip = None
     if options.two_sided:
         facing = front_facing(scene) if facing is None else facing
-        sign = jnp.where(facing[face], 1, -1).astype(normal.dtype)[None]
-        normal = normal * sign
-    shadow = None
-    if options.shadows:
-        normals = [c[3:] if sign is None else c[3:] * sign for c in corners]
-        origin = lifted(position, [c[:3] for c in corners], normals, bary)
-        shadow = (origin, face.astype(jnp.int32), covered, mesh, backend)
+        flip = ~facing[face]
+        normal = jnp.where(flip[None], -normal, normal)
+    shadow = _point_shadow(scene, face, bary, flip, covered, backend) if options.shadows else None
     return _point_terms(position, normal, view_points(scene.camera, position), scene.lights, options.specular, shadow)
 
 
@@ -317,15 +318,24 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
             # unit(-n) is -unit(n) exactly: flipping the corners is flipping the pixel normal.
             front = front_facing(scene)[None]
             corners = tuple(jnp.concatenate([c[:-3], jnp.where(front, c[-3:], -c[-3:])]) for c in corners)
+        rows = corners[0].shape[0]
+        if opts.shadows:  # the pixels' barycentrics too, for their shadow rays: a one-hot attribute per corner
+            one_hot = jnp.eye(3, dtype=corners[0].dtype)[:, :, None]
+            corners = tuple(jnp.concatenate([c, jnp.broadcast_to(one_hot[k], (3, c.shape[1]))])
+                            for k, c in enumerate(corners))
+        values, q = interpolate(corners)
+        values = jnp.stack(values)
         if on_ray:
-            normal, q = interpolate(corners)
-            normal, ray = jnp.stack(normal), pixel_rays(camera, q.dtype)
+            normal, ray = values[:rows], pixel_rays(camera, q.dtype)
             position, view = camera.eye[:, None] + ray / q[None], unit(-ray)
         else:
-            both = jnp.stack(interpolate(corners)[0])
-            position, normal = both[:3], both[3:]
+            position, normal = values[:3], values[3:rows]
             view = view_points(camera, position)
-        image = colour(_point_terms(position, unit(normal), view, lights, opts.specular))
+        shadow = None
+        if opts.shadows:
+            flip = ~front_facing(scene)[face] if opts.two_sided else None
+            shadow = _point_shadow(scene, face, values[rows:], flip, (face_id >= 0).reshape(-1), backend)
+        image = colour(_point_terms(position, unit(normal), view, lights, opts.specular, shadow))
     image = jnp.where((face_id >= 0).reshape(1, -1), image, 0)
     return image.T.reshape(face_id.shape + (3,))
 
@@ -370,8 +380,6 @@ def render(
 
     def draw(s: Scene):
         face_id = _face_id(s, backend, None, cull_backfaces)
-        if opts.shadows and opts.shading == "phong":  # each pixel's shadow ray origin needs its barycentrics
-            return shade(_fragments(s, face_id), s, material, opts, backend=backend)
         return _shade_faces(face_id, s, material, opts, backend)
 
     if samples == 1:

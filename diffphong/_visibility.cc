@@ -14,14 +14,17 @@
 // the answer of the exact test.
 //
 // Inputs:
-//   origin   (P, 3)  float32 or float64 (one dtype for the four float inputs)
+//   origin   (P, 3)  float32 or float64 (one dtype for the five float inputs); with `lift`, each point's
+//                    barycentrics on its face `skip`, from which the kernel computes the lifted origin
 //   light    (M, 3)
 //   vertices (V, 3)
+//   normals  (V, 3)  vertex normals (read with `lift` only)
 //   faces    (F, 3)  int32
-//   skip     (P,)    int32, the face each ray ignores (-1: none)
+//   skip     (P,)    int32, the face each ray ignores (-1: none); with `lift`, the point's face
+//   flip     (P,)    uint8, with `lift`: 1 where the face is shaded from behind (its normals negated)
 //   active   (M, P)  uint8, 0 where the ray need not be cast (the light does not face the point)
 //   offset   ()      hits closer than this distance to the origin do not count
-// Attribute: threads (int32, 0 = one per core).
+// Attributes: lift (bool), threads (int32, 0 = one per core).
 // Result: visible (M, P) uint8: 1 where light m reaches point p (and the ray is active), else 0.
 
 #include <algorithm>
@@ -390,13 +393,40 @@ bool occluded(const Mesh<T>& mesh, const LightGrid& g, const T o[3], const T l[3
   return false;
 }
 
+// The shadow-ray origin of the point of face `face` at barycentrics `b`, lifted off the face towards its
+// vertices' tangent planes (normals negated for a face shaded from behind), operation for operation as
+// `_visibility._lifted_origins`: p = b0 v0 + b1 v1 + b2 v2, o = p + sum_k (b_k max(0, (v_k - p).n_k)) n_k.
 template <typename T>
-ffi::Error visibility(const T* origin, const T* light, const T* vertices, const int32_t* faces, const int32_t* skip,
-                      const uint8_t* active, T offset, uint8_t* out, int64_t num_points, int64_t num_lights,
-                      int64_t num_vertices, int64_t num_faces, int32_t threads) {
+const T* lifted_point(const Mesh<T>& mesh, const T* normals, int32_t face, const T* b, bool flip, T o[3]) {
+  const T* v[3] = {mesh.corner(face, 0), mesh.corner(face, 1), mesh.corner(face, 2)};
+  T p[3];
+  for (int c = 0; c < 3; ++c) p[c] = b[0] * v[0][c] + b[1] * v[1][c] + b[2] * v[2][c];
+  for (int c = 0; c < 3; ++c) o[c] = p[c];
+  for (int k = 0; k < 3; ++k) {
+    const T* nk = normals + 3 * static_cast<int64_t>(mesh.f[3 * face + k]);
+    const T n[3] = {flip ? -nk[0] : nk[0], flip ? -nk[1] : nk[1], flip ? -nk[2] : nk[2]};
+    const T below = (v[k][0] - p[0]) * n[0] + (v[k][1] - p[1]) * n[1] + (v[k][2] - p[2]) * n[2];
+    const T lift = b[k] * std::max(below, T(0));
+    for (int c = 0; c < 3; ++c) o[c] = o[c] + lift * n[c];
+  }
+  return o;
+}
+
+template <typename T>
+ffi::Error visibility(const T* origin, const T* light, const T* vertices, const T* normals, const int32_t* faces,
+                      const int32_t* skip, const uint8_t* flip, const uint8_t* active, T offset, uint8_t* out,
+                      int64_t num_points, int64_t num_lights, int64_t num_vertices, int64_t num_faces, bool lift,
+                      int32_t threads) {
   for (int64_t i = 0; i < 3 * num_faces; ++i) {
     if (faces[i] < 0 || faces[i] >= num_vertices) {
       return ffi::Error::InvalidArgument("diffphong visibility: a face index is outside the vertices");
+    }
+  }
+  if (lift) {
+    for (int64_t p = 0; p < num_points; ++p) {
+      if (skip[p] < 0 || skip[p] >= num_faces) {
+        return ffi::Error::InvalidArgument("diffphong visibility: a point's face is outside the faces");
+      }
     }
   }
   std::fill(out, out + num_points * num_lights, uint8_t(0));
@@ -433,7 +463,9 @@ ffi::Error visibility(const T* origin, const T* light, const T* vertices, const 
       for (int64_t r = begin; r < end; ++r) {
         if (!active[r]) continue;
         const int64_t m = r / num_points, p = r % num_points;
-        const T* o = origin + 3 * p;
+        T lifted_origin[3];
+        const T* o = lift ? lifted_point(mesh, normals, skip[p], origin + 3 * p, flip[p] != 0, lifted_origin)
+                          : origin + 3 * p;
         const bool blocked = grids[m].ok ? occluded(mesh, grids[m], o, light + 3 * m, skip[p], offset)
                                          : occluded(mesh, bvh, o, light + 3 * m, skip[p], offset, stack);
         out[r] = blocked ? 0 : 1;
@@ -443,20 +475,25 @@ ffi::Error visibility(const T* origin, const T* light, const T* vertices, const 
 }
 
 ffi::Error VisibilityImpl(ffi::AnyBuffer origin, ffi::AnyBuffer light, ffi::AnyBuffer vertices,
-                          ffi::Buffer<ffi::S32> faces, ffi::Buffer<ffi::S32> skip, ffi::Buffer<ffi::U8> active,
-                          ffi::AnyBuffer offset, ffi::ResultBuffer<ffi::U8> out, int32_t threads) {
+                          ffi::AnyBuffer normals, ffi::Buffer<ffi::S32> faces, ffi::Buffer<ffi::S32> skip,
+                          ffi::Buffer<ffi::U8> flip, ffi::Buffer<ffi::U8> active, ffi::AnyBuffer offset,
+                          ffi::ResultBuffer<ffi::U8> out, bool lift, int32_t threads) {
   const auto o_dims = origin.dimensions(), l_dims = light.dimensions(), v_dims = vertices.dimensions();
   const auto f_dims = faces.dimensions(), s_dims = skip.dimensions(), a_dims = active.dimensions();
   if (o_dims.size() != 2 || o_dims[1] != 3 || l_dims.size() != 2 || l_dims[1] != 3 || v_dims.size() != 2 ||
       v_dims[1] != 3 || f_dims.size() != 2 || f_dims[1] != 3 || s_dims.size() != 1 || s_dims[0] != o_dims[0] ||
-      a_dims.size() != 2 || a_dims[0] != l_dims[0] || a_dims[1] != o_dims[0] || offset.dimensions().size() != 0) {
+      a_dims.size() != 2 || a_dims[0] != l_dims[0] || a_dims[1] != o_dims[0] || offset.dimensions().size() != 0 ||
+      normals.dimensions().size() != 2 || normals.dimensions()[0] != v_dims[0] || normals.dimensions()[1] != 3 ||
+      flip.dimensions().size() != 1 || flip.dimensions()[0] != o_dims[0]) {
     return ffi::Error::InvalidArgument(
-        "diffphong visibility: expected origin (P, 3), light (M, 3), vertices (V, 3), faces (F, 3), skip (P,),"
-        " active (M, P), offset ()");
+        "diffphong visibility: expected origin or barycentrics (P, 3), light (M, 3), vertices and normals (V, 3),"
+        " faces (F, 3), skip (P,), flip (P,), active (M, P), offset ()");
   }
   const auto dtype = origin.element_type();
-  if (light.element_type() != dtype || vertices.element_type() != dtype || offset.element_type() != dtype) {
-    return ffi::Error::InvalidArgument("diffphong visibility: origin, light, vertices and offset must share one dtype");
+  if (light.element_type() != dtype || vertices.element_type() != dtype || offset.element_type() != dtype ||
+      normals.element_type() != dtype) {
+    return ffi::Error::InvalidArgument(
+        "diffphong visibility: origin, light, vertices, normals and offset must share one dtype");
   }
   const int64_t P = o_dims[0], M = l_dims[0], V = v_dims[0], F = f_dims[0];
   if (F > std::numeric_limits<int32_t>::max() / 2) {
@@ -465,14 +502,15 @@ ffi::Error VisibilityImpl(ffi::AnyBuffer origin, ffi::AnyBuffer light, ffi::AnyB
   try {
     if (dtype == ffi::DataType::F32) {
       return visibility<float>(origin.typed_data<float>(), light.typed_data<float>(), vertices.typed_data<float>(),
-                               faces.typed_data(), skip.typed_data(), active.typed_data(),
-                               *offset.typed_data<float>(), out->typed_data(), P, M, V, F, threads);
+                               normals.typed_data<float>(), faces.typed_data(), skip.typed_data(), flip.typed_data(),
+                               active.typed_data(), *offset.typed_data<float>(), out->typed_data(), P, M, V, F, lift,
+                               threads);
     }
     if (dtype == ffi::DataType::F64) {
       return visibility<double>(origin.typed_data<double>(), light.typed_data<double>(),
-                                vertices.typed_data<double>(), faces.typed_data(), skip.typed_data(),
-                                active.typed_data(), *offset.typed_data<double>(), out->typed_data(), P, M, V, F,
-                                threads);
+                                vertices.typed_data<double>(), normals.typed_data<double>(), faces.typed_data(),
+                                skip.typed_data(), flip.typed_data(), active.typed_data(),
+                                *offset.typed_data<double>(), out->typed_data(), P, M, V, F, lift, threads);
     }
   } catch (const std::bad_alloc&) {
     return ffi::Error(ffi::ErrorCode::kResourceExhausted, "diffphong visibility: out of memory");
@@ -489,9 +527,12 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DiffphongVisibility, VisibilityImpl,
                                   .Arg<ffi::AnyBuffer>()
                                   .Arg<ffi::AnyBuffer>()
                                   .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::AnyBuffer>()
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::U8>>()
+                                  .Arg<ffi::Buffer<ffi::U8>>()
                                   .Arg<ffi::AnyBuffer>()
                                   .Ret<ffi::Buffer<ffi::U8>>()
+                                  .Attr<bool>("lift")
                                   .Attr<int32_t>("threads"));

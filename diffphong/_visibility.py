@@ -109,10 +109,16 @@ def _visible_jax(origin, light, vertices, faces, skip, active, offset) -> Bool[A
     return active & ~blocked
 
 
-def _visible_compiled(origin, light, vertices, faces, skip, active, offset) -> Bool[Array, "M P"]:
+def _visible_compiled(origin, light, vertices, faces, skip, active, offset, normals=None, flip=None) -> Bool[Array, "M P"]:
+    """The kernel; with `normals` and `flip`, `origin` holds each point's barycentrics on its face `skip`
+    and the kernel lifts it (`_lifted_origins`' arithmetic) for the active rays only."""
     _register()
     call = jax.ffi.ffi_call(VISIBILITY_TARGET, jax.ShapeDtypeStruct(active.shape, jnp.uint8), vmap_method="sequential")
-    out = call(origin, light, vertices, faces, skip, active.astype(jnp.uint8), offset, threads=np.int32(0))
+    lift = normals is not None
+    if not lift:
+        normals, flip = vertices, jnp.zeros(skip.shape, jnp.uint8)
+    out = call(origin, light, vertices, normals, faces, skip, flip.astype(jnp.uint8), active.astype(jnp.uint8), offset,
+               lift=lift, threads=np.int32(0))
     return out.astype(bool)
 
 
@@ -127,6 +133,59 @@ def _register() -> None:
 def _compiled_ok() -> bool:
     module, _ = _compiled._load()
     return module is not None and hasattr(module, "visibility") and jax.default_backend() == "cpu"
+
+
+def _lifted_origins(face, bary, flip, vertices, normals, faces) -> Float[Array, "3 P"]:
+    """`lifted` at the points of faces `face` `(P,)` with barycentrics `bary` `(3, P)`, the point itself
+    blended from the corners (`p = b0 v0 + b1 v1 + b2 v2`), normals negated where `flip`: as the kernel."""
+    corners = [jnp.take(vertices.T, jnp.take(faces[:, k], face, mode="clip"), axis=1, mode="clip") for k in range(3)]
+    normals = [jnp.take(normals.T, jnp.take(faces[:, k], face, mode="clip"), axis=1, mode="clip") for k in range(3)]
+    sign = jnp.where(flip, -1, 1).astype(vertices.dtype)[None]
+    position = jnp.zeros(corners[0].shape, vertices.dtype)
+    for k in range(3):
+        position = position + bary[k][None] * corners[k]
+    return lifted(position, corners, [n * sign for n in normals], bary)
+
+
+def _operands(light_position, vertices, *points):
+    """The kernel's float operands in one dtype, without gradients, and the mesh's `offset`."""
+    dtype = jnp.result_type(light_position, vertices, *points)
+    if dtype not in _compiled.DTYPES:
+        dtype = jnp.dtype(jnp.float32)
+    cast = [jax.lax.stop_gradient(jnp.asarray(x, dtype)) for x in (light_position, vertices, *points)]
+    return dtype, cast, shadow_offset(cast[1]).astype(dtype)
+
+
+def _use_compiled(backend: str) -> bool:
+    if backend not in BACKENDS:
+        raise OptionError(f"unknown backend {backend!r}; valid: {', '.join(map(repr, BACKENDS))}")
+    if backend == "compiled" and not _compiled_ok():
+        raise OptionError(_compiled.missing_message() if not _compiled.available()
+                          else "the compiled visibility kernel runs on the CPU backend only; use backend='jax'")
+    return backend == "compiled" or (backend == "auto" and _compiled_ok())
+
+
+def lifted_visibility(
+    face: Int[Array, "P"],
+    bary: Float[Array, "3 P"],
+    flip: Bool[Array, "P"],
+    light_position: Float[Array, "M 3"],
+    vertices: Float[Array, "V 3"],
+    normals: Float[Array, "V 3"],
+    faces: Int[Array, "F 3"],
+    active: Bool[Array, "M P"],
+    backend: str = "auto",
+) -> Float[Array, "M P"]:
+    """`visibility` from the points of faces `face` at barycentrics `bary` (Phong shading's pixels), each
+    lifted off its face (`lifted`, the normals negated where `flip`: a face shaded from behind), its own
+    face skipped. The compiled kernel lifts the active rays' points itself; the JAX path lifts them all."""
+    dtype, (light, v, n, b), offset = _operands(light_position, vertices, normals, bary)
+    f, face = jnp.asarray(faces, jnp.int32), jnp.asarray(face, jnp.int32)
+    active = jnp.asarray(active, bool)
+    if _use_compiled(backend):
+        return _visible_compiled(b.T, light, v, f, face, active, offset, n, jnp.asarray(flip)).astype(dtype)
+    origin = _lifted_origins(face, b, jnp.asarray(flip), v, n, f)
+    return _visible_jax(origin.T, light, v, f, face, active, offset).astype(dtype)
 
 
 def visibility(
@@ -149,19 +208,7 @@ def visibility(
     is built and the backend is the CPU). Both apply the same test with the same arithmetic.
     No gradient flows through the result.
     """
-    if backend not in BACKENDS:
-        raise OptionError(f"unknown backend {backend!r}; valid: {', '.join(map(repr, BACKENDS))}")
-    dtype = jnp.result_type(origin, light_position, vertices)
-    if dtype not in _compiled.DTYPES:
-        dtype = jnp.dtype(jnp.float32)
-    o = jax.lax.stop_gradient(jnp.asarray(origin, dtype)).T  # (P, 3): one ray's numbers together
-    light = jax.lax.stop_gradient(jnp.asarray(light_position, dtype))
-    v = jax.lax.stop_gradient(jnp.asarray(vertices, dtype))
+    dtype, (light, v, o), offset = _operands(light_position, vertices, origin)
     f, skip = jnp.asarray(faces, jnp.int32), jnp.asarray(skip, jnp.int32)
-    offset = shadow_offset(v).astype(dtype)
-    use_compiled = backend == "compiled" or (backend == "auto" and _compiled_ok())
-    if backend == "compiled" and not _compiled_ok():
-        raise OptionError(_compiled.missing_message() if not _compiled.available()
-                          else "the compiled visibility kernel runs on the CPU backend only; use backend='jax'")
-    fn = _visible_compiled if use_compiled else _visible_jax
-    return fn(o, light, v, f, skip, jnp.asarray(active, bool), offset).astype(dtype)
+    fn = _visible_compiled if _use_compiled(backend) else _visible_jax
+    return fn(o.T, light, v, f, skip, jnp.asarray(active, bool), offset).astype(dtype)  # o.T: a ray's numbers together
