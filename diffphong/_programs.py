@@ -220,16 +220,20 @@ def _export(fun, in_tree, leaves):
         return values
 
     avals = [jax.ShapeDtypeStruct(np.shape(x), jax.numpy.result_type(x)) for x in leaves]
-    # diffphong's own FFI kernel (the z-buffer) may be in a program: JAX exports only the custom
-    # calls it vouches for, so this one is allowed by name, and registered before a later
+    # diffphong's own FFI kernels (the z-buffer, the shadow rays) may be in a program: JAX exports only
+    # the custom calls it vouches for, so these are allowed by name, and registered before a later
     # process runs the program (`_uses_zbuffer`).
-    checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in (_compiled.TARGET, _compiled.CANVAS_TARGET)]
+    checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in _KERNELS]
     return jax.export.export(jax.jit(flat), disabled_checks=checks)(*avals), out_tree[0]
 
 
+_KERNELS = (_compiled.TARGET, _compiled.CANVAS_TARGET, "diffphong_visibility")  # `_visibility.VISIBILITY_TARGET`
+
+
 def _uses_zbuffer(exp) -> bool:
+    """Whether the program calls one of diffphong's kernels (all are registered before it runs)."""
     module = exp.mlir_module()
-    return _compiled.TARGET in module or _compiled.CANVAS_TARGET in module
+    return any(t in module for t in _KERNELS)
 
 
 class _NotData(Exception):
@@ -345,7 +349,10 @@ def _load(path: pathlib.Path, key: str):
     if str(out_tree) != header.get("out_tree"):
         raise _NotData("its tree description does not give its tree")
     if header.get("zbuffer"):
+        from . import _visibility
+
         _compiled._register()
+        _visibility._register()
     return jax.export.deserialize(bytearray(blob)), out_tree
 
 

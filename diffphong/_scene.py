@@ -123,6 +123,7 @@ def _attenuation(attenuation, m: int, dtype) -> Float[Array, "M 3"]:
     if isinstance(a, np.ndarray):
         a = np.broadcast_to(a.astype(dtype), (m, 3))
         return _to_device(a)[0]
+    a = a if a.dtype == dtype else a.astype(dtype)
     return a if a.shape == (m, 3) else jnp.broadcast_to(a, (m, 3))
 
 

@@ -265,6 +265,9 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
     if not isinstance(lights, list) or not lights or not all(isinstance(t, dict) for t in lights):
         raise r.error(f"lights must be an array of tables [[lights]], got {_describe(lights)}")
     every = r.get(data, "", "attenuation", _vector3, default=[1.0, 0.0, 0.0])
+    problem = attenuation_problem(np.array(every))
+    if problem:
+        raise r.error(f"attenuation {problem}")
     positions, intensities, attenuations = [], [], []
     for i, light in enumerate(lights):
         where = f"lights[{i}]"

@@ -3,15 +3,16 @@
 // `diffphong.lighting.visibility(backend="compiled")`; `_visibility.py` holds the rule and the
 // pure-JAX path, which computes the same test triangle by triangle.
 //
-// The triangle test is Moller-Trumbore's, written exactly as `_visibility._hits` writes it
-// (build with -ffp-contract=off so that no multiply-add becomes an FMA): a ray from o along
+// The triangle test is Moller-Trumbore's, written as `_visibility._hits` writes it, operation for
+// operation (built with -ffp-contract=off; XLA may still fuse the JAX path's multiply-adds, so a ray
+// within rounding of an edge can be answered differently by the two): a ray from o along
 // d = light - o hits face f when det = e1.(d x e2) != 0, u = (o - v0).(d x e2) / det >= 0,
 // v = d.((o - v0) x e1) / det >= 0, u + v <= 1, and t = e2.((o - v0) x e1) / det lies in
 // (t_min, 1), t_min = offset / |d|; face `skip` (the shaded point's own) never counts.
 // Which faces a ray is tested against is decided by a grid over the mesh as projected from its
 // light (`LightGrid`), or where that does not apply by a bounding volume hierarchy (median splits
-// of the centroids along the longest axis); both are padded well past rounding, so neither changes
-// the answer of the exact test.
+// of the centroids along the longest axis); both are padded by 64 ulps of the coordinates' size, past
+// the rounding of the test's hit points except for rays nearly in a face's plane.
 //
 // Inputs:
 //   origin   (P, 3)  float32 or float64 (one dtype for the five float inputs); with `lift`, each point's
@@ -341,7 +342,9 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
   }
   // Bin each face to the cells its padded projected box meets: count, prefix sums, fill in face order.
   std::vector<int64_t> box(4 * mesh.num_faces);
-  g.start.assign(g.cells * g.cells + 1, 0);
+  // A face's cells are counted before any is listed: past a budget of entries (a fan of thin faces
+  // across the grid), the BVH answers instead, and no count can overflow.
+  int64_t total = 0;
   for (int64_t face = 0; face < mesh.num_faces; ++face) {
     double a0 = std::numeric_limits<double>::infinity(), a1 = -a0, b0 = a0, b1 = -a0;
     for (int k = 0; k < 3; ++k) {
@@ -356,12 +359,19 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
     c[1] = g.cell(a1 + g.pad, g.ub);
     c[2] = g.cell(b0 - g.pad, g.vb);
     c[3] = g.cell(b1 + g.pad, g.vb);
+    total += (c[1] - c[0] + 1) * (c[3] - c[2] + 1);
+  }
+  if (total > std::min<int64_t>(64 * mesh.num_faces + g.cells * g.cells, std::numeric_limits<int32_t>::max())) {
+    return LightGrid{};
+  }
+  g.start.assign(g.cells * g.cells + 1, 0);
+  for (int64_t face = 0; face < mesh.num_faces; ++face) {
+    const int64_t* c = &box[4 * face];
     for (int64_t j = c[2]; j <= c[3]; ++j) {
       for (int64_t i = c[0]; i <= c[1]; ++i) ++g.start[j * g.cells + i + 1];
     }
   }
   for (int64_t i = 0; i < g.cells * g.cells; ++i) g.start[i + 1] += g.start[i];
-  if (g.start.back() > std::numeric_limits<int32_t>::max()) return LightGrid{};
   g.faces.resize(g.start.back());
   std::vector<int32_t> fill(g.start.begin(), g.start.end() - 1);
   for (int64_t face = 0; face < mesh.num_faces; ++face) {

@@ -646,10 +646,14 @@ def _shadows_auto(entry, targets, scenes, options, **keywords) -> FitResult:
     target (DESIGN.md's sequential rule), kept where that fit is a success. A scene whose shadows change
     no counted pixel (a convex mesh) is explained, or not, alike either way: it is never fitted twice."""
     throw = keywords.pop("throw")
-    first = fit(targets, scenes, options, shadows=False, throw=False, **keywords)
+
+    def with_shadows(value: bool):  # "auto" replaces options.shadows, as shading="auto" replaces its field
+        return None if options is None else dp.RenderOptions.replace(options, shadows=value)
+
+    first = fit(targets, scenes, with_shadows(False), shadows=False, throw=False, **keywords)
     chosen, why = first, "without: the model without them explains the target"
     if not first.success and first.explained is False:
-        second = fit(targets, scenes, options, shadows=True, throw=False, **keywords)
+        second = fit(targets, scenes, with_shadows(True), shadows=True, throw=False, **keywords)
         if second.success:
             chosen, why = second, "with: the model without them does not explain the target, with them it does"
         else:

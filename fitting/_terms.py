@@ -173,9 +173,10 @@ def pixel_terms(geometry: tuple, scene: dp.Scene, face, bary, options: dp.Render
     for k in range(3):  # one block of M terms per triangle corner: j = k M + i
         vertex = scene.mesh.faces[face, k]
         nl_k, base_k, weight_k = (x[:, vertex] for x in front)
-        if back is not None:  # the falloff is the same seen from either side
+        if back is not None:  # the back's own weight: its shadow rays were cast where its normal faces the light
             nl_k = jnp.where(facing, nl_k, back[0][:, vertex])
             base_k = jnp.where(facing, base_k, back[1][:, vertex])
+            weight_k = jnp.where(facing, weight_k, back[2][:, vertex])
         n_dot_l.append(nl_k)
         base.append(base_k)
         coef.append(light_coefficients(intensity, bary[k][None] * weight_k))

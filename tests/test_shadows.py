@@ -251,3 +251,64 @@ def test_shadows_auto_adds_them_only_where_the_model_without_them_fails():
     target = np.asarray(dp.render(ball, MATERIAL, shading="phong", shadows=True))
     r = fitting.fit(target, ball, shading="phong", shadows="auto", model="rgb")
     assert r.success and r.options["shadows"] is False and r.options["shadows_selected"].startswith("auto, without:")
+
+
+def test_float32_scenes_shadow_as_float64_ones():
+    tee = _tee()
+    s64 = _scene(tee, inside=INSIDE["tee"])
+    f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    s32 = dp.Scene(dp.Mesh(f32(tee.vertices), np.asarray(tee.faces)),
+                   dp.Camera.look_at(eye=f32((0.5, 1.8, 4.5)), target=f32((0, 0, 0)), fov_y=50, width=56, height=56),
+                   dp.PointLights(f32(s64.lights.position), f32(s64.lights.intensity)), f32(0.1))
+    for shading in ("phong", "gouraud", "flat"):
+        a, b = _ours(s32, shading), _ours(s64, shading)
+        assert a.dtype == np.float32 and a.shape == b.shape
+        assert np.mean(a == b) >= 0.995, (shading, float(np.mean(a == b)))  # rounding near edges only
+        if _compiled.available():
+            assert np.sum(_ours(s32, shading, "jax") != a) <= 2, shading
+
+
+def test_the_renders_phong_shadows_are_the_fragments_ones():
+    """`render` finds each pixel's barycentrics from one-hot interpolants on the face-id path; `shade` takes
+    the fragments': the same shadows, up to rays within rounding of an edge."""
+    scene = _scene(_sphere_over_plane(), size=64)
+    for m in range(scene.lights.num_lights):
+        one = dp.Scene(scene.mesh, scene.camera, dp.PointLights(scene.lights.position[m], 1.0), 0.0)
+        diffuse = dp.Material(0.0, 1.0, 0.0, 1.0)
+        lit = np.asarray(dp.render(one, diffuse, shading="phong", shadows=True))[..., 0]
+        plain = np.asarray(dp.render(one, diffuse, shading="phong"))[..., 0]
+        frags = dp.rasterize(one)
+        covered = np.asarray(frags.face_id) >= 0
+        visible = _ours(one, "phong")[0]  # the covered pixels, row-major
+        faces_light = plain[covered] > 0
+        assert faces_light.sum() > 1000 and np.sum(faces_light & (visible == 0)) > 100
+        agree = (lit[covered] > 0) == (visible > 0)
+        assert np.mean(agree[faces_light]) >= 0.999
+
+
+def test_two_sided_gouraud_shadows_in_the_fit_terms_are_the_renders():
+    """The underside of the plane, seen and lit from below, a box between the light and the plane: the fit's
+    terms (diffuse part, rd = 1) equal the render at every pixel, back faces' shadows included."""
+    from fitting._terms import shading_terms
+
+    box = trimesh.creation.box((0.8, 0.4, 0.8))
+    box.apply_translation((0.3, -2.2, 0.2))
+    tm = trimesh.util.concatenate([_sphere_over_plane(), box])
+    mesh = dp.Mesh(np.asarray(tm.vertices, np.float64), np.asarray(tm.faces))
+    camera = dp.Camera.look_at(eye=(0.8, -4.0, 3.5), target=(0, -1.2, 0), fov_y=50, width=64, height=64)
+    scene = dp.Scene(mesh, camera, dp.PointLights([[0.5, -4.5, 0.8]], 1.0), 0.0)
+    options = dp.RenderOptions(shading="gouraud", two_sided=True, shadows=True)
+    image = np.asarray(dp.render(scene, dp.Material(0.0, 1.0, 0.0, 1.0), options))[..., 0].reshape(-1)
+    frags = dp.rasterize(scene)
+    pixels = np.flatnonzero(np.asarray(frags.face_id).reshape(-1) >= 0)
+    terms = shading_terms(frags, scene, pixels, options)
+    plain = np.asarray(dp.render(scene, dp.Material(0.0, 1.0, 0.0, 1.0), options.replace(shadows=False)))
+    assert np.sum(plain[..., 0].reshape(-1)[pixels] > image[pixels] + 1e-9) > 30  # the box shades the underside
+    np.testing.assert_allclose(np.asarray(terms.diffuse)[0], image[pixels], rtol=1e-9, atol=1e-12)
+
+
+def test_shadows_auto_beside_render_options():
+    tee = _scene(_tee(), size=64, crease=30)
+    target = np.asarray(dp.render(tee, MATERIAL, shading="phong", shadows=True))
+    r = fitting.fit(target, tee, dp.RenderOptions(shading="phong"), shadows="auto", model="rgb")
+    assert r.success and r.options["shadows"] is True
