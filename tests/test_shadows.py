@@ -258,7 +258,8 @@ def test_float32_scenes_shadow_as_float64_ones():
     s64 = _scene(tee, inside=INSIDE["tee"])
     f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
     s32 = dp.Scene(dp.Mesh(f32(tee.vertices), np.asarray(tee.faces)),
-                   dp.Camera.look_at(eye=f32((0.5, 1.8, 4.5)), target=f32((0, 0, 0)), fov_y=50, width=56, height=56),
+                   dp.Camera.look_at(eye=f32((0.5, 1.8, 4.5)), target=f32((0, 0, 0)), up=f32((0, 1, 0)), fov_y=f32(50),
+                                     width=56, height=56),
                    dp.PointLights(f32(s64.lights.position), f32(s64.lights.intensity)), f32(0.1))
     for shading in ("phong", "gouraud", "flat"):
         a, b = _ours(s32, shading), _ours(s64, shading)
