@@ -119,7 +119,7 @@ def test_scene_file_attenuation_top_level_and_per_light(tmp_path):
 @pytest.mark.parametrize("kwargs, words", [
     ({"light": "position = [1.0, 2.0, 3.0]\nattenuation = [0.0, 0.0, 0.0]"}, ["lights[0].attenuation", "all 0"]),
     ({"light": "position = [1.0, 2.0, 3.0]\nattenuation = [1.0, 2.0]"}, ["lights[0].attenuation must be"]),
-    ({"top": "attenuation = [1.0, -1.0, 0.0]"}, ["lights[0].attenuation", ">= 0"]),
+    ({"top": "attenuation = [1.0, -1.0, 0.0]"}, [": attenuation (kc, kl, kq)", ">= 0"]),  # the top-level key
 ])
 def test_scene_file_bad_attenuation_names_the_key(tmp_path, kwargs, words):
     message = load_error(write_scene(tmp_path, **kwargs))
