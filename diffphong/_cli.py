@@ -135,28 +135,25 @@ def main(argv: list[str] | None = None, commands=None) -> int:
 
 # ---- argument helpers shared by the commands that take a scene file ----
 
-def material_arg(text: str):
-    """`argparse` type of `--material`/`--init`: four numbers `ra,rd,rs,h`."""
-    parts = text.split(",")
+def _numbers(text: str, what: str, count: int) -> list[float]:
+    """`count` comma-separated numbers from `text`, or the `argparse` error "expected {what}; got ..."."""
     try:
-        values = [float(p) for p in parts]
+        values = [float(p) for p in text.split(",")]
     except ValueError:
         values = []
-    if len(values) != 4:
-        raise argparse.ArgumentTypeError(f"expected four numbers ra,rd,rs,h, e.g. 0.2,0.6,0.5,30; got {text!r}")
+    if len(values) != count:
+        raise argparse.ArgumentTypeError(f"expected {what}; got {text!r}")
     return values
+
+
+def material_arg(text: str):
+    """`argparse` type of `--material`/`--init`: four numbers `ra,rd,rs,h`."""
+    return _numbers(text, "four numbers ra,rd,rs,h, e.g. 0.2,0.6,0.5,30", 4)
 
 
 def attenuation_arg(text: str):
     """`argparse` type of `--attenuation`: three numbers `kc,kl,kq`."""
-    parts = text.split(",")
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        values = []
-    if len(values) != 3:
-        raise argparse.ArgumentTypeError(f"expected three numbers kc,kl,kq, e.g. 0,0,1 (inverse square); got {text!r}")
-    return values
+    return _numbers(text, "three numbers kc,kl,kq, e.g. 0,0,1 (inverse square)", 3)
 
 
 def with_attenuation(scene, values):
