@@ -68,6 +68,19 @@ LEVELS = {
 }
 
 
+def median_seconds(fn, repeats: int) -> float:
+    """The median wall time (s) of `repeats` calls of `fn` after one warm-up call."""
+    import statistics
+
+    fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
 def measure(fn, repeats: int, budget_s: float) -> dict:
     """Call `fn` once (warm-up: compilation), then up to `repeats` times; times in seconds."""
     start = time.perf_counter()

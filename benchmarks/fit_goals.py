@@ -36,17 +36,9 @@ import time
 
 import numpy as np
 
+from ._common import median_seconds
+
 MANY_MODES = ("serial", "threads", "vmap")
-
-
-def _median_time(call, repeats: int) -> float:
-    call()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def whole_fit(repeats: int) -> dict:
@@ -88,7 +80,7 @@ def whole_fit(repeats: int) -> dict:
             times["scipy"].append(time.perf_counter() - t)
     # After those (a call with another scene object would replace the kept terms of p.scene).
     out = {k: statistics.median(v) for k, v in times.items()}
-    out["fresh_call"] = _median_time(lambda: fitting.fit(p.target, fresh.pop(), **kw), repeats - 1)
+    out["fresh_call"] = median_seconds(lambda: fitting.fit(p.target, fresh.pop(), **kw), repeats - 1)
     out.update(steps=result.num_steps, error=rel_error(result.params, p.truth),
                scipy_error=rel_error(scipy_result.x, p.truth))
     optx = dict(kw, solver="optimistix-lm")

@@ -16,26 +16,14 @@ import argparse
 import datetime
 import pathlib
 import platform
-import statistics
-import time
 
 import numpy as np
 
-from ._common import REPO, SHARED, check_outputs
+from ._common import REPO, SHARED, check_outputs, median_seconds
 
 OUTPUTS = ("shadows.md", "shadows.csv")
 LIGHTS = ([[1.5, 3.0, 2.0], [-2.5, 2.0, 1.0]], [[9.0, 8.0, 7.0], [3.0, 3.5, 4.5]])
 EYE, TARGET, FOV = (0.4, 1.2, 3.4), (0.0, -0.2, 0.0), 40.0
-
-
-def _median(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def _mesh(notes: list):
@@ -91,7 +79,7 @@ def _mitsuba_seconds(tm, size: int, repeats: int, folder: pathlib.Path):
         **emitters,
     })
     obj.unlink()
-    return _median(lambda: mi.render(scene, spp=1), max(1, repeats // 2))
+    return median_seconds(lambda: mi.render(scene, spp=1), max(1, repeats // 2))
 
 
 def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
@@ -107,8 +95,8 @@ def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
         scene = _scene(tm, size, np.float32)
         for shading in ("gouraud", "phong"):
             base = dict(bench="render", scene=name, faces=int(len(tm.faces)), size=size, shading=shading)
-            plain = _median(lambda: dp.render(scene, material, shading=shading).block_until_ready(), repeats)  # noqa: B023
-            lit = _median(lambda: dp.render(scene, material, shading=shading, shadows=True).block_until_ready(), repeats)  # noqa: B023
+            plain = median_seconds(lambda: dp.render(scene, material, shading=shading).block_until_ready(), repeats)  # noqa: B023
+            lit = median_seconds(lambda: dp.render(scene, material, shading=shading, shadows=True).block_until_ready(), repeats)  # noqa: B023
             rows.append(dict(base, method="diffphong", plain_s=plain, shadows_s=lit, ratio=lit / plain))
         mitsuba = _mitsuba_seconds(tm, size, repeats, folder)
         if mitsuba is not None:
@@ -121,7 +109,7 @@ def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
             times = {}
             for shadows in (False, True):
                 fitting.fit(target, scene, shading=shading, model="rgb", shadows=shadows)  # compile, terms
-                times[shadows] = _median(lambda: fitting.fit(target, _fresh(scene), shading=shading, model="rgb",  # noqa: B023
+                times[shadows] = median_seconds(lambda: fitting.fit(target, _fresh(scene), shading=shading, model="rgb",  # noqa: B023
                                                              shadows=shadows), repeats)  # noqa: B023
             r = fitting.fit(target, scene, shading=shading, model="rgb", shadows=True)
             rows.append(dict(bench="fit", scene=name, faces=int(len(tm.faces)), size=256, shading=shading,
