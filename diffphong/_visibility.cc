@@ -32,6 +32,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <string>
 #include <vector>
@@ -45,6 +46,10 @@ namespace {
 
 constexpr int kLeafSize = 4;
 constexpr int64_t kRaysPerTask = 256;
+// How far (radians) outside a face's cone from the light a ray's direction must lie for the exact test
+// to be skipped: far past the float rounding of the cone's planes (~1e-7) and of the test itself, except
+// for rays nearly in the face's plane.
+constexpr double kConeMargin = 1e-5;
 
 struct Box {
   double lo[3], hi[3];
@@ -62,6 +67,7 @@ struct Mesh {
   const T* v;
   const int32_t* f;
   int64_t num_faces;
+  const T* tri;  // per face: corner 0 and the edges to corners 1 and 2 (b - a, c - a), 9 numbers
   const T* corner(int64_t face, int k) const { return v + 3 * static_cast<int64_t>(f[3 * face + k]); }
 };
 
@@ -188,23 +194,25 @@ bool meets(const Box& b, const double o[3], const double inv[3]) {
   return true;
 }
 
-// The Moller-Trumbore test, operation for operation as `_visibility._hits`.
+// The Moller-Trumbore test, operation for operation as `_visibility._hits`, against the face's corner
+// and edges (`Mesh::tri`), leaving as soon as the answer is known: u > 1 is implied by v >= 0 and
+// u + v <= 1 in floating point too (fl(u + v) >= u when v >= 0), so the answer is `_hits`'.
 template <typename T>
-bool hits(const Mesh<T>& mesh, int64_t face, const T o[3], const T d[3], T t_min) {
-  const T* a = mesh.corner(face, 0);
-  const T* b = mesh.corner(face, 1);
-  const T* c = mesh.corner(face, 2);
-  const T e1[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
-  const T e2[3] = {c[0] - a[0], c[1] - a[1], c[2] - a[2]};
+inline bool hits(const Mesh<T>& mesh, int64_t face, const T o[3], const T d[3], T t_min) {
+  const T* a = mesh.tri + 9 * face;
+  const T* e1 = a + 3;
+  const T* e2 = a + 6;
   const T p[3] = {d[1] * e2[2] - d[2] * e2[1], d[2] * e2[0] - d[0] * e2[2], d[0] * e2[1] - d[1] * e2[0]};
   const T det = e1[0] * p[0] + e1[1] * p[1] + e1[2] * p[2];
   if (det == T(0)) return false;
   const T s[3] = {o[0] - a[0], o[1] - a[1], o[2] - a[2]};
-  const T q[3] = {s[1] * e1[2] - s[2] * e1[1], s[2] * e1[0] - s[0] * e1[2], s[0] * e1[1] - s[1] * e1[0]};
   const T u = (s[0] * p[0] + s[1] * p[1] + s[2] * p[2]) / det;
+  if (!(u >= T(0) && u <= T(1))) return false;
+  const T q[3] = {s[1] * e1[2] - s[2] * e1[1], s[2] * e1[0] - s[0] * e1[2], s[0] * e1[1] - s[1] * e1[0]};
   const T v = (d[0] * q[0] + d[1] * q[1] + d[2] * q[2]) / det;
+  if (!(v >= T(0) && u + v <= T(1))) return false;
   const T t = (e2[0] * q[0] + e2[1] * q[1] + e2[2] * q[2]) / det;
-  return u >= T(0) && v >= T(0) && u + v <= T(1) && t > t_min && t < T(1);
+  return t > t_min && t < T(1);
 }
 
 template <typename T>
@@ -243,37 +251,82 @@ int choose_threads(int32_t requested, int64_t rays) {
 }
 
 // The faces as seen from one light: a central projection from the light onto a plane in front of it,
-// and a grid over the projected mesh whose cells list the faces whose projected bounding boxes
-// (padded well past rounding) meet them. All points of a segment from a point to the light project
-// to the point's own projection, and a face in front of the light projects to the triangle of its
-// projected corners; so a face that meets the segment lists the point's cell, and the exact test
-// runs against that cell's faces only. It holds where the whole mesh lies in front of the light
-// (`ok`); elsewhere (a light inside the mesh's bounding box, or beside it at a wide angle) the
-// bounding volume hierarchy answers.
+// and a uniform grid over the projected mesh whose cells list the faces whose projected bounding
+// boxes (padded well past rounding) meet them. All points of a segment from a point to the light
+// project to the point's own projection, and a face in front of the light projects to the triangle of
+// its projected corners; so a face that meets the segment lists the point's cell, and the exact test
+// runs against that cell's faces only. A cell's faces are listed by their least depth along the
+// light's axis, nearest first: a face that meets the segment at t > t_min lies nearer the light than
+// the point, so the scan stops at the first face deeper than the point (less a pad past rounding).
+// It holds where the whole mesh lies in front of the light (`ok`); elsewhere (a light inside the
+// mesh's bounding box, or beside it at a wide angle) the bounding volume hierarchy answers.
+struct Entry {
+  int32_t face;
+  float depth;  // the face's least depth, rounded down
+};
+
 struct LightGrid {
   bool ok = false;
   double light[3], right[3], up[3], forward[3];
-  // Cell boundaries along u and v at quantiles of the projected vertices, so that a small dense mesh
-  // on a large plane still gets cells its own size; column i holds [ub[i], ub[i + 1]).
-  std::vector<double> ub, vb;
-  double pad = 0;
-  int64_t cells = 0;  // per side
-  std::vector<int32_t> start, faces;
+  // Column of u: 1 + floor((u - lo[0]) * inv[0]) within the central 99% of the projected vertices,
+  // clamped to [1, cols - 2], and 0 or cols - 1 beyond them (row of v likewise): a small dense mesh on
+  // a large plane still gets cells its own size, and the points beside it cells of their own.
+  double lo[2] = {0, 0}, hi[2] = {0, 0}, inv[2] = {0, 0};
+  double box[4] = {0, 0, 0, 0};  // u and v bounds of every face's padded projection
+  double pad = 0, depth_pad = 0;
+  int64_t cols = 0, rows = 0;
+  std::vector<int32_t> start;
+  std::vector<Entry> entries;
+  // Per face: the unit normals of the three planes through the light and an edge, oriented so that the
+  // directions from the light through the face have no negative component (all zero where the light lies
+  // in the face's plane): a ray whose direction lies outside them by more than kConeMargin radians cannot
+  // meet the face, and its exact test is skipped.
+  std::vector<float> cone;
 
   bool project(const double d[3], double& u, double& v, double& z) const {
     z = d[0] * forward[0] + d[1] * forward[1] + d[2] * forward[2];
     if (!(z > 0)) return false;
-    u = (d[0] * right[0] + d[1] * right[1] + d[2] * right[2]) / z;
-    v = (d[0] * up[0] + d[1] * up[1] + d[2] * up[2]) / z;
+    const double w = 1.0 / z;
+    u = (d[0] * right[0] + d[1] * right[1] + d[2] * right[2]) * w;
+    v = (d[0] * up[0] + d[1] * up[1] + d[2] * up[2]) * w;
     return true;
   }
-  // The column (or row) of x, clamped to the grid: monotone in x, so a face's box from its low corner's
-  // cell to its high corner's holds the cell of every point inside it.
-  int64_t cell(double x, const std::vector<double>& bounds) const {
-    const auto at = std::upper_bound(bounds.begin() + 1, bounds.end() - 1, x);
-    return static_cast<int64_t>(at - (bounds.begin() + 1));
+  // Monotone in x, so a face's box from its low corner's cell to its high corner's holds the cell of
+  // every point inside it.
+  int64_t cell(double x, int axis) const {
+    const int64_t n = axis == 0 ? cols : rows;
+    if (!(x >= lo[axis])) return 0;  // NaN too
+    const double t = (x - lo[axis]) * inv[axis];
+    if (!(t < double(n - 2))) return x > hi[axis] ? n - 1 : n - 2;
+    return 1 + static_cast<int64_t>(t);
   }
 };
+
+// The value at fraction q of `x` (a copy: nth_element reorders it).
+double quantile(std::vector<double> x, double q) {
+  const size_t k = std::min(x.size() - 1, static_cast<size_t>(q * double(x.size())));
+  std::nth_element(x.begin(), x.begin() + k, x.end());
+  return x[k];
+}
+
+// The indices 0 .. n - 1 in increasing order of `key` (a least-significant-digit radix sort, 11 bits
+// a pass; ties keep index order).
+std::vector<int32_t> by_key(const std::vector<uint32_t>& key) {
+  const int64_t n = static_cast<int64_t>(key.size());
+  std::vector<int32_t> order(n), next(n);
+  for (int64_t i = 0; i < n; ++i) order[i] = static_cast<int32_t>(i);
+  for (int shift = 0; shift < 32; shift += 11) {
+    int64_t count[2049] = {0};
+    for (int64_t i = 0; i < n; ++i) ++count[((key[i] >> shift) & 2047) + 1];
+    for (int b = 0; b < 2048; ++b) count[b + 1] += count[b];
+    for (int64_t i = 0; i < n; ++i) {
+      const int32_t k = order[i];
+      next[count[(key[k] >> shift) & 2047]++] = k;
+    }
+    order.swap(next);
+  }
+  return order;
+}
 
 template <typename T>
 LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
@@ -313,71 +366,139 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
   g.up[1] = R[2] * F[0] - R[0] * F[2];
   g.up[2] = R[0] * F[1] - R[1] * F[0];
   // Every corner well in front of the light, within a field of view the plane can hold.
-  std::vector<double> uv(2 * num_vertices);
+  struct Projected {
+    double u, v, z;
+  };
+  std::vector<Projected> pv(num_vertices);
   double umin = std::numeric_limits<double>::infinity(), umax = -umin, vmin = umin, vmax = -umin, zmin = umin;
+  double zmax = 0;
   for (int64_t i = 0; i < num_vertices; ++i) {
     const double d[3] = {double(mesh.v[3 * i]) - g.light[0], double(mesh.v[3 * i + 1]) - g.light[1],
                          double(mesh.v[3 * i + 2]) - g.light[2]};
-    double z;
-    if (!g.project(d, uv[2 * i], uv[2 * i + 1], z)) return g;
-    zmin = std::min(zmin, z);
-    umin = std::min(umin, uv[2 * i]);
-    umax = std::max(umax, uv[2 * i]);
-    vmin = std::min(vmin, uv[2 * i + 1]);
-    vmax = std::max(vmax, uv[2 * i + 1]);
+    Projected& p = pv[i];
+    if (!g.project(d, p.u, p.v, p.z)) return g;
+    zmin = std::min(zmin, p.z);
+    zmax = std::max(zmax, p.z);
+    umin = std::min(umin, p.u);
+    umax = std::max(umax, p.u);
+    vmin = std::min(vmin, p.v);
+    vmax = std::max(vmax, p.v);
   }
   if (!(zmin > 1e-3 * norm) || !(umax - umin < 100) || !(vmax - vmin < 100)) return g;
-  g.pad = 64.0 * std::numeric_limits<T>::epsilon() * (1.0 + std::max({std::abs(umin), std::abs(umax), std::abs(vmin),
-                                                                        std::abs(vmax)}));
-  g.cells = std::max<int64_t>(8, std::min<int64_t>(2048, static_cast<int64_t>(1.0 * std::sqrt(double(mesh.num_faces)))));
-  for (int axis = 0; axis < 2; ++axis) {
-    std::vector<double> x(num_vertices);
-    for (int64_t i = 0; i < num_vertices; ++i) x[i] = uv[2 * i + axis];
-    std::sort(x.begin(), x.end());
-    std::vector<double>& bounds = axis == 0 ? g.ub : g.vb;
-    bounds.resize(g.cells + 1);
-    for (int64_t k = 0; k <= g.cells; ++k) bounds[k] = x[std::min<int64_t>(num_vertices - 1, k * num_vertices / g.cells)];
-    bounds.front() -= g.pad;
-    bounds.back() += g.pad;
+  const double eps = std::numeric_limits<T>::epsilon();
+  g.pad = 64.0 * eps * (1.0 + std::max({std::abs(umin), std::abs(umax), std::abs(vmin), std::abs(vmax)}));
+  g.depth_pad = 64.0 * eps * zmax;
+  g.box[0] = umin - g.pad;
+  g.box[1] = umax + g.pad;
+  g.box[2] = vmin - g.pad;
+  g.box[3] = vmax + g.pad;
+  // Each face's padded projected box and least depth (rounded down, less the pad).
+  struct FaceBox {
+    double lo[2], hi[2];
+  };
+  std::vector<FaceBox> boxes(mesh.num_faces);
+  std::vector<uint32_t> depth(mesh.num_faces);  // a float's bits: positive floats sort as their bits do
+  for (int64_t face = 0; face < mesh.num_faces; ++face) {
+    const Projected& a = pv[mesh.f[3 * face]];
+    const Projected& b = pv[mesh.f[3 * face + 1]];
+    const Projected& c = pv[mesh.f[3 * face + 2]];
+    FaceBox& box = boxes[face];
+    box.lo[0] = std::min({a.u, b.u, c.u}) - g.pad;
+    box.hi[0] = std::max({a.u, b.u, c.u}) + g.pad;
+    box.lo[1] = std::min({a.v, b.v, c.v}) - g.pad;
+    box.hi[1] = std::max({a.v, b.v, c.v}) + g.pad;
+    const double z0 = std::min({a.z, b.z, c.z}) - g.depth_pad;  // > 0: every corner is well in front
+    float zf = static_cast<float>(z0);
+    if (double(zf) > z0) zf = std::nextafter(zf, 0.0f);
+    std::memcpy(&depth[face], &zf, sizeof zf);
   }
-  // Bin each face to the cells its padded projected box meets: count, prefix sums, fill in face order.
-  std::vector<int64_t> box(4 * mesh.num_faces);
-  // A face's cells are counted before any is listed: past a budget of entries (a fan of thin faces
-  // across the grid), the BVH answers instead, and no count can overflow.
+  // Cells about the size of the median face's projected box, over the central 99% of the vertices
+  // (both from a sample of at most 4096), at most 4 cells a face.
+  const int64_t stride_v = std::max<int64_t>(1, num_vertices / 4096), stride_f = std::max<int64_t>(1, mesh.num_faces / 4096);
+  std::vector<double> su, sv, sw, sh;
+  for (int64_t i = 0; i < num_vertices; i += stride_v) {
+    su.push_back(pv[i].u);
+    sv.push_back(pv[i].v);
+  }
+  for (int64_t face = 0; face < mesh.num_faces; face += stride_f) {
+    sw.push_back(boxes[face].hi[0] - boxes[face].lo[0] - 2 * g.pad);
+    sh.push_back(boxes[face].hi[1] - boxes[face].lo[1] - 2 * g.pad);
+  }
+  g.lo[0] = quantile(su, 0.005);
+  g.lo[1] = quantile(sv, 0.005);
+  g.hi[0] = quantile(su, 0.995);
+  g.hi[1] = quantile(sv, 0.995);
+  const double span[2] = {g.hi[0] - g.lo[0], g.hi[1] - g.lo[1]};
+  const double size[2] = {std::max(quantile(sw, 0.5), 1e-12), std::max(quantile(sh, 0.5), 1e-12)};
+  double n[2];
+  for (int a = 0; a < 2; ++a) n[a] = std::max(1.0, std::min(4096.0, std::ceil(span[a] / size[a])));
+  const double most = 4.0 * double(mesh.num_faces) + 64.0;
+  if (n[0] * n[1] > most) {
+    const double shrink = std::sqrt(most / (n[0] * n[1]));
+    for (double& x : n) x = std::max(1.0, std::floor(x * shrink));
+  }
+  g.cols = static_cast<int64_t>(n[0]) + 2;  // and the two beyond
+  g.rows = static_cast<int64_t>(n[1]) + 2;
+  for (int a = 0; a < 2; ++a) g.inv[a] = span[a] > 0 ? n[a] / span[a] : 0.0;
+  // Bin each face to the cells its box meets: count, prefix sums, fill in order of depth. A face's
+  // cells are counted before any is listed: past a budget of entries (a fan of thin faces across the
+  // grid), the BVH answers instead, and no count can overflow.
+  struct Span {
+    int32_t c0, c1, r0, r1;
+  };
+  std::vector<Span> spans(mesh.num_faces);
   int64_t total = 0;
   for (int64_t face = 0; face < mesh.num_faces; ++face) {
-    double a0 = std::numeric_limits<double>::infinity(), a1 = -a0, b0 = a0, b1 = -a0;
+    const FaceBox& box = boxes[face];
+    Span& s = spans[face];
+    s.c0 = static_cast<int32_t>(g.cell(box.lo[0], 0));
+    s.c1 = static_cast<int32_t>(g.cell(box.hi[0], 0));
+    s.r0 = static_cast<int32_t>(g.cell(box.lo[1], 1));
+    s.r1 = static_cast<int32_t>(g.cell(box.hi[1], 1));
+    total += int64_t(s.c1 - s.c0 + 1) * (s.r1 - s.r0 + 1);
+  }
+  const int64_t count = g.cols * g.rows;
+  if (total > std::min<int64_t>(64 * mesh.num_faces + count, std::numeric_limits<int32_t>::max())) return LightGrid{};
+  g.start.assign(count + 1, 0);
+  for (const Span& s : spans) {
+    for (int64_t j = s.r0; j <= s.r1; ++j) {
+      for (int64_t i = s.c0; i <= s.c1; ++i) ++g.start[j * g.cols + i + 1];
+    }
+  }
+  for (int64_t i = 0; i < count; ++i) g.start[i + 1] += g.start[i];
+  g.entries.resize(g.start.back());
+  g.cone.assign(9 * mesh.num_faces, 0.0f);
+  for (int64_t face = 0; face < mesh.num_faces; ++face) {
+    double e[3][3];
     for (int k = 0; k < 3; ++k) {
-      const int64_t i = mesh.f[3 * face + k];
-      a0 = std::min(a0, uv[2 * i]);
-      a1 = std::max(a1, uv[2 * i]);
-      b0 = std::min(b0, uv[2 * i + 1]);
-      b1 = std::max(b1, uv[2 * i + 1]);
+      const T* x = mesh.corner(face, k);
+      for (int a = 0; a < 3; ++a) e[k][a] = double(x[a]) - g.light[a];
     }
-    int64_t* c = &box[4 * face];
-    c[0] = g.cell(a0 - g.pad, g.ub);
-    c[1] = g.cell(a1 + g.pad, g.ub);
-    c[2] = g.cell(b0 - g.pad, g.vb);
-    c[3] = g.cell(b1 + g.pad, g.vb);
-    total += (c[1] - c[0] + 1) * (c[3] - c[2] + 1);
-  }
-  if (total > std::min<int64_t>(64 * mesh.num_faces + g.cells * g.cells, std::numeric_limits<int32_t>::max())) {
-    return LightGrid{};
-  }
-  g.start.assign(g.cells * g.cells + 1, 0);
-  for (int64_t face = 0; face < mesh.num_faces; ++face) {
-    const int64_t* c = &box[4 * face];
-    for (int64_t j = c[2]; j <= c[3]; ++j) {
-      for (int64_t i = c[0]; i <= c[1]; ++i) ++g.start[j * g.cells + i + 1];
+    double n[3][3], len[3];
+    for (int k = 0; k < 3; ++k) {
+      const double* x = e[k];
+      const double* y = e[(k + 1) % 3];
+      n[k][0] = x[1] * y[2] - x[2] * y[1];
+      n[k][1] = x[2] * y[0] - x[0] * y[2];
+      n[k][2] = x[0] * y[1] - x[1] * y[0];
+      len[k] = std::sqrt(n[k][0] * n[k][0] + n[k][1] * n[k][1] + n[k][2] * n[k][2]);
+    }
+    const double* opposite = e[2];  // n[0] is normal to the plane through the light, corner 0 and corner 1
+    const double side = n[0][0] * opposite[0] + n[0][1] * opposite[1] + n[0][2] * opposite[2];
+    if (!(std::abs(side) > 0) || !std::isfinite(side) || !(len[0] > 0 && len[1] > 0 && len[2] > 0)) continue;
+    float* out = &g.cone[9 * face];
+    for (int k = 0; k < 3; ++k) {
+      const double scale = (side > 0 ? 1.0 : -1.0) / len[k];
+      for (int a = 0; a < 3; ++a) out[3 * k + a] = static_cast<float>(n[k][a] * scale);
     }
   }
-  for (int64_t i = 0; i < g.cells * g.cells; ++i) g.start[i + 1] += g.start[i];
-  g.faces.resize(g.start.back());
   std::vector<int32_t> fill(g.start.begin(), g.start.end() - 1);
-  for (int64_t face = 0; face < mesh.num_faces; ++face) {
-    const int64_t* c = &box[4 * face];
-    for (int64_t j = c[2]; j <= c[3]; ++j) {
-      for (int64_t i = c[0]; i <= c[1]; ++i) g.faces[fill[j * g.cells + i]++] = static_cast<int32_t>(face);
+  for (const int32_t face : by_key(depth)) {
+    const Span& s = spans[face];
+    float zf;
+    std::memcpy(&zf, &depth[face], sizeof zf);
+    for (int64_t j = s.r0; j <= s.r1; ++j) {
+      for (int64_t i = s.c0; i <= s.c1; ++i) g.entries[fill[j * g.cols + i]++] = Entry{face, zf};
     }
   }
   g.ok = true;
@@ -390,15 +511,28 @@ bool occluded(const Mesh<T>& mesh, const LightGrid& g, const T o[3], const T l[3
   const double d[3] = {double(o[0]) - g.light[0], double(o[1]) - g.light[1], double(o[2]) - g.light[2]};
   double u, v, z;
   if (!g.project(d, u, v, z)) return false;  // behind the light's plane: every face is in front of it
-  if (u < g.ub.front() || u > g.ub.back() || v < g.vb.front() || v > g.vb.back()) {
-    return false;  // outside every face's projection
-  }
-  const int64_t c = g.cell(v, g.vb) * g.cells + g.cell(u, g.ub);
-  const T dir[3] = {l[0] - o[0], l[1] - o[1], l[2] - o[2]};
-  const T t_min = offset / std::sqrt(dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]);
-  for (int32_t k = g.start[c]; k < g.start[c + 1]; ++k) {
-    const int32_t face = g.faces[k];
-    if (face != skip && hits(mesh, face, o, dir, t_min)) return true;
+  if (!(u >= g.box[0] && u <= g.box[1] && v >= g.box[2] && v <= g.box[3])) return false;  // beside every face
+  const int64_t c = g.cell(v, 1) * g.cols + g.cell(u, 0);
+  const Entry* e = g.entries.data() + g.start[c];
+  const Entry* end = g.entries.data() + g.start[c + 1];
+  const float df[3] = {float(d[0]), float(d[1]), float(d[2])};
+  const float margin = float(kConeMargin * std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]));
+  T dir[3], t_min = 0;
+  bool ready = false;
+  for (; e != end; ++e) {
+    if (double(e->depth) > z) break;  // this face and the rest lie beyond the point
+    if (e->face == skip) continue;
+    const float* n = g.cone.data() + 9 * static_cast<int64_t>(e->face);
+    if (n[0] * df[0] + n[1] * df[1] + n[2] * df[2] < -margin || n[3] * df[0] + n[4] * df[1] + n[5] * df[2] < -margin ||
+        n[6] * df[0] + n[7] * df[1] + n[8] * df[2] < -margin) {
+      continue;  // the ray passes beside the face
+    }
+    if (!ready) {
+      for (int a = 0; a < 3; ++a) dir[a] = l[a] - o[a];
+      t_min = offset / std::sqrt(dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]);
+      ready = true;
+    }
+    if (hits(mesh, e->face, o, dir, t_min)) return true;
   }
   return false;
 }
@@ -444,7 +578,19 @@ ffi::Error visibility(const T* origin, const T* light, const T* vertices, const 
     for (int64_t i = 0; i < num_points * num_lights; ++i) out[i] = active[i] ? 1 : 0;
     return ffi::Error::Success();
   }
-  const Mesh<T> mesh{vertices, faces, num_faces};
+  std::vector<T> tri(9 * num_faces);
+  for (int64_t face = 0; face < num_faces; ++face) {
+    const T* a = vertices + 3 * static_cast<int64_t>(faces[3 * face]);
+    const T* b = vertices + 3 * static_cast<int64_t>(faces[3 * face + 1]);
+    const T* c = vertices + 3 * static_cast<int64_t>(faces[3 * face + 2]);
+    T* out = tri.data() + 9 * face;
+    for (int k = 0; k < 3; ++k) {
+      out[k] = a[k];
+      out[3 + k] = b[k] - a[k];
+      out[6 + k] = c[k] - a[k];
+    }
+  }
+  const Mesh<T> mesh{vertices, faces, num_faces, tri.data()};
   std::vector<LightGrid> grids(num_lights);
   std::atomic<int64_t> next_light{0};
   // One light's grid per thread (each is a few milliseconds for 100k faces).
@@ -470,9 +616,13 @@ ffi::Error visibility(const T* origin, const T* light, const T* vertices, const 
       const int64_t begin = next.fetch_add(kRaysPerTask);
       if (begin >= rays) break;
       const int64_t end = std::min(rays, begin + kRaysPerTask);
+      int64_t m = begin / num_points, p = begin % num_points - 1;
       for (int64_t r = begin; r < end; ++r) {
+        if (++p == num_points) {
+          p = 0;
+          ++m;
+        }
         if (!active[r]) continue;
-        const int64_t m = r / num_points, p = r % num_points;
         T lifted_origin[3];
         const T* o = lift ? lifted_point(mesh, normals, skip[p], origin + 3 * p, flip[p] != 0, lifted_origin)
                           : origin + 3 * p;
