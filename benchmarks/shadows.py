@@ -7,8 +7,8 @@ standing on a plane, lit by two point lights with inverse-square falloff, at 512
 Gouraud and Phong shading, without and with `shadows=True` (float32, the default backend: the
 compiled kernels on the CPU), and the same scene with Mitsuba 3's `direct` integrator (`scalar_rgb`,
 one sample a pixel, two `point` emitters, a `diffuse` BSDF) where the `mitsuba` package imports.
-Then fits (model "rgb", float64) of a shadowed target with and without shadows in the model,
-warm. Every time is the median of `--repeats` calls after a warm-up call. Writes `shadows.md`
+Then fits (model "rgb", float64) of an unshadowed target without shadows in the model and of a
+shadowed one with them, warm, a fresh scene object each call (the terms computed again). Every time is the median of `--repeats` calls after a warm-up call. Writes `shadows.md`
 and `shadows.csv` to the output folder.
 """
 
@@ -105,9 +105,9 @@ def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
     with jax.enable_x64(True):
         scene = _scene(tm, 256, np.float64)
         for shading in ("gouraud", "phong"):
-            target = np.asarray(dp.render(scene, material, shading=shading, shadows=True))
             times = {}
-            for shadows in (False, True):
+            for shadows in (False, True):  # each fit of its own model's target: the same work but the shadows
+                target = np.asarray(dp.render(scene, material, shading=shading, shadows=shadows))
                 fitting.fit(target, scene, shading=shading, model="rgb", shadows=shadows)  # compile, terms
                 times[shadows] = median_seconds(lambda: fitting.fit(target, _fresh(scene), shading=shading, model="rgb",  # noqa: B023
                                                              shadows=shadows), repeats)  # noqa: B023
@@ -147,7 +147,8 @@ def _write(rows: list[dict], out: pathlib.Path, notes: list, repeats: int) -> No
         if r["bench"] == "render" and r["method"] != "diffphong":
             lines.append(f"| {r['scene']} | {r['faces']} | {r['size']}² | Mitsuba 3 `direct`, 1 spp | - |"
                          f" {ms(r['shadows_s'])} | - |")
-    lines += ["", "## Fit (float64, model rgb, 256², warm, a fresh scene object each call: terms included; ms)", "",
+    lines += ["", "## Fit (float64, model rgb, 256², warm, a fresh scene object each call: terms included; each of its"
+              " own model's target; ms)", "",
               "| shading | no shadows | shadows | ratio | success, h |", "|---|---|---|---|---|"]
     for r in rows:
         if r["bench"] == "fit":

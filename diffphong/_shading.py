@@ -190,17 +190,9 @@ def vertex_geometry(scene: Scene, options: RenderOptions, flip: bool = False, ba
     return _point_terms(v, -n if flip else n, view_points(scene.camera, v), scene.lights, options.specular, shadow)
 
 
-def point_geometry(
-    scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions, facing=None,
-    covered=None, backend: str = "auto",
-) -> tuple[Float[Array, "M P"], ...]:
-    """Phong shading's terms `(n_dot_l, base, weight)` at `P` pixels: position and normal interpolated,
-    the normal renormalised, the falloff at the interpolated position.
-
-    `facing`: `front_facing(scene)`, where the caller has it (two-sided shading reads it). With
-    `options.shadows`, visibility from each point lifted off its face (`diffphong._visibility.lifted`,
-    towards the side it is shaded from), its own face skipped, cast where `covered` `(P,)` (default all).
-    """
+def _point_frame(scene: Scene, face, bary, options: RenderOptions, facing) -> tuple:
+    """Phong shading's interpolated position and unit normal `(3, P)` at the points, and which of them
+    are shaded from behind (`None` unless `options.two_sided`; their normals negated)."""
     mesh = scene.mesh
     attr = jnp.concatenate([mesh.vertices, mesh.vertex_normals], axis=-1).T  # (6, V)
     both = interpolate_points(attr, mesh.faces, face, bary)
@@ -210,8 +202,40 @@ def point_geometry(
         facing = front_facing(scene) if facing is None else facing
         flip = ~facing[face]
         normal = jnp.where(flip[None], -normal, normal)
-    shadow = _point_shadow(scene, face, bary, flip, covered, backend) if options.shadows else None
+    return position, normal, flip
+
+
+def point_geometry(
+    scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions, facing=None,
+    covered=None, backend: str = "auto", visible=None,
+) -> tuple[Float[Array, "M P"], ...]:
+    """Phong shading's terms `(n_dot_l, base, weight)` at `P` pixels: position and normal interpolated,
+    the normal renormalised, the falloff at the interpolated position.
+
+    `facing`: `front_facing(scene)`, where the caller has it (two-sided shading reads it). With
+    `options.shadows`, visibility from each point lifted off its face (`diffphong._visibility.lifted`,
+    towards the side it is shaded from), its own face skipped, cast where `covered` `(P,)` (default all);
+    or `visible` `(M, P)`, the same computed beforehand (`point_visibility`), e.g. once for many tiles.
+    """
+    position, normal, flip = _point_frame(scene, face, bary, options, facing)
+    shadow = None
+    if options.shadows:
+        shadow = _point_shadow(scene, face, bary, flip, covered, backend) if visible is None else \
+            (lambda active: visible, None)
     return _point_terms(position, normal, view_points(scene.camera, position), scene.lights, options.specular, shadow)
+
+
+def point_visibility(
+    scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions, facing=None,
+    covered=None, backend: str = "auto",
+) -> Float[Array, "M P"]:
+    """The lights' visibility `(M, P)` by which `point_geometry` (with `options.shadows`) multiplies its
+    weights, on its own: one call casts every point's rays (one grid per light), where `point_geometry`
+    called tile by tile would build the grids again for each tile."""
+    position, normal, flip = _point_frame(scene, face, bary, options, facing)
+    n_dot_l, _ = geometry(position, normal, view_points(scene.camera, position), scene.lights.position, options.specular)
+    visible, covered = _point_shadow(scene, face, bary, flip, covered, backend)
+    return visible(n_dot_l > 0 if covered is None else (n_dot_l > 0) & covered[None])
 
 
 @eqx.filter_jit

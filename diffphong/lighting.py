@@ -12,7 +12,8 @@ has one definition in the project.
 - `light_sum`, `diffuse_sum`, `specular_sum`, `specular_sum_and_derivative`, `combine`: the
   terms combined with the light intensities and the material; `radiance` the whole model; `safe_pow`.
 - `visibility`, `lifted`: cast shadows (whether a light reaches a point, the shadow-ray origin of a
-  point lifted off its flat face; the rule is in `diffphong._visibility`).
+  point lifted off its flat face; the rule is in `diffphong._visibility`); `point_visibility` Phong
+  shading's visibility at many points in one call, for `point_geometry(..., visible=)` tile by tile.
 - `canvas_face_ids`, `pixel_fragments`: visibility and fragments for an image size given as data
   (a flat canvas), so that one compiled program serves a class of image sizes.
 """
@@ -36,5 +37,6 @@ from ._shading import (
     front_facing as front_facing,
     pixel_samples as pixel_samples,
     point_geometry as point_geometry,
+    point_visibility as point_visibility,
     vertex_geometry as vertex_geometry,
 )

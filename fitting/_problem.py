@@ -13,7 +13,7 @@ import numpy as np
 import diffphong as dp
 from diffphong import exported
 from diffphong import jit
-from diffphong.lighting import canvas_face_ids, pixel_fragments
+from diffphong.lighting import canvas_face_ids, pixel_fragments, point_visibility
 
 from ._batch import recorded, shared
 from ._encoding import FLOAT64, Encoding, of_array, of_file
@@ -539,14 +539,28 @@ def _terms_at(scenes, sizes, face, local, view_of, tiles, options: dp.RenderOpti
     tile = tile_rows(capacity)
     screen = options.interpolation == "screen"
 
+    def view_rows(v, at, which, faces):
+        """Rows `at`, `which`, `faces` as view v sees them: its own, elsewhere its first row's point."""
+        mine = which == v
+        f, p = jnp.where(mine, faces, face[first[v]]), jnp.where(mine, at, local[first[v]])
+        bary, lam, _ = pixel_fragments(scenes[v], f, p, sizes[v])
+        return mine, f, lam if screen else bary
+
+    # Phong shading's shadow rays are cast for all rows at once: one set of light grids, not one a tile.
+    visible = [None] * len(scenes)
+    if options.shadows and options.shading == "phong":
+        for v, scene in enumerate(scenes):
+            mine, f, b = view_rows(v, local, view_of, face)
+            visible[v] = point_visibility(scene, f, b, options, facing=geometry[v][0] if geometry[v] else None,
+                                          covered=mine)
+
     def one(start):
         at, which, faces = (rows_slice(x, start, tile, 0) for x in (local, view_of, face))
         out = None
         for v, scene in enumerate(scenes):
-            mine = which == v
-            f, p = jnp.where(mine, faces, face[first[v]]), jnp.where(mine, at, local[first[v]])
-            bary, lam, _ = pixel_fragments(scene, f, p, sizes[v])
-            t = pixel_terms(geometry[v], scene, f, lam if screen else bary, options, covered=mine & (which >= 0))
+            mine, f, b = view_rows(v, at, which, faces)
+            t = pixel_terms(geometry[v], scene, f, b, options, covered=mine & (which >= 0),
+                            visible=rows_slice(visible[v], start, tile, 1))
             out = t if out is None else select_rows(mine, t, out)
         out = jax.tree.map(lambda x: jnp.where(which >= 0, x, 0).astype(dtype), out)
         return (out.ambient, out.diffuse, out.coef, out.base, jnp.max(out.base, axis=0) >= BRIGHT), (), ()

@@ -155,17 +155,19 @@ def scene_geometry(scene: dp.Scene, options: dp.RenderOptions) -> tuple:
     return front, back, front_facing(scene) if options.two_sided else None
 
 
-def pixel_terms(geometry: tuple, scene: dp.Scene, face, bary, options: dp.RenderOptions, covered=None) -> Terms:
+def pixel_terms(geometry: tuple, scene: dp.Scene, face, bary, options: dp.RenderOptions, covered=None,
+                visible=None) -> Terms:
     """`shading_terms` at points of faces `face` `(P,)` with barycentrics `bary` `(3, P)` (those of
     `options.interpolation`), from the per-scene part `geometry` (`scene_geometry`). `covered` `(P,)`:
-    the points whose terms are kept (shadow rays are cast there only; default all)."""
+    the points whose terms are kept (shadow rays are cast there only; default all). `visible` `(M, P)`:
+    Phong shading's visibility there, computed beforehand (`diffphong.lighting.point_visibility`)."""
     intensity = scene.lights.intensity
     if options.shading == "flat":
         n_dot_l, base, weight = (x[:, face] for x in geometry)
         return _terms(n_dot_l, base, light_coefficients(intensity, weight), scene.ambient)
     if options.shading == "phong":
         n_dot_l, base, weight = point_geometry(scene, face, bary, options, facing=geometry[0] if geometry else None,
-                                               covered=covered)
+                                               covered=covered, visible=visible)
         return _terms(n_dot_l, base, light_coefficients(intensity, weight), scene.ambient)
     front, back, facing = geometry
     facing = None if facing is None else facing[face][None]
