@@ -7,8 +7,9 @@ standing on a plane, lit by two point lights with inverse-square falloff, at 512
 Gouraud and Phong shading, without and with `shadows=True` (float32, the default backend: the
 compiled kernels on the CPU), and the same scene with Mitsuba 3's `direct` integrator (`scalar_rgb`,
 one sample a pixel, two `point` emitters, a `diffuse` BSDF) where the `mitsuba` package imports.
-Then fits (model "rgb", float64) of an unshadowed target without shadows in the model and of a
-shadowed one with them, warm, a fresh scene object each call (the terms computed again). Every time is the median of `--repeats` calls after a warm-up call. Writes `shadows.md`
+Then fits (model "rgb", float64) of unshadowed targets without shadows in the model and of
+shadowed ones with them, warm: the next fit of the same scene object with another target (a study;
+the terms, visibility included, are computed once per scene), and a fit of a fresh scene object. Every time is the median of `--repeats` calls after a warm-up call. Writes `shadows.md`
 and `shadows.csv` to the output folder.
 """
 
@@ -26,18 +27,18 @@ LIGHTS = ([[1.5, 3.0, 2.0], [-2.5, 2.0, 1.0]], [[9.0, 8.0, 7.0], [3.0, 3.5, 4.5]
 EYE, TARGET, FOV = (0.4, 1.2, 3.4), (0.0, -0.2, 0.0), 40.0
 
 
-def _mesh(notes: list):
-    """The bunny (normalised) on a plane of two triangles, or an icosphere on it where the bunny is absent."""
+def _mesh(notes: list, name: str = "stanford-bunny"):
+    """The shared mesh `name` (normalised) on a plane of two triangles, or an icosphere on it where it is absent."""
     import trimesh
 
-    path = SHARED / "stanford-bunny.obj"
+    path = SHARED / f"{name}.obj"
     if path.exists():
         import diffphong as dp
 
         m = dp.load_mesh(path).normalized()
-        body, name = trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.faces), process=False), "stanford-bunny"
+        body = trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.faces), process=False)
     else:
-        notes.append(f"{path} is absent: an icosphere (subdivisions 5) stands in for the bunny.")
+        notes.append(f"{path} is absent: an icosphere (subdivisions 5) stands in for it.")
         body, name = trimesh.creation.icosphere(subdivisions=5), "icosphere-5"
     floor = float(body.vertices[:, 1].min())
     plane = trimesh.Trimesh([[-3, floor, -3], [3, floor, -3], [3, floor, 3], [-3, floor, 3]], [[0, 2, 1], [0, 3, 2]],
@@ -82,6 +83,50 @@ def _mitsuba_seconds(tm, size: int, repeats: int, folder: pathlib.Path):
     return median_seconds(lambda: mi.render(scene, spp=1), max(1, repeats // 2))
 
 
+PEER_MESHES = ("stanford-bunny", "spot", "teapot")
+PEER_LIGHTS = (LIGHTS[0], (9.0, 4.0))  # scalar intensities: one rho for Mitsuba's diffuse BSDF
+PEER_RHO, PEER_SIZE, PEER_SPP, PEER_SEEDS = 0.55, 128, 32, 32
+
+
+def agreement(folder: pathlib.Path, notes: list) -> list[dict]:
+    """Ours against Mitsuba's direct render (`benchmarks._mitsuba`) of each shared mesh on a plane, two point
+    lights with inverse-square falloff: per-pixel agreement on the interior pixels, and rho fitted back from
+    Mitsuba's image (model "diffuse", Phong shading, shadows; the fitter's own edge rule)."""
+    try:
+        import mitsuba  # noqa: F401
+    except ImportError:
+        notes.append("Mitsuba 3 does not import here: no agreement rows.")
+        return []
+    import jax
+
+    import diffphong as dp
+    import fitting
+
+    from . import _mitsuba
+
+    rows = []
+    camera = dict(eye=EYE, target=TARGET, fov_y=FOV, size=PEER_SIZE)
+    for wanted in PEER_MESHES:
+        name, tm = _mesh(notes, wanted)
+        if name != wanted:
+            continue
+        with jax.enable_x64(True):
+            mesh = dp.Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+            obj = folder / "agreement-mesh.obj"
+            _mitsuba.write_obj(obj, mesh)
+            samples = _mitsuba.runs(obj, camera, PEER_LIGHTS, PEER_RHO, PEER_SPP, PEER_SEEDS)
+            obj.unlink()
+            cam = dp.Camera.look_at(eye=EYE, target=TARGET, fov_y=FOV, width=PEER_SIZE, height=PEER_SIZE)
+            scene = dp.Scene(mesh, cam, dp.PointLights(PEER_LIGHTS[0], PEER_LIGHTS[1], (0.0, 0.0, 1.0)), 0.0)
+            stats = _mitsuba.compare(scene, PEER_RHO, samples)
+            r = fitting.fit(stats["theirs"], scene, shading="phong", shadows=True, model="diffuse")
+        rows.append(dict(bench="agreement", scene=name, faces=int(len(tm.faces)), size=PEER_SIZE,
+                         spp=PEER_SPP * PEER_SEEDS, interior=stats["inner"], shadowed=stats["shadowed"],
+                         noise=stats["noise"], within=stats["within"], success=r.success,
+                         rho_error=abs(r.params["rd"] * np.pi / PEER_RHO - 1), message=r.message))
+    return rows
+
+
 def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
     import jax
 
@@ -104,17 +149,23 @@ def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
                              method="mitsuba direct 1 spp", shadows_s=mitsuba))
     with jax.enable_x64(True):
         scene = _scene(tm, 256, np.float64)
+        others = (material, dp.Material(0.1, (0.3, 0.6, 0.2), 0.2, 12.0))
         for shading in ("gouraud", "phong"):
-            times = {}
-            for shadows in (False, True):  # each fit of its own model's target: the same work but the shadows
-                target = np.asarray(dp.render(scene, material, shading=shading, shadows=shadows))
-                fitting.fit(target, scene, shading=shading, model="rgb", shadows=shadows)  # compile, terms
-                times[shadows] = median_seconds(lambda: fitting.fit(target, _fresh(scene), shading=shading, model="rgb",  # noqa: B023
-                                                             shadows=shadows), repeats)  # noqa: B023
-            r = fitting.fit(target, scene, shading=shading, model="rgb", shadows=True)
+            same, fresh = {}, {}
+            for shadows in (False, True):  # each fit of its own model's targets: the same work but the shadows
+                targets = [np.asarray(dp.render(scene, m, shading=shading, shadows=shadows)) for m in others]
+                fitting.fit(targets[0], scene, shading=shading, model="rgb", shadows=shadows)  # compile, terms
+                turn = iter(range(10**6))
+                # A study's next fit: the same scene object, another target (the terms, shadows included, reused).
+                same[shadows] = median_seconds(lambda: fitting.fit(targets[next(turn) % 2], scene, shading=shading,  # noqa: B023
+                                                                   model="rgb", shadows=shadows), repeats)  # noqa: B023
+                fresh[shadows] = median_seconds(lambda: fitting.fit(targets[0], _fresh(scene), shading=shading,  # noqa: B023
+                                                                    model="rgb", shadows=shadows), repeats)  # noqa: B023
+            r = fitting.fit(targets[0], scene, shading=shading, model="rgb", shadows=True)
             rows.append(dict(bench="fit", scene=name, faces=int(len(tm.faces)), size=256, shading=shading,
-                             method="fitting.fit rgb", plain_s=times[False], shadows_s=times[True],
-                             ratio=times[True] / times[False], success=r.success, h=r.params["h"]))
+                             method="fitting.fit rgb", plain_s=same[False], shadows_s=same[True],
+                             ratio=same[True] / same[False], fresh_plain_s=fresh[False], fresh_shadows_s=fresh[True],
+                             fresh_ratio=fresh[True] / fresh[False], success=r.success, h=r.params["h"]))
     return rows
 
 
@@ -147,13 +198,29 @@ def _write(rows: list[dict], out: pathlib.Path, notes: list, repeats: int) -> No
         if r["bench"] == "render" and r["method"] != "diffphong":
             lines.append(f"| {r['scene']} | {r['faces']} | {r['size']}² | Mitsuba 3 `direct`, 1 spp | - |"
                          f" {ms(r['shadows_s'])} | - |")
-    lines += ["", "## Fit (float64, model rgb, 256², warm, a fresh scene object each call: terms included; each of its"
-              " own model's target; ms)", "",
-              "| shading | no shadows | shadows | ratio | success, h |", "|---|---|---|---|---|"]
+    lines += ["", "## Fit (float64, model rgb, 256², warm; each model's own targets; ms)", "",
+              "The next fit of a study (the same scene object, another target: the terms, visibility included,",
+              "computed once per scene), and a fit of a fresh scene object (rasterization, visibility and terms",
+              "computed again).", "",
+              "| shading | no shadows | shadows | ratio | fresh: no shadows | fresh: shadows | ratio | success, h |",
+              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["bench"] == "fit":
             lines.append(f"| {r['shading']} | {ms(r['plain_s'])} | {ms(r['shadows_s'])} | {r['ratio']:.2f}x |"
+                         f" {ms(r['fresh_plain_s'])} | {ms(r['fresh_shadows_s'])} | {r['fresh_ratio']:.2f}x |"
                          f" {r['success']}, {r['h']:.6g} |")
+    peer = [r for r in rows if r["bench"] == "agreement"]
+    if peer:
+        lines += ["", f"## Agreement with Mitsuba 3 (`direct`, `scalar_rgb`; {PEER_SIZE}², rho {PEER_RHO}, two point"
+                  " lights rendered one at a time; ours: Phong shading, shadows, 4 x 4 samples a pixel)", "",
+                  "Interior: covered pixels more than 2 from a silhouette, an occluding edge or a shadow edge. Within:"
+                  " all three values within 3 of Mitsuba's standard errors (+1e-6) of its mean. rho: fitted back from"
+                  " Mitsuba's mean image (model diffuse, shadows=True, the fitter's own edge rule).", "",
+                  "| mesh | faces | Mitsuba samples a pixel | interior px | shadowed | Mitsuba's noise (median) |"
+                  " within 3 SE | fit | rho error |", "|---|---|---|---|---|---|---|---|---|"]
+        for r in peer:
+            lines.append(f"| {r['scene']} | {r['faces']} | {r['spp']} | {r['interior']} | {r['shadowed']} |"
+                         f" {r['noise']:.1e} | {100 * r['within']:.2f}% | {r['success']} | {r['rho_error']:.1e} |")
     lines += ["", *notes]
     (out / "shadows.md").write_text("\n".join(lines) + "\n")
 
@@ -169,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     check_outputs(out, OUTPUTS, args.force)
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
-    rows = measure(args.repeats, out, notes)
+    rows = agreement(out, notes) + measure(args.repeats, out, notes)
     _write(rows, out, notes, args.repeats)
     print((out / "shadows.md").read_text())
     return 0

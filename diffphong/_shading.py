@@ -161,33 +161,76 @@ def _point_shadow(scene: Scene, face, bary, flip, covered, backend: str) -> tupl
     return visible, covered
 
 
-def face_geometry(scene: Scene, options: RenderOptions, backend: str = "auto") -> tuple[Float[Array, "M F"], ...]:
-    """Flat shading's terms `(n_dot_l, base, weight)`: `geometry` and the lights' falloff (and, with
-    `options.shadows`, visibility from the centroid, its own face skipped) at each face centroid,
-    with the face normal. `backend`: the visibility's (`diffphong._visibility.visibility`)."""
+def _given(visible) -> tuple:
+    """`_point_terms`' shadow from a visibility `(M, P)` computed beforehand."""
+    return (lambda active: visible), None
+
+
+def _face_frame(scene: Scene, options: RenderOptions) -> tuple:
+    """Flat shading's points: the face centroids `(3, F)` and face normals `(3, F)` (towards the camera where
+    `options.two_sided`)."""
     v, f = scene.mesh.vertices, scene.mesh.faces
     centroid = jnp.mean(v[f], axis=1)
     normal = face_normals(v, f)
     if options.two_sided:
         normal = jnp.where(front_facing(scene)[:, None], normal, -normal)
-    centroid = centroid.T
+    return centroid.T, normal.T
+
+
+def _face_shadow(scene: Scene, centroid, backend: str) -> tuple:
+    f = scene.mesh.faces
+    own = jnp.arange(f.shape[0], dtype=jnp.int32)
+    return (lambda active: visibility(centroid, scene.lights.position, scene.mesh.vertices, f, own, active, backend)), None
+
+
+def face_geometry(scene: Scene, options: RenderOptions, backend: str = "auto", visible=None) -> tuple[Float[Array, "M F"], ...]:
+    """Flat shading's terms `(n_dot_l, base, weight)`: `geometry` and the lights' falloff (and, with
+    `options.shadows`, visibility from the centroid, its own face skipped) at each face centroid,
+    with the face normal. `backend`: the visibility's (`diffphong._visibility.visibility`); `visible`
+    `(M, F)`: the visibility computed beforehand (`face_visibility`), used instead."""
+    centroid, normal = _face_frame(scene, options)
     shadow = None
     if options.shadows:
-        own = jnp.arange(f.shape[0], dtype=jnp.int32)
-        shadow = (lambda active: visibility(centroid, scene.lights.position, v, f, own, active, backend), None)
-    return _point_terms(centroid, normal.T, view_points(scene.camera, centroid), scene.lights, options.specular, shadow)
+        shadow = _face_shadow(scene, centroid, backend) if visible is None else _given(visible)
+    return _point_terms(centroid, normal, view_points(scene.camera, centroid), scene.lights, options.specular, shadow)
 
 
-def vertex_geometry(scene: Scene, options: RenderOptions, flip: bool = False, backend: str = "auto"):
+def _vertex_shadow(scene: Scene, backend: str) -> tuple:
+    v = scene.mesh.vertices
+    none = jnp.full(v.shape[:1], -1, jnp.int32)
+    return (lambda active: visibility(v.T, scene.lights.position, v, scene.mesh.faces, none, active, backend)), None
+
+
+def vertex_geometry(scene: Scene, options: RenderOptions, flip: bool = False, backend: str = "auto", visible=None):
     """Gouraud shading's terms `(n_dot_l, base, weight)` at the vertices, with the vertex normals (negated
     if `flip`): the seed computes Gouraud intensities at the vertices, falloff (and, with
-    `options.shadows`, visibility from the vertex) included."""
+    `options.shadows`, visibility from the vertex) included; `visible` `(M, V)`: the visibility computed
+    beforehand (`vertex_visibility`), used instead."""
     v, n = scene.mesh.vertices.T, scene.mesh.vertex_normals.T
     shadow = None
     if options.shadows:
-        none = jnp.full(v.shape[1:], -1, jnp.int32)
-        shadow = (lambda active: visibility(v, scene.lights.position, v.T, scene.mesh.faces, none, active, backend), None)
+        shadow = _vertex_shadow(scene, backend) if visible is None else _given(visible)
     return _point_terms(v, -n if flip else n, view_points(scene.camera, v), scene.lights, options.specular, shadow)
+
+
+def _cast(position, normal, view, scene: Scene, specular, shadow) -> Float[Array, "M P"]:
+    """The visibility `_point_terms` multiplies by, on its own: rays where the light faces the normal."""
+    n_dot_l, _ = geometry(position, normal, view, scene.lights.position, specular)
+    visible, covered = shadow
+    return visible(n_dot_l > 0 if covered is None else (n_dot_l > 0) & covered[None])
+
+
+def face_visibility(scene: Scene, options: RenderOptions, backend: str = "auto") -> Float[Array, "M F"]:
+    """The visibility `(M, F)` by which `face_geometry` (with `options.shadows`) multiplies its weights."""
+    centroid, normal = _face_frame(scene, options)
+    return _cast(centroid, normal, view_points(scene.camera, centroid), scene, options.specular,
+                 _face_shadow(scene, centroid, backend))
+
+
+def vertex_visibility(scene: Scene, options: RenderOptions, flip: bool = False, backend: str = "auto") -> Float[Array, "M V"]:
+    """The visibility `(M, V)` by which `vertex_geometry` (with `options.shadows`) multiplies its weights."""
+    v, n = scene.mesh.vertices.T, scene.mesh.vertex_normals.T
+    return _cast(v, -n if flip else n, view_points(scene.camera, v), scene, options.specular, _vertex_shadow(scene, backend))
 
 
 def _point_frame(scene: Scene, face, bary, options: RenderOptions, facing) -> tuple:
@@ -220,8 +263,7 @@ def point_geometry(
     position, normal, flip = _point_frame(scene, face, bary, options, facing)
     shadow = None
     if options.shadows:
-        shadow = _point_shadow(scene, face, bary, flip, covered, backend) if visible is None else \
-            (lambda active: visible, None)
+        shadow = _point_shadow(scene, face, bary, flip, covered, backend) if visible is None else _given(visible)
     return _point_terms(position, normal, view_points(scene.camera, position), scene.lights, options.specular, shadow)
 
 
@@ -233,9 +275,8 @@ def point_visibility(
     weights, on its own: one call casts every point's rays (one grid per light), where `point_geometry`
     called tile by tile would build the grids again for each tile."""
     position, normal, flip = _point_frame(scene, face, bary, options, facing)
-    n_dot_l, _ = geometry(position, normal, view_points(scene.camera, position), scene.lights.position, options.specular)
-    visible, covered = _point_shadow(scene, face, bary, flip, covered, backend)
-    return visible(n_dot_l > 0 if covered is None else (n_dot_l > 0) & covered[None])
+    return _cast(position, normal, view_points(scene.camera, position), scene, options.specular,
+                 _point_shadow(scene, face, bary, flip, covered, backend))
 
 
 @eqx.filter_jit

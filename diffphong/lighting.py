@@ -12,8 +12,9 @@ has one definition in the project.
 - `light_sum`, `diffuse_sum`, `specular_sum`, `specular_sum_and_derivative`, `combine`: the
   terms combined with the light intensities and the material; `radiance` the whole model; `safe_pow`.
 - `visibility`, `lifted`: cast shadows (whether a light reaches a point, the shadow-ray origin of a
-  point lifted off its flat face; the rule is in `diffphong._visibility`); `point_visibility` Phong
-  shading's visibility at many points in one call, for `point_geometry(..., visible=)` tile by tile.
+  point lifted off its flat face; the rule is in `diffphong._visibility`); `face_visibility`,
+  `vertex_visibility`, `point_visibility`: each mode's visibility on its own, computed once and handed
+  to `face_geometry`, `vertex_geometry`, `point_geometry` as `visible=` (e.g. once per scene for many fits).
 - `canvas_face_ids`, `pixel_fragments`: visibility and fragments for an image size given as data
   (a flat canvas), so that one compiled program serves a class of image sizes.
 """
@@ -34,9 +35,11 @@ from ._raster import canvas_face_ids as canvas_face_ids, pixel_fragments as pixe
 from ._visibility import lifted as lifted, visibility as visibility
 from ._shading import (
     face_geometry as face_geometry,
+    face_visibility as face_visibility,
     front_facing as front_facing,
     pixel_samples as pixel_samples,
     point_geometry as point_geometry,
     point_visibility as point_visibility,
     vertex_geometry as vertex_geometry,
+    vertex_visibility as vertex_visibility,
 )

@@ -13,7 +13,8 @@ import numpy as np
 import diffphong as dp
 from diffphong import exported
 from diffphong import jit
-from diffphong.lighting import canvas_face_ids, pixel_fragments, point_visibility
+from diffphong.lighting import (canvas_face_ids, face_visibility, front_facing, pixel_fragments, point_visibility,
+                                vertex_visibility)
 
 from ._batch import recorded, shared
 from ._encoding import FLOAT64, Encoding, of_array, of_file
@@ -163,6 +164,25 @@ def _near(a: np.ndarray, r: int) -> np.ndarray:
 BLEED = 4.0  # standard errors of the far ring's mean
 
 
+def shadow_edges(raster: "Raster", visible) -> np.ndarray:
+    """Covered pixels `(H, W)` bool with a covered 8-neighbour that some light's visibility (Phong shading's, on
+    the view's canvas: `_visibility_of`) tells apart: an antialiased target averages their footprint over
+    light and shadow, which the point-sampled model cannot reproduce. (Where the light turns from the
+    normal, the visibility turns 0 with no edge in the image: those pixels are left out too, a line a
+    pixel wide.)"""
+    h, w = raster.face_id.shape
+    covered = raster.covered
+    seen = np.asarray(visible)[:, : h * w].reshape(-1, h, w)
+    out = np.zeros((h, w), bool)
+    pad = lambda x, fill: np.pad(x, 1, constant_values=fill)  # noqa: E731
+    for lit in seen:
+        lit_p, cov_p = pad(lit, False), pad(covered, False)
+        for di in range(3):
+            for dj in range(3):
+                out |= cov_p[di : di + h, dj : dj + w] & (lit_p[di : di + h, dj : dj + w] != lit)
+    return out & covered
+
+
 def background_rings(covered: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The uncovered pixels touching the silhouette (8-neighbours of a covered pixel), and those
     3-4 pixels out, as flat pixel indices: what `bleeds` compares."""
@@ -303,6 +323,50 @@ def _rasterized(scene) -> Raster:
     return out
 
 
+@jit(static_argnames="options")
+def _visibility_program(scene, size, face_id, *, options: dp.RenderOptions):
+    """With `options.shadows`, the visibility a fit's terms multiply by, of `scene` (`canonical`): flat
+    shading's at the faces `(M, F)`, Gouraud's at the vertices (front and back `(M, V)`, back `None`
+    unless two-sided), Phong's at the canvas pixels `(M, capacity)` of the face ids `face_id` (the
+    view's, -1 past them) of an image of `size`; bool. One call per scene: every fit of it reuses it."""
+    if options.shading == "flat":
+        return face_visibility(scene, options) > 0
+    if options.shading == "gouraud":
+        back = vertex_visibility(scene, options, flip=True) > 0 if options.two_sided else None
+        return vertex_visibility(scene, options) > 0, back
+    pixel = jnp.arange(face_id.shape[0], dtype=jnp.int32)
+    safe = jnp.maximum(face_id, 0)
+    bary, lam, _ = pixel_fragments(scene, safe, pixel, size)
+    facing = front_facing(scene) if options.two_sided else None
+    points = lam if options.interpolation == "screen" else bary
+    return point_visibility(scene, safe, points, options, facing=facing, covered=face_id >= 0) > 0
+
+
+_VISIBLE = _LRU(4)  # (id(scene), what decides it) -> (scene, visibility), as `_RASTERIZED`
+
+
+def _visibility_of(raster: Raster, options: dp.RenderOptions):
+    """`_visibility_program` of the raster's scene (a stored program), or what it gave that scene object
+    before for the same shading, two-sidedness and (Phong) interpolation; `None` without shadows."""
+    if not options.shadows:
+        return None
+    phong = options.shading == "phong"
+    # What decides the rays: not the specular model, nor (but for Phong) the interpolation.
+    decides = options.replace(specular="phong", interpolation=options.interpolation if phong else "perspective")
+    key = (id(raster.scene), decides)
+    hit = _VISIBLE.lookup(key)
+    if hit is not None and hit[0] is raster.scene:
+        return hit[1]
+    h, w = raster.face_id.shape
+    canvas = np.full(row_class(h * w) if phong else 1, -1, np.int32)
+    if phong:
+        canvas[: h * w] = raster.face_id.reshape(-1)
+    args = (raster.scene, raster.size, canvas)
+    out = exported("visibility", partial(_visibility_program, options=decides), args, static=decides)(*args)
+    _VISIBLE[key] = (raster.scene, out)
+    return out
+
+
 def _terms_reused(rasters, local, view_of, tiles: int, options, dtype) -> tuple:
     """`_terms_at` (a stored program): the terms (tiled: `tiles` of their class's tiles hold rows)
     and highlight rows, or what the last call gave for the same rasterizations, options and row
@@ -318,7 +382,8 @@ def _terms_reused(rasters, local, view_of, tiles: int, options, dtype) -> tuple:
         mine = view_of == v
         face[mine] = r.face_id.reshape(-1)[local[mine]]
     face[view_of < 0] = rasters[0].face_id.reshape(-1)[local[0]]
-    args = (tuple(r.scene for r in rasters), np.stack([r.size for r in rasters]), face, local, view_of, count)
+    visible = tuple(_visibility_of(r, options) for r in rasters)
+    args = (tuple(r.scene for r in rasters), np.stack([r.size for r in rasters]), face, local, view_of, count, visible)
     terms_at = partial(_terms_at, options=options, dtype=jnp.dtype(dtype))
     terms, bright = exported("terms", terms_at, args, static=static)(*args)
     out = Terms(terms.ambient, terms.diffuse, terms.coef, terms.base, terms.log, jax.device_put(count)), bright
@@ -391,6 +456,8 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
         if edges == "exclude" or (edges == "auto" and bleeds(img, covered, rings)):
             compute = lambda: partial_pixels(raster.depth_image())  # noqa: E731
             partial = shared(("partial", id(scene)), lambda: _of_scene(_PARTIAL, scene, compute))
+            if shadows and shading == "phong":  # the footprints a hard shadow's edge crosses are partial too
+                partial = partial | shadow_edges(raster, _visibility_of(raster, options))
             if np.any(partial & covered) and not np.all(partial | ~covered):  # keep them where nothing else is
                 covered, edge = covered & ~partial, int(np.sum(partial & covered))
         if w is None and m is None and finite.all():
@@ -523,9 +590,12 @@ def _row_layout(views, rows: int):
 
 
 @jit(filter=True)
-def _terms_at(scenes, sizes, face, local, view_of, tiles, options: dp.RenderOptions, dtype) -> tuple[Terms, jax.Array]:
+def _terms_at(scenes, sizes, face, local, view_of, tiles, visible, options: dp.RenderOptions, dtype) -> tuple[Terms, jax.Array]:
     """The views' terms stacked row by row (`_row_layout`), zero on the padding, in `dtype`; and
     which rows are highlight rows (`(P,)` bool: a specular base >= `_linear.BRIGHT`).
+
+    `visible`: per view, with `options.shadows`, its visibility (`_visibility_of`: Phong shading's on
+    the view's canvas, gathered at the rows here), else `None`.
 
     `scenes` (`canonical`) with their image `sizes` `(V, 2)`; per row, its face `face` and pixel
     `local` in its view `view_of`. Computed tile by tile over the `tiles` tiles that hold rows
@@ -533,7 +603,8 @@ def _terms_at(scenes, sizes, face, local, view_of, tiles, options: dp.RenderOpti
     rows of a tile (each at its own pixels, elsewhere at its first one) and the rows of other
     views discarded. One program for any number of rows of a size class and any image sizes.
     """
-    geometry = [scene_geometry(scene, options) for scene in scenes]
+    phong = options.shading == "phong"
+    geometry = [scene_geometry(scene, options, None if phong else vis) for scene, vis in zip(scenes, visible)]
     first = [jnp.argmax(view_of == v) for v in range(len(scenes))]
     capacity = local.shape[0]
     tile = tile_rows(capacity)
@@ -544,23 +615,15 @@ def _terms_at(scenes, sizes, face, local, view_of, tiles, options: dp.RenderOpti
         mine = which == v
         f, p = jnp.where(mine, faces, face[first[v]]), jnp.where(mine, at, local[first[v]])
         bary, lam, _ = pixel_fragments(scenes[v], f, p, sizes[v])
-        return mine, f, lam if screen else bary
-
-    # Phong shading's shadow rays are cast for all rows at once: one set of light grids, not one a tile.
-    visible = [None] * len(scenes)
-    if options.shadows and options.shading == "phong":
-        for v, scene in enumerate(scenes):
-            mine, f, b = view_rows(v, local, view_of, face)
-            visible[v] = point_visibility(scene, f, b, options, facing=geometry[v][0] if geometry[v] else None,
-                                          covered=mine)
+        return mine, f, p, lam if screen else bary
 
     def one(start):
         at, which, faces = (rows_slice(x, start, tile, 0) for x in (local, view_of, face))
         out = None
         for v, scene in enumerate(scenes):
-            mine, f, b = view_rows(v, at, which, faces)
-            t = pixel_terms(geometry[v], scene, f, b, options, covered=mine & (which >= 0),
-                            visible=rows_slice(visible[v], start, tile, 1))
+            mine, f, p, b = view_rows(v, at, which, faces)
+            seen = None if not (phong and options.shadows) else jnp.take(visible[v], p, axis=1).astype(b.dtype)
+            t = pixel_terms(geometry[v], scene, f, b, options, covered=mine & (which >= 0), visible=seen)
             out = t if out is None else select_rows(mine, t, out)
         out = jax.tree.map(lambda x: jnp.where(which >= 0, x, 0).astype(dtype), out)
         return (out.ambient, out.diffuse, out.coef, out.base, jnp.max(out.base, axis=0) >= BRIGHT), (), ()

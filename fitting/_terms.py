@@ -142,16 +142,19 @@ def shading_terms(fragments: dp.Fragments, scene: dp.Scene, pixels, options: dp.
                        covered=fragments.mask.reshape(-1)[pixels])
 
 
-def scene_geometry(scene: dp.Scene, options: dp.RenderOptions) -> tuple:
+def scene_geometry(scene: dp.Scene, options: dp.RenderOptions, visible=None) -> tuple:
     """The per-face or per-vertex part of `shading_terms` (flat: each face's `(n_dot_l, base, weight)`;
     Gouraud: each vertex's, front and back, and which faces face the camera; Phong: which faces
-    face the camera where two-sided), computed once for any number of pixel tiles."""
+    face the camera where two-sided), computed once for any number of pixel tiles. `visible`: with
+    `options.shadows`, the visibility computed beforehand (flat: `(M, F)`; Gouraud: front and back
+    `(M, V)`, back `None` unless two-sided; `diffphong.lighting.face_visibility`, `vertex_visibility`)."""
     if options.shading == "flat":
-        return face_geometry(scene, options)
+        return face_geometry(scene, options, visible=visible)
     if options.shading == "phong":
         return (front_facing(scene),) if options.two_sided else ()
-    front = vertex_geometry(scene, options)
-    back = vertex_geometry(scene, options, flip=True) if options.two_sided else None
+    front_vis, back_vis = (None, None) if visible is None else visible
+    front = vertex_geometry(scene, options, visible=front_vis)
+    back = vertex_geometry(scene, options, flip=True, visible=back_vis) if options.two_sided else None
     return front, back, front_facing(scene) if options.two_sided else None
 
 

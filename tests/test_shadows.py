@@ -313,3 +313,32 @@ def test_shadows_auto_beside_render_options():
     target = np.asarray(dp.render(tee, MATERIAL, shading="phong", shadows=True))
     r = fitting.fit(target, tee, dp.RenderOptions(shading="phong"), shadows="auto", model="rgb")
     assert r.success and r.options["shadows"] is True
+
+
+def test_a_scenes_visibility_is_cast_once_for_all_its_fits(monkeypatch):
+    """Visibility is part of the terms computed once per scene: a second fit of the same scene object (another
+    target, other counted pixels) casts no ray; another shading mode, another scene object do; every fit
+    recovers its material, and two views of one mesh are fitted together with their own shadows."""
+    from fitting import _problem
+
+    calls = []
+    program = _problem._visibility_program
+    monkeypatch.setattr(_problem, "_visibility_program",
+                        lambda *a, **k: calls.append(k["options"].shading) or program(*a, **k))
+    scene = _scene(_tee(), size=48, crease=30)
+    other = dp.Material(0.1, (0.3, 0.6, 0.2), 0.2, 12.0)
+    half = np.ones((48, 48), bool)
+    half[:, :24] = False  # the second fit of each mode counts other pixels
+    for shading, material, mask in [("phong", MATERIAL, None), ("phong", other, half), ("gouraud", other, None),
+                                    ("gouraud", MATERIAL, half)]:
+        target = np.asarray(dp.render(scene, material, shading=shading, shadows=True))
+        r = fitting.fit(target, scene, shading=shading, shadows=True, model="rgb", mask=mask)
+        assert r.success, r.message
+        assert r.params["h"] == pytest.approx(material.h, rel=1e-6)
+    assert calls == ["phong", "gouraud"]
+    side = dp.Scene(scene.mesh, dp.Camera.look_at(eye=(-3.5, 1.0, 3.0), target=(0, 0, 0), fov_y=50, width=40, height=40),
+                    scene.lights, scene.ambient)
+    targets = [np.asarray(dp.render(s, MATERIAL, shading="phong", shadows=True)) for s in (scene, side)]
+    r = fitting.fit(targets, [scene, side], shading="phong", shadows=True, model="rgb")
+    assert r.success and r.params["rd_b"] == pytest.approx(0.4, rel=1e-7), r.message
+    assert calls == ["phong", "gouraud", "phong"]  # the side view's scene is new; the first view's is reused
