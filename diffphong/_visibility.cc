@@ -370,6 +370,7 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
     double u, v, z;
   };
   std::vector<Projected> pv(num_vertices);
+  std::vector<double> rel(3 * num_vertices);  // each vertex less the light
   double umin = std::numeric_limits<double>::infinity(), umax = -umin, vmin = umin, vmax = -umin, zmin = umin;
   double zmax = 0;
   for (int64_t i = 0; i < num_vertices; ++i) {
@@ -377,6 +378,7 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
                          double(mesh.v[3 * i + 2]) - g.light[2]};
     Projected& p = pv[i];
     if (!g.project(d, p.u, p.v, p.z)) return g;
+    for (int a = 0; a < 3; ++a) rel[3 * i + a] = d[a];
     zmin = std::min(zmin, p.z);
     zmax = std::max(zmax, p.z);
     umin = std::min(umin, p.u);
@@ -387,7 +389,7 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
   if (!(zmin > 1e-3 * norm) || !(umax - umin < 100) || !(vmax - vmin < 100)) return g;
   const double eps = std::numeric_limits<T>::epsilon();
   g.pad = 64.0 * eps * (1.0 + std::max({std::abs(umin), std::abs(umax), std::abs(vmin), std::abs(vmax)}));
-  g.depth_pad = 64.0 * eps * zmax;
+  g.depth_pad = 64.0 * eps * zmax + std::ldexp(zmax, -22);  // and 4 times a float's rounding of any depth
   g.box[0] = umin - g.pad;
   g.box[1] = umax + g.pad;
   g.box[2] = vmin - g.pad;
@@ -408,8 +410,7 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
     box.lo[1] = std::min({a.v, b.v, c.v}) - g.pad;
     box.hi[1] = std::max({a.v, b.v, c.v}) + g.pad;
     const double z0 = std::min({a.z, b.z, c.z}) - g.depth_pad;  // > 0: every corner is well in front
-    float zf = static_cast<float>(z0);
-    if (double(zf) > z0) zf = std::nextafter(zf, 0.0f);
+    const float zf = static_cast<float>(z0);  // below the least depth: the pad exceeds a float's rounding
     std::memcpy(&depth[face], &zf, sizeof zf);
   }
   // Cells about the size of the median face's projected box, over the central 99% of the vertices
@@ -469,11 +470,7 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
   g.entries.resize(g.start.back());
   g.cone.assign(9 * mesh.num_faces, 0.0f);
   for (int64_t face = 0; face < mesh.num_faces; ++face) {
-    double e[3][3];
-    for (int k = 0; k < 3; ++k) {
-      const T* x = mesh.corner(face, k);
-      for (int a = 0; a < 3; ++a) e[k][a] = double(x[a]) - g.light[a];
-    }
+    const double* e[3] = {&rel[3 * mesh.f[3 * face]], &rel[3 * mesh.f[3 * face + 1]], &rel[3 * mesh.f[3 * face + 2]]};
     double n[3][3], len[3];
     for (int k = 0; k < 3; ++k) {
       const double* x = e[k];
@@ -607,28 +604,30 @@ ffi::Error visibility(const T* origin, const T* light, const T* vertices, const 
     for (int64_t i = 0; i < 3 * num_vertices; ++i) scale = std::max(scale, std::abs(double(vertices[i])));
     bvh = build(mesh, 64.0 * std::numeric_limits<T>::epsilon() * (scale + 1.0));
   }
-  const int64_t rays = num_points * num_lights;
+  // Point by point, each point's origin lifted once for all its lights.
+  const int64_t points_per_task = std::max<int64_t>(1, kRaysPerTask / num_lights);
   std::atomic<int64_t> next{0};
-  return diffphong::parallel(choose_threads(threads, rays), [&](int) {
+  return diffphong::parallel(choose_threads(threads, num_points * num_lights), [&](int) {
     std::vector<int32_t> stack;
     stack.reserve(128);
     for (;;) {
-      const int64_t begin = next.fetch_add(kRaysPerTask);
-      if (begin >= rays) break;
-      const int64_t end = std::min(rays, begin + kRaysPerTask);
-      int64_t m = begin / num_points, p = begin % num_points - 1;
-      for (int64_t r = begin; r < end; ++r) {
-        if (++p == num_points) {
-          p = 0;
-          ++m;
-        }
-        if (!active[r]) continue;
+      const int64_t begin = next.fetch_add(points_per_task);
+      if (begin >= num_points) break;
+      const int64_t end = std::min(num_points, begin + points_per_task);
+      for (int64_t p = begin; p < end; ++p) {
+        bool any = false;
+        for (int64_t m = 0; m < num_lights; ++m) any |= active[m * num_points + p] != 0;
+        if (!any) continue;
         T lifted_origin[3];
         const T* o = lift ? lifted_point(mesh, normals, skip[p], origin + 3 * p, flip[p] != 0, lifted_origin)
                           : origin + 3 * p;
-        const bool blocked = grids[m].ok ? occluded(mesh, grids[m], o, light + 3 * m, skip[p], offset)
-                                         : occluded(mesh, bvh, o, light + 3 * m, skip[p], offset, stack);
-        out[r] = blocked ? 0 : 1;
+        for (int64_t m = 0; m < num_lights; ++m) {
+          const int64_t r = m * num_points + p;
+          if (!active[r]) continue;
+          const bool blocked = grids[m].ok ? occluded(mesh, grids[m], o, light + 3 * m, skip[p], offset)
+                                           : occluded(mesh, bvh, o, light + 3 * m, skip[p], offset, stack);
+          out[r] = blocked ? 0 : 1;
+        }
       }
     }
   }, "diffphong visibility");

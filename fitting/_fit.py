@@ -581,9 +581,10 @@ def fit(
       (seeded by `seed`); the best solution is kept and `starts_agreed` says how many of
       the starts reached it.
     - `edges`: `"exclude"` leaves out the covered pixels whose footprint may cross a silhouette
-      or an occluding edge (`fitting._problem.partial_pixels`, from the rasterizer's depth): an
-      antialiased target (a photograph, most renderers) averages them over two surfaces, which
-      the point-sampled model cannot reproduce; `"keep"` fits them; `"auto"` (the default)
+      or an occluding edge (`fitting._problem.partial_pixels`, from the rasterizer's depth), and
+      with `shadows` and Phong shading a shadow's edge (`fitting._problem.shadow_edges`): an
+      antialiased target (a photograph, most renderers) averages them over two surfaces, or light
+      and shadow, which the point-sampled model cannot reproduce; `"keep"` fits them; `"auto"` (the default)
       excludes them where the target bleeds into the background next to its silhouette
       (`fitting._problem.bleeds`: antialiased), and keeps them in a point-sampled target.
     - `tolerance`: the systematic residual, relative to the target's peak, below which the
