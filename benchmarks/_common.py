@@ -68,17 +68,23 @@ LEVELS = {
 }
 
 
-def median_seconds(fn, repeats: int) -> float:
-    """The median wall time (s) of `repeats` calls of `fn` after one warm-up call."""
+def median_seconds(fn, repeats: int, *others) -> float | tuple:
+    """The median wall time (s) of `repeats` calls of `fn` after one warm-up call; with `others`, of each
+    of `fn, *others` (a tuple), their calls interleaved so that a slow spell of a shared machine falls on
+    all of them alike."""
     import statistics
 
-    fn()
-    times = []
+    fns = (fn, *others)
+    for f in fns:
+        f()
+    times = [[] for _ in fns]
     for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+        for f, out in zip(fns, times):
+            t = time.perf_counter()
+            f()
+            out.append(time.perf_counter() - t)
+    medians = tuple(statistics.median(t) for t in times)
+    return medians if others else medians[0]
 
 
 def measure(fn, repeats: int, budget_s: float) -> dict:

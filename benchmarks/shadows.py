@@ -1,6 +1,6 @@
 """Cast shadows and falloff: what they cost in a render and in a fit (issue 25), beside Mitsuba 3.
 
-    python -m benchmarks shadows [--repeats 7] [--out DIR | --docs] [--force]
+    python -m benchmarks shadows [--repeats 11] [--out DIR | --docs] [--force]
 
 Renders the Stanford bunny (from ../shared/meshes; an icosphere over a plane where it is absent)
 standing on a plane, lit by two point lights with inverse-square falloff, at 512² and 1024²,
@@ -85,7 +85,7 @@ def _mitsuba_seconds(tm, size: int, repeats: int, folder: pathlib.Path):
 
 PEER_MESHES = ("stanford-bunny", "spot", "teapot")
 PEER_LIGHTS = (LIGHTS[0], (9.0, 4.0))  # scalar intensities: one rho for Mitsuba's diffuse BSDF
-PEER_RHO, PEER_SIZE, PEER_SPP, PEER_SEEDS = 0.55, 128, 32, 32
+PEER_RHO, PEER_SIZE, PEER_SPP, PEER_SEEDS = 0.55, 128, 8, 16
 
 
 def agreement(folder: pathlib.Path, notes: list) -> list[dict]:
@@ -140,8 +140,9 @@ def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
         scene = _scene(tm, size, np.float32)
         for shading in ("gouraud", "phong"):
             base = dict(bench="render", scene=name, faces=int(len(tm.faces)), size=size, shading=shading)
-            plain = median_seconds(lambda: dp.render(scene, material, shading=shading).block_until_ready(), repeats)  # noqa: B023
-            lit = median_seconds(lambda: dp.render(scene, material, shading=shading, shadows=True).block_until_ready(), repeats)  # noqa: B023
+            plain, lit = median_seconds(lambda: dp.render(scene, material, shading=shading).block_until_ready(),  # noqa: B023
+                                        repeats,
+                                        lambda: dp.render(scene, material, shading=shading, shadows=True).block_until_ready())  # noqa: B023
             rows.append(dict(base, method="diffphong", plain_s=plain, shadows_s=lit, ratio=lit / plain))
         mitsuba = _mitsuba_seconds(tm, size, repeats, folder)
         if mitsuba is not None:
@@ -151,16 +152,22 @@ def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
         scene = _scene(tm, 256, np.float64)
         others = (material, dp.Material(0.1, (0.3, 0.6, 0.2), 0.2, 12.0))
         for shading in ("gouraud", "phong"):
-            same, fresh = {}, {}
-            for shadows in (False, True):  # each fit of its own model's targets: the same work but the shadows
-                targets = [np.asarray(dp.render(scene, m, shading=shading, shadows=shadows)) for m in others]
-                fitting.fit(targets[0], scene, shading=shading, model="rgb", shadows=shadows)  # compile, terms
-                turn = iter(range(10**6))
-                # A study's next fit: the same scene object, another target (the terms, shadows included, reused).
-                same[shadows] = median_seconds(lambda: fitting.fit(targets[next(turn) % 2], scene, shading=shading,  # noqa: B023
-                                                                   model="rgb", shadows=shadows), repeats)  # noqa: B023
-                fresh[shadows] = median_seconds(lambda: fitting.fit(targets[0], _fresh(scene), shading=shading,  # noqa: B023
-                                                                    model="rgb", shadows=shadows), repeats)  # noqa: B023
+            # Each model's own targets: the same work but the shadows.
+            targets = {sh: [np.asarray(dp.render(scene, m, shading=shading, shadows=sh)) for m in others]
+                       for sh in (False, True)}
+            turn = {sh: iter(range(10**6)) for sh in (False, True)}
+
+            def next_fit(sh):  # a study's next fit: the same scene object, another target (the terms reused)
+                return lambda: fitting.fit(targets[sh][next(turn[sh]) % 2], scene, shading=shading,  # noqa: B023
+                                           model="rgb", shadows=sh)
+
+            def fresh_fit(sh):  # a fresh scene object: rasterization, visibility and terms again
+                return lambda: fitting.fit(targets[sh][0], _fresh(scene), shading=shading, model="rgb", shadows=sh)  # noqa: B023
+
+            # One after the other: interleaved, each would replace the other's terms (a fit keeps the last).
+            same = {sh: median_seconds(next_fit(sh), repeats) for sh in (False, True)}
+            fresh = dict(zip((False, True), median_seconds(fresh_fit(False), repeats, fresh_fit(True))))
+            targets = targets[True]
             r = fitting.fit(targets[0], scene, shading=shading, model="rgb", shadows=True)
             rows.append(dict(bench="fit", scene=name, faces=int(len(tm.faces)), size=256, shading=shading,
                              method="fitting.fit rgb", plain_s=same[False], shadows_s=same[True],
@@ -227,7 +234,7 @@ def _write(rows: list[dict], out: pathlib.Path, notes: list, repeats: int) -> No
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks shadows", description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=11)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"))
     parser.add_argument("--docs", action="store_true", help="write into the repository's docs/")
     parser.add_argument("--force", action="store_true", help="replace results already in the output folder")
