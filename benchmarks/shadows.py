@@ -15,6 +15,7 @@ and `shadows.csv` to the output folder.
 
 import argparse
 import datetime
+import itertools
 import pathlib
 import platform
 
@@ -140,10 +141,16 @@ def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
         scene = _scene(tm, size, np.float32)
         for shading in ("gouraud", "phong"):
             base = dict(bench="render", scene=name, faces=int(len(tm.faces)), size=size, shading=shading)
-            plain, lit = median_seconds(lambda: dp.render(scene, material, shading=shading).block_until_ready(),  # noqa: B023
-                                        repeats,
-                                        lambda: dp.render(scene, material, shading=shading, shadows=True).block_until_ready())  # noqa: B023
-            rows.append(dict(base, method="diffphong", plain_s=plain, shadows_s=lit, ratio=lit / plain))
+            moved = _moved(scene)
+
+            def call(shadows, new_lights=False):  # new lights each call: the kernel's grids built again
+                return lambda: dp.render(next(moved) if new_lights else scene, material, shading=shading,  # noqa: B023
+                                         shadows=shadows).block_until_ready()
+
+            plain, lit, plain_new, lit_new = median_seconds(call(False), repeats, call(True), call(False, True),
+                                                            call(True, True))
+            rows.append(dict(base, method="diffphong", plain_s=plain, shadows_s=lit, ratio=lit / plain,
+                             new_plain_s=plain_new, new_shadows_s=lit_new, new_ratio=lit_new / plain_new))
         mitsuba = _mitsuba_seconds(tm, size, repeats, folder)
         if mitsuba is not None:
             rows.append(dict(bench="render", scene=name, faces=int(len(tm.faces)), size=size, shading="-",
@@ -176,6 +183,17 @@ def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
     return rows
 
 
+def _moved(scene):
+    """The scene with its lights moved by a further 1e-6 at each step: new lights for every render."""
+    import diffphong as dp
+
+    lights = scene.lights
+    for k in itertools.count(1):
+        shifted = dp.PointLights(lights.position + lights.position.dtype.type(1e-6 * k), lights.intensity,
+                                 lights.attenuation)
+        yield dp.Scene(scene.mesh, scene.camera, shifted, scene.ambient)
+
+
 def _fresh(scene):
     """An equal scene as a new object: the fit computes its terms (rasterization, visibility) again."""
     import diffphong as dp
@@ -195,16 +213,20 @@ def _write(rows: list[dict], out: pathlib.Path, notes: list, repeats: int) -> No
     lines = [f"# Cast shadows and falloff: cost (`python -m benchmarks shadows`, {datetime.date.today()})", "",
              f"Machine: {platform.processor() or platform.machine()}, {platform.system()}; medians of {repeats} calls after"
              " a warm-up. Scene: the mesh on a plane, two point lights with inverse-square falloff.", ""]
-    lines += ["## Render (float32; ms)", "", "| scene | faces | size | shading | no shadows | shadows | ratio |",
-              "|---|---|---|---|---|---|---|"]
+    lines += ["## Render (float32; ms)", "",
+              "The same scene again (the kernel's grids of its mesh and lights reused), and new lights at each call",
+              "(moved by 1e-6: the grids built again), the four kinds of call interleaved.", "",
+              "| scene | faces | size | shading | no shadows | shadows | ratio | new lights: no shadows | shadows |"
+              " ratio |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["bench"] == "render" and r["method"] == "diffphong":
             lines.append(f"| {r['scene']} | {r['faces']} | {r['size']}² | {r['shading']} | {ms(r['plain_s'])} |"
-                         f" {ms(r['shadows_s'])} | {r['ratio']:.2f}x |")
+                         f" {ms(r['shadows_s'])} | {r['ratio']:.2f}x | {ms(r['new_plain_s'])} |"
+                         f" {ms(r['new_shadows_s'])} | {r['new_ratio']:.2f}x |")
     for r in rows:
         if r["bench"] == "render" and r["method"] != "diffphong":
             lines.append(f"| {r['scene']} | {r['faces']} | {r['size']}² | Mitsuba 3 `direct`, 1 spp | - |"
-                         f" {ms(r['shadows_s'])} | - |")
+                         f" {ms(r['shadows_s'])} | - | - | - | - |")
     lines += ["", "## Fit (float64, model rgb, 256², warm; each model's own targets; ms)", "",
               "The next fit of a study (the same scene object, another target: the terms, visibility included,",
               "computed once per scene), and a fit of a fresh scene object (rasterization, visibility and terms",

@@ -34,6 +34,9 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <list>
+#include <memory>
+#include <mutex>
 #include <string>
 #include <vector>
 
@@ -267,7 +270,7 @@ struct Entry {
 
 struct LightGrid {
   bool ok = false;
-  double light[3], right[3], up[3], forward[3];
+  double light[3] = {0, 0, 0}, right[3] = {0, 0, 0}, up[3] = {0, 0, 0}, forward[3] = {0, 0, 0};
   // Column of u: 1 + floor((u - lo[0]) * inv[0]) within the central 99% of the projected vertices,
   // clamped to [1, cols - 2], and 0 or cols - 1 beyond them (row of v likewise): a small dense mesh on
   // a large plane still gets cells its own size, and the points beside it cells of their own.
@@ -502,6 +505,93 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
   return g;
 }
 
+// The grids of recent meshes and lights, so that a render or a fit that changes only the material, the
+// intensities or the camera builds none again. An entry is matched on the exact bytes of the vertices,
+// faces and light it was built from (a copy of the mesh's bytes is kept, shared by its lights' entries;
+// a hash only narrows the search), so a hit is the grid those inputs build. At most kCachedGrids
+// entries and kCachedBytes in all, the least recently used dropped first: a long study's memory stays flat.
+constexpr size_t kCachedGrids = 8;
+constexpr size_t kCachedBytes = size_t(256) << 20;
+
+struct CachedGrid {
+  uint64_t hash;                                          // of the mesh's bytes
+  std::shared_ptr<const std::vector<unsigned char>> mesh;  // vertices' bytes, then faces'
+  size_t vertex_bytes;
+  double light[3];
+  std::shared_ptr<const LightGrid> grid;
+  size_t bytes;
+};
+
+std::mutex grid_cache_mutex;
+std::list<CachedGrid> grid_cache;  // most recently used first
+
+uint64_t hash_bytes(const void* a, size_t na, const void* b, size_t nb) {
+  uint64_t h = 1469598103934665603ull;
+  for (const auto& [p, n] : {std::pair<const void*, size_t>{a, na}, std::pair<const void*, size_t>{b, nb}}) {
+    const unsigned char* c = static_cast<const unsigned char*>(p);
+    size_t i = 0;
+    for (; i + 8 <= n; i += 8) {
+      uint64_t w;
+      std::memcpy(&w, c + i, 8);
+      h = (h ^ w) * 1099511628211ull;
+      h ^= h >> 29;
+    }
+    for (; i < n; ++i) h = (h ^ c[i]) * 1099511628211ull;
+    h ^= n;
+  }
+  return h;
+}
+
+bool same_mesh(const CachedGrid& e, uint64_t hash, const void* v, size_t nv, const void* f, size_t nf) {
+  return e.hash == hash && e.vertex_bytes == nv && e.mesh->size() == nv + nf &&
+         std::memcmp(e.mesh->data(), v, nv) == 0 && std::memcmp(e.mesh->data() + nv, f, nf) == 0;
+}
+
+// The cached grid of this mesh and light (now the most recently used), or null.
+std::shared_ptr<const LightGrid> cached_grid(uint64_t hash, const void* v, size_t nv, const void* f, size_t nf,
+                                             const double light[3]) {
+  std::lock_guard<std::mutex> lock(grid_cache_mutex);
+  for (auto it = grid_cache.begin(); it != grid_cache.end(); ++it) {
+    if (it->light[0] == light[0] && it->light[1] == light[1] && it->light[2] == light[2] &&
+        same_mesh(*it, hash, v, nv, f, nf)) {
+      grid_cache.splice(grid_cache.begin(), grid_cache, it);
+      return grid_cache.front().grid;
+    }
+  }
+  return nullptr;
+}
+
+void cache_grid(uint64_t hash, const void* v, size_t nv, const void* f, size_t nf, const double light[3],
+                std::shared_ptr<const LightGrid> grid) {
+  const size_t bytes = grid->entries.size() * sizeof(Entry) + grid->start.size() * sizeof(int32_t) +
+                       grid->cone.size() * sizeof(float) + nv + nf;
+  if (bytes > kCachedBytes / 2) return;
+  std::lock_guard<std::mutex> lock(grid_cache_mutex);
+  std::shared_ptr<const std::vector<unsigned char>> mesh;
+  for (const CachedGrid& e : grid_cache) {
+    if (same_mesh(e, hash, v, nv, f, nf)) {
+      mesh = e.mesh;
+      break;
+    }
+  }
+  if (!mesh) {
+    auto copy = std::make_shared<std::vector<unsigned char>>(nv + nf);
+    std::memcpy(copy->data(), v, nv);
+    std::memcpy(copy->data() + nv, f, nf);
+    mesh = std::move(copy);
+  }
+  grid_cache.push_front(CachedGrid{hash, mesh, nv, {light[0], light[1], light[2]}, std::move(grid), bytes});
+  size_t total = 0, kept = 0;
+  for (auto it = grid_cache.begin(); it != grid_cache.end();) {
+    total += it->bytes;
+    if (++kept > kCachedGrids || total > kCachedBytes) {
+      it = grid_cache.erase(it);
+    } else {
+      ++it;
+    }
+  }
+}
+
 // Whether the segment from `o` to the grid's light meets a face of the point's cell (the exact test).
 template <typename T>
 bool occluded(const Mesh<T>& mesh, const LightGrid& g, const T o[3], const T l[3], int32_t skip, T offset) {
@@ -588,16 +678,31 @@ ffi::Error visibility(const T* origin, const T* light, const T* vertices, const 
     }
   }
   const Mesh<T> mesh{vertices, faces, num_faces, tri.data()};
-  std::vector<LightGrid> grids(num_lights);
-  std::atomic<int64_t> next_light{0};
-  // One light's grid per thread (each is a few milliseconds for 100k faces).
-  const int builders = static_cast<int>(std::min<int64_t>(num_lights, choose_threads(threads, num_faces * num_lights)));
-  ffi::Error error = diffphong::parallel(builders, [&](int) {
-    for (int64_t m; (m = next_light.fetch_add(1)) < num_lights;) grids[m] = light_grid(mesh, num_vertices, light + 3 * m);
+  // Each light's grid: from the cache, or built (one light per thread, a few milliseconds for 100k faces).
+  const size_t nv = sizeof(T) * 3 * num_vertices, nf = sizeof(int32_t) * 3 * num_faces;
+  const uint64_t hash = hash_bytes(vertices, nv, faces, nf);
+  std::vector<std::shared_ptr<const LightGrid>> grids(num_lights);
+  std::vector<int64_t> missing;
+  for (int64_t m = 0; m < num_lights; ++m) {
+    const double l[3] = {double(light[3 * m]), double(light[3 * m + 1]), double(light[3 * m + 2])};
+    grids[m] = cached_grid(hash, vertices, nv, faces, nf, l);
+    if (!grids[m]) missing.push_back(m);
+  }
+  std::atomic<size_t> next_light{0};
+  const int builders = static_cast<int>(std::min<int64_t>(
+      static_cast<int64_t>(missing.size()), choose_threads(threads, num_faces * static_cast<int64_t>(missing.size()))));
+  ffi::Error error = diffphong::parallel(std::max(builders, 1), [&](int) {
+    for (size_t k; (k = next_light.fetch_add(1)) < missing.size();) {
+      grids[missing[k]] = std::make_shared<const LightGrid>(light_grid(mesh, num_vertices, light + 3 * missing[k]));
+    }
   }, "diffphong visibility");
   if (error.failure()) return error;
+  for (const int64_t m : missing) {
+    const double l[3] = {double(light[3 * m]), double(light[3 * m + 1]), double(light[3 * m + 2])};
+    if (grids[m]->ok) cache_grid(hash, vertices, nv, faces, nf, l, grids[m]);
+  }
   bool need_bvh = false;
-  for (const LightGrid& g : grids) need_bvh |= !g.ok;
+  for (const auto& g : grids) need_bvh |= !g->ok;
   Bvh<T> bvh;
   if (need_bvh) {
     double scale = 0.0;
@@ -624,8 +729,8 @@ ffi::Error visibility(const T* origin, const T* light, const T* vertices, const 
         for (int64_t m = 0; m < num_lights; ++m) {
           const int64_t r = m * num_points + p;
           if (!active[r]) continue;
-          const bool blocked = grids[m].ok ? occluded(mesh, grids[m], o, light + 3 * m, skip[p], offset)
-                                           : occluded(mesh, bvh, o, light + 3 * m, skip[p], offset, stack);
+          const bool blocked = grids[m]->ok ? occluded(mesh, *grids[m], o, light + 3 * m, skip[p], offset)
+                                            : occluded(mesh, bvh, o, light + 3 * m, skip[p], offset, stack);
           out[r] = blocked ? 0 : 1;
         }
       }

@@ -205,7 +205,9 @@ def visibility(
     against the faces of its cell of a grid over the mesh as projected from its light, or a bounding
     volume hierarchy where the mesh is not all in front of the light), `"jax"` (every ray against
     every face: exact, for GPU/TPU and installs without a compiler) or `"auto"` (the kernel where it
-    is built and the backend is the CPU). Both apply the same test with the same arithmetic.
+    is built and the backend is the CPU). Both apply the same test with the same arithmetic. The
+    kernel keeps the grids of its last meshes and lights (matched on their exact bytes, 8 grids and
+    256 MB at most): a call that changes only the points, e.g. another camera, builds none.
     No gradient flows through the result.
     """
     dtype, (light, v, o), offset = _operands(light_position, vertices, origin)

@@ -342,3 +342,24 @@ def test_a_scenes_visibility_is_cast_once_for_all_its_fits(monkeypatch):
     r = fitting.fit(targets, [scene, side], shading="phong", shadows=True, model="rgb")
     assert r.success and r.params["rd_b"] == pytest.approx(0.4, rel=1e-7), r.message
     assert calls == ["phong", "gouraud", "phong"]  # the side view's scene is new; the first view's is reused
+
+
+@needs_kernel
+def test_the_kernels_grid_cache_answers_only_for_the_same_mesh_and_lights():
+    """The compiled kernel keeps the grids of recent meshes and lights: a mesh of the same shapes with one
+    part moved, and lights moved by a little, must get their own visibility, not the cached one."""
+    tm = _sphere_over_plane()
+    moved = tm.copy()
+    moved.vertices[:162] += (0.5, 0.0, -0.3)  # the icosphere's vertices: its shadow moves on the plane
+    base = _scene(tm, size=40)
+    lights = dp.PointLights(np.asarray(LIGHTS.position) + (1.0, 0.0, -1.0), LIGHTS.intensity)
+    scenes = (base, _scene(moved, size=40), dp.Scene(base.mesh, base.camera, lights, base.ambient), base)
+    for scene in scenes:
+        compiled, reference = _ours(scene, "phong", "compiled"), _ours(scene, "phong", "jax")
+        assert np.sum(compiled != reference) <= 2  # as the kernel and the JAX path agree on any scene
+    # Each change moves shadows, so a cached grid answering for it would fail the check above.
+    images = [np.asarray(dp.render(s, MATERIAL, shading="phong", shadows=True)) for s in scenes]
+    assert np.array_equal(images[0], images[3])
+    plain = [np.asarray(dp.render(s, MATERIAL, shading="phong")) for s in scenes[:3]]
+    shadowed = [np.any(i < p - 1e-9, axis=-1) for i, p in zip(images, plain)]
+    assert np.sum(shadowed[0] != shadowed[1]) > 50 and np.sum(shadowed[0] != shadowed[2]) > 50
