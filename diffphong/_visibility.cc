@@ -511,7 +511,7 @@ LightGrid light_grid(const Mesh<T>& mesh, int64_t num_vertices, const T* l) {
 // a hash only narrows the search), so a hit is the grid those inputs build. At most kCachedGrids
 // entries and kCachedBytes in all, the least recently used dropped first: a long study's memory stays flat.
 constexpr size_t kCachedGrids = 8;
-constexpr size_t kCachedBytes = size_t(256) << 20;
+constexpr size_t kCachedBytes = size_t(64) << 20;
 
 struct CachedGrid {
   uint64_t hash;                                          // of the mesh's bytes

@@ -207,7 +207,7 @@ def visibility(
     every face: exact, for GPU/TPU and installs without a compiler) or `"auto"` (the kernel where it
     is built and the backend is the CPU). Both apply the same test with the same arithmetic. The
     kernel keeps the grids of its last meshes and lights (matched on their exact bytes, 8 grids and
-    256 MB at most): a call that changes only the points, e.g. another camera, builds none.
+    64 MB at most): a call that changes only the points, e.g. another camera, builds none.
     No gradient flows through the result.
     """
     dtype, (light, v, o), offset = _operands(light_position, vertices, origin)
