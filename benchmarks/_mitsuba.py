@@ -13,6 +13,15 @@ import pathlib
 import numpy as np
 
 
+def on_plane(body):
+    """The trimesh `body` standing on a square plane of two triangles, 6 wide, at its lowest point."""
+    import trimesh
+
+    y = float(body.vertices[:, 1].min())
+    plane = trimesh.Trimesh([[-3, y, -3], [3, y, -3], [3, y, 3], [-3, y, 3]], [[0, 2, 1], [0, 3, 2]], process=False)
+    return trimesh.util.concatenate([body, plane])
+
+
 def write_obj(path: pathlib.Path, mesh) -> None:
     """`mesh` (a `diffphong.Mesh`) as an OBJ file with our vertex normals."""
     v, n, f = np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals), np.asarray(mesh.faces) + 1

@@ -22,6 +22,7 @@ import platform
 import numpy as np
 
 from ._common import REPO, SHARED, check_outputs, median_seconds
+from ._mitsuba import on_plane
 
 OUTPUTS = ("shadows.md", "shadows.csv")
 LIGHTS = ([[1.5, 3.0, 2.0], [-2.5, 2.0, 1.0]], [[9.0, 8.0, 7.0], [3.0, 3.5, 4.5]])
@@ -41,10 +42,7 @@ def _mesh(notes: list, name: str = "stanford-bunny"):
     else:
         notes.append(f"{path} is absent: an icosphere (subdivisions 5) stands in for it.")
         body, name = trimesh.creation.icosphere(subdivisions=5), "icosphere-5"
-    floor = float(body.vertices[:, 1].min())
-    plane = trimesh.Trimesh([[-3, floor, -3], [3, floor, -3], [3, floor, 3], [-3, floor, 3]], [[0, 2, 1], [0, 3, 2]],
-                            process=False)
-    return name, trimesh.util.concatenate([body, plane])
+    return name, on_plane(body)
 
 
 def _scene(tm, size: int, dtype):

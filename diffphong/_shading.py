@@ -144,9 +144,14 @@ def _point_terms(position, normal, view, lights: PointLights, specular, shadow=N
     n_dot_l, base = geometry(position, normal, view, lights.position, specular)
     weight = falloff(position, lights.position, lights.attenuation)
     if shadow is not None:
-        visible, covered = shadow
-        weight = weight * visible(n_dot_l > 0 if covered is None else (n_dot_l > 0) & covered[None])
+        weight = weight * _seen(shadow, n_dot_l)
     return n_dot_l, base, weight
+
+
+def _seen(shadow: tuple, n_dot_l) -> Float[Array, "M P"]:
+    """`shadow`'s visibility `(M, P)` (`_point_terms`), its rays cast where the light faces the normal."""
+    visible, covered = shadow
+    return visible(n_dot_l > 0 if covered is None else (n_dot_l > 0) & covered[None])
 
 
 def _point_shadow(scene: Scene, face, bary, flip, covered, backend: str) -> tuple:
@@ -215,9 +220,7 @@ def vertex_geometry(scene: Scene, options: RenderOptions, flip: bool = False, ba
 
 def _cast(position, normal, view, scene: Scene, specular, shadow) -> Float[Array, "M P"]:
     """The visibility `_point_terms` multiplies by, on its own: rays where the light faces the normal."""
-    n_dot_l, _ = geometry(position, normal, view, scene.lights.position, specular)
-    visible, covered = shadow
-    return visible(n_dot_l > 0 if covered is None else (n_dot_l > 0) & covered[None])
+    return _seen(shadow, geometry(position, normal, view, scene.lights.position, specular)[0])
 
 
 def face_visibility(scene: Scene, options: RenderOptions, backend: str = "auto") -> Float[Array, "M F"]:

@@ -75,9 +75,9 @@ def _on_plane(name: str):
             pytest.skip(f"{SHARED / name}.obj is absent")
         m = dp.load_mesh(SHARED / f"{name}.obj").normalized()
         body = trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.faces), process=False)
-    y = float(body.vertices[:, 1].min())
-    plane = trimesh.Trimesh([[-3, y, -3], [3, y, -3], [3, y, 3], [-3, y, 3]], [[0, 2, 1], [0, 3, 2]], process=False)
-    return trimesh.util.concatenate([body, plane])
+    from benchmarks._mitsuba import on_plane
+
+    return on_plane(body)
 
 
 @pytest.mark.parametrize("name", ["sphere", "spot"])
