@@ -22,7 +22,7 @@ import platform
 import numpy as np
 
 from ._common import REPO, SHARED, check_outputs, median_seconds
-from ._mitsuba import on_plane
+from . import _mitsuba
 
 OUTPUTS = ("shadows.md", "shadows.csv")
 LIGHTS = ([[1.5, 3.0, 2.0], [-2.5, 2.0, 1.0]], [[9.0, 8.0, 7.0], [3.0, 3.5, 4.5]])
@@ -42,7 +42,7 @@ def _mesh(notes: list, name: str = "stanford-bunny"):
     else:
         notes.append(f"{path} is absent: an icosphere (subdivisions 5) stands in for it.")
         body, name = trimesh.creation.icosphere(subdivisions=5), "icosphere-5"
-    return name, on_plane(body)
+    return name, _mitsuba.on_plane(body)
 
 
 def _scene(tm, size: int, dtype):
@@ -101,8 +101,6 @@ def agreement(folder: pathlib.Path, notes: list) -> list[dict]:
     import diffphong as dp
     import fitting
 
-    from . import _mitsuba
-
     rows = []
     camera = dict(eye=EYE, target=TARGET, fov_y=FOV, size=PEER_SIZE)
     for wanted in PEER_MESHES:
@@ -160,11 +158,10 @@ def measure(repeats: int, folder: pathlib.Path, notes: list) -> list[dict]:
             # Each model's own targets: the same work but the shadows.
             targets = {sh: [np.asarray(dp.render(scene, m, shading=shading, shadows=sh)) for m in others]
                        for sh in (False, True)}
-            turn = {sh: iter(range(10**6)) for sh in (False, True)}
+            turn = {sh: itertools.cycle(targets[sh]) for sh in (False, True)}
 
             def next_fit(sh):  # a study's next fit: the same scene object, another target (the terms reused)
-                return lambda: fitting.fit(targets[sh][next(turn[sh]) % 2], scene, shading=shading,  # noqa: B023
-                                           model="rgb", shadows=sh)
+                return lambda: fitting.fit(next(turn[sh]), scene, shading=shading, model="rgb", shadows=sh)  # noqa: B023
 
             def fresh_fit(sh):  # a fresh scene object: rasterization, visibility and terms again
                 return lambda: fitting.fit(targets[sh][0], _fresh(scene), shading=shading, model="rgb", shadows=sh)  # noqa: B023
