@@ -34,7 +34,7 @@ from ._mesh import Mesh as Mesh, face_normals as face_normals, vertex_normals as
 from ._mesh_io import load_mesh as load_mesh
 from ._raster import Fragments as Fragments, rasterize as rasterize
 from ._scene import Material as Material, PointLights as PointLights, Scene as Scene
-from ._scene_file import LoadedScene as LoadedScene, load_scene as load_scene
+from ._scene_file import LoadedScene as LoadedScene, load_scene as load_scene, save_scene as save_scene
 from ._lighting import safe_pow as safe_pow
 from ._options import (
     INTERPOLATIONS as INTERPOLATIONS,

@@ -5,6 +5,7 @@ The format (`ambient` is a top-level key, so it comes before the first table):
 
 ```toml
 ambient = 0.1                   # optional, default 0; scalar or RGB
+ambient_sigma = 0.02            # optional: how well `ambient` is known, a prior where a fit frees it
 attenuation = [1.0, 0.0, 0.0]   # optional: every light's falloff 1 / (kc + kl d + kq d^2), default
                                 # [1, 0, 0] (none); [0, 0, 1] is the inverse-square law
 
@@ -27,6 +28,8 @@ near = 0.001                    # optional
 [[lights]]                      # one table per point light, at least one
 position = [2.0, 2.0, 3.0]
 intensity = [1.0, 0.9, 0.8]     # optional, default 1; scalar or RGB
+position_sigma = 0.1            # optional: how well the position is known (scalar or per axis), and
+intensity_sigma = 0.05          #   the intensity (scalar or RGB): priors where a fit frees them
 
 [[lights]]
 position = [-3.0, 1.0, 1.0]
@@ -46,6 +49,10 @@ interpolation = "perspective"   # "perspective" or "screen"
 two_sided = false
 shadows = false                 # cast shadows: the mesh blocks its lights (default false)
 ```
+
+The `*_sigma` keys say how well a value is measured: `fitting.fit(..., free=...)` takes each as the
+prior `value +- sigma` of that parameter where it is free (`LoadedScene.priors`), and ignores it
+where it is not. `save_scene` writes a scene file back, with other lights, ambient or material.
 
 Every problem raises `SceneFileError` with a message that starts with the file's path and names the
 key (`camera.width`, `lights[1].position`); errors from the constructors (`MeshError`,
@@ -67,10 +74,10 @@ from ._options import RenderOptions
 from ._scene import Material, PointLights, Scene, attenuation_problem
 
 _KEYS = {
-    "": ("ambient", "attenuation", "mesh", "camera", "lights", "material", "render"),
+    "": ("ambient", "ambient_sigma", "attenuation", "mesh", "camera", "lights", "material", "render"),
     "mesh": ("path", "crease_angle", "normalize"),
     "camera": ("eye", "target", "up", "fov_y", "width", "height", "projection", "ortho_height", "near"),
-    "lights": ("position", "intensity", "attenuation"),
+    "lights": ("position", "intensity", "attenuation", "position_sigma", "intensity_sigma"),
     "material": ("ra", "rd", "rs", "h"),
     "render": ("shading", "specular", "interpolation", "two_sided", "shadows"),
 }
@@ -88,6 +95,8 @@ class LoadedScene(NamedTuple):
       for `render(scene, material, options)` and `fitting.fit(..., **options.as_dict())`.
     - `path`: the scene file.
     - `mesh_path`: the mesh file it names, resolved against the scene file's folder.
+    - `priors`: the file's `*_sigma` keys as `fitting.fit`'s `priors` (`{"lights[0].position": sigma,
+      "ambient": sigma, ...}`, sigma a `(3,)` array; centred on the file's values).
     """
 
     scene: Scene
@@ -95,6 +104,7 @@ class LoadedScene(NamedTuple):
     options: RenderOptions
     path: pathlib.Path
     mesh_path: pathlib.Path
+    priors: dict = {}
 
 
 class _Reader:
@@ -176,6 +186,14 @@ def _rgb(value) -> list[float]:
         return _vector3(value)
     except TypeError:
         raise TypeError("a number or an RGB list of 3 numbers") from None
+
+
+def _sigma(value) -> list[float]:
+    """A prior's width: a positive number, or a list of 3 positive numbers."""
+    values = _rgb(value) if not isinstance(value, list) else _vector3(value)
+    if not all(v > 0 and np.isfinite(v) for v in values):
+        raise TypeError("a positive number or a list of 3 positive numbers")
+    return values
 
 
 def _integer(value) -> int:
@@ -268,12 +286,16 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
     problem = attenuation_problem(np.array(every))
     if problem:
         raise r.error(f"attenuation {problem}")
-    positions, intensities, attenuations = [], [], []
+    positions, intensities, attenuations, priors = [], [], [], {}
     for i, light in enumerate(lights):
         where = f"lights[{i}]"
         r.check_keys(light, where, _KEYS["lights"])
         positions.append(r.get(light, where, "position", _vector3, required=True))
         intensities.append(r.get(light, where, "intensity", _rgb, default=[1.0] * 3))
+        for key in ("position", "intensity"):
+            sigma = r.get(light, where, f"{key}_sigma", _sigma)
+            if sigma is not None:
+                priors[f"{where}.{key}"] = np.array(sigma)
         attenuations.append(r.get(light, where, "attenuation", _vector3, default=every))
         problem = attenuation_problem(np.array(attenuations[-1]))
         if problem:
@@ -282,6 +304,9 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
         np.array(positions), np.array(intensities), np.array(attenuations)))
 
     ambient = r.get(data, "", "ambient", _rgb, default=[0.0] * 3)
+    sigma = r.get(data, "", "ambient_sigma", _sigma)
+    if sigma is not None:
+        priors["ambient"] = np.array(sigma)
     scene = _build(r, "", lambda: Scene(mesh, camera, point_lights, np.array(ambient)))
 
     material = None
@@ -300,4 +325,68 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
         options["two_sided"] = r.get(t, "render", "two_sided", _boolean)
         options["shadows"] = r.get(t, "render", "shadows", _boolean)
         options = {k: v for k, v in options.items() if v is not None}
-    return LoadedScene(scene, material, RenderOptions(**options), path, mesh_path)
+    return LoadedScene(scene, material, RenderOptions(**options), path, mesh_path, priors)
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value))  # the shortest text that reads back to the same double
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(v) for v in np.asarray(value).tolist()) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} to a scene file")
+
+
+def _toml_text(data: dict) -> str:
+    """`data` (a scene file's tables, as `tomllib` reads them) as TOML text."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, (dict, list)) or
+             (isinstance(v, list) and not any(isinstance(x, dict) for x in v))]
+    for name, value in data.items():
+        tables = [value] if isinstance(value, dict) else value if isinstance(value, list) and value and all(
+            isinstance(x, dict) for x in value) else []
+        for table in tables:
+            lines += ["", f"[[{name}]]" if isinstance(value, list) else f"[{name}]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def save_scene(path: str | os.PathLike, loaded: LoadedScene, scene: Scene | None = None,
+               material: Material | None = None, *, force: bool = False) -> pathlib.Path:
+    """Write the scene file `loaded` came from to `path`, with the lights and ambient of `scene` and the
+    `[material]` `material` where given (e.g. a fit's `result.scene` and `result.material`).
+
+    Everything else is the source file's (the mesh and its options, the camera, the render options,
+    the `*_sigma` keys; not its comments); the mesh path is rewritten relative to `path`'s folder, and numbers are
+    written so that `load_scene(path)` reads back the same values. The file is written atomically and
+    an existing `path` is kept unless `force`; it may not be the source file itself.
+
+    **Returns:** `path`.
+    """
+    from ._atomic import check_writable_output, write_text_atomic
+
+    path = pathlib.Path(path)
+    check_writable_output(path, force=force, inputs=[loaded.path, loaded.mesh_path])
+    data = _read_toml(loaded.path)
+    data["mesh"] = {**data["mesh"], "path": os.path.relpath(loaded.mesh_path.resolve(), path.resolve().parent)}
+    if scene is not None:
+        lights = scene.lights
+        if lights.position.shape[0] != len(data["lights"]):
+            raise SceneFileError(f"{path}: the scene has {lights.position.shape[0]} light(s), its source file"
+                                 f" {loaded.path} {len(data['lights'])}")
+        for table, p, i, a in zip(data["lights"], np.asarray(lights.position), np.asarray(lights.intensity),
+                                  np.asarray(lights.attenuation)):
+            table.update(position=p, intensity=i, attenuation=a)
+        data.pop("attenuation", None)  # each light's own now
+        data["ambient"] = np.asarray(scene.ambient)
+    if material is not None:
+        data["material"] = {k: np.asarray(getattr(material, k)) for k in ("ra", "rd", "rs")} | {"h": float(material.h)}
+    # The top-level keys first: TOML reads a key after a table as the table's.
+    top = {k: v for k, v in data.items() if not isinstance(v, dict) and not (isinstance(v, list) and v and isinstance(v[0], dict))}
+    write_text_atomic(path, f"# written by diffphong from {loaded.path.name}\n" + _toml_text({**top, **{
+        k: v for k, v in data.items() if k not in top}}))
+    return path
