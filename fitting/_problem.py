@@ -345,24 +345,37 @@ def _visibility_program(scene, size, face_id, *, options: dp.RenderOptions):
 _VISIBLE = _LRU(4)  # (id(scene), what decides it) -> (scene, visibility), as `_RASTERIZED`
 
 
-def _visibility_of(raster: Raster, options: dp.RenderOptions):
-    """`_visibility_program` of the raster's scene (a stored program), or what it gave that scene object
-    before for the same shading, two-sidedness and (Phong) interpolation; `None` without shadows."""
+def _deciding(options: dp.RenderOptions) -> dp.RenderOptions:
+    """What decides the rays: not the specular model, nor (but for Phong) the interpolation."""
+    phong = options.shading == "phong"
+    return options.replace(specular="phong", interpolation=options.interpolation if phong else "perspective")
+
+
+def visibility_at(raster: Raster, options: dp.RenderOptions, scene: dp.Scene):
+    """`_visibility_program` of `scene` (`canonical`: the raster's, or it with other lights) at the
+    raster's face ids (a stored program); `None` without shadows."""
     if not options.shadows:
         return None
-    phong = options.shading == "phong"
-    # What decides the rays: not the specular model, nor (but for Phong) the interpolation.
-    decides = options.replace(specular="phong", interpolation=options.interpolation if phong else "perspective")
-    key = (id(raster.scene), decides)
-    hit = _VISIBLE.lookup(key)
-    if hit is not None and hit[0] is raster.scene:
-        return hit[1]
+    decides = _deciding(options)
     h, w = raster.face_id.shape
+    phong = options.shading == "phong"
     canvas = np.full(row_class(h * w) if phong else 1, -1, np.int32)
     if phong:
         canvas[: h * w] = raster.face_id.reshape(-1)
-    args = (raster.scene, raster.size, canvas)
-    out = exported("visibility", partial(_visibility_program, options=decides), args, static=decides)(*args)
+    args = (scene, raster.size, canvas)
+    return exported("visibility", partial(_visibility_program, options=decides), args, static=decides)(*args)
+
+
+def _visibility_of(raster: Raster, options: dp.RenderOptions):
+    """`visibility_at` the raster's own scene, or what it gave that scene object before for the same
+    shading, two-sidedness and (Phong) interpolation; `None` without shadows."""
+    if not options.shadows:
+        return None
+    key = (id(raster.scene), _deciding(options))
+    hit = _VISIBLE.lookup(key)
+    if hit is not None and hit[0] is raster.scene:
+        return hit[1]
+    out = visibility_at(raster, options, raster.scene)
     _VISIBLE[key] = (raster.scene, out)
     return out
 
