@@ -525,6 +525,8 @@ def fit(
     seed: int = 0,
     tolerance: float | None = None,
     edges: str = "auto",
+    free=(),
+    priors: dict | None = None,
 ) -> FitResult:
     """Recover the Phong material `(ra, rd, rs, h)` from target images of known scenes.
 
@@ -592,6 +594,21 @@ def fit(
       ~1e-7 by which float32 renderers (ours, OpenGL's) differ from the float64 model and the
       2-4e-4 by which an antialiased image's area means differ from point samples on a small object.
 
+    - `free`: scene parameters fitted with the material (`fitting._lights`): `"lights.position"`,
+      `"lights.intensity"` (every light's), `"lights[i].position"`, `"lights[i].intensity"` (light
+      i's; an intensity the scene gives white stays white, one number) and `"ambient"`; a list, or
+      one comma-separated string. Default none: the scene's lights and ambient are known. Every
+      view must share one lighting. With `model="auto"` they are freed only where the fit with the
+      scene's lights does not explain the target (`options["free_selected"]` says which happened).
+      The result's `params` and `stderr` then hold them too (`lights[0].position_x`, ...,
+      `lights[1].intensity`, `ambient_r`, ...) and `scene` is the scene with the fitted values.
+    - `priors`: `{name: sigma}` or `{name: (value, sigma)}` (names as `free`'s; numbers or arrays
+      of the parameter's size; the value defaults to the scene's): a measurement `value +- sigma`
+      of a free parameter, entered as residual rows. Where every light's intensity (or the
+      ambient) is free with no prior, rd and rs (ra) share one undetermined scale with it: the fit
+      holds one at its scene value, says so and does not succeed (`options["identified"]` names
+      the products the images determine).
+
     `model="auto"` (and `shading="auto"`, `specular="auto"`) chooses by BIC among the
     candidates, see `fitting._select`. A fit whose residuals the model does not explain
     (spatially structured beyond the noise estimated from the target: `fitting._verdict`)
@@ -603,6 +620,9 @@ def fit(
     if isinstance(shadows, str) and shadows == "auto":
         return _shadows_auto(entry, targets, scenes, options, **{
             k: v for k, v in locals().items() if k not in ("entry", "targets", "scenes", "options", "shadows")})
+    if (free is not None and len(free)) or priors is not None:
+        return _free_fit(entry, targets, scenes, options, **{
+            k: v for k, v in locals().items() if k not in ("entry", "targets", "scenes", "options")})
     shading, specular, interpolation, two_sided, shadows = _render_options(
         options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided, shadows=shadows)
     dp.check_option("model", model, MODELS + ("auto",))
@@ -638,6 +658,41 @@ def fit(
         result = fit_problem(problem, model, setup_seconds=time.perf_counter() - t0,
                              labels=dict(shading=shading, specular=specular, interpolation=interpolation,
                                          two_sided=two_sided, shadows=shadows), **fit_options)
+    end = time.perf_counter()
+    return replace(result, wall_seconds=end - entry, compile_wall_seconds=dp.compile_wall_seconds(entry, end))
+
+
+def _free_fit(entry, targets, scenes, options, *, free, priors, model, throw, **keywords) -> FitResult:
+    """`fit` with `free` scene parameters: the fit with the scene's lights first (the start, and with
+    `model="auto"` the answer where it explains the target), then the joint fit (`fitting._lights`)."""
+    from ._lights import blocks_of, fit_free, priors_of
+
+    first = scenes[0] if isinstance(scenes, (list, tuple)) and scenes else scenes
+    if not isinstance(first, dp.Scene):
+        raise FitError(f"scene 0 must be a diffphong.Scene, got {type(first).__name__}")
+    blocks = blocks_of(free or (), first)
+    if not blocks:
+        raise FitError("priors were given but free names no parameter: name the parameters to fit in free")
+    priors_of(priors, blocks, first)  # a bad name or sigma fails here, before any fit
+    start = fit(targets, scenes, options, model=model, throw=False, **keywords)
+    names = tuple(b.name for b in blocks)
+    if model == "auto" and start.success:
+        why = "the scene's lights explain the target: none of " + ", ".join(names) + " freed"
+        return replace(start, options={**start.options, "free": (), "free_selected": why})
+    if start.material is None:
+        return start
+    o = start.options
+    geometry = dict(interpolation=o["interpolation"], two_sided=o["two_sided"], mask=keywords["mask"],
+                    weights=keywords["weights"], edges=keywords["edges"], shadows=o["shadows"])
+    limits = dict(rtol=keywords["rtol"], atol=keywords["atol"], max_steps=keywords["max_steps"],
+                  tolerance=start.tolerance)
+    result = fit_free(targets, scenes, free=free, priors=priors, model=start.model, shading=o["shading"],
+                      specular=o["specular"], geometry=geometry, options=limits, start=start)
+    if model == "auto":
+        why = f"the scene's lights do not explain the target ({start.message}): freed " + ", ".join(names)
+        result = replace(result, options={**result.options, "free_selected": why}, candidates=start.candidates)
+    if throw and not result.success:
+        raise FitError(f"fit failed: {result.message}")
     end = time.perf_counter()
     return replace(result, wall_seconds=end - entry, compile_wall_seconds=dp.compile_wall_seconds(entry, end))
 

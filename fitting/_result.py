@@ -103,6 +103,7 @@ class FitResult:
     tolerance: float = DEFAULT_TOLERANCE
     outliers: int = 0
     masked_edges: int = 0
+    scene: dp.Scene | None = None  # a fit with free lights (`fit(free=...)`): the scene with the fitted lights
     # For images(): the targets, their counted pixels and the fitted values there. Not the
     # problem's terms: a result that comes back from a worker carries no more than this.
     _views: tuple = field(default=(), repr=False, compare=False)
@@ -134,6 +135,10 @@ class FitResult:
         def clean(x):
             if isinstance(x, dp.Material):
                 return clean(x.to_dict())
+            if isinstance(x, dp.Scene):  # the fitted lighting: the mesh and camera are the caller's own
+                lights = x.lights
+                return clean({"lights": {"position": np.asarray(lights.position), "intensity": np.asarray(lights.intensity),
+                                         "attenuation": np.asarray(lights.attenuation)}, "ambient": np.asarray(x.ambient)})
             if isinstance(x, dict):
                 return {k: clean(v) for k, v in x.items()}
             if isinstance(x, (list, tuple, np.ndarray)):
@@ -175,6 +180,10 @@ class FitResult:
                          + f" (tolerance {100 * self.tolerance:.2g}% of the peak)")
         if self.starts > 1:
             lines.append(f"  {self.starts_agreed} of {self.starts} starts reached this solution")
+        if "free_selected" in self.options:
+            lines.append(f"  free scene parameters: {self.options['free_selected']}")
+        if "identified" in self.options:
+            lines.append(f"  identified: {', '.join(self.options['identified'])}")
         if self.candidates:
             lines.append(f"  {'candidate':>36} {'k':>3} {'RSS':>11} {'BIC':>12}")
             for c in self.candidates:

@@ -1,0 +1,595 @@
+"""Lights fitted with the material: `fit(..., free=..., priors=...)`.
+
+The camera's rasterization does not depend on the lights, so it is done once, as for a material fit;
+each iteration shades the counted pixels again with the current lights (`fitting._problem._terms_at`,
+the renderer's own lighting functions) and the solve is one jit-compiled optimistix
+Levenberg-Marquardt over the material and the free light parameters together, its Jacobian by
+forward-mode derivatives. Cast shadows move with a light but have no derivative: they are held at
+the visibility of the current lights during a solve and computed again between solves, until they
+no longer change (at most `SHADOW_ROUNDS` solves).
+
+Free parameters (`free`), each of every view's lights (the views must share one lighting):
+
+- `"lights[i].position"`: light i's position, 3 numbers; `"lights.position"`: every light's.
+- `"lights[i].intensity"`: light i's intensity `Ii`, one number where the scene gives it white
+  (its three channels equal) and RGB otherwise; `"lights.intensity"`: every light's.
+- `"ambient"`: the ambient `Ia`, white or RGB as the scene gives it.
+
+A prior `value +- sigma` on a free parameter enters as the residual rows
+`(p - value) / sigma * noise`, `noise` the target's noise (`FitResult.noise_sigma` of the fit with the
+scene's lights, floored at the targets' rounding), so that least squares weighs it as one more
+measurement; the standard errors are the square roots of the diagonal of
+`(J^T J / s^2 + diag(1 / sigma^2))^-1`, `J` the Jacobian of the data residuals in the parameters and
+`s^2` their residual variance.
+
+Identifiability: the image depends on `rd Ii` and `rs Ii` and on `ra Ia` only, so when every
+light's intensity is free and none has a prior, one common scale of the intensities and of rd and
+rs is not determined by any image; nor is the ambient's beside ra. The fit then holds the first such
+light's intensity (or the ambient) at its scene value, reports the parameters that scale with it as
+not identifiable, names the products that are (`options["identified"]`) and returns
+`success=False` with a message saying how to pin the scale (leave one intensity out of `free`, or
+give it a prior). A combination the data leave undetermined in any other way (a light's distance
+from a target without falloff or highlight, say) shows as a Jacobian direction of negligible
+singular value: its parameters are reported not identifiable with infinite standard errors.
+"""
+
+import re
+import time
+from dataclasses import dataclass, replace
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import diffphong as dp
+from diffphong import jit
+from diffphong.lighting import specular_sum_and_derivative
+
+from ._model import get_model, softplus, softplus_inverse
+from ._problem import FitError, _rasterized, _row_layout, _terms_at, build_problem, visibility_at
+from ._result import FitResult, _goodness
+from ._verdict import misfit_message
+
+SHADOW_ROUNDS = 8
+PRIOR_FLOOR = 1e-6  # the least noise, relative to the target's peak, by which priors' rows are weighed
+KINDS = ("position", "intensity")
+_NAME = re.compile(r"lights(?:\[(\d+)\])?\.(position|intensity)")
+# Singular values of the column-normalised information below this fraction of the largest (times
+# the dtype's epsilon over float64's): a direction no image of the scene determines.
+_NULL = 1e-10
+
+
+@dataclass(frozen=True)
+class Block:
+    """One free parameter group: a light's position (3) or intensity (1 white, 3 RGB), or the ambient."""
+
+    kind: str  # "position", "intensity" or "ambient"
+    light: int  # -1 for the ambient
+    size: int
+
+    @property
+    def name(self) -> str:
+        return "ambient" if self.kind == "ambient" else f"lights[{self.light}].{self.kind}"
+
+    @property
+    def positive(self) -> bool:
+        return self.kind != "position"
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        if self.size == 1:
+            return (self.name,)
+        return tuple(f"{self.name}_{c}" for c in ("xyz" if self.kind == "position" else "rgb"))
+
+
+def _white(x: np.ndarray) -> bool:
+    return bool(np.all(x == x[0]))
+
+
+def _value(block: Block, lights: dp.PointLights, ambient) -> np.ndarray:
+    """The block's value in the scene, `(size,)`."""
+    if block.kind == "position":
+        return np.asarray(lights.position[block.light], np.float64)
+    x = np.asarray(ambient if block.kind == "ambient" else lights.intensity[block.light], np.float64)
+    return x[:1] if block.size == 1 else x
+
+
+def _expand(name, num_lights: int, what: str) -> list[tuple[str, int]]:
+    """`(kind, light)` pairs a free or prior name stands for; `FitError` naming it otherwise."""
+    if not isinstance(name, str):
+        raise FitError(f"{what}: parameter names are strings, got {name!r}")
+    if name == "ambient":
+        return [("ambient", -1)]
+    m = _NAME.fullmatch(name)
+    if m is None:
+        raise FitError(f"{what}: {name!r} is not a scene parameter that can be fitted; expected 'ambient',"
+                       " 'lights.position', 'lights.intensity', 'lights[i].position' or 'lights[i].intensity'")
+    if m[1] is None:
+        return [(m[2], i) for i in range(num_lights)]
+    if int(m[1]) >= num_lights:
+        raise FitError(f"{what}: {name!r}: the scene has {num_lights} light(s), lights[0] to lights[{num_lights - 1}]")
+    return [(m[2], int(m[1]))]
+
+
+def blocks_of(free, scene: dp.Scene) -> tuple[Block, ...]:
+    """The free parameter groups named by `free` (names, or one comma-separated string), in the
+    order: each light's position, then intensity, by light; then the ambient."""
+    if isinstance(free, str):
+        free = [s.strip() for s in free.split(",") if s.strip()]
+    lights = scene.lights
+    num = int(lights.position.shape[0])
+    chosen = set()
+    for name in free:
+        chosen.update(_expand(name, num, "free"))
+    out = []
+    for i in range(num):
+        if ("position", i) in chosen:
+            out.append(Block("position", i, 3))
+        if ("intensity", i) in chosen:
+            out.append(Block("intensity", i, 1 if _white(np.asarray(lights.intensity[i])) else 3))
+    if ("ambient", -1) in chosen:
+        out.append(Block("ambient", -1, 1 if _white(np.asarray(scene.ambient)) else 3))
+    return tuple(out)
+
+
+def priors_of(priors, blocks: tuple[Block, ...], scene: dp.Scene) -> dict:
+    """`{block name: (mean (size,), sigma (size,))}` from `priors`: a dict of names (as `free`'s) to
+    `sigma` or `(value, sigma)` (numbers or arrays of the block's size; the value defaults to the
+    scene's). A prior on a parameter that is not free, or a sigma that is not positive and finite,
+    is a `FitError` naming it."""
+    if priors is None:
+        return {}
+    if not isinstance(priors, dict):
+        raise FitError(f"priors must be a dict of parameter name -> sigma or (value, sigma), got {type(priors).__name__}")
+    by_key = {(b.kind, b.light): b for b in blocks}
+    out = {}
+    for name, spec in priors.items():
+        for key in _expand(name, int(scene.lights.position.shape[0]), "priors"):
+            block = by_key.get(key)
+            if block is None:
+                raise FitError(f"priors: {name!r} is not free: add it to free, or drop its prior")
+            value, sigma = (spec if isinstance(spec, (tuple, list)) and len(spec) == 2 else (None, spec))
+            try:
+                sigma = np.broadcast_to(np.asarray(sigma, np.float64), (block.size,)).copy()
+                value = (_value(block, scene.lights, scene.ambient) if value is None
+                         else np.broadcast_to(np.asarray(value, np.float64), (block.size,)).copy())
+            except (TypeError, ValueError) as e:
+                raise FitError(f"priors: {name!r}: {e}") from e
+            if not np.all(np.isfinite(sigma) & (sigma > 0)):
+                raise FitError(f"priors: {name!r}: sigma must be positive and finite, got {sigma.tolist()}")
+            if not np.all(np.isfinite(value)) or (block.positive and np.any(value < 0)):
+                raise FitError(f"priors: {name!r}: the value must be finite{' and >= 0' if block.positive else ''},"
+                               f" got {value.tolist()}")
+            out[block.name] = (value, sigma)
+    return out
+
+
+def _full(scene: dp.Scene) -> np.ndarray:
+    """The lighting as one vector `(6 M + 3,)`: every position, every RGB intensity, the RGB ambient."""
+    lights = scene.lights
+    return np.concatenate([np.asarray(lights.position, np.float64).reshape(-1),
+                           np.asarray(lights.intensity, np.float64).reshape(-1), np.asarray(scene.ambient, np.float64)])
+
+
+def _slots(block: Block, num_lights: int) -> np.ndarray:
+    """The block's components' indices in `_full`'s vector (3 for a white intensity: the one value's)."""
+    at = {"position": 3 * block.light, "intensity": 3 * num_lights + 3 * block.light, "ambient": 6 * num_lights}[block.kind]
+    return at + np.arange(3)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The free parameters as data for one program per model, options, light count and size class
+    (whichever are free): the lighting is `base + tie @ z`, `z` of `_full`'s size, one slot a free
+    component (a white intensity's value in its first slot, tied to its three channels; the other
+    slots and those of known components have zero columns and never move). `live`: the slots that are
+    parameters, in the order of `names`."""
+
+    base: np.ndarray
+    tie: np.ndarray
+    live: np.ndarray
+    names: tuple[str, ...]
+
+    @classmethod
+    def of(cls, blocks: tuple[Block, ...], scene: dp.Scene) -> "Layout":
+        full, num = _full(scene), int(scene.lights.position.shape[0])
+        tie, live, names = np.zeros((full.size, full.size)), [], []
+        for b in blocks:
+            slots = _slots(b, num)
+            if b.size == 1:
+                tie[slots, slots[0]] = 1
+                live.append(slots[0])
+            else:
+                tie[slots, slots] = 1
+                live.extend(slots)
+            names.extend(b.names)
+        base = np.where(tie.sum(axis=1) > 0, 0.0, full)
+        return cls(base, tie, np.asarray(live, np.int64), tuple(names))
+
+    def start(self, full: np.ndarray) -> np.ndarray:
+        """The `z` of the lighting `full` (`_full`'s vector): each live slot its value (a white
+        intensity's: its channels' mean), the other slots 0."""
+        return (self.tie.T @ full) / np.maximum(self.tie.sum(axis=0), 1)
+
+
+def _lighting(scene: dp.Scene, full) -> dp.Scene:
+    """`scene` lit by `_full`'s vector `full`."""
+    num = scene.lights.position.shape[0]
+    dtype = scene.lights.position.dtype
+    full = full.astype(dtype)
+    lights = dp.PointLights(full[: 3 * num].reshape(num, 3), full[3 * num : 6 * num].reshape(num, 3), scene.lights.attenuation)
+    return dp.Scene(scene.mesh, scene.camera, lights, full[6 * num :])
+
+
+def _theta_of(model, z):
+    """The material at solver coordinates `z`: the linear coefficients as they are (no bound: a
+    softplus at 0 is flat, and a coefficient that passes near 0 on the way would stay there), h = 1 + softplus."""
+    return jnp.concatenate([z[: model.num_linear], 1 + softplus(z[model.num_linear :])]) if model.has_h else z
+
+
+def _alone(scene: dp.Scene, full, i: int) -> dp.Scene:
+    """Light i of the lighting `full` alone, at unit intensity, with no ambient."""
+    dtype = scene.lights.position.dtype
+    lights = dp.PointLights(full[3 * i : 3 * i + 3].astype(dtype)[None], jnp.ones((1, 3), dtype),
+                            scene.lights.attenuation[i : i + 1])
+    return dp.Scene(scene.mesh, scene.camera, lights, jnp.zeros(3, dtype))
+
+
+def _light_terms(options, data, full, i: int, dtype):
+    """Light i's terms at unit intensity (`_terms_at` of the views lit by it alone): its diffuse
+    `(3, P)`, and its specular coefficients and bases; the visibility is its own row of `data`'s."""
+    scenes, sizes, face, local, view_of, tiles, visible = data
+    mine = tuple(jax.tree.map(lambda a: a[i : i + 1], v) for v in visible)
+    terms, _ = _terms_at(tuple(_alone(s, full, i) for s in scenes), sizes, face, local, view_of, tiles, mine,
+                         options=options, dtype=dtype)
+    return terms.diffuse, terms.coef, terms.base
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _joint_image(model, options, data, theta, full):
+    """The model image `(3, P)` at physical material `theta` and lighting `full` (`_full`'s vector):
+    `I = Ia ra A + sum_i I_i (rd D_i + rs S_i(h))`, `D_i`, `S_i` light i's terms at unit intensity and
+    `A` 1 on the rows that count. Equal to `_image` of the scene's `_terms_at`; its derivative is
+    written out below."""
+    return _joint_image_jvp(model, options, (data, theta, full), None)[0]
+
+
+@_joint_image.defjvp
+def _joint_image_jvp(model, options, primals, tangents):
+    """The image and its tangent. The material and intensity columns are closed forms of the light
+    terms (the image is linear in rd, rs, ra and each intensity); a light's position moves only its own
+    terms, whose Jacobian in it (3 columns) is taken from the primal values alone: a forward-mode
+    Jacobian of every column (`jax.jacfwd`, under which this rule sees a batch of tangents) computes
+    each light's terms and their 3 derivatives once, not once per column."""
+    data, theta, full = primals
+    dtype = theta.dtype
+    num = data[0][0].lights.position.shape[0]
+    n = model.num_linear
+    c = model.coefficients(theta[:n])
+    h = theta[-1] if model.has_h else None
+    valid = (data[4] >= 0).astype(dtype)[None]  # view_of: -1 on the padding rows
+    ambient = full[6 * num :]
+    image = valid * (ambient * c[0])[:, None]
+    parts = []
+    for i in range(num):
+
+        def light(p, i=i):
+            f = full.at[3 * i : 3 * i + 3].set(p)
+            d, coef, base = _light_terms(options, data, f, i, dtype)
+            if not model.has_h:
+                return d, jnp.zeros_like(d), jnp.zeros_like(d)
+            s, ds = specular_sum_and_derivative(coef, base, h)
+            return d, s, ds
+
+        position = full[3 * i : 3 * i + 3]
+        d, s, ds = light(position)
+        intensity = full[3 * num + 3 * i : 3 * num + 3 * i + 3]
+        image = image + intensity[:, None] * (c[1][:, None] * d + c[2][:, None] * s)
+        parts.append((light, position, intensity, d, s, ds))
+    if tangents is None:
+        return image, None
+    _, dtheta, dfull = tangents
+    dc = model.coefficients(dtheta[:n])
+    dh = dtheta[-1] if model.has_h else 0.0
+    dimage = valid * (dfull[6 * num :] * c[0] + ambient * dc[0])[:, None]
+    for i, (light, position, intensity, d, s, ds) in enumerate(parts):
+        jd, js, _ = jax.jacfwd(light)(position)  # (3, P, 3): primal values only
+        dp = dfull[3 * i : 3 * i + 3]
+        di = dfull[3 * num + 3 * i : 3 * num + 3 * i + 3]
+        # written out, not as a dot: with the rest of the tangent it fuses into one loop over the pixels
+        moved = sum(dp[a] * (c[1][:, None] * jd[..., a] + c[2][:, None] * js[..., a]) for a in range(3))
+        own = dc[1][:, None] * d + dc[2][:, None] * s + (c[2] * dh)[:, None] * ds
+        dimage = dimage + di[:, None] * (c[1][:, None] * d + c[2][:, None] * s) + intensity[:, None] * (own + moved)
+    return image, dimage
+
+
+def _image_rows(model, options, data, theta, full):
+    """The model image `(P, 3)` at physical material `theta` and lighting `full` (`_full`'s vector)."""
+    return _joint_image(model, options, data, theta, full).T
+
+
+def _residual(model, options, y, args):
+    """The weighted data residuals (flat) and the prior rows at solver coordinates `y`."""
+    data, target, sqrt_w, (base, tie), (mean, weight) = args
+    k = model.num_params
+    z = y[k:]
+    r = sqrt_w * (_image_rows(model, options, data, _theta_of(model, y[:k]), base + tie @ z) - target)
+    return jnp.concatenate([r.reshape(-1), (z - mean) * weight])
+
+
+def _normal(model, options):
+    """`normal(y, args)` for `fitting._closed_form.ClosedFormLM`: the residual and `J^T J`, `J^T r`
+    from one forward-mode Jacobian (`_joint_image`'s rule: each light's terms and their position
+    derivatives once)."""
+
+    def normal(y, args):
+        f = partial(_residual, model, options, args=args)
+        # The Jacobian's columns as rows (k, m): their products are contiguous dots (from the (m, k)
+        # layout, XLA:CPU's J^T J took longer than the Jacobian itself).
+        r, cols = jax.vmap(lambda t: jax.jvp(f, (y,), (t,)), out_axes=(None, 0))(jnp.eye(y.size, dtype=y.dtype))
+        return r, cols @ cols.T, cols @ r, ()
+
+    return normal
+
+
+@jit(static_argnames=("model_name", "options", "max_steps"))
+def _solve(data, target, sqrt_w, layout, prior, z0, rtol, atol, *, model_name, options, max_steps):
+    """LM over (the material's solver coordinates, the lighting's `z`); `layout` = (base, tie), `prior` =
+    (mean, weight) per `z` slot (weight 0: none). Returns the physical material, `z`, success and steps."""
+    import optimistix as optx
+
+    from ._closed_form import ClosedFormLM
+
+    model = get_model(model_name)
+    k = model.num_params
+    args = (data, target, sqrt_w, layout, prior)
+    solver = ClosedFormLM(rtol=rtol, atol=atol, normal=_normal(model, options))
+    sol = optx.least_squares(partial(_residual, model, options), solver, z0, args, max_steps=max_steps, throw=False)
+    y = sol.value
+    return _theta_of(model, y[:k]), y[k:], sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+
+@jit(static_argnames=("model_name", "options"))
+def _at_answer(data, sqrt_w, layout, theta, z, *, model_name, options):
+    """The model image rows `(P, 3)` at `(theta, z)` and `J^T J` of the weighted data residuals in them."""
+    model = get_model(model_name)
+    base, tie = layout
+
+    def rows(x):
+        return (sqrt_w * _image_rows(model, options, data, x[: theta.size], base + tie @ x[theta.size :])).reshape(-1)
+
+    x = jnp.concatenate([theta, z])
+    cols = jax.vmap(lambda t: jax.jvp(rows, (x,), (t,))[1])(jnp.eye(x.size, dtype=x.dtype))  # as `_normal`
+    return _image_rows(model, options, data, theta, base + tie @ z), cols @ cols.T
+
+
+def _coordinates(model, theta, z, dtype) -> np.ndarray:
+    """The solver coordinates (`_theta_of`) of physical `theta`, then `z`; h moved off 1 (softplus is flat there)."""
+    y = np.asarray(theta, np.float64).copy()
+    if model.has_h:
+        y[-1] = float(softplus_inverse(max(y[-1] - 1.0, 0.05)))
+    return np.concatenate([y, np.asarray(z, np.float64)]).astype(dtype)
+
+
+def _shared_lighting(scenes) -> None:
+    first = scenes[0]
+    for i, s in enumerate(scenes[1:], 1):
+        same = (s.lights.position.shape == first.lights.position.shape
+                and all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
+                        ((s.lights.position, first.lights.position), (s.lights.intensity, first.lights.intensity),
+                         (s.lights.attenuation, first.lights.attenuation), (s.ambient, first.ambient))))
+        if not same:
+            raise FitError(f"free lights: scene {i} is lit differently from scene 0; the free parameters are one"
+                           " lighting's, shared by every view")
+
+
+def _ambiguities(blocks, priors, num_lights: int) -> tuple[tuple[Block, str, tuple[str, ...]], ...]:
+    """Each scale no image determines: `(the block held at its scene value, what it scales, the products
+    that are identified)`."""
+    out = []
+    intensities = [b for b in blocks if b.kind == "intensity"]
+    if len(intensities) == num_lights and not any(b.name in priors for b in intensities):
+        held = intensities[0]
+        others = tuple(f"{b.name} / {held.name}" for b in intensities[1:])
+        out.append((held, "rd, rs and every light's intensity", (f"rd * {held.name}", f"rs * {held.name}") + others))
+    ambient = [b for b in blocks if b.kind == "ambient"]
+    if ambient and ambient[0].name not in priors:
+        out.append((ambient[0], "ra and the ambient", ("ra * ambient",)))
+    return tuple(out)
+
+
+def _rows_of(problem):
+    """The rasterizations and row layout of a built problem, as `_terms_at` takes them (less `visible`)."""
+    rasters = [_rasterized(v.scene) for v in problem.views]
+    local, view_of = _row_layout(problem.views, problem.rows)
+    face = np.empty_like(local)
+    for v, r in enumerate(rasters):
+        mine = view_of == v
+        face[mine] = r.face_id.reshape(-1)[local[mine]]
+    face[view_of < 0] = rasters[0].face_id.reshape(-1)[local[0]]
+    return rasters, (tuple(r.scene for r in rasters), np.stack([r.size for r in rasters]), face, local, view_of,
+                     problem.terms.tiles)
+
+
+def fit_free(targets, scenes, *, free, priors, model: str, shading, specular, geometry: dict, options: dict,
+             start: FitResult) -> FitResult:
+    """The joint fit of the material and the free scene parameters (module docstring), from `start`:
+    the fit of `model` with the scene's lights (its material is the start, its noise the priors' unit)."""
+    t0 = time.perf_counter()
+    scenes = list(scenes) if isinstance(scenes, (list, tuple)) else [scenes]
+    _shared_lighting(scenes)
+    scene = scenes[0]
+    blocks = blocks_of(free, scene)
+    prior = priors_of(priors, blocks, scene)
+    ambiguous = _ambiguities(blocks, prior, int(scene.lights.position.shape[0]))
+    held = {a[0] for a in ambiguous}
+    layout = Layout.of(tuple(b for b in blocks if b not in held), scene)
+    mdl = get_model(model)
+    render = dp.RenderOptions(shading, specular, geometry["interpolation"], geometry["two_sided"], geometry["shadows"])
+    problem = build_problem(targets, scenes, shading=shading, specular=specular, **geometry)
+    dtype = problem.target.dtype
+    rasters, rows = _rows_of(problem)
+    # The priors' rows in the units of the data's: (p - value) / sigma times the target's noise (floored
+    # at PRIOR_FLOOR of the peak: on a noise-free target a prior still pins what the data leave flat).
+    noise = max(start.noise_sigma if np.isfinite(start.noise_sigma) else 0.0, PRIOR_FLOOR * problem.peak) / problem.scale
+    full = _full(scene)
+    z, inv_sigma = layout.start(full), np.zeros(full.size)
+    mean = z.copy()  # a prior's value, else the scene's (and no weight)
+    for b in blocks:
+        if b.name in prior and b not in held:
+            slots = _slots(b, int(scene.lights.position.shape[0]))[: b.size]
+            mean[slots], inv_sigma[slots] = prior[b.name][0], 1 / prior[b.name][1]
+    if start.material is None:
+        raise FitError(f"free lights: the fit with the scene's lights gave no material to start from ({start.message})")
+    theta0 = mdl.theta_from_material(start.material)
+    theta0[: mdl.num_linear] /= problem.scale
+    from ._fit import solve_rtol
+
+    rtol = solve_rtol("lm", options.get("rtol"), dtype)
+    atol = options.get("atol") or 100 * float(jnp.finfo(dtype).eps) * problem.weighted_peak
+    sqrt_w = jnp.sqrt(problem.weight)
+    tied = (layout.base.astype(dtype), layout.tie.astype(dtype))
+    visible = tuple(visibility_at(r, render, r.scene) for r in rasters)
+    statics = dict(model_name=mdl.name, options=render)
+    setup = time.perf_counter() - t0
+    run_seconds, compile_seconds, steps, converged, rounds, theta, settled = 0.0, 0.0, 0, False, 0, theta0, True
+    for rounds in range(1, SHADOW_ROUNDS + 1):
+        t1 = time.perf_counter()
+        theta, z, ok, n = jax.tree.map(np.asarray, _solve(
+            (*rows, visible), problem.target, sqrt_w, tied, (mean.astype(dtype), (inv_sigma * noise).astype(dtype)),
+            _coordinates(mdl, theta, z, dtype), dtype.type(rtol), dtype.type(atol),
+            max_steps=options.get("max_steps", 256), **statics))
+        t2 = time.perf_counter()
+        compiling = dp.compile_wall_seconds(t1, t2)
+        run_seconds, compile_seconds = run_seconds + t2 - t1 - compiling, compile_seconds + compiling
+        steps, converged = steps + int(n), bool(ok)
+        if not render.shadows:
+            break
+        lit = layout.base + layout.tie @ z
+        moved = tuple(visibility_at(r, render, _lighting(r.scene, jnp.asarray(lit))) for r in rasters)
+        settled = all(all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(m), jax.tree.leaves(v)))
+                      for m, v in zip(moved, visible))
+        if settled:
+            break
+        visible = moved
+    image, jtj = jax.tree.map(np.asarray, _at_answer((*rows, visible), sqrt_w, tied, jnp.asarray(theta), jnp.asarray(z),
+                                                     **statics))
+    labels = dict(shading=shading, specular=specular, **{k: geometry[k] for k in ("interpolation", "two_sided", "shadows")})
+    labels["shadows_settled"] = settled
+    times = dict(setup_seconds=setup + start.setup_seconds, compile_seconds=compile_seconds, run_seconds=run_seconds)
+    return _result(problem, mdl, layout, blocks, ambiguous, prior, theta, z, image, jtj, inv_sigma, converged, steps,
+                   rounds, start, options, times, labels)
+
+
+def _result(problem, mdl, layout, blocks, ambiguous, prior, theta, z, image, jtj, inv_sigma, converged, steps, rounds,
+            start, options, times, labels) -> FitResult:
+    """The `FitResult` of a joint solve: the live parameters' values, standard errors from the
+    information `J^T J / s^2 + diag(1 / sigma^2)`, identifiability, the verdict and the fitted scene."""
+    scale = problem.scale
+    k = mdl.num_params
+    n_rows = sum(v.pixels.size for v in problem.views)
+    fitted = image[:n_rows].astype(np.float64) * scale
+    r = np.sqrt(np.asarray(problem.weight, np.float64)) * (image.astype(np.float64) - np.asarray(problem.target, np.float64))
+    rss, m = float(np.sum(r * r)), problem.num_residuals
+    cols = np.r_[np.arange(k), k + layout.live]
+    names = list(mdl.names) + list(layout.names)
+    n = len(names)
+    values = np.r_[np.asarray(theta, np.float64), np.asarray(z, np.float64)[layout.live]]
+    finite = bool(np.all(np.isfinite(values)) and np.all(np.isfinite(jtj)))
+    s2 = max(rss / max(m - n, 1), np.finfo(np.float64).tiny)
+    data = np.asarray(jtj, np.float64)[np.ix_(cols, cols)] / s2 if finite else np.full((n, n), np.nan)
+    pinned = np.r_[np.zeros(k, bool), inv_sigma[layout.live] > 0]  # a prior's
+    info = data + np.diag(np.r_[np.zeros(k), inv_sigma[layout.live] ** 2])
+    reasons = {}
+    for held, what, products in ambiguous:
+        scaled = [x for x in names if x.startswith(("rd", "rs")) or ".intensity" in x] if held.kind == "intensity" \
+            else [x for x in names if x.startswith("ra")]
+        for x in scaled:
+            reasons[x] = (f"known only up to a common scale of {what}: the fit held {held.name} at its scene value;"
+                          f" identified: {', '.join(products)}")
+    cov, cond = np.full((n, n), np.nan), float("inf")
+    keep = [i for i, x in enumerate(names) if x not in reasons]
+    if finite and keep:
+        # Directions the data leave (numerically) flat: not identified unless a parameter along one
+        # has a prior, which then decides it.
+        sub = data[np.ix_(keep, keep)]
+        d = np.sqrt(np.maximum(np.diag(sub), 0))
+        seen = [j for j in range(len(keep)) if d[j] > 0]
+        for j in np.flatnonzero(d == 0):
+            if not pinned[keep[j]]:
+                reasons.setdefault(names[keep[j]], "no counted pixel depends on it")
+        if seen:
+            w, v = np.linalg.eigh(sub[np.ix_(seen, seen)] / np.outer(d[seen], d[seen]))
+            cond = float(np.sqrt(w[-1] / w[0])) if w[0] > 0 else float("inf")
+            tiny = _NULL * w[-1] * float(np.finfo(problem.target.dtype).eps / np.finfo(np.float64).eps)
+            for col in np.flatnonzero(w < tiny):
+                along = [keep[seen[j]] for j in np.flatnonzero(np.abs(v[:, col]) > 0.2)]
+                if not any(pinned[i] for i in along):
+                    for i in along:
+                        reasons.setdefault(names[i], "not determined by the data: a combination with it leaves the"
+                                                     " image (numerically) unchanged; fix it or give it a prior")
+        good = [i for i in keep if names[i] not in reasons]
+        if good:
+            c = np.linalg.inv(info[np.ix_(good, good)])
+            if np.all(np.isfinite(c)) and np.all(np.diag(c) > 0):
+                cov[np.ix_(good, good)] = c
+    unit = np.r_[np.full(mdl.num_linear, scale), np.ones(n - mdl.num_linear)]
+    se = np.sqrt(np.maximum(np.diag(cov), 0))
+    se = np.where(np.isfinite(se), se, np.inf)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(se, se)
+    np.fill_diagonal(corr, 1.0)
+    values, se = values * unit, se * unit
+    stats = _goodness(fitted, problem, eps=problem.resolution(0.0), robust=False,
+                      tolerance=options.get("tolerance", start.tolerance)) if finite else {}
+    cfg = dict(model=mdl.name, solver="optimistix-lm", loss="l2", **labels, free=tuple(b.name for b in blocks),
+               priors={x: (p[0].tolist(), p[1].tolist()) for x, p in prior.items()}, shadow_rounds=rounds)
+    if ambiguous:
+        cfg["identified"] = tuple(p for _, _, products in ambiguous for p in products)
+    success, message = converged and finite, "" if converged else "the solve did not converge"
+    if success and not labels["shadows_settled"]:
+        success, message = False, (f"the cast shadows still moved after {rounds} solves (each holds the shadows of"
+                                   " its start's lights): start nearer, or mask the shadows")
+    negative = [f"{x} = {v:.3g}" for x, v, e in zip(names, values, se)
+                if (x.startswith(("ra", "rd", "rs")) or ".intensity" in x or x.startswith("ambient")) and v < -3 * e]
+    if success and negative:
+        success, message = False, f"negative beyond 3 standard errors: {', '.join(negative)}"
+    warnings: tuple = ()
+    if stats.get("explained") is False:
+        warnings = (misfit_message(stats, mdl.name, cfg),)
+        if success:
+            success, message = False, warnings[0]
+    if ambiguous and success:
+        success = False
+        message = "; ".join(f"{what} are known only up to a common scale (the fit held {held.name} at its scene"
+                            f" value): leave one of them out of free, or give it a prior" for held, what, _ in ambiguous)
+    s0 = problem.views[0].scene
+    fitted_scene = _lighting(s0, jnp.asarray(layout.base + layout.tie @ np.asarray(z, np.float64))) if finite else None
+    return FitResult(
+        material=mdl.material(np.maximum(values[:k], 0)) if finite else None,
+        params={x: float(v) for x, v in zip(names, values)},
+        stderr={x: float(v) for x, v in zip(names, se)},
+        success=success,
+        message=message,
+        num_steps=steps,
+        loss=float(0.5 * rss * scale**2),
+        rmse=float(np.sqrt(rss / max(m, 1)) * scale),
+        num_residuals=m,
+        correlation=corr,
+        condition_number=cond,
+        identifiable={x: x not in reasons for x in names},
+        reasons=reasons,
+        masked_saturated=sum(v.saturated for v in problem.views),
+        masked_nonfinite=sum(v.nonfinite for v in problem.views),
+        masked_edges=sum(v.edges for v in problem.views),
+        model=mdl.name,
+        solver="optimistix-lm",
+        options=cfg,
+        **times,
+        warnings=warnings,
+        scene=fitted_scene,
+        **stats,
+        _views=tuple(replace(v, scene=None) for v in problem.views),
+        _fitted=fitted,
+    )
