@@ -46,6 +46,16 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tolerance", type=float, default=None, metavar="FRACTION",
                         help="systematic residual (fraction of the target's peak) below which no misfit is called"
                              " (default 1e-3)")
+    parser.add_argument("--free", metavar="NAMES",
+                        help="scene parameters fitted with the material, comma-separated: lights.position,"
+                             " lights.intensity, lights[i].position, lights[i].intensity, ambient (default none);"
+                             " the scene file's *_sigma keys are their priors")
+    parser.add_argument("--prior", action="append", type=prior_arg, metavar="NAME=SIGMA",
+                        help="a prior: the free parameter NAME is the scene file's value +- SIGMA (one number, or"
+                             " three comma-separated); over the file's *_sigma key")
+    parser.add_argument("--scene-out", type=pathlib.Path, metavar="SCENE.toml",
+                        help="write the scene file with the fitted lights and material (only for a successful"
+                             " fit, unless --force-output)")
     parser.add_argument("--json", type=pathlib.Path, help="write the result as JSON (also when the fit fails)")
     parser.add_argument("--render", type=pathlib.Path, metavar="FITTED",
                         help="write the fitted image(s) (only for a successful fit, unless --force-output)")
@@ -56,6 +66,37 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--verbose", action="store_true", help="print one line per iteration")
     parser.add_argument("--quiet", action="store_true",
                         help="no progress line on stderr (shown for fits over a second, on a terminal)")
+
+
+def prior_arg(text: str) -> tuple[str, list[float]]:
+    """`argparse` type of `--prior`: `NAME=SIGMA`, SIGMA one number or three comma-separated."""
+    name, eq, sigma = text.partition("=")
+    try:
+        values = [float(v) for v in sigma.split(",")]
+    except ValueError:
+        values = []
+    if not eq or not name.strip() or len(values) not in (1, 3):
+        raise argparse.ArgumentTypeError(f"expected NAME=SIGMA, e.g. lights[0].position=0.1; got {text!r}")
+    return name.strip(), values
+
+
+def _free_and_priors(args, loaded) -> tuple:
+    """`fit`'s `free` and `priors` from `--free`, `--prior` and the scene file's `*_sigma` keys (those
+    of free parameters), checked: a bad name or sigma is an error before any work."""
+    if not args.free and not args.prior:
+        return (), None
+    from ._lights import blocks_of, priors_of
+    from ._problem import FitError
+
+    scene = loaded[0].scene
+    blocks = blocks_of(args.free or "", scene)
+    if not blocks:
+        raise FitError("--prior names a parameter, but --free none: name the parameters to fit in --free")
+    names = {b.name for b in blocks}
+    priors = {name: sigma for name, sigma in loaded[0].priors.items() if name in names}
+    priors.update(dict(args.prior or []))
+    priors_of(priors, blocks, scene)
+    return args.free, priors
 
 
 def _outputs(path: pathlib.Path | None, n: int) -> list[pathlib.Path]:
@@ -81,16 +122,17 @@ def run(args: argparse.Namespace) -> int:
     from diffphong._atomic import check_writable_output, write_text_atomic
     from diffphong._image_io import check_extension
 
-    from ._fit import fit
+    from . import fit  # the bounded entry point, which also counts the compile time it reports
 
     loaded = [dp.load_scene(s) for s in args.scene]
     if args.attenuation is not None:
         loaded = [s._replace(scene=with_attenuation(s.scene, args.attenuation)) for s in loaded]
     inputs = [*args.targets, *args.scene, *(args.mask or []), *(s.mesh_path for s in loaded)]
     outs = _outputs(args.render, len(args.targets))
-    written = [*outs, *([args.json] if args.json else [])]
+    written = [*outs, *([args.json] if args.json else []), *([args.scene_out] if args.scene_out else [])]
     if len({p.resolve() for p in written}) < len(written):
-        raise dp.DiffPhongError("--json and --render name the same file: give each output its own path")
+        raise dp.DiffPhongError("--json, --render and --scene-out name the same file: give each output its own path")
+    free, priors = _free_and_priors(args, loaded)
     for out in written:
         check_writable_output(out, force=args.force, inputs=inputs)
     for out in outs:
@@ -105,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
             [str(t) for t in args.targets], [s.scene for s in loaded], model=args.model, solver=args.solver,
             loss=args.loss, init=init, mask=[str(m) for m in args.mask] if args.mask else None,
             max_steps=args.max_steps, starts=args.starts, verbose=args.verbose, tolerance=args.tolerance, edges=args.edges,
-            **render_options(loaded[0].options, args),
+            free=free, priors=priors, **render_options(loaded[0].options, args),
         )
     # Every output is written before anything is printed: a closed stdout must not cost the JSON.
     notes = []
@@ -118,6 +160,11 @@ def run(args: argparse.Namespace) -> int:
             notes.append(f"wrote {out}")
     elif outs:
         notes.append(f"not written: {', '.join(map(str, outs))} (the fit is not a success; --force-output writes it anyway)")
+    if args.scene_out and result.material is not None and (result.success or args.force_output):
+        dp.save_scene(args.scene_out, loaded[0], result.scene, result.material, force=args.force)
+        notes.append(f"wrote {args.scene_out}")
+    elif args.scene_out:
+        notes.append(f"not written: {args.scene_out} (the fit is not a success; --force-output writes it anyway)")
     print(_as_flags(result.summary()))
     for line in notes:
         print(line)
