@@ -1,0 +1,243 @@
+"""Lights fitted with the material (issue 26): `fit(..., free=..., priors=...)`.
+
+Every fit here is of one scene, model and size, so that the joint solve compiles once for the file
+(the free parameters are data to it, `fitting._lights.Layout`)."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffphong as dp
+import fitting
+from fitting import _lights
+from fitting._model import get_model
+
+from helpers import DATA
+
+MATERIAL = dp.Material(ra=0.2, rd=(0.6, 0.45, 0.3), rs=0.4, h=25.0)
+LIGHTS = np.array([[2.0, 2.5, 3.0], [-2.5, 1.0, 2.0]])
+INTENSITY = np.array([[1.0, 0.95, 0.9], [0.4, 0.45, 0.5]])
+# The target's lights: each moved by 10-15 degrees, the second's intensity scaled by 1.2.
+MOVED = np.array([[2.6, 2.0, 2.9], [-2.3, 1.6, 2.2]])
+SIZE = 40
+
+
+def _scene(position=LIGHTS, intensity=INTENSITY, ambient=0.15) -> dp.Scene:
+    mesh = dp.load_mesh(DATA / "sphere.obj")
+    camera = dp.Camera.look_at(eye=(0.0, 0.4, 3.0), target=(0.0, 0.0, 0.0), fov_y=40.0, width=SIZE, height=SIZE)
+    return dp.Scene(mesh, camera, dp.PointLights(position, intensity), ambient)
+
+
+def _target(scene, noise=0.0, seed=0):
+    image = np.asarray(dp.render(scene, MATERIAL, shading="phong"))
+    return image + noise * np.random.default_rng(seed).standard_normal(image.shape) * image.max()
+
+
+def _fit(target, scene=None, **kw):
+    return fitting.fit(target, _scene() if scene is None else scene, shading="phong", specular="phong", model="rgb", **kw)
+
+
+def _positions(r) -> np.ndarray:
+    return np.array([[r.params[f"lights[{i}].position_{c}"] for c in "xyz"] for i in range(2)])
+
+
+def test_positions_and_an_intensity_are_recovered_with_the_other_as_the_reference():
+    """Self-consistency (float64, noise-free): both lights moved, the second's intensity off by 20%,
+    light 0's intensity the scale reference: everything back to 1e-8, and the fitted scene carries it."""
+    truth = _scene(MOVED, INTENSITY * [[1.0], [1.2]])
+    r = _fit(_target(truth), free=("lights.position", "lights[1].intensity"))
+    assert r.success, r.message
+    assert r.explained is not False
+    assert np.max(np.abs(_positions(r) - MOVED) / np.abs(MOVED)) < 1e-8
+    fitted = np.array([r.params[f"lights[1].intensity_{c}"] for c in "rgb"])
+    assert np.max(np.abs(fitted / (1.2 * INTENSITY[1]) - 1)) < 1e-8
+    for name, want in (("ra", 0.2), ("rd", (0.6, 0.45, 0.3)), ("rs", 0.4)):
+        got = np.array([r.params[f"{name}_{c}"] for c in "rgb"])
+        assert np.max(np.abs(got / np.asarray(want) - 1)) < 1e-8, name
+    assert r.params["h"] == pytest.approx(25.0, rel=1e-8)
+    assert all(r.identifiable.values()) and all(np.isfinite(list(r.stderr.values())))
+    assert np.allclose(np.asarray(r.scene.lights.position), MOVED, rtol=1e-8)
+    assert np.array_equal(np.asarray(r.scene.lights.intensity[0]), INTENSITY[0])  # not free: as given
+    # the scene's lights do not explain this target: the same fit without free says so
+    assert not _fit(_target(truth)).success
+
+
+def test_every_intensity_free_leaves_one_scale_the_fit_names_and_a_prior_pins():
+    truth = _scene(intensity=INTENSITY * 1.3)  # both lights 30% brighter: rd and rs look 30% larger
+    target = _target(truth, noise=0.005)
+    r = _fit(target, free="lights.intensity")
+    assert not r.success
+    assert "common scale" in r.message and "give it a prior" in r.message
+    assert "rd * lights[0].intensity" in r.options["identified"]
+    assert "lights[1].intensity / lights[0].intensity" in r.options["identified"]
+    assert not r.identifiable["rd_r"] and not r.identifiable["lights[1].intensity_r"]
+    assert np.isinf(r.stderr["rd_r"])
+    # held at the scene's value, light 0 fixes the scale: rd comes out 1.3 x the truth, and the ratio of
+    # the intensities (an identified product) is the truth's
+    assert r.params["rd_r"] == pytest.approx(0.6 * 1.3, rel=2e-2)
+    fitted = np.array([r.params[f"lights[1].intensity_{c}"] for c in "rgb"])
+    assert np.allclose(fitted, INTENSITY[1], rtol=2e-2)  # 1.3 I1 x (I0 / 1.3 I0)
+    # a prior on light 0's intensity (its true value, 2%) pins the scale
+    pinned = _fit(target, free="lights.intensity", priors={"lights[0].intensity": (INTENSITY[0] * 1.3, 0.02)})
+    assert pinned.success, pinned.message
+    assert "identified" not in pinned.options
+    assert pinned.params["rd_r"] == pytest.approx(0.6, rel=5e-2)
+    # the data say nothing of the common scale: its posterior is the prior's (2% of 1.3)
+    assert pinned.stderr["lights[0].intensity_r"] == pytest.approx(0.02, rel=0.1)
+
+
+def test_a_prior_adds_its_precision_to_the_information():
+    """Priors change the covariance as the formula says: with the same data, the posterior covariance
+    is (C^-1 + diag(1/sigma^2))^-1 for C the covariance without the prior (1% white noise)."""
+    truth = _scene(MOVED)
+    target = _target(truth, noise=0.01, seed=3)
+    free = ("lights[0].position",)
+    scene = _scene(MOVED + [[0.05], [0.0]])  # light 0 near the truth: both fits end about where C is taken
+    plain = _fit(target, scene, free=free)
+    sigma = np.array([0.02, 0.05, 0.01])
+    prior = _fit(target, scene, free=free, priors={"lights[0].position": (MOVED[0], sigma)})
+    assert plain.success and prior.success, (plain.message, prior.message)
+    names = plain.names
+    se = np.array([plain.stderr[n] for n in names])
+    cov = plain.correlation * np.outer(se, se)
+    add = np.zeros(len(names))
+    add[[names.index(f"lights[0].position_{c}") for c in "xyz"]] = 1 / sigma**2
+    want = np.sqrt(np.diag(np.linalg.inv(np.linalg.inv(cov) + np.diag(add))))
+    got = np.array([prior.stderr[n] for n in names])
+    assert np.allclose(got, want, rtol=0.03), (got, want)
+    assert np.all(got <= se * 1.01)  # and a prior never widens an interval
+    # without a prior the position's standard error is set by the data alone, and it is the truth's spread
+    err = np.array([plain.params[f"lights[0].position_{c}"] for c in "xyz"]) - MOVED[0]
+    assert np.all(np.abs(err) < 5 * se[[names.index(f"lights[0].position_{c}") for c in "xyz"]])
+
+
+def test_the_joint_residual_has_the_derivatives_of_finite_differences():
+    """Forward-mode derivatives of the model image in every lighting component (positions,
+    intensities, ambient) and the material, against central differences, with falloff and both
+    specular forms (the joint solve's Jacobian is this one)."""
+    scene = dp.Scene(_scene().mesh, _scene().camera, dp.PointLights(LIGHTS, INTENSITY, (1.0, 0.1, 0.05)), 0.15)
+    target = _target(scene)
+    for specular in ("phong", "blinn"):
+        problem = fitting._problem.build_problem(target, scene, shading="phong", specular=specular,
+                                                 interpolation="perspective", two_sided=False, mask=None, weights=None)
+        _, rows = _lights._rows_of(problem)
+        options = dp.RenderOptions("phong", specular)
+        model = get_model("rgb")
+        theta = jnp.asarray(model.theta_from_material(MATERIAL) / np.r_[np.full(9, problem.scale), 1.0])
+        full = jnp.asarray(_lights._full(scene))
+
+        def image(x):
+            return _lights._image_rows(model, options, (*rows, (None,)), x[:10], x[10:])
+
+        x = jnp.concatenate([theta, full])
+        # the per-light composition is the fit's own model image of the scene's terms
+        whole = fitting._model.model_image(model, problem.terms, theta).T
+        assert float(jnp.max(jnp.abs(image(x) - whole))) <= 1e-12 * float(jnp.max(jnp.abs(whole)))
+        for i in range(x.size):
+            e = jnp.zeros_like(x).at[i].set(1.0)
+            _, tangent = jax.jvp(image, (x,), (e,))
+            step = 1e-6 * max(1.0, abs(float(x[i])))
+            fd = (image(x + step * e) - image(x - step * e)) / (2 * step)
+            assert float(jnp.max(jnp.abs(tangent - fd))) <= 1e-6 * max(1.0, float(jnp.max(jnp.abs(fd)))), (specular, i)
+
+
+def test_auto_frees_nothing_where_the_scenes_lights_explain_the_target():
+    target = _target(_scene(), noise=0.002)
+    r = fitting.fit(target, _scene(), shading="phong", specular="phong", free="lights.position")
+    assert r.success, r.message
+    assert r.options["free"] == () and "explain the target" in r.options["free_selected"]
+    assert not any(n.startswith("lights") for n in r.params)
+
+
+@pytest.mark.parametrize("free, priors, match", [
+    ("lights.color", None, "not a scene parameter"),
+    ("lights[2].position", None, "has 2 light"),
+    (("lights[0].position",), {"lights[0].position": 0.0}, "positive and finite"),
+    (("lights[0].position",), {"lights[1].position": 0.1}, "is not free"),
+    (("lights[0].intensity",), {"lights[0].intensity": (-1.0, 0.1)}, ">= 0"),
+    ((), {"ambient": 0.1}, "free names no parameter"),
+    (("ambient",), [("ambient", 0.1)], "must be a dict"),
+])
+def test_bad_free_parameters_and_priors_are_refused_before_any_fit(free, priors, match):
+    with pytest.raises(fitting.FitError, match=match):
+        _fit(np.zeros((SIZE, SIZE, 3)), free=free, priors=priors)
+
+
+SCENE_FILE = """ambient = 0.15
+[mesh]
+path = "{mesh}"
+[camera]
+eye = [0.0, 0.4, 3.0]
+target = [0.0, 0.0, 0.0]
+fov_y = 40.0
+width = {size}
+height = {size}
+[[lights]]
+position = [2.0, 2.5, 3.0]
+intensity = [1.0, 0.95, 0.9]
+position_sigma = 0.5
+[[lights]]
+position = [-2.5, 1.0, 2.0]
+intensity = [0.4, 0.45, 0.5]
+[render]
+shading = "phong"
+specular = "phong"
+"""
+
+
+def test_the_command_line_frees_lights_takes_the_files_sigmas_and_writes_a_scene_that_refits_the_same(tmp_path, capsys):
+    from diffphong._cli import main
+
+    source = tmp_path / "scene.toml"
+    source.write_text(SCENE_FILE.format(mesh=(DATA / "sphere.obj").as_posix(), size=SIZE))
+    target = tmp_path / "target.exr"
+    dp.write_image(target, _target(_scene(np.array([MOVED[0], LIGHTS[1]]))).astype(np.float32), bits=32)
+    out, result = tmp_path / "fitted.toml", tmp_path / "fit.json"
+    # bad input: exit 2, nothing written
+    assert main(["fit", str(target), "--scene", str(source), "--free", "lights.colour", "--scene-out", str(out)]) == 2
+    assert "not a scene parameter" in capsys.readouterr().err and not out.exists()
+    assert main(["fit", str(target), "--scene", str(source), "--free", "ambient", "--prior", "ambient=0"]) == 2
+    assert "positive and finite" in capsys.readouterr().err
+    code = main(["fit", str(target), "--scene", str(source), "--model", "rgb", "--free", "lights[0].position",
+                 "--scene-out", str(out), "--json", str(result)])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    fitted = json.loads(result.read_text())
+    assert fitted["options"]["priors"] == {"lights[0].position": [list(LIGHTS[0]), [0.5] * 3]}  # the file's sigma
+    got = np.array([fitted["params"][f"lights[0].position_{c}"] for c in "xyz"])
+    assert np.allclose(got, MOVED[0], rtol=1e-5)  # a float32 target
+    assert "lights[0].position_x" in text
+    written = dp.load_scene(out)
+    assert np.array_equal(np.asarray(written.scene.lights.position[0]), got)  # every digit back
+    assert written.priors["lights[0].position"].tolist() == [0.5] * 3
+    again = fitting.fit(str(target), written.scene, written.options, model="rgb")
+    assert again.success, again.message
+    for name in ("ra_r", "rd_g", "rs_b", "h"):
+        assert again.params[name] == pytest.approx(fitted["params"][name], rel=1e-6)
+
+
+def test_cast_shadows_are_cast_again_between_solves_until_they_settle():
+    """A shadowed target (a sphere on a plane) whose key light is moved: each solve holds the shadows of
+    its start's light, so the first ends off the truth; cast again from the fitted light, the next solves
+    move the shadow edge home, and the fit recovers the light exactly once the shadows stop changing."""
+    import trimesh
+
+    from benchmarks._mitsuba import on_plane
+
+    tm = on_plane(trimesh.creation.icosphere(subdivisions=2, radius=0.5))
+    mesh = dp.Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+    camera = dp.Camera.look_at(eye=(0.3, 1.5, 2.5), target=(0, -0.2, 0), fov_y=45.0, width=48, height=48)
+    told = np.array([[1.5, 2.5, 1.0], [-2.0, 2.0, 1.5]])
+    moved = told + [[0.3, -0.2, 0.25], [0.0, 0.0, 0.0]]
+    scene = dp.Scene(mesh, camera, dp.PointLights(told, [0.9, 0.5]), 0.1)
+    truth = dp.Scene(mesh, camera, dp.PointLights(moved, [0.9, 0.5]), 0.1)
+    target = np.asarray(dp.render(truth, MATERIAL, shading="phong", shadows=True))
+    r = fitting.fit(target, scene, shading="phong", specular="phong", model="rgb", shadows=True, free="lights[0].position")
+    assert r.success, r.message
+    assert 2 <= r.options["shadow_rounds"] <= _lights.SHADOW_ROUNDS and r.options["shadows_settled"]
+    got = np.array([r.params[f"lights[0].position_{c}"] for c in "xyz"])
+    assert np.max(np.abs(got / moved[0] - 1)) < 1e-8
+    assert r.params["h"] == pytest.approx(25.0, rel=1e-8)
