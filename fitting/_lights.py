@@ -46,6 +46,7 @@ import diffphong as dp
 from diffphong import jit
 from diffphong.lighting import specular_sum_and_derivative
 
+from ._linear import products
 from ._model import get_model, softplus, softplus_inverse
 from ._problem import FitError, _rasterized, _row_layout, _terms_at, build_problem, visibility_at
 from ._result import FitResult, _goodness
@@ -246,62 +247,70 @@ def _light_terms(options, data, full, i: int, dtype):
     return terms.diffuse, terms.coef, terms.base
 
 
+def _basis(model, options, data, theta, full):
+    """The model image `(3, P)` at physical material `theta` and lighting `full` (`_full`'s vector),
+    `I = Ia ra A + sum_i I_i (rd D_i + rs S_i(h))` (`D_i`, `S_i` light i's terms at unit intensity,
+    `A` 1 on the rows that count), and the images `(3, P)` its derivative is a sum of: `A`, then per
+    light `D_i`, `S_i`, `dS_i/dh` and the derivatives of `D_i` (then `S_i`) along each axis of its
+    position (`S_i`'s are left out without h). Each light's terms and their 3 position derivatives
+    come from one forward-mode pass over its pixels."""
+    dtype = theta.dtype
+    num = data[0][0].lights.position.shape[0]
+    c = model.coefficients(theta[: model.num_linear])
+    h = theta[-1] if model.has_h else None
+    valid = (data[4] >= 0).astype(dtype)[None]  # view_of: -1 on the padding rows
+    image = valid * (full[6 * num :] * c[0])[:, None]
+    basis = [jnp.broadcast_to(valid, image.shape)]
+    for i in range(num):
+
+        def light(p, i=i):
+            d, coef, base = _light_terms(options, data, full.at[3 * i : 3 * i + 3].set(p), i, dtype)
+            return (d, *specular_sum_and_derivative(coef, base, h)) if model.has_h else (d,)
+
+        position = full[3 * i : 3 * i + 3]
+        terms, moved = jax.vmap(lambda t: jax.jvp(light, (position,), (t,)), out_axes=(None, 0))(jnp.eye(3, dtype=dtype))
+        intensity = full[3 * num + 3 * i : 3 * num + 3 * i + 3]
+        lit = c[1][:, None] * terms[0] + (c[2][:, None] * terms[1] if model.has_h else 0)
+        image = image + intensity[:, None] * lit
+        basis += [*terms, *moved[0]] + ([*moved[1]] if model.has_h else [])
+    return image, basis
+
+
+def _coefficients(model, theta, full, dtheta, dfull):
+    """The weights `(K, 3)` of `_basis`'s images in the image's derivative along `(dtheta, dfull)`
+    (linear in them): the image is linear in ra, rd, rs, each intensity and the ambient."""
+    num = (full.size - 3) // 6
+    n = model.num_linear
+    c, dc = model.coefficients(theta[:n]), model.coefficients(dtheta[:n])
+    dh = dtheta[-1] if model.has_h else 0.0
+    ambient = full[6 * num :]
+    out = [dfull[6 * num :] * c[0] + ambient * dc[0]]
+    for i in range(num):
+        intensity, di = full[3 * num + 3 * i : 3 * num + 3 * i + 3], dfull[3 * num + 3 * i : 3 * num + 3 * i + 3]
+        dp = dfull[3 * i : 3 * i + 3]
+        out.append(di * c[1] + intensity * dc[1])
+        if model.has_h:
+            out += [di * c[2] + intensity * dc[2], intensity * c[2] * dh]
+        out += [intensity * c[1] * dp[a] for a in range(3)]
+        if model.has_h:
+            out += [intensity * c[2] * dp[a] for a in range(3)]
+    return jnp.stack(out)
+
+
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _joint_image(model, options, data, theta, full):
-    """The model image `(3, P)` at physical material `theta` and lighting `full` (`_full`'s vector):
-    `I = Ia ra A + sum_i I_i (rd D_i + rs S_i(h))`, `D_i`, `S_i` light i's terms at unit intensity and
-    `A` 1 on the rows that count. Equal to `_image` of the scene's `_terms_at`; its derivative is
-    written out below."""
-    return _joint_image_jvp(model, options, (data, theta, full), None)[0]
+    """`_basis`'s model image `(3, P)`; equal to `_image` of the scene's `_terms_at`. Its derivative is
+    `_coefficients`' sum of `_basis`'s images."""
+    return _basis(model, options, data, theta, full)[0]
 
 
 @_joint_image.defjvp
 def _joint_image_jvp(model, options, primals, tangents):
-    """The image and its tangent. The material and intensity columns are closed forms of the light
-    terms (the image is linear in rd, rs, ra and each intensity); a light's position moves only its own
-    terms, whose Jacobian in it (3 columns) is taken from the primal values alone: a forward-mode
-    Jacobian of every column (`jax.jacfwd`, under which this rule sees a batch of tangents) computes
-    each light's terms and their 3 derivatives once, not once per column."""
     data, theta, full = primals
-    dtype = theta.dtype
-    num = data[0][0].lights.position.shape[0]
-    n = model.num_linear
-    c = model.coefficients(theta[:n])
-    h = theta[-1] if model.has_h else None
-    valid = (data[4] >= 0).astype(dtype)[None]  # view_of: -1 on the padding rows
-    ambient = full[6 * num :]
-    image = valid * (ambient * c[0])[:, None]
-    parts = []
-    for i in range(num):
-
-        def light(p, i=i):
-            f = full.at[3 * i : 3 * i + 3].set(p)
-            d, coef, base = _light_terms(options, data, f, i, dtype)
-            if not model.has_h:
-                return d, jnp.zeros_like(d), jnp.zeros_like(d)
-            s, ds = specular_sum_and_derivative(coef, base, h)
-            return d, s, ds
-
-        position = full[3 * i : 3 * i + 3]
-        d, s, ds = light(position)
-        intensity = full[3 * num + 3 * i : 3 * num + 3 * i + 3]
-        image = image + intensity[:, None] * (c[1][:, None] * d + c[2][:, None] * s)
-        parts.append((light, position, intensity, d, s, ds))
-    if tangents is None:
-        return image, None
     _, dtheta, dfull = tangents
-    dc = model.coefficients(dtheta[:n])
-    dh = dtheta[-1] if model.has_h else 0.0
-    dimage = valid * (dfull[6 * num :] * c[0] + ambient * dc[0])[:, None]
-    for i, (light, position, intensity, d, s, ds) in enumerate(parts):
-        jd, js, _ = jax.jacfwd(light)(position)  # (3, P, 3): primal values only
-        dp = dfull[3 * i : 3 * i + 3]
-        di = dfull[3 * num + 3 * i : 3 * num + 3 * i + 3]
-        # written out, not as a dot: with the rest of the tangent it fuses into one loop over the pixels
-        moved = sum(dp[a] * (c[1][:, None] * jd[..., a] + c[2][:, None] * js[..., a]) for a in range(3))
-        own = dc[1][:, None] * d + dc[2][:, None] * s + (c[2] * dh)[:, None] * ds
-        dimage = dimage + di[:, None] * (c[1][:, None] * d + c[2][:, None] * s) + intensity[:, None] * (own + moved)
-    return image, dimage
+    image, basis = _basis(model, options, data, theta, full)
+    weights = _coefficients(model, theta, full, dtheta, dfull)
+    return image, sum(w[:, None] * b for w, b in zip(weights, basis))
 
 
 def _image_rows(model, options, data, theta, full):
@@ -318,17 +327,39 @@ def _residual(model, options, y, args):
     return jnp.concatenate([r.reshape(-1), (z - mean) * weight])
 
 
+def _data_normal(model, options, data, target, sqrt_w, layout, theta, z):
+    """The weighted data residuals `(3, P)`, the image `(3, P)`, and `J^T J`, `J^T r` of the residuals
+    in `(theta, z)` (physical material, lighting slots): per channel, the products of `_basis`'s
+    weighted images (one pass over the pixels), mapped to the parameters by `_coefficients`'
+    Jacobian (a few numbers)."""
+    base, tie = layout
+    full = base + tie @ z
+    image, basis = _basis(model, options, data, theta, full)
+    w = sqrt_w.T
+    r = w * (image - target.T)
+    gram, grad = products([b * w for b in basis], r)  # (3, K, K), (3, K)
+    k = theta.size
+    t = jax.jacfwd(lambda dx: _coefficients(model, theta, full, dx[:k], tie @ dx[k:]))(jnp.zeros(k + z.size, theta.dtype))
+    return r, image, jnp.einsum("kcy,ckl,lcz->yz", t, gram, t), jnp.einsum("kcy,ck->y", t, grad)
+
+
 def _normal(model, options):
     """`normal(y, args)` for `fitting._closed_form.ClosedFormLM`: the residual and `J^T J`, `J^T r`
-    from one forward-mode Jacobian (`_joint_image`'s rule: each light's terms and their position
-    derivatives once)."""
+    in closed form (`_data_normal`) with the priors' rows, in the solver's coordinates; its `aux`
+    is the image rows `(P, 3)` and the data's `J^T J` in the physical parameters (what the result
+    reports), so the answer needs no pass of its own."""
 
     def normal(y, args):
-        f = partial(_residual, model, options, args=args)
-        # The Jacobian's columns as rows (k, m): their products are contiguous dots (from the (m, k)
-        # layout, XLA:CPU's J^T J took longer than the Jacobian itself).
-        r, cols = jax.vmap(lambda t: jax.jvp(f, (y,), (t,)), out_axes=(None, 0))(jnp.eye(y.size, dtype=y.dtype))
-        return r, cols @ cols.T, cols @ r, ()
+        data, target, sqrt_w, layout, (mean, weight) = args
+        k = model.num_params
+        u, z = y[:k], y[k:]
+        theta, slope = jax.jvp(partial(_theta_of, model), (u,), (jnp.ones_like(u),))  # element-wise: its slopes
+        r, image, jtj, jtr = _data_normal(model, options, data, target, sqrt_w, layout, theta, z)
+        chain = jnp.concatenate([slope, jnp.ones_like(z)])
+        prior = (z - mean) * weight
+        gram = (jtj * jnp.outer(chain, chain)).at[k:, k:].add(jnp.diag(weight * weight))
+        grad = (jtr * chain).at[k:].add(weight * prior)
+        return jnp.concatenate([r.T.reshape(-1), prior]), gram, grad, (image.T, jtj)
 
     return normal
 
@@ -336,7 +367,8 @@ def _normal(model, options):
 @jit(static_argnames=("model_name", "options", "max_steps"))
 def _solve(data, target, sqrt_w, layout, prior, z0, rtol, atol, *, model_name, options, max_steps):
     """LM over (the material's solver coordinates, the lighting's `z`); `layout` = (base, tie), `prior` =
-    (mean, weight) per `z` slot (weight 0: none). Returns the physical material, `z`, success and steps."""
+    (mean, weight) per `z` slot (weight 0: none). Returns the physical material, `z`, success, steps,
+    and the image rows and the data's `J^T J` there (`_normal`'s aux)."""
     import optimistix as optx
 
     from ._closed_form import ClosedFormLM
@@ -347,21 +379,8 @@ def _solve(data, target, sqrt_w, layout, prior, z0, rtol, atol, *, model_name, o
     solver = ClosedFormLM(rtol=rtol, atol=atol, normal=_normal(model, options))
     sol = optx.least_squares(partial(_residual, model, options), solver, z0, args, max_steps=max_steps, throw=False)
     y = sol.value
-    return _theta_of(model, y[:k]), y[k:], sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
-
-
-@jit(static_argnames=("model_name", "options"))
-def _at_answer(data, sqrt_w, layout, theta, z, *, model_name, options):
-    """The model image rows `(P, 3)` at `(theta, z)` and `J^T J` of the weighted data residuals in them."""
-    model = get_model(model_name)
-    base, tie = layout
-
-    def rows(x):
-        return (sqrt_w * _image_rows(model, options, data, x[: theta.size], base + tie @ x[theta.size :])).reshape(-1)
-
-    x = jnp.concatenate([theta, z])
-    cols = jax.vmap(lambda t: jax.jvp(rows, (x,), (t,))[1])(jnp.eye(x.size, dtype=x.dtype))  # as `_normal`
-    return _image_rows(model, options, data, theta, base + tie @ z), cols @ cols.T
+    return (_theta_of(model, y[:k]), y[k:], sol.result == optx.RESULTS.successful, sol.stats["num_steps"],
+            sol.state.aux)
 
 
 def _coordinates(model, theta, z, dtype) -> np.ndarray:
@@ -456,7 +475,7 @@ def fit_free(targets, scenes, *, free, priors, model: str, shading, specular, ge
     run_seconds, compile_seconds, steps, converged, rounds, theta, settled = 0.0, 0.0, 0, False, 0, theta0, True
     for rounds in range(1, SHADOW_ROUNDS + 1):
         t1 = time.perf_counter()
-        theta, z, ok, n = jax.tree.map(np.asarray, _solve(
+        theta, z, ok, n, (image, jtj) = jax.tree.map(np.asarray, _solve(
             (*rows, visible), problem.target, sqrt_w, tied, (mean.astype(dtype), (inv_sigma * noise).astype(dtype)),
             _coordinates(mdl, theta, z, dtype), dtype.type(rtol), dtype.type(atol),
             max_steps=options.get("max_steps", 256), **statics))
@@ -473,8 +492,6 @@ def fit_free(targets, scenes, *, free, priors, model: str, shading, specular, ge
         if settled:
             break
         visible = moved
-    image, jtj = jax.tree.map(np.asarray, _at_answer((*rows, visible), sqrt_w, tied, jnp.asarray(theta), jnp.asarray(z),
-                                                     **statics))
     labels = dict(shading=shading, specular=specular, **{k: geometry[k] for k in ("interpolation", "two_sided", "shadows")})
     labels["shadows_settled"] = settled
     times = dict(setup_seconds=setup + start.setup_seconds, compile_seconds=compile_seconds, run_seconds=run_seconds)
@@ -502,12 +519,12 @@ def _result(problem, mdl, layout, blocks, ambiguous, prior, theta, z, image, jtj
     pinned = np.r_[np.zeros(k, bool), inv_sigma[layout.live] > 0]  # a prior's
     info = data + np.diag(np.r_[np.zeros(k), inv_sigma[layout.live] ** 2])
     reasons = {}
-    for held, what, products in ambiguous:
+    for held, what, known in ambiguous:
         scaled = [x for x in names if x.startswith(("rd", "rs")) or ".intensity" in x] if held.kind == "intensity" \
             else [x for x in names if x.startswith("ra")]
         for x in scaled:
             reasons[x] = (f"known only up to a common scale of {what}: the fit held {held.name} at its scene value;"
-                          f" identified: {', '.join(products)}")
+                          f" identified: {', '.join(known)}")
     cov, cond = np.full((n, n), np.nan), float("inf")
     keep = [i for i, x in enumerate(names) if x not in reasons]
     if finite and keep:
@@ -546,7 +563,7 @@ def _result(problem, mdl, layout, blocks, ambiguous, prior, theta, z, image, jtj
     cfg = dict(model=mdl.name, solver="optimistix-lm", loss="l2", **labels, free=tuple(b.name for b in blocks),
                priors={x: (p[0].tolist(), p[1].tolist()) for x, p in prior.items()}, shadow_rounds=rounds)
     if ambiguous:
-        cfg["identified"] = tuple(p for _, _, products in ambiguous for p in products)
+        cfg["identified"] = tuple(p for _, _, known in ambiguous for p in known)
     success, message = converged and finite, "" if converged else "the solve did not converge"
     if success and not labels["shadows_settled"]:
         success, message = False, (f"the cast shadows still moved after {rounds} solves (each holds the shadows of"
