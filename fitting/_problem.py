@@ -211,6 +211,22 @@ def bleeds(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) 
     return bool(np.any(np.abs(a.mean(axis=0) - b.mean(axis=0)) > BLEED * spread + 1e-12 * scale))
 
 
+def rim_as_background(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) -> np.ndarray:
+    """Covered pixels `(H, W)` bool beside the silhouette (an uncovered 8-neighbour) that hold exactly the
+    value of a background of one value: pixels another point-sampling renderer left uncovered where
+    ours covers them (rasterization rules differ on the rim: OpenGL's, from float32 vertices, leaves 2
+    of the sphere's 47,000 at 256², which put ra 1e-3 off in a fit). None unless every pixel of the far
+    background ring (`background_rings`) holds that one value (a noisy background has no exact value)."""
+    out = np.zeros(covered.shape, bool)
+    _, far = background_rings(covered) if rings is None else rings
+    flat = np.asarray(target).reshape(-1, np.shape(target)[-1])
+    b = np.take(flat, far, axis=0)
+    if len(b) < 8 or not np.all(b == b[0]):
+        return out
+    rim = covered & _near(~covered, 1)
+    return rim & np.all(np.asarray(target).reshape(covered.shape + (-1,)) == b[0], axis=-1)
+
+
 def _per_view(value, n: int, name: str, shapes) -> tuple[list, list]:
     """A mask/weights argument as one array (or None) per view, shape-checked, and their names (`_name`)."""
     if value is None:
@@ -473,6 +489,10 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
                 partial = partial | shadow_edges(raster, _visibility_of(raster, options))
             if np.any(partial & covered) and not np.all(partial | ~covered):  # keep them where nothing else is
                 covered, edge = covered & ~partial, int(np.sum(partial & covered))
+        elif edges == "auto":  # point-sampled: only the rim pixels that hold the background's own value
+            hole = rim_as_background(img, covered, rings)
+            if np.any(hole) and not np.all(hole | ~covered):
+                covered, edge = covered & ~hole, int(np.sum(hole))
         if w is None and m is None and finite.all():
             # The common case, per pixel: every counted pixel's three values count, with weight 1.
             pixels = np.flatnonzero(covered & ~sat)

@@ -743,6 +743,29 @@ def test_edge_pixels_are_left_out_of_an_antialiased_target():
         fitting.fit(target, scene, model="gray", edges="drop")
 
 
+def test_rim_pixels_another_renderer_left_uncovered_are_left_out():
+    """A point-sampled target whose rasterizer left two of our covered rim pixels as background (as
+    OpenGL's does at 256²: `benchmarks lights`): `edges="auto"` leaves out exactly those two (the
+    background is one exact value, and they hold it) and recovers the truth as from the clean
+    target (measured 2.4e-12); `"keep"` fits them: 5.4% off and not explained. With noise on the
+    background the rule is off."""
+    from fitting._problem import rim_as_background
+
+    scene, truth, target = case_problem(SPHERE)
+    covered = np.asarray(dp.rasterize(scene).mask)
+    pad = np.pad(covered, 1)
+    rim = np.argwhere(covered & ~(pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:]))
+    holed = np.array(target)
+    for y, x in rim[[0, len(rim) // 2]]:
+        holed[y, x] = 0.0
+    auto = fitting.fit(holed, scene, model="gray")
+    kept = fitting.fit(holed, scene, model="gray", edges="keep")
+    assert auto.masked_edges == 2 and auto.num_residuals == 3 * (covered.sum() - 2) and auto.success
+    assert max(relative_errors(auto.params, case_truth(SPHERE)).values()) < 1e-10, auto.params
+    assert max(relative_errors(kept.params, case_truth(SPHERE)).values()) > 1e-2 and not kept.success, kept.params
+    assert not rim_as_background(_noisy(holed, 1e-3, 0), covered).any()
+
+
 def test_a_truth_at_h_one_under_noise_is_found_at_the_bound():
     """h = 1 (the model's bound) at 1% noise, 100 seeded fits at 40x40: the softplus that keeps
     h >= 1 flattens the loss near it, and 9 of these 100 (counting edge pixels) stalled at h ~ 1.0007 or at 1
