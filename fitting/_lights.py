@@ -6,7 +6,10 @@ the renderer's own lighting functions) and the solve is one jit-compiled optimis
 Levenberg-Marquardt over the material and the free light parameters together, its Jacobian by
 forward-mode derivatives. Cast shadows move with a light but have no derivative: they are held at
 the visibility of the current lights during a solve and computed again between solves, until they
-no longer change (at most `SHADOW_ROUNDS` solves).
+no longer change (at most `SHADOW_ROUNDS` solves). While they move, the pixels they move over had the
+wrong visibility in the last solve, and their residuals (a light's whole term) hold the lights back:
+the next solve weighs each row down by its residual in the last (Cauchy weights, `_outlying`); once
+the shadows settle, a last solve weighs every row as given, and its answer is the fit's.
 
 Free parameters (`free`), each of every view's lights (the views must share one lighting):
 
@@ -383,6 +386,16 @@ def _solve(data, target, sqrt_w, layout, prior, z0, rtol, atol, *, model_name, o
             sol.state.aux)
 
 
+def _outlying(r):
+    """Cauchy weights `(P, 1)` (square roots) of the weighted residual rows `r` `(P, 3)`: 1 for a residual well
+    inside 2.4 robust standard deviations of the rows' (1.4826 times the median absolute one, over the
+    rows that count), falling as its inverse beyond."""
+    size = jnp.max(jnp.abs(r), axis=-1, keepdims=True)
+    counted = np.asarray(size[:, 0]) > 0
+    scale = 2.385 * 1.4826 * float(np.median(np.asarray(size)[counted])) if counted.any() else 1.0
+    return 1 / jnp.sqrt(1 + (size / max(scale, np.finfo(np.float64).tiny)) ** 2)
+
+
 def _coordinates(model, theta, z, dtype) -> np.ndarray:
     """The solver coordinates (`_theta_of`) of physical `theta`, then `z`; h moved off 1 (softplus is flat there)."""
     y = np.asarray(theta, np.float64).copy()
@@ -473,10 +486,11 @@ def fit_free(targets, scenes, *, free, priors, model: str, shading, specular, ge
     statics = dict(model_name=mdl.name, options=render)
     setup = time.perf_counter() - t0
     run_seconds, compile_seconds, steps, converged, rounds, theta, settled = 0.0, 0.0, 0, False, 0, theta0, True
+    weight, robust = sqrt_w, False  # robust: this solve's weights are `_outlying`'s
     for rounds in range(1, SHADOW_ROUNDS + 1):
-        t1 = time.perf_counter()
+        t1, weighted = time.perf_counter(), robust
         theta, z, ok, n, (image, jtj) = jax.tree.map(np.asarray, _solve(
-            (*rows, visible), problem.target, sqrt_w, tied, (mean.astype(dtype), (inv_sigma * noise).astype(dtype)),
+            (*rows, visible), problem.target, weight, tied, (mean.astype(dtype), (inv_sigma * noise).astype(dtype)),
             _coordinates(mdl, theta, z, dtype), dtype.type(rtol), dtype.type(atol),
             max_steps=options.get("max_steps", 256), **statics))
         t2 = time.perf_counter()
@@ -489,11 +503,16 @@ def fit_free(targets, scenes, *, free, priors, model: str, shading, specular, ge
         moved = tuple(visibility_at(r, render, _lighting(r.scene, jnp.asarray(lit))) for r in rasters)
         settled = all(all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(m), jax.tree.leaves(v)))
                       for m, v in zip(moved, visible))
-        if settled:
+        if settled and not robust:
             break
+        # Where the shadows moved, the pixels they moved over, and those they will, had the wrong
+        # visibility in this solve, and their residuals (the size of a light's whole term) held the
+        # lights back. The next solve weighs each row down by its residual here (Cauchy weights);
+        # once the shadows settle, a last solve weighs every row as given.
+        weight, robust = (sqrt_w * _outlying(sqrt_w * (image - problem.target)), True) if not settled else (sqrt_w, False)
         visible = moved
     labels = dict(shading=shading, specular=specular, **{k: geometry[k] for k in ("interpolation", "two_sided", "shadows")})
-    labels["shadows_settled"] = settled
+    labels["shadows_settled"] = settled and not weighted  # the answer is a solve with the given weights
     times = dict(setup_seconds=setup + start.setup_seconds, compile_seconds=compile_seconds, run_seconds=run_seconds)
     return _result(problem, mdl, layout, blocks, ambiguous, prior, theta, z, image, jtj, inv_sigma, converged, steps,
                    rounds, start, options, times, labels)
@@ -566,7 +585,7 @@ def _result(problem, mdl, layout, blocks, ambiguous, prior, theta, z, image, jtj
         cfg["identified"] = tuple(p for _, _, known in ambiguous for p in known)
     success, message = converged and finite, "" if converged else "the solve did not converge"
     if success and not labels["shadows_settled"]:
-        success, message = False, (f"the cast shadows still moved after {rounds} solves (each holds the shadows of"
+        success, message = False, (f"the cast shadows did not settle in {rounds} solves (each holds the shadows of"
                                    " its start's lights): start nearer, or mask the shadows")
     negative = [f"{x} = {v:.3g}" for x, v, e in zip(names, values, se)
                 if (x.startswith(("ra", "rd", "rs")) or ".intensity" in x or x.startswith("ambient")) and v < -3 * e]

@@ -220,24 +220,19 @@ def test_the_command_line_frees_lights_takes_the_files_sigmas_and_writes_a_scene
 
 
 def test_cast_shadows_are_cast_again_between_solves_until_they_settle():
-    """A shadowed target (a sphere on a plane) whose key light is moved: each solve holds the shadows of
-    its start's light, so the first ends off the truth; cast again from the fitted light, the next solves
-    move the shadow edge home, and the fit recovers the light exactly once the shadows stop changing."""
-    import trimesh
+    """A shadowed target (a sphere on a plane, `benchmarks lights`' scene at 64²) whose two lights are
+    both moved by ~0.4: each solve holds the shadows of its start's lights, so the first ends far off
+    the truth (light 1 at x = -0.75 for -1.8); cast again from the fitted lights, with the rows weighed
+    down by their last residuals while the shadows move (8 solves without that reweighting left 7
+    pixels' visibility wrong: measured), the shadows settle and a last plain solve recovers both
+    lights exactly."""
+    from benchmarks.lights import SHADOW_LIGHTS, SHADOW_MOVED, _shadow_scene
 
-    from benchmarks._mitsuba import on_plane
-
-    tm = on_plane(trimesh.creation.icosphere(subdivisions=2, radius=0.5))
-    mesh = dp.Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
-    camera = dp.Camera.look_at(eye=(0.3, 1.5, 2.5), target=(0, -0.2, 0), fov_y=45.0, width=48, height=48)
-    told = np.array([[1.5, 2.5, 1.0], [-2.0, 2.0, 1.5]])
-    moved = told + [[0.3, -0.2, 0.25], [0.0, 0.0, 0.0]]
-    scene = dp.Scene(mesh, camera, dp.PointLights(told, [0.9, 0.5]), 0.1)
-    truth = dp.Scene(mesh, camera, dp.PointLights(moved, [0.9, 0.5]), 0.1)
+    truth, scene = _shadow_scene(64, SHADOW_MOVED), _shadow_scene(64, SHADOW_LIGHTS)
     target = np.asarray(dp.render(truth, MATERIAL, shading="phong", shadows=True))
-    r = fitting.fit(target, scene, shading="phong", specular="phong", model="rgb", shadows=True, free="lights[0].position")
+    r = fitting.fit(target, scene, shading="phong", specular="phong", model="rgb", shadows=True, free="lights.position")
     assert r.success, r.message
-    assert 2 <= r.options["shadow_rounds"] <= _lights.SHADOW_ROUNDS and r.options["shadows_settled"]
-    got = np.array([r.params[f"lights[0].position_{c}"] for c in "xyz"])
-    assert np.max(np.abs(got / moved[0] - 1)) < 1e-8
+    assert 3 <= r.options["shadow_rounds"] <= _lights.SHADOW_ROUNDS and r.options["shadows_settled"]
+    got = np.array([[r.params[f"lights[{i}].position_{c}"] for c in "xyz"] for i in range(2)])
+    assert np.max(np.abs(got / SHADOW_MOVED - 1)) < 1e-8
     assert r.params["h"] == pytest.approx(25.0, rel=1e-8)
