@@ -17,10 +17,10 @@ what the fit is told; fitted with model "rgb" and `free=("lights.position", "lig
   moved and brightened scene, model rgb, `shading="gouraud"`, `specular="blinn"`: fitted with the same
   free parameters and position priors `N(scene file's value, SIGMA)` per axis (largest relative error
   over the 19 parameters, and the verdict); then with every intensity free and no reference (the fit
-  must say which products are identified). With `edges="exclude"`: the pixels whose footprint crosses
-  the silhouette are left out, where OpenGL's rasterization rule and ours may disagree on coverage
-  (at 256², 2 pixels at the bottom rim that OpenGL leaves as background, which put ra off by 1e-3
-  when fitted). Skipped, and said so, where no OpenGL context can be made.
+  must say which products are identified). Default options: at 256² OpenGL's rasterization rule
+  leaves 2 of our covered rim pixels as background, which `edges="auto"` leaves out
+  (`fitting._problem.rim_as_background`; fitted, they put ra 1e-3 off). Skipped, and said so, where
+  no OpenGL context can be made.
 - Coverage (`--coverage N` fits, default 1000): the sphere at `--coverage-size` (default 32²), 1%
   Gaussian noise, the true lights MOVED; each fit's position priors centred on a draw from
   N(truth, COVERAGE_SIGMA) per axis with that sigma; free as above. For each light parameter, the
@@ -119,6 +119,70 @@ def measure(size: int, repeats: int) -> list[dict]:
                  steps=int(sol.nfev + sol.njev * x0.size), success=bool(sol.status > 0), warm=True)]
 
 
+def measure_ambient(size: int) -> list[dict]:
+    """The joint fit with the ambient free too and no prior on it: only `ra * Ia` is identified. Its
+    error: the largest over the parameters but ra and the ambient, and `ra * Ia`'s."""
+    import jax
+
+    import diffphong as dp
+    import fitting
+
+    jax.config.update("jax_enable_x64", True)
+    material = dp.Material(ra=0.2, rd=(0.6, 0.45, 0.3), rs=0.4, h=25.0)
+    target = np.asarray(dp.render(_scene(size, MOVED, INTENSITY * [[1.0], [1.2]]), material, shading="phong"))
+    told = _scene(size, LIGHTS, INTENSITY)
+    r = fitting.fit(target, told, free=FREE + ("ambient",), shading="phong", specular="phong", model="rgb")
+    want = _wanted(r.names)
+    ambient = np.asarray(r.scene.ambient)  # held at the scene's value where no prior pins it
+    error = max([abs(r.params[n] / want[n] - 1) for n in r.names if n in want and not n.startswith("ra")]
+                + [abs(r.params[f"ra_{c}"] * ambient[j] / (0.2 * 0.15) - 1) for j, c in enumerate("rgb")])
+    return [dict(size=size, parameters=len(r.names), method="ambient free too, no prior (error: ra * Ia and the rest)",
+                 seconds=r.wall_seconds, error=error, steps=r.num_steps, success=r.success, warm=False)]
+
+
+def _shadow_scene(size, position):
+    import trimesh
+
+    import diffphong as dp
+    from ._mitsuba import on_plane
+
+    tm = on_plane(trimesh.creation.icosphere(subdivisions=3, radius=0.5))
+    mesh = dp.Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+    camera = dp.Camera.look_at(eye=(0.3, 1.5, 2.5), target=(0, -0.2, 0), fov_y=45.0, width=size, height=size)
+    return dp.Scene(mesh, camera, dp.PointLights(position, [[1.0, 0.95, 0.9], [0.5, 0.5, 0.5]]), 0.1)
+
+
+SHADOW_LIGHTS = np.array([[1.5, 2.5, 1.0], [-2.0, 2.0, 1.5]])
+SHADOW_MOVED = SHADOW_LIGHTS + [[0.3, -0.2, 0.25], [0.2, 0.3, -0.2]]
+
+
+def measure_shadows(size: int, repeats: int) -> list[dict]:
+    """A sphere on a plane with cast shadows, both lights moved (free positions): the joint fit with
+    `shadows=True` against the same fit of the unshadowed target without shadows, warm medians."""
+    import jax
+
+    import diffphong as dp
+    import fitting
+
+    from ._common import median_seconds
+
+    jax.config.update("jax_enable_x64", True)
+    material = dp.Material(ra=0.2, rd=(0.6, 0.45, 0.3), rs=0.4, h=25.0)
+    truth, told = _shadow_scene(size, SHADOW_MOVED), _shadow_scene(size, SHADOW_LIGHTS)
+    kw = dict(shading="phong", specular="phong", model="rgb", free="lights.position")
+    rows = []
+    for shadows in (True, False):
+        target = np.asarray(dp.render(truth, material, shading="phong", shadows=shadows))
+        r = fitting.fit(target, told, shadows=shadows, **kw)
+        got = np.array([[r.params[f"lights[{i}].position_{c}"] for c in "xyz"] for i in range(2)])
+        seconds = median_seconds(lambda: fitting.fit(target, told, shadows=shadows, **kw), repeats)
+        rounds = f", {r.options['shadow_rounds']} solves" if shadows else ""
+        rows.append(dict(size=size, parameters=len(r.names), method=f"sphere on a plane, shadows={shadows}{rounds}",
+                         seconds=seconds, error=float(np.max(np.abs(got / SHADOW_MOVED - 1))), steps=r.num_steps,
+                         success=r.success, warm=True))
+    return rows
+
+
 def _lights_wanted() -> dict:
     """The true values of the benchmark's 9 light parameters."""
     want = {f"lights[{i}].position_{c}": MOVED[i, j] for i in range(2) for j, c in enumerate("xyz")}
@@ -145,12 +209,12 @@ def measure_opengl(size: int) -> tuple[list[dict], str]:
     told = _scene(size, LIGHTS, INTENSITY)
     kw = dict(shading="gouraud", specular="blinn", model="rgb")
     priors = {"lights.position": SIGMA}
-    fit = fitting.fit(target, told, free=FREE, priors=priors, edges="exclude", **kw)
+    fit = fitting.fit(target, told, free=FREE, priors=priors, **kw)
     want = _wanted(fit.names)
     error = max(abs(fit.params[n] / want[n] - 1) for n in fit.names)
     rows = [dict(size=size, parameters=len(fit.names), method=f"OpenGL target, position priors sigma {SIGMA}",
                  seconds=fit.wall_seconds, error=error, steps=fit.num_steps, success=fit.success, warm=False)]
-    free = fitting.fit(target, told, free=("lights.position", "lights.intensity"), priors=priors, edges="exclude", **kw)
+    free = fitting.fit(target, told, free=("lights.position", "lights.intensity"), priors=priors, **kw)
     said = "; ".join(free.options.get("identified", ())) or "(none named)"
     rows.append(dict(size=size, parameters=len(free.names), method="OpenGL target, every intensity free, no reference",
                      seconds=free.wall_seconds, error=float("nan"), steps=free.num_steps, success=free.success, warm=False))
@@ -248,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     check_outputs(out, OUTPUTS, args.force)
     out.mkdir(parents=True, exist_ok=True)
     gl_rows, note = measure_opengl(args.size)
-    rows = measure(args.size, args.repeats) + gl_rows
+    rows = measure(args.size, args.repeats) + measure_ambient(args.size) + measure_shadows(args.size, args.repeats) + gl_rows
     cover, facts = coverage(args.coverage, args.coverage_size) if args.coverage > 0 else ([], {})
     _write(rows, out, args.repeats, note, cover, facts)
     print((out / "lights.md").read_text())
