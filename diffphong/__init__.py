@@ -9,6 +9,7 @@ compilation cache when you want it (the command line does).
 
 import pathlib
 
+from ._albedo import Albedo as Albedo, spherical_uv as spherical_uv
 from ._camera import Camera as Camera
 from ._errors import (
     CameraError as CameraError,

@@ -130,16 +130,37 @@ def combine(
     ambient: Float[Array, "3 #P"],
     diffuse: Float[Array, "3 P"],
     specular: Float[Array, "3 P"] | None,
-    ra: Float[Array, "3"],
-    rd: Float[Array, "3"],
+    ra: Float[Array, "3 #P"],
+    rd: Float[Array, "3 #P"],
     rs: Float[Array, "3"],
 ) -> Float[Array, "3 P"]:
-    """`I = A ra + D rd + S rs` per channel (`specular=None`: no specular term).
+    """`I = A ra + D rd + S rs` per channel (`specular=None`: no specular term). The coefficients are
+    `(3,)`, or `(3, P)` where they vary over the points (an albedo map's `ra`, `rd`).
 
     Linear in `(ra, rd, rs)`, so the fitter also uses it for its Jacobian's columns.
     """
-    image = ambient * ra[:, None] + diffuse * rd[:, None]
-    return image if specular is None else image + specular * rs[:, None]
+    image = ambient * _column(ra) + diffuse * _column(rd)
+    return image if specular is None else image + specular * _column(rs)
+
+
+def _column(x: Float[Array, "3 *P"]) -> Float[Array, "3 #P"]:
+    return x[:, None] if x.ndim == 1 else x
+
+
+def light_terms(
+    n_dot_l: Float[Array, "M P"],
+    base: Float[Array, "M P"],
+    intensity: Float[Array, "M 3"],
+    h: ArrayLike,
+    weight: Float[Array, "M P"] | None = None,
+) -> tuple[Float[Array, "3 P"], Float[Array, "3 P"]]:
+    """`(D, S(h))` `(3, P)` from the terms of `geometry`, lights `Ii` `(M, 3)` and each light's weight
+    `(M, P)` (`None`: 1): the light that `combine` multiplies by `rd` and `rs`."""
+    coef = intensity[:, :, None]
+    if weight is None:
+        return diffuse_sum(coef, n_dot_l), specular_sum(coef, base, h)
+    # The weight (> 0) scales each light's (M, P) terms, not its (M, 3, P) coefficients: a third of the products.
+    return diffuse_sum(coef, n_dot_l * weight), light_sum(coef, safe_pow(base, h) * weight)
 
 
 def radiance(
@@ -147,17 +168,12 @@ def radiance(
     base: Float[Array, "M P"],
     intensity: Float[Array, "M 3"],
     ambient: Float[Array, "3"],
-    ra: Float[Array, "3"],
-    rd: Float[Array, "3"],
+    ra: Float[Array, "3 #P"],
+    rd: Float[Array, "3 #P"],
     rs: Float[Array, "3"],
     h: ArrayLike,
     weight: Float[Array, "M P"] | None = None,
 ) -> Float[Array, "3 P"]:
     """The model's RGB intensity `(3, P)` from the terms of `geometry`, lights `Ii` `(M, 3)`, `Ia` `(3,)`
     and each light's weight at each point `(M, P)` (its `falloff`; `None`: 1)."""
-    coef = intensity[:, :, None]
-    if weight is None:
-        return combine(ambient[:, None], diffuse_sum(coef, n_dot_l), specular_sum(coef, base, h), ra, rd, rs)
-    # The weight (> 0) scales each light's (M, P) terms, not its (M, 3, P) coefficients: a third of the products.
-    diffuse = diffuse_sum(coef, n_dot_l * weight)
-    return combine(ambient[:, None], diffuse, light_sum(coef, safe_pow(base, h) * weight), ra, rd, rs)
+    return combine(ambient[:, None], *light_terms(n_dot_l, base, intensity, h, weight), ra, rd, rs)

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._albedo import Albedo
 from ._camera import Camera, _as_float, _concrete
 from ._errors import DiffPhongError, LightError, MaterialError
 from ._mesh import Mesh
@@ -131,16 +132,21 @@ class Material(eqx.Module):
     """The Phong material: ambient `ra`, diffuse `rd`, specular `rs` reflectances and shininess `h`.
 
     `ra`, `rd`, `rs` are scalars (gray) or RGB 3-vectors, stored as `(3,)`; `h >= 1` is a
-    scalar. Negative, NaN or infinite values and `h < 1` raise `MaterialError` when the
+    scalar. `rd` may instead be a `diffphong.Albedo` that varies over the surface (one colour per
+    part, per vertex, or a texture; with `Albedo(..., ambient=True)` `ra` multiplies it). Negative, NaN or infinite values and `h < 1` raise `MaterialError` when the
     values are known (outside `jax.jit`); inside a trace they are taken as given.
     """
 
     ra: Float[Array, "3"]
-    rd: Float[Array, "3"]
+    rd: Float[Array, "3"] | Albedo
     rs: Float[Array, "3"]
     h: Float[Array, ""]
 
-    def __init__(self, ra: ArrayLike, rd: ArrayLike, rs: ArrayLike = 0.0, h: ArrayLike = 1.0):
+    def __init__(self, ra: ArrayLike, rd: ArrayLike | Albedo, rs: ArrayLike = 0.0, h: ArrayLike = 1.0):
+        if isinstance(rd, Albedo):
+            self.__init__(ra, 0.0, rs, h)  # the uniform fields, checked as always; then the map in rd's place
+            self.rd = rd
+            return
         if not any(isinstance(x, (jax.Array, jax.core.Tracer)) for x in (ra, rd, rs, h)):
             # Host numbers (a fit's answer, a study's grid): checked on the host, one transfer.
             self.ra, self.rd, self.rs, self.h = _host_material(ra, rd, rs, h)
@@ -159,6 +165,8 @@ class Material(eqx.Module):
         """Plain Python values: scalars where all three channels agree, else RGB lists."""
 
         def value(x):
+            if isinstance(x, Albedo):
+                return {"albedo": x.kind, "size": x.size}
             x = np.asarray(x, dtype=np.float64)
             return float(x[0]) if x.ndim and np.all(x == x[0]) else x.tolist()
 

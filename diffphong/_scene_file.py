@@ -66,6 +66,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._albedo import Albedo
 from ._camera import Camera
 from ._constants import INTERPOLATIONS, MAX_PIXELS, PROJECTIONS, SHADINGS, SPECULARS
 from ._errors import DiffPhongError, SceneFileError, check_option
@@ -370,6 +371,8 @@ def save_scene(path: str | os.PathLike, loaded: LoadedScene, scene: Scene | None
     from ._atomic import check_writable_output, write_text_atomic
 
     path = pathlib.Path(path)
+    if material is not None and isinstance(material.rd, Albedo):
+        raise SceneFileError(f"{path}: a scene file holds a uniform material; this one's rd is an albedo map")
     check_writable_output(path, force=force, inputs=[loaded.path, loaded.mesh_path])
     data = _read_toml(loaded.path)
     data["mesh"] = {**data["mesh"], "path": os.path.relpath(loaded.mesh_path.resolve(), path.resolve().parent)}

@@ -16,8 +16,9 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._budget import bounded
 from ._camera import Camera
-from ._errors import OptionError, check_option
-from ._lighting import falloff, geometry, radiance, safe_pow, unit  # noqa: F401 (safe_pow: re-exported)
+from ._errors import MaterialError, OptionError, check_option
+from ._albedo import Albedo, evaluate
+from ._lighting import combine, falloff, geometry, light_terms, radiance, safe_pow, unit  # noqa: F401 (safe_pow: re-exported)
 from ._mesh import face_normals
 from ._visibility import lifted_visibility, visibility
 from ._options import (  # noqa: F401
@@ -70,8 +71,11 @@ def illuminate(
 ) -> Float[Array, "*B 3"]:
     """The Phong model at points with unit `normal` and unit `view` direction E: `(..., 3)` RGB
     (each light's falloff included)."""
-    n_dot_l, base, weight = _point_terms(_flat(position), _flat(normal), _flat(view), scene.lights, specular)
     m = material
+    if isinstance(m.rd, Albedo):
+        raise MaterialError("illuminate takes a uniform material: an albedo map needs each point's face and"
+                            " barycentrics (shade or render)")
+    n_dot_l, base, weight = _point_terms(_flat(position), _flat(normal), _flat(view), scene.lights, specular)
     colour = radiance(n_dot_l, base, scene.lights.intensity, scene.ambient, m.ra, m.rd, m.rs, m.h, weight)
     return colour.T.reshape(position.shape)
 
@@ -323,25 +327,66 @@ def shade(
     """
     opts = resolve_options(options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided,
                            shadows=shadows)
-    m, lights, ambient = material, scene.lights, scene.ambient
-
-    def colour(terms):
-        n_dot_l, base, weight = terms
-        return radiance(n_dot_l, base, lights.intensity, ambient, m.ra, m.rd, m.rs, m.h, weight)
-
+    m = _checked(material, scene)
     face, bary = pixel_samples(fragments, opts.interpolation)
     if opts.shading == "flat":
-        image = jnp.take(colour(face_geometry(scene, opts, backend)), face, axis=1, mode="clip")
+        at = _material_at(m, scene, "faces")
+        lit = jnp.take(_light(face_geometry(scene, opts, backend), scene, m, at), face, axis=1, mode="clip")
     elif opts.shading == "gouraud":
-        faces = scene.mesh.faces
-        image = interpolate_points(colour(vertex_geometry(scene, opts, backend=backend)), faces, face, bary)
+        faces, at = scene.mesh.faces, _material_at(m, scene, "vertices")
+        lit = interpolate_points(_light(vertex_geometry(scene, opts, backend=backend), scene, m, at), faces, face, bary)
         if opts.two_sided:
-            back = interpolate_points(colour(vertex_geometry(scene, opts, flip=True, backend=backend)), faces, face, bary)
-            image = jnp.where(front_facing(scene)[face][None], image, back)
+            back = _light(vertex_geometry(scene, opts, flip=True, backend=backend), scene, m, at)
+            lit = jnp.where(front_facing(scene)[face][None], lit, interpolate_points(back, faces, face, bary))
     else:
-        image = colour(point_geometry(scene, face, bary, opts, covered=fragments.mask.reshape(-1), backend=backend))
+        at = _material_at(m, scene, "pixels", face, bary)
+        lit = _light(point_geometry(scene, face, bary, opts, covered=fragments.mask.reshape(-1), backend=backend), scene, m, at)
+    image = lit if at is not None else _modulate(lit, scene, m, face, bary)
     image = jnp.where(fragments.mask.reshape(1, -1), image, 0)
     return image.T.reshape(fragments.face_id.shape + (3,))
+
+
+def _checked(material: Material, scene: Scene) -> Material:
+    """`material`, its albedo map (if any) checked against the scene's mesh."""
+    if isinstance(material.rd, Albedo):
+        material.rd.check(scene.mesh.vertices.shape[0], scene.mesh.faces.shape[0])
+    return material
+
+
+def _material_at(material: Material, scene: Scene, points: str, face=None, bary=None) -> tuple | None:
+    """`(ra, rd)` at the points where a shading mode evaluates the model (`"pixels"` given by `face`, `bary`;
+    `"vertices"`; `"faces"`' centroids), each `(3,)` or `(3, N)`; `None` where an albedo map is not known
+    there but multiplies the light per pixel (`_modulate`; see `diffphong._albedo`)."""
+    m, albedo = material, material.rd
+    if not isinstance(albedo, Albedo):
+        return m.ra, m.rd
+    faces = scene.mesh.faces
+    if points == "pixels":
+        rd = evaluate(albedo, faces, face, bary)
+    elif points == "vertices" and albedo.kind == "vertices":
+        rd = albedo.values.T
+    elif points == "faces" and albedo.kind != "texture":
+        n = faces.shape[0]
+        rd = evaluate(albedo, faces, jnp.arange(n, dtype=jnp.int32), jnp.full((3, n), 1 / 3, albedo.values.dtype))
+    else:
+        return None
+    return (m.ra[:, None] * rd if albedo.ambient else m.ra), rd
+
+
+def _light(terms: tuple, scene: Scene, material: Material, at: tuple | None) -> Float[Array, "C N"]:
+    """At the points of `terms` (`_point_terms`): the colour `(3, N)` from the material there (`at`, from
+    `_material_at`), or where that is `None` the light `(D, S)` stacked `(6, N)`, for `_modulate`."""
+    n_dot_l, base, weight = terms
+    diffuse, specular = light_terms(n_dot_l, base, scene.lights.intensity, material.h, weight)
+    if at is None:
+        return jnp.concatenate([diffuse, specular])
+    return combine(scene.ambient[:, None], diffuse, specular, *at, material.rs)
+
+
+def _modulate(light: Float[Array, "6 P"], scene: Scene, material: Material, face, bary) -> Float[Array, "3 P"]:
+    """The colour at pixels from the light `(D, S)` brought to them (`_light`) and the albedo map there."""
+    ra, rd = _material_at(material, scene, "pixels", face, bary)
+    return combine(scene.ambient[:, None], light[:3], light[3:], ra, rd, material.rs)
 
 
 def _corners(attr: Float[Array, "C V"], faces: Int[Array, "F 3"]) -> tuple[Float[Array, "C F"], ...]:
@@ -356,26 +401,34 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
     per-face functions of the pixel centre: the same values as through the fragments'
     barycentrics, up to rounding, at a fraction of the gathers.
     """
-    m, lights, camera, mesh, faces = material, scene.lights, scene.camera, scene.mesh, scene.mesh.faces
-
-    def colour(terms):
-        n_dot_l, base, weight = terms
-        return radiance(n_dot_l, base, lights.intensity, scene.ambient, m.ra, m.rd, m.rs, m.h, weight)
+    m = _checked(material, scene)
+    lights, camera, mesh, faces = scene.lights, scene.camera, scene.mesh, scene.mesh.faces
+    mapped = isinstance(m.rd, Albedo)
 
     def interpolate(corners):
         interpolant = face_interpolant(camera, mesh, corners, opts.interpolation == "perspective")
         return interpolate_faces(camera, face_id, interpolant)
 
-    face = jnp.maximum(face_id, 0).reshape(-1)
+    def with_bary(corners):  # the pixels' barycentrics too: a one-hot attribute per corner
+        one_hot = jnp.eye(3, dtype=corners[0].dtype)[:, :, None]
+        return tuple(jnp.concatenate([c, jnp.broadcast_to(one_hot[k], (3, c.shape[1]))]) for k, c in enumerate(corners))
+
+    face, bary = jnp.maximum(face_id, 0).reshape(-1), None
     if opts.shading == "flat":
-        image = jnp.take(colour(face_geometry(scene, opts, backend)), face, axis=1, mode="clip")
+        at = _material_at(m, scene, "faces")
+        lit = jnp.take(_light(face_geometry(scene, opts, backend), scene, m, at), face, axis=1, mode="clip")
+        if at is None:
+            bary = jnp.stack(interpolate(with_bary(_corners(jnp.zeros((0, faces.shape[0]), lit.dtype), faces)))[0])
     elif opts.shading == "gouraud":
-        corners = _corners(colour(vertex_geometry(scene, opts, backend=backend)), faces)
+        at = _material_at(m, scene, "vertices")
+        corners = _corners(_light(vertex_geometry(scene, opts, backend=backend), scene, m, at), faces)
         if opts.two_sided:
             front = front_facing(scene)[None]
-            back = _corners(colour(vertex_geometry(scene, opts, flip=True, backend=backend)), faces)
+            back = _corners(_light(vertex_geometry(scene, opts, flip=True, backend=backend), scene, m, at), faces)
             corners = tuple(jnp.where(front, c, b) for c, b in zip(corners, back))
-        image = jnp.stack(interpolate(corners)[0])
+        rows = corners[0].shape[0]
+        values = jnp.stack(interpolate(with_bary(corners) if at is None else corners)[0])
+        lit, bary = values[:rows], values[rows:]
     else:
         # The perspective-correct position is where the pixel's ray meets the face, at the
         # fragment's depth w = 1 / den: eye + w D, with no per-face data beyond den.
@@ -387,11 +440,7 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
             front = front_facing(scene)[None]
             corners = tuple(jnp.concatenate([c[:-3], jnp.where(front, c[-3:], -c[-3:])]) for c in corners)
         rows = corners[0].shape[0]
-        if opts.shadows:  # the pixels' barycentrics too, for their shadow rays: a one-hot attribute per corner
-            one_hot = jnp.eye(3, dtype=corners[0].dtype)[:, :, None]
-            corners = tuple(jnp.concatenate([c, jnp.broadcast_to(one_hot[k], (3, c.shape[1]))])
-                            for k, c in enumerate(corners))
-        values, q = interpolate(corners)
+        values, q = interpolate(with_bary(corners) if opts.shadows or mapped else corners)
         values = jnp.stack(values)
         if on_ray:
             normal, ray = values[:rows], pixel_rays(camera, q.dtype)
@@ -403,7 +452,9 @@ def _shade_faces(face_id: Int[Array, "H W"], scene: Scene, material: Material, o
         if opts.shadows:
             flip = ~front_facing(scene)[face] if opts.two_sided else None
             shadow = _point_shadow(scene, face, values[rows:], flip, (face_id >= 0).reshape(-1), backend)
-        image = colour(_point_terms(position, unit(normal), view, lights, opts.specular, shadow))
+        at = _material_at(m, scene, "pixels", face, values[rows:] if mapped else None)
+        lit = _light(_point_terms(position, unit(normal), view, lights, opts.specular, shadow), scene, m, at)
+    image = lit if at is not None else _modulate(lit, scene, m, face, bary)
     image = jnp.where((face_id >= 0).reshape(1, -1), image, 0)
     return image.T.reshape(face_id.shape + (3,))
 

@@ -9,7 +9,7 @@ has one definition in the project.
   gathers; `front_facing` which faces face the camera.
 - `falloff`: each light's distance falloff `1 / (kc + kl d + kq d^2)` at points, the weight
   `w_i` that `light_coefficients` folds into the intensities.
-- `light_sum`, `diffuse_sum`, `specular_sum`, `specular_sum_and_derivative`, `combine`: the
+- `light_sum`, `diffuse_sum`, `specular_sum`, `specular_sum_and_derivative`, `light_terms`, `combine`: the
   terms combined with the light intensities and the material; `radiance` the whole model; `safe_pow`.
 - `visibility`, `lifted`: cast shadows (whether a light reaches a point, the shadow-ray origin of a
   point lifted off its flat face; the rule is in `diffphong._visibility`); `face_visibility`,
@@ -26,6 +26,7 @@ from ._lighting import (
     geometry as geometry,
     light_coefficients as light_coefficients,
     light_sum as light_sum,
+    light_terms as light_terms,
     radiance as radiance,
     safe_pow as safe_pow,
     specular_sum as specular_sum,

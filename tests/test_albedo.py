@@ -1,0 +1,190 @@
+"""Albedo that varies over the surface (issue 27, item 1): texture lookups by hand, each shading mode
+against the model written per pixel, per-vertex colours against the seed's Gouraud rule, texel
+gradients against finite differences, and the bad input refused."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import diffphong as dp
+import fitting
+from diffphong._albedo import evaluate
+
+TEXTURE = np.arange(18, dtype=np.float64).reshape(2, 3, 3) / 17  # (Ht, Wt) = (2, 3)
+RA, RS, H = 0.25, 0.4, 20.0
+
+
+def _sphere_scene(size: int = 32) -> dp.Scene:
+    loaded = dp.load_scene(dp.DEFAULT_SCENE)
+    camera = dp.Camera.look_at(eye=(0.3, 0.8, 3.2), target=(0, 0, 0), fov_y=40, width=size, height=size)
+    return dp.Scene(loaded.scene.mesh, camera, loaded.scene.lights, loaded.scene.ambient)
+
+
+def _lookup_at(uv, wrap="repeat"):
+    """`evaluate` of the 2x3 `TEXTURE` at one point of a face whose three corners share `uv`."""
+    albedo = dp.Albedo.texture(TEXTURE, np.broadcast_to(np.asarray(uv, float), (1, 3, 2)), wrap=wrap)
+    bary = jnp.asarray([[0.2], [0.3], [0.5]])
+    return np.asarray(evaluate(albedo, jnp.zeros((1, 3), jnp.int32), jnp.zeros(1, jnp.int32), bary))[:, 0]
+
+
+def test_texture_lookup_is_bilinear_by_hand():
+    t = TEXTURE
+    # A texel's centre: (j + 0.5) / Wt, 1 - (i + 0.5) / Ht.
+    np.testing.assert_allclose(_lookup_at([0.5 / 3, 0.75]), t[0, 0], atol=1e-15)
+    np.testing.assert_allclose(_lookup_at([2.5 / 3, 0.25]), t[1, 2], atol=1e-15)
+    # Halfway between two columns, and a general point: x = u Wt - 0.5 = 0.25, y = (1 - v) Ht - 0.5 = 0.75.
+    np.testing.assert_allclose(_lookup_at([2 / 3, 0.25]), (t[1, 1] + t[1, 2]) / 2, atol=1e-15)
+    by_hand = 0.25 * 0.75 * t[0, 0] + 0.25 * 0.25 * t[0, 1] + 0.75 * 0.75 * t[1, 0] + 0.75 * 0.25 * t[1, 1]
+    np.testing.assert_allclose(_lookup_at([0.75 / 3, 1 - 1.25 / 2]), by_hand, atol=1e-15)
+    # The left border (x = -0.5): repeat mixes the last column in, clamp holds the first.
+    np.testing.assert_allclose(_lookup_at([0.0, 0.75]), (t[0, 2] + t[0, 0]) / 2, atol=1e-15)
+    np.testing.assert_allclose(_lookup_at([0.0, 0.75], "clamp"), t[0, 0], atol=1e-15)
+    np.testing.assert_allclose(_lookup_at([-1.0, 2.0], "clamp"), t[0, 0], atol=1e-15)
+    # Past u = 1 (a face across a seam) repeats the texture.
+    np.testing.assert_allclose(_lookup_at([1 + 0.5 / 3, 0.75]), t[0, 0], atol=1e-15)
+    # The coordinates are interpolated from the corners with the barycentrics.
+    corners = np.array([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]])
+    albedo = dp.Albedo.texture(TEXTURE, corners)
+    got = evaluate(albedo, jnp.zeros((1, 3), jnp.int32), jnp.zeros(1, jnp.int32), jnp.asarray([[0.5], [0.5 / 3], [0.25]]))
+    np.testing.assert_allclose(np.asarray(got)[:, 0], _lookup_at([0.5 / 3, 0.25]), atol=1e-15)
+
+
+def _reference_albedo(albedo: dp.Albedo, faces, face, bary, shading) -> np.ndarray:
+    """`rd` `(P, 3)` where the model of `shading` reads it, written plainly from the definitions."""
+    kind = albedo.kind
+    values = np.asarray(albedo.values)
+    if kind == "parts":
+        return values[np.asarray(albedo.labels)[face]]
+    if kind == "vertices":
+        b = np.full_like(bary, 1 / 3) if shading == "flat" else bary
+        return np.einsum("pk,pkc->pc", b, values[faces[face]])
+    out = np.zeros((len(face), 3))
+    ht, wt = albedo.shape
+    for p, (f, b) in enumerate(zip(face, bary)):
+        u, v = b @ np.asarray(albedo.uv)[f]
+        x, y = u * wt - 0.5, (1 - v) * ht - 0.5
+        for i in (int(np.floor(y)), int(np.floor(y)) + 1):
+            for j in (int(np.floor(x)), int(np.floor(x)) + 1):
+                weight = (1 - abs(y - i)) * (1 - abs(x - j))
+                out[p] += weight * values.reshape(ht, wt, 3)[i % ht, j % wt]
+    return out
+
+
+@pytest.mark.parametrize("shading", ["flat", "gouraud", "phong"])
+def test_albedo_maps_shade_as_the_model_says(shading):
+    """Parts and textures in every mode (and per-vertex colours in flat and Phong) against the model
+    per pixel, I = Ia ra(x) + rd(x) D + rs S, with D and S from uniform renders (the image is linear
+    in rd): the light is interpolated as before and multiplied by the albedo where it is read."""
+    scene = _sphere_scene()
+    mesh, opts = scene.mesh, dp.RenderOptions(shading=shading)
+    faces, v = np.asarray(mesh.faces), np.asarray(mesh.vertices)
+    rng = np.random.default_rng(0)
+    one, zero, ambient_only = (dp.render(scene, dp.Material(RA, rd, rs, H), opts) for rd, rs in ((1.0, RS), (0.0, RS), (0.0, 0.0)))
+    light, rest = np.asarray(one - zero), np.asarray(zero)
+    fragments = dp.rasterize(scene)
+    covered = np.asarray(fragments.mask).reshape(-1)
+    face = np.asarray(fragments.face_id).reshape(-1)[covered]
+    bary = np.asarray(fragments.bary).reshape(-1, 3)[covered]
+    texture = rng.uniform(0.1, 0.9, (8, 16, 3))
+    maps = [dp.Albedo.parts((v[faces].mean(1)[:, 0] > 0).astype(int), [[0.8, 0.2, 0.1], [0.1, 0.3, 0.7]]),
+            dp.Albedo.texture(texture, dp.spherical_uv(v, faces)),
+            dp.Albedo.texture(texture, dp.spherical_uv(v, faces), ambient=True)]
+    if shading != "gouraud":  # Gouraud lights vertex colours at the vertices: the next test
+        maps.append(dp.Albedo.vertices(rng.uniform(0.1, 0.9, (len(v), 3))))
+    for albedo in maps:
+        got = np.asarray(dp.render(scene, dp.Material(RA, albedo, RS, H), opts)).reshape(-1, 3)
+        rd = _reference_albedo(albedo, faces, face, bary, shading)
+        expected = light.reshape(-1, 3)[covered] * rd + rest.reshape(-1, 3)[covered]
+        if albedo.ambient:  # ra(x) = ra rd(x): the ambient term is scaled by rd too
+            ambient = np.asarray(ambient_only).reshape(-1, 3)[covered]
+            expected += ambient * (rd - 1)
+        np.testing.assert_allclose(got[covered], expected, atol=1e-12, err_msg=f"{shading} {albedo.kind}")
+        assert np.all(got[~covered] == 0)
+        if shading == "phong":  # shade from the fragments: the same image
+            shaded = dp.shade(fragments, scene, dp.Material(RA, albedo, RS, H), opts)
+            np.testing.assert_allclose(np.asarray(shaded).reshape(-1, 3), got, atol=1e-12)
+
+
+def test_vertex_colours_under_gouraud_are_lit_at_the_vertices():
+    """The seed's Gouraud rule with a colour per vertex: each vertex's intensity from the Phong formula
+    with its own rd, written out by hand, then interpolated along edges and scanlines."""
+    corners = np.array([[-1.0, -1.0, 0.0], [1.5, -0.8, 0.0], [-0.6, 1.4, 0.0]])
+    mesh = dp.Mesh(corners, np.array([[0, 1, 2]]))
+    eye, light, intensity = np.array([0.2, 0.1, 3.0]), np.array([1.0, 0.5, 2.0]), np.array([0.9, 0.8, 0.7])
+    camera = dp.Camera.look_at(eye=eye, target=(0, 0, 0), fov_y=60, width=24, height=24)
+    scene = dp.Scene(mesh, camera, dp.PointLights(light[None], intensity[None]), 0.1)
+    colours = np.array([[0.9, 0.1, 0.1], [0.1, 0.8, 0.2], [0.2, 0.3, 0.9]])
+    n = np.array([0.0, 0.0, 1.0])
+    by_hand = []
+    for p, rd in zip(corners, colours):
+        to_light = (light - p) / np.linalg.norm(light - p)
+        e = (eye - p) / np.linalg.norm(eye - p)
+        r = 2 * np.dot(n, to_light) * n - to_light
+        by_hand.append(0.1 * RA + intensity * (rd * max(np.dot(n, to_light), 0) + RS * max(np.dot(r, e), 0) ** H))
+    opts = dp.RenderOptions(shading="gouraud", interpolation="screen")
+    got = dp.render(scene, dp.Material(RA, dp.Albedo.vertices(colours), RS, H), opts)
+    fragments = dp.rasterize(scene)
+    expected = dp.interpolate(jnp.asarray(np.array(by_hand)), fragments, mesh.faces, "screen")
+    assert int(fragments.mask.sum()) > 100
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-12)
+
+
+def test_texel_gradients_match_finite_differences():
+    scene = _sphere_scene(16)
+    v, f = np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces)
+    albedo = dp.Albedo.texture(np.random.default_rng(1).uniform(0.2, 0.8, (4, 8, 3)), dp.spherical_uv(v, f), ambient=True)
+    weights = jnp.asarray(np.random.default_rng(2).normal(size=(16, 16, 3)))
+
+    def loss(values, ra):
+        image = dp.render(scene, dp.Material(ra, albedo.with_values(values), RS, H))
+        return jnp.sum(weights * image**2)
+
+    check_grads(loss, (albedo.values, jnp.asarray(RA)), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
+    # Texels no pixel reads get exactly zero gradient.
+    g = np.asarray(jax.grad(loss)(albedo.values, RA))
+    assert np.count_nonzero(np.abs(g).sum(1)) < albedo.size
+
+
+def test_spherical_uv_by_hand():
+    # u = atan2(x, z) / 2 pi + 0.5: the seam (u = 0 = 1) is the half-plane x = 0, z < 0.
+    v = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1e-9, 0.0, -1.0], [-1e-9, 0.0, -1.0],
+                  [0.5, 0.0, -1.0]])
+    uv = dp.spherical_uv(v, np.array([[0, 1, 2], [3, 4, 5]]), centre=(0, 0, 0))
+    np.testing.assert_allclose(uv[0], [[0.5, 0.5], [0.75, 0.5], [0.625, 1.0]], atol=1e-12)  # the pole: its neighbours' mean
+    # The face across the seam (u near 0 and near 1) is moved past 1, not stretched over the texture.
+    assert np.ptp(uv[1, :, 0]) < 0.5 and uv[1, :, 0].max() > 1
+    sphere = dp.load_scene(dp.DEFAULT_SCENE).scene.mesh
+    uv = dp.spherical_uv(sphere.vertices, sphere.faces)
+    assert np.ptp(uv[..., 0], axis=1).max() < 0.5
+
+
+def test_bad_albedo_is_refused():
+    with pytest.raises(dp.MaterialError, match=r"labels must lie in \[0, 2\).*face 1 has label 5"):
+        dp.Albedo.parts([0, 5], [[1, 0, 0], [0, 1, 0]])
+    with pytest.raises(dp.MaterialError, match="must have shape \\(K, 3\\)"):
+        dp.Albedo.vertices(np.ones((4, 2)))
+    with pytest.raises(dp.MaterialError, match="finite and >= 0"):
+        dp.Albedo.vertices([[0.1, -0.2, 0.3]])
+    with pytest.raises(dp.MaterialError, match="texture image must have shape"):
+        dp.Albedo.texture(np.ones((4, 4, 4)), np.zeros((1, 3, 2)))
+    with pytest.raises(dp.MaterialError, match="needs the mesh's faces"):
+        dp.Albedo.texture(np.ones((4, 4, 3)), np.zeros((5, 2)))
+    with pytest.raises(dp.MaterialError, match="do not belong to this mesh"):
+        dp.Albedo.texture(np.ones((4, 4, 3)), np.zeros((5, 2)), [[0, 1, 7]])
+    with pytest.raises(dp.MaterialError, match="uv must be finite"):
+        dp.Albedo.texture(np.ones((4, 4, 3)), np.full((1, 3, 2), np.nan))
+    with pytest.raises(dp.OptionError, match="unknown texture wrap 'mirror'"):
+        dp.Albedo.texture(np.ones((4, 4, 3)), np.zeros((1, 3, 2)), wrap="mirror")
+    scene = _sphere_scene(8)
+    with pytest.raises(dp.MaterialError, match="1 uv rows for a mesh of 1280 faces"):
+        dp.render(scene, dp.Material(RA, dp.Albedo.texture(np.ones((2, 2, 3)), np.zeros((1, 3, 2))), RS, H))
+    with pytest.raises(dp.MaterialError, match="3 colours for a mesh of 642 vertices"):
+        dp.render(scene, dp.Material(RA, dp.Albedo.vertices(np.ones((3, 3))), RS, H))
+    mapped = dp.Material(RA, dp.Albedo.vertices(np.ones((642, 3))), RS, H)
+    with pytest.raises(dp.MaterialError, match="illuminate takes a uniform material"):
+        dp.illuminate(jnp.zeros((1, 3)), jnp.asarray([[0.0, 0.0, 1.0]]), jnp.asarray([[0.0, 0.0, 1.0]]), scene, mapped)
+    with pytest.raises(fitting.FitError, match="albedo map"):
+        fitting.fit(np.full((8, 8, 3), 0.3), scene, init=mapped, model="rgb")
+
