@@ -527,6 +527,7 @@ def fit(
     edges: str = "auto",
     free=(),
     priors: dict | None = None,
+    albedo=None,
 ) -> FitResult:
     """Recover the Phong material `(ra, rd, rs, h)` from target images of known scenes.
 
@@ -619,9 +620,17 @@ def fit(
     **Returns:** a `FitResult`; its `wall_seconds` is this call's, entry to return.
     """
     entry = time.perf_counter()
+    if isinstance(init, dp.Material) and isinstance(init.rd, dp.Albedo):
+        raise FitError("init's rd is an albedo map, but fit recovers one uniform rd; fitting albedo maps is"
+                       " not built yet: give a uniform rd (e.g. the map's mean colour)")
     if isinstance(shadows, str) and shadows == "auto":
         return _shadows_auto(entry, targets, scenes, options, **{
             k: v for k, v in locals().items() if k not in ("entry", "targets", "scenes", "options", "shadows")})
+    if albedo is not None:
+        return _albedo_fit(entry, targets, scenes, options, albedo=albedo, shading=shading, specular=specular,
+                           interpolation=interpolation, two_sided=two_sided, shadows=shadows, mask=mask,
+                           weights=weights, edges=edges, loss=loss, rtol=rtol, tolerance=tolerance, free=free,
+                           priors=priors, model=model, throw=throw)
     if (free is not None and len(free)) or priors is not None:
         return _free_fit(entry, targets, scenes, options, **{
             k: v for k, v in locals().items() if k not in ("entry", "targets", "scenes", "options")})
@@ -662,6 +671,30 @@ def fit(
                                          two_sided=two_sided, shadows=shadows), **fit_options)
     end = time.perf_counter()
     return replace(result, wall_seconds=end - entry, compile_wall_seconds=dp.compile_wall_seconds(entry, end))
+
+
+def _albedo_fit(entry, targets, scenes, options, *, albedo, shading, specular, interpolation, two_sided, shadows,
+                mask, weights, edges, loss, rtol, tolerance, free, priors, model, throw) -> FitResult:
+    """`fit` of an albedo map (`fitting._albedo`)."""
+    from ._albedo import fit_albedo
+
+    if (free is not None and len(free)) or priors is not None:
+        raise FitError("an albedo map is fitted with known lights: free and priors are not taken with albedo")
+    if model not in ("auto", "albedo"):
+        raise FitError(f"an albedo map's fit has its own model (RGB ra and rs, h, the map): model={model!r} is not"
+                       " taken with albedo")
+    shading, specular, interpolation, two_sided, shadows = _render_options(
+        options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided, shadows=shadows)
+    dp.check_option("edges", edges, ("auto", "exclude", "keep"))
+    geometry = dict(interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights, edges=edges,
+                    shadows=shadows)
+    tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
+    result = fit_albedo(targets, scenes, albedo, shading=shading, specular=specular, geometry=geometry,
+                        options=dict(loss=loss, rtol=rtol, tolerance=float(tolerance)))
+    result = replace(result, wall_seconds=time.perf_counter() - entry)
+    if throw and not result.success:
+        raise FitError(f"fit failed: {result.message}")
+    return result
 
 
 def _free_fit(entry, targets, scenes, options, *, free, priors, model, throw, **keywords) -> FitResult:

@@ -104,6 +104,11 @@ class FitResult:
     outliers: int = 0
     masked_edges: int = 0
     scene: dp.Scene | None = None  # a fit with free lights (`fit(free=...)`): the scene with the fitted lights
+    # A fit of an albedo map (`fit(albedo=...)`, `fitting._albedo`): the fitted map (NaN where not determined),
+    # its standard errors `(K, 3)` and which values the data determine `(K,)`.
+    albedo: dp.Albedo | None = None
+    albedo_stderr: np.ndarray | None = None
+    albedo_determined: np.ndarray | None = None
     # For images(): the targets, their counted pixels and the fitted values there. Not the
     # problem's terms: a result that comes back from a worker carries no more than this.
     _views: tuple = field(default=(), repr=False, compare=False)

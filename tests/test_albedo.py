@@ -188,3 +188,114 @@ def test_bad_albedo_is_refused():
     with pytest.raises(fitting.FitError, match="albedo map"):
         fitting.fit(np.full((8, 8, 3), 0.3), scene, init=mapped, model="rgb")
 
+
+# ---- fitting an albedo map (fitting._albedo) ----
+
+RA_TRUE, RS_TRUE, H_TRUE = 0.2, 0.5, 30.0
+
+
+def _maps(scene):
+    v, f = np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces)
+    rng = np.random.default_rng(0)
+    return {"parts": dp.Albedo.parts((v[f].mean(1)[:, 0] > 0).astype(int), [[0.8, 0.2, 0.1], [0.1, 0.3, 0.7]]),
+            "vertices": dp.Albedo.vertices(rng.uniform(0.1, 0.9, (len(v), 3))),
+            "texture": dp.Albedo.texture(rng.uniform(0.1, 0.9, (8, 16, 3)), dp.spherical_uv(v, f))}
+
+
+def _read(albedo, scene) -> np.ndarray:
+    """Which values some covered pixel's face reads `(K,)` (a superset of what counts: rim pixels may be left out)."""
+    faces = np.asarray(scene.mesh.faces)
+    seen = np.unique(np.asarray(dp.rasterize(scene).face_id))
+    seen = seen[seen >= 0]
+    out = np.zeros(albedo.size, bool)
+    if albedo.kind == "parts":
+        out[np.asarray(albedo.labels)[seen]] = True
+    elif albedo.kind == "vertices":
+        out[faces[seen].ravel()] = True
+    else:
+        out[:] = True
+    return out
+
+
+@pytest.mark.parametrize("kind, shading", [("parts", "flat"), ("vertices", "phong"), ("texture", "gouraud")])
+def test_albedo_fit_recovers_each_kind(kind, shading):
+    """Noise-free: ra, rs, h to 1e-8; each determined value within 3 of its standard errors and most to 1e-9;
+    the values no covered pixel reads reported as not determined (NaN), never as fitted values."""
+    scene = _sphere_scene(48)
+    albedo = _maps(scene)[kind]
+    target = dp.render(scene, dp.Material(RA_TRUE, albedo, RS_TRUE, H_TRUE), shading=shading)
+    template = albedo.with_values(np.full((albedo.size, 3), 0.5))
+    result = fitting.fit(np.asarray(target), scene, shading=shading, specular="phong", albedo=template)
+    assert result.success, result.message
+    for name, truth in (("ra_r", RA_TRUE), ("rs_g", RS_TRUE), ("h", H_TRUE)):
+        assert abs(result.params[name] - truth) <= 1e-8 * truth, (name, result.params[name])
+    determined = result.albedo_determined
+    values, se = np.asarray(result.albedo.values), result.albedo_stderr
+    error = np.abs(values - np.asarray(albedo.values))[determined]
+    assert np.all(error <= 3 * se[determined])
+    assert np.median(error) <= 1e-9
+    assert not np.any(determined & ~_read(albedo, scene))
+    assert np.all(np.isnan(values[~determined])) and np.all(np.isnan(se[~determined]))
+    assert result.options["determined"] == determined.sum() >= {"parts": 2, "vertices": 100, "texture": 40}[kind]
+
+
+def test_gouraud_vertex_colours_take_the_highlights_place():
+    """Gouraud lights per-vertex colours at the vertices, as it does the highlight: the colours can absorb
+    rs S at each vertex, so rs and h are reported not identifiable and the fit does not succeed."""
+    scene = _sphere_scene(48)
+    albedo = _maps(scene)["vertices"]
+    target = dp.render(scene, dp.Material(RA_TRUE, albedo, RS_TRUE, H_TRUE), shading="gouraud")
+    result = fitting.fit(np.asarray(target), scene, shading="gouraud", specular="phong", albedo=albedo)
+    assert not result.success and "rs_r, rs_g, rs_b not identifiable beside the albedo map" in result.message
+    assert not result.identifiable["h"] and result.stderr["rs_r"] == np.inf
+
+
+def test_probed_standard_errors_agree_with_the_dense_diagonal(monkeypatch):
+    from fitting import _albedo
+
+    scene = _sphere_scene(48)
+    albedo = _maps(scene)["texture"]
+    target = np.asarray(dp.render(scene, dp.Material(RA_TRUE, albedo, RS_TRUE, H_TRUE)))
+    dense = fitting.fit(target, scene, shading="phong", specular="phong", albedo=albedo)
+    monkeypatch.setattr(_albedo, "DENSE_LIMIT", 0)
+    probed = fitting.fit(target, scene, shading="phong", specular="phong", albedo=albedo)
+    both = dense.albedo_determined & probed.albedo_determined
+    assert both.sum() >= 0.95 * dense.albedo_determined.sum()
+    ratio = probed.albedo_stderr[both] / dense.albedo_stderr[both]
+    assert abs(np.median(ratio) - 1) < 1e-2 and np.mean(np.abs(ratio - 1) < 0.1) >= 0.9, np.quantile(ratio, [0, .5, 1])
+    for name in ("ra_r", "rs_b", "h"):  # the globals' part is exact in both
+        assert probed.stderr[name] == pytest.approx(dense.stderr[name], rel=1e-6)
+
+
+def test_albedo_intervals_cover_at_one_percent_noise():
+    """The determined texels' 95% intervals (h marginalised, the prior weighed by the residuals) hold the truth
+    in 93-97% of cases: 20 noisy targets, about 1,100 values (measured 0.945 over 40 targets here)."""
+    scene = _sphere_scene(48)
+    albedo = _maps(scene)["texture"]
+    clean = np.asarray(dp.render(scene, dp.Material(RA_TRUE, albedo, RS_TRUE, H_TRUE)))
+    inside = total = 0
+    for seed in range(20):
+        target = clean + np.random.default_rng(seed).normal(0, 0.01 * clean.max(), clean.shape)
+        result = fitting.fit(target, scene, shading="phong", specular="phong", albedo=albedo)
+        assert result.success, result.message
+        d = result.albedo_determined
+        error = np.abs(np.asarray(result.albedo.values) - np.asarray(albedo.values))[d]
+        inside, total = inside + np.sum(error <= 1.96 * result.albedo_stderr[d]), total + error.size
+    assert total > 1000 and 0.93 <= inside / total <= 0.97, (inside / total, total)
+
+
+def test_albedo_fit_refuses_what_it_does_not_do():
+    scene = _sphere_scene(8)
+    target = np.full((8, 8, 3), 0.3)
+    tex = _maps(scene)["texture"]
+    cases = [(dict(albedo="texture"), "albedo must be a diffphong.Albedo"),
+             (dict(albedo=dp.Albedo.texture(np.ones((2, 2, 3)), np.asarray(tex.uv), ambient=True)), "ambient tied"),
+             (dict(albedo=tex, shadows=True), "cast shadows is not built"),
+             (dict(albedo=tex, shading="auto"), "known shading"),
+             (dict(albedo=tex, free=("lights.position",)), "free and priors are not taken"),
+             (dict(albedo=tex, model="rgb"), "model='rgb' is not taken"),
+             (dict(albedo=dp.Albedo.vertices(np.ones((3, 3)))), "3 colours for a mesh of 642 vertices")]
+    for keywords, message in cases:
+        keywords = {"shading": "phong", "specular": "phong", **keywords}
+        with pytest.raises(dp.DiffPhongError, match=message):
+            fitting.fit(target, scene, **keywords)
