@@ -6,33 +6,34 @@ With `rd(x) = sum_j w_j(x) a_{k_j}` (`diffphong._albedo.weights`) the image is, 
     I_c(p) = A_c(p) ra_c + sum_j g_jc(p) a_{k_j c} + rs_c S_c(p; h),   g_jc = w_j D_c
 
 (Gouraud with per-vertex colours: `g_jc = b_j D_c(v_j)`, the light of corner j), linear in
-`x = (ra, a, rs)` for a fixed h, with at most 4 non-zeros a row besides ra and rs. For each h
-the fit solves the weighted normal equations `(J^T W J + R) x = J^T W y` matrix-free by
-Jacobi-preconditioned conjugate gradients (each channel its own system), where `R` is a weak ridge prior on each
-value: `N(mean, PRIOR_SD^2)` with the template's mean colour, weighed against the residuals'
-deviation s (`R = (s / PRIOR_SD)^2`; s floored at `PRIOR_FLOOR` of the peak, and taken from a first
-fit's residuals): it decides only what the data leave undetermined. h is found on `[1, 1e4]` by the profiled
-residual `f(h) = min_x |r|^2`: a grid in log h brackets the minimum, then the root of
-`f'(h) = 2 sum W r rs dS/dh` (exact at the linear optimum: the envelope theorem) by the Illinois
-method, each step one warm-started solve.
+`x = (ra, a, rs)` for a fixed h, with at most 4 non-zeros a row besides ra and rs. The normal
+equations of each channel, `(J^T W J + R) x = J^T W y`, are solved by block elimination: the map's
+block `N_aa` is sparse (values couple only through the pixels they share) and the same for every
+h, so it is factored once (scipy's sparse LU); ra's and rs's columns (every pixel) are eliminated
+through their 2x2 Schur complement, which for a new h costs one more solve with the factors
+(`Blocks`). `R` is a weak ridge prior on each value, `N(mean, PRIOR_SD^2)` with the template's mean
+colour, weighed against the residuals' deviation s (`R = (s / PRIOR_SD)^2`; s floored at
+`PRIOR_FLOOR` of the peak, then taken from a first fit's residuals): it decides only what the data
+leave undetermined, and is then recentred on the determined values' estimates (`RECENTRED` rounds) so
+that it does not bias them. h is found on
+`[1, 1e4]` by the profiled residual `f(h) = min_x |r|^2`: a grid in log h brackets the minimum, then
+the root of `f'(h) = 2 sum W r rs dS/dh` (exact at the linear optimum: the envelope theorem) by the
+Illinois method.
 
 A value is *determined* where its posterior variance is at most half its prior's (the ridge's):
 a texel or vertex no counted pixel reads, or one read only in combinations the data cannot
 separate, is reported in `albedo_determined = False` and its value and standard error are NaN,
 never a fitted value. Standard errors are `s` times the square roots of the diagonal of
-`(J^T W J + R)^-1`, with h marginalised (its column eliminated exactly: `fitting._albedo._errors`);
-the diagonal is computed exactly from the dense matrix where the map has at most `DENSE_LIMIT`
-values, and otherwise estimated by probing (`_probe`: values coloured so that no two within
-`PROBE_REACH` steps of shared pixels share a colour, one solve of the map's block per colour, and
-the globals' part exactly). Measured (Spot at 128², a 16² texture, 513 values determined): the
+`(J^T W J + R)^-1`, with h marginalised (its column eliminated exactly: `_errors`); the map block's
+inverse diagonal is exact (a solve per value) where the map has at most `DENSE_LIMIT` values, and
+otherwise probed (`Blocks.block_diagonal`: values coloured so that no two within `PROBE_REACH`
+steps of shared pixels share a colour, one solve per colour), the globals' low-rank part exact. Measured (Spot at 128², a 16² texture, 513 values determined): the
 probed standard errors' median ratio to the exact ones is 1.000, 90% lie within 5%, all within
 0.70-1.23 (with a reach of 2: 0-12).
 """
 
 import time
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -52,27 +53,13 @@ H_RANGE = (1.0, 1e4)
 H_GRID = 13  # log-spaced h of the bracketing grid
 H_STEPS = 60
 PROBE_REACH = 6  # probing's colours: values within this many steps (shared pixels) of each other differ
+RECENTRED = 3  # rounds of the prior recentred on the determined values
 CONFOUNDED = 1e-6  # the least fraction of a global parameter's information left beside the map
-CG_STEPS = 20000
-
-
-class Design(eqx.Module):
-    """The rows of the problem: per channel, `A` `(3, P)`, the albedo's `(k, g)` `(J, P)` and `(J, 3, P)`, the
-    specular terms `coef` `(Js, 3, P)`, `log` `(Js, P)`, and `sqrt_w`, `y` `(3, P)`."""
-
-    ambient: jax.Array
-    k: jax.Array
-    g: jax.Array
-    coef: jax.Array
-    log: jax.Array
-    sqrt_w: jax.Array
-    y: jax.Array
-    size: int = eqx.field(static=True)
 
 
 @jit(filter=True)
 def _albedo_rows(scenes, sizes, face, local, view_of, diffuse, albedo, options: dp.RenderOptions):
-    """`(k, g)` of `Design` for every row: each view's rows at their own fragments (`_terms_at`'s layout)."""
+    """`(k, g)` `(J, P)`, `(J, 3, P)` of the map for every row: each view's rows at their own fragments (`_terms_at`'s layout)."""
     k_out, g_out = None, None
     for v, scene in enumerate(scenes):
         mine = view_of == v
@@ -102,247 +89,175 @@ def _vertex_light(scene, options, flip: bool):
     return light_terms(n_dot_l, base, scene.lights.intensity, 1.0, weight)[0]
 
 
-def _specular(d: Design, h):
-    power = jnp.exp(h * d.log)
-    return jnp.einsum("jcp,jp->cp", d.coef, power), jnp.einsum("jcp,jp->cp", d.coef, power * d.log)
+class Blocks:
+    """The normal equations `N x = b` of each channel split at the map: its block `N_aa` (sparse, the same for
+    every h, factored once), the ambient column and the specular column of the current h (module docstring).
+
+    Host arrays: `k` `(J, P)`, `g` `(J, 3, P)`, `ambient`, `w` (the weights), `y` `(3, P)`, `coef` `(Js, 3, P)`,
+    `log` `(Js, P)`; `ridge` `(K, 3)` and `mean` `(K, 3)` the prior's weight and centre.
+    """
+
+    def __init__(self, rows: dict, size: int, ridge: np.ndarray, mean: np.ndarray):
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.linalg import splu
+
+        self.__dict__.update(rows)
+        self.size, self.ridge, self.mean = size, ridge, mean
+        k, g, w = self.k, self.g, self.w
+        self.lu, self.n_ra, self.u_ra = [], [], []
+        rows_, cols = np.repeat(k, k.shape[0], axis=0).ravel(), np.tile(k, (k.shape[0], 1)).ravel()
+        for c in range(3):
+            vals = (g[:, None, c] * g[None, :, c] * w[c]).ravel()
+            n = coo_matrix((vals, (rows_, cols)), shape=(size, size)).tocsc()
+            n = n + coo_matrix((ridge[:, c], (np.arange(size), np.arange(size))), shape=(size, size)).tocsc()
+            lu = splu(n.tocsc())
+            self.lu.append(lu)
+            self.n_ra.append(self.scatter(c, self.ambient[c]))
+            self.u_ra.append(lu.solve(self.n_ra[c]))
+        self.recentre(mean)
+
+    def recentre(self, mean: np.ndarray) -> None:
+        """The prior's centre `(K, 3)`: only the right-hand side changes (the factors stay)."""
+        self.mean = mean
+        self.x_b = [self.lu[c].solve(self.scatter(c, self.y[c]) + self.ridge[:, c] * mean[:, c]) for c in range(3)]
+
+    def scatter(self, c: int, column: np.ndarray) -> np.ndarray:
+        """`J_a^T W column` `(K,)` for channel c: the map's part of the normal equations' right side."""
+        out = np.zeros(self.size)
+        for j in range(self.k.shape[0]):
+            out += np.bincount(self.k[j], self.g[j, c] * self.w[c] * column, minlength=self.size)
+        return out
+
+    def gather(self, a: np.ndarray) -> np.ndarray:
+        """`J_a a` `(3, P)` for the values `a` `(K, 3)`."""
+        return sum(self.g[j] * a[self.k[j]].T for j in range(self.k.shape[0]))
+
+    def specular(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        power = np.exp(h * self.log)
+        return np.einsum("jcp,jp->cp", self.coef, power), np.einsum("jcp,jp->cp", self.coef, power * self.log)
+
+    def at(self, h: float) -> dict:
+        """Everything of this h: the specular column, `u_rs = N_aa^-1 N_a,rs` and the globals' Schur complement
+        `G` `(3, 2, 2)` (ra, rs) per channel."""
+        spec, dspec = self.specular(h)
+        n_rs = [self.scatter(c, spec[c]) for c in range(3)]
+        u_rs = [self.lu[c].solve(n_rs[c]) for c in range(3)]
+        schur = np.empty((3, 2, 2))
+        for c in range(3):
+            a2, as_, s2 = (float(np.sum(self.w[c] * p * q)) for p, q in
+                           ((self.ambient[c], self.ambient[c]), (self.ambient[c], spec[c]), (spec[c], spec[c])))
+            cross = np.array([[self.n_ra[c] @ self.u_ra[c], self.n_ra[c] @ u_rs[c]],
+                              [n_rs[c] @ self.u_ra[c], n_rs[c] @ u_rs[c]]])
+            schur[c] = np.array([[a2, as_], [as_, s2]]) - cross
+        return dict(h=h, spec=spec, dspec=dspec, n_rs=n_rs, u_rs=u_rs, schur=schur)
+
+    def inverse(self, state: dict, c: int, b_ra: float, y_a: np.ndarray, b_rs: float) -> tuple:
+        """`N^-1 (b_ra, b_a, b_rs)` for channel c by block elimination, from `y_a = N_aa^-1 b_a`."""
+        g = np.linalg.solve(state["schur"][c], [b_ra - self.n_ra[c] @ y_a, b_rs - state["n_rs"][c] @ y_a])
+        return g[0], y_a - self.u_ra[c] * g[0] - state["u_rs"][c] * g[1], g[1]
+
+    def solve(self, h: float) -> tuple:
+        """The linear part at h: `(x, f, df, r, state)`: x = (ra, a, rs), the profiled `f(h)` (residual plus prior),
+        its derivative (the envelope theorem), the residual rows `(3, P)`."""
+        state = self.at(h)
+        spec = state["spec"]
+        ra, a, rs = np.zeros(3), np.zeros((self.size, 3)), np.zeros(3)
+        for c in range(3):
+            ra[c], a[:, c], rs[c] = self.inverse(state, c, float(np.sum(self.w[c] * self.ambient[c] * self.y[c])),
+                                                 self.x_b[c], float(np.sum(self.w[c] * spec[c] * self.y[c])))
+        r = self.ambient * ra[:, None] + self.gather(a) + spec * rs[:, None] - self.y
+        wr = self.w * r
+        f = float(np.sum(wr * r) + np.sum(self.ridge * (a - self.mean) ** 2))
+        df = float(2 * np.sum(wr * state["dspec"] * rs[:, None]))
+        return (ra, a, rs), f, df, r, state
+
+    def block_diagonal(self, c: int, colours: np.ndarray | None) -> np.ndarray:
+        """diag(N_aa^-1) `(K,)` of channel c: exact (every unit vector) where `colours` is None, else probed."""
+        if colours is None:
+            return np.diag(self.lu[c].solve(np.eye(self.size)))
+        probes = (colours[:, None] == np.arange(colours.max() + 1)[None]).astype(np.float64)
+        return np.sum(self.lu[c].solve(probes) * probes, axis=1)
 
 
-def _forward(d: Design, x, spec):
-    """`J x` `(3, P)`: x = (ra (3,), a (K, 3), rs (3,))."""
-    ra, a, rs = x
-    out = d.ambient * ra[:, None] + spec * rs[:, None]
-    for j in range(d.k.shape[0]):
-        out = out + d.g[j] * jnp.take(a, d.k[j], axis=0).T
-    return out
-
-
-def _adjoint(d: Design, r, spec):
-    """`J^T r` for `r` `(3, P)`: the same pytree as x."""
-    a = jnp.zeros((d.size, 3), r.dtype)
-    for j in range(d.k.shape[0]):
-        a = a.at[d.k[j]].add((d.g[j] * r).T)
-    return jnp.sum(d.ambient * r, axis=1), a, jnp.sum(spec * r, axis=1)
-
-
-def _information(d: Design, spec):
-    """The diagonal of `J^T W J`, as x."""
-    w2 = d.sqrt_w**2
-    a = jnp.zeros((d.size, 3), w2.dtype)
-    for j in range(d.k.shape[0]):
-        a = a.at[d.k[j]].add((d.g[j] ** 2 * w2).T)
-    return jnp.sum(d.ambient**2 * w2, axis=1), a, jnp.sum(spec**2 * w2, axis=1)
-
-
-def _normal_mv(d: Design, spec, ridge):
-    """`x -> (J^T W J + R) x`."""
-    w2 = d.sqrt_w**2
-
-    def mv(x):
-        ra, a, rs = _adjoint(d, w2 * _forward(d, x, spec), spec)
-        return ra, a + ridge * x[1], rs
-
-    return mv
-
-
-def _channel_dot(p, q):
-    """Per channel `(3,)`: the channels' systems are independent (ra_c, a_c, rs_c)."""
-    return p[0] * q[0] + jnp.sum(p[1] * q[1], axis=0) + p[2] * q[2]
-
-
-def _cg_solve(d: Design, spec, ridge, rhs, x0, rtol, block: bool = False):
-    """`(J^T W J + R) x = rhs` by conjugate gradients, Jacobi-preconditioned, each channel with its own step
-    lengths; until every channel's residual is at most `rtol` of its right-hand side (or `CG_STEPS`).
-    `block`: the map's block alone (ra and rs held at 0; give them 0 in `rhs` and `x0`)."""
-    full = _normal_mv(d, spec, ridge)
-    ra, a, rs = _information(d, spec)
-    inv = (1 / jnp.maximum(ra, 1e-300), 1 / (a + ridge), 1 / jnp.maximum(rs, 1e-300))
-    if block:
-        def mv(x):
-            return x[0], full((jnp.zeros_like(x[0]), x[1], jnp.zeros_like(x[2])))[1], x[2]
-
-        inv = (jnp.ones_like(inv[0]), inv[1], jnp.ones_like(inv[2]))
-    else:
-        mv = full
-
-    def scale(c, x):  # x's channels scaled by c (3,)
-        return c * x[0], c[None] * x[1], c * x[2]
-
-    def add(x, y):
-        return jax.tree.map(jnp.add, x, y)
-
-    r = jax.tree.map(jnp.subtract, rhs, mv(x0))
-    z = jax.tree.map(jnp.multiply, inv, r)
-    goal = rtol**2 * _channel_dot(rhs, rhs)
-
-    def cond(state):
-        _, r, _, _, _, i = state
-        return (i < CG_STEPS) & jnp.any(_channel_dot(r, r) > goal)
-
-    def body(state):
-        x, r, z, p, rz, i = state
-        q = mv(p)
-        pq = _channel_dot(p, q)
-        live = (pq > 0) & (_channel_dot(r, r) > goal)
-        alpha = jnp.where(live, rz / jnp.where(live, pq, 1), 0)
-        x, r = add(x, scale(alpha, p)), add(r, scale(-alpha, q))
-        z = jax.tree.map(jnp.multiply, inv, r)
-        rz_new = _channel_dot(r, z)
-        beta = jnp.where(live, rz_new / jnp.where(rz > 0, rz, 1), 0)
-        return x, r, z, add(z, scale(beta, p)), rz_new, i + 1
-
-    rz = _channel_dot(r, z)
-    x, *_, steps = jax.lax.while_loop(cond, body, (x0, r, z, z, rz, jnp.int32(0)))
-    return x, steps
-
-
-@jit
-def _solve_at(d: Design, h, ridge, mean, x0, rtol):
-    """The linear part at h: `x`, the profiled `f(h) = |r|^2 + ridge terms`, `f'(h)`, the residual rows and CG steps."""
-    spec, dspec = _specular(d, h)
-    ra, a, rs = _adjoint(d, d.sqrt_w**2 * d.y, spec)
-    x, steps = _cg_solve(d, spec, ridge, (ra, a + ridge * mean[None], rs), x0, rtol)
-    r = _forward(d, x, spec) - d.y
-    wr = d.sqrt_w**2 * r
-    f = jnp.sum(wr * r) + jnp.sum(ridge * (x[1] - mean[None]) ** 2)
-    df = 2 * jnp.sum(wr * dspec * x[2][:, None])
-    return x, f, df, r, steps
-
-
-@jit
-def _h_column(d: Design, h, ridge, x, rtol):
-    """h's column `g_h = rs dS/dh` `(3, P)`, `z = N^-1 J^T W g_h` and the fraction of its information the other
-    columns leave, `(g_h^T W g_h - b^T z) / g_h^T W g_h` (its Schur complement, relative)."""
-    spec, dspec = _specular(d, h)
-    gh = dspec * x[2][:, None]
-    b = _adjoint(d, d.sqrt_w**2 * gh, spec)
-    z, _ = _cg_solve(d, spec, ridge, b, jax.tree.map(jnp.zeros_like, b), rtol)
-    own = jnp.sum(d.sqrt_w**2 * gh * gh)
-    schur = own - sum(jnp.sum(p * q) for p, q in zip(jax.tree.leaves(b), jax.tree.leaves(z)))
-    return z, schur / own
-
-
-@jit
-def _dense_normal(d: Design, h, ridge):
-    """The normal matrix `J^T W J + R` per channel, `(3, K + 2, K + 2)` (columns: ra, the values, rs)."""
-    spec, _ = _specular(d, h)
-    w2 = d.sqrt_w**2
-    n = d.size + 2
-    cols = [jnp.zeros_like(d.k[0])] + [d.k[j] + 1 for j in range(d.k.shape[0])] + [jnp.full_like(d.k[0], n - 1)]
-    vals = [d.ambient] + [d.g[j] for j in range(d.k.shape[0])] + [spec]  # (3, P) each
-    out = jnp.zeros((3, n, n), w2.dtype)
-    for p, cp in zip(vals, cols):
-        for q, cq in zip(vals, cols):
-            out = out.at[:, cp, cq].add(p * q * w2)
-    diag = jnp.arange(1, n - 1)
-    return out.at[:, diag, diag].add(ridge)
-
-
-@jit
-def _probe(d: Design, h, ridge, probes, rtol):
-    """diag(N^-1) `(ra (3,), values (K, 3), rs (3,))` by probing: the map's block `N_aa^-1` from
-    `sum_c e_c * N_aa^-1 e_c` over the probe vectors `e_c` (the values of colour c: exact where no two values
-    of a colour interact), and the globals' low-rank part exactly, `diag(U S^-1 U^T)` with
-    `U = N_aa^-1 N_ag` (ra's and rs's columns) and `S = N_gg - N_ga U` per channel."""
-    spec, _ = _specular(d, h)
-    dtype = spec.dtype
-    zero = (jnp.zeros(3, dtype), jnp.zeros((d.size, 3), dtype), jnp.zeros(3, dtype))
-    mv = _normal_mv(d, spec, ridge)
-
-    def block_solve(a):
-        return _cg_solve(d, spec, ridge, (zero[0], a, zero[2]), zero, rtol, block=True)[0][1]
-
-    def one(mask):
-        e = jnp.broadcast_to(mask[:, None], (d.size, 3)).astype(dtype)
-        return block_solve(e) * e
-
-    values = jnp.sum(jax.lax.map(one, probes), axis=0)
-    ones = jnp.ones(3, dtype)
-    columns = [mv((ones, zero[1], zero[2])), mv((zero[0], zero[1], ones))]  # N e_ra, N e_rs (all channels)
-    u = [block_solve(c[1]) for c in columns]  # (K, 3) each
-    # S (3, 2, 2): N_gg - N_ga U; N_gg from the columns' global parts.
-    ngg = jnp.stack([jnp.stack([columns[i][0], columns[i][2]], -1) for i in range(2)], -1)  # (3, 2(row), 2(col))
-    nga_u = jnp.stack([jnp.stack([mv((zero[0], u[i], zero[2]))[0], mv((zero[0], u[i], zero[2]))[2]], -1)
-                       for i in range(2)], -1)
-    s_inv = jnp.linalg.inv(ngg - nga_u)  # (3, 2, 2)
-    uu = jnp.stack(u, -1)  # (K, 3, 2)
-    values = values + jnp.einsum("kci,cij,kcj->kc", uu, s_inv, uu)
-    return s_inv[:, 0, 0], values, s_inv[:, 1, 1]
+def _errors(blocks: Blocks, state: dict, x, probed: bool) -> dict:
+    """diag(N^-1) of ra, the values and rs per channel, the fraction of ra's and rs's information the map leaves
+    them, h's Schur complement and `z = N^-1 J^T W g_h` (h's column), for the standard errors."""
+    colours = _colours(blocks.k, blocks.size) if probed else None
+    ra_d, a_d, rs_d, left_ra, left_rs = (np.zeros(3) for _ in range(5))
+    a_d = np.zeros((blocks.size, 3))
+    z = (np.zeros(3), np.zeros((blocks.size, 3)), np.zeros(3))
+    gh = state["dspec"] * x[2][:, None]
+    own = float(np.sum(blocks.w * gh * gh))
+    bz = 0.0
+    for c in range(3):
+        s_inv = np.linalg.inv(state["schur"][c])
+        u = np.stack([blocks.u_ra[c], state["u_rs"][c]], 1)  # (K, 2)
+        a_d[:, c] = blocks.block_diagonal(c, colours) + np.einsum("ki,ij,kj->k", u, s_inv, u)
+        ra_d[c], rs_d[c] = s_inv[0, 0], s_inv[1, 1]
+        a2 = float(np.sum(blocks.w[c] * blocks.ambient[c] ** 2))
+        s2 = float(np.sum(blocks.w[c] * state["spec"][c] ** 2))
+        left_ra[c], left_rs[c] = 1 / (a2 * s_inv[0, 0]), 1 / (s2 * s_inv[1, 1])
+        b = (float(np.sum(blocks.w[c] * blocks.ambient[c] * gh[c])), blocks.scatter(c, gh[c]),
+             float(np.sum(blocks.w[c] * state["spec"][c] * gh[c])))
+        zc = blocks.inverse(state, c, b[0], blocks.lu[c].solve(b[1]), b[2])
+        z[0][c], z[1][:, c], z[2][c] = zc
+        bz += b[0] * zc[0] + b[1] @ zc[1] + b[2] * zc[2]
+    schur = own - bz
+    return dict(diag=(ra_d, a_d, rs_d), left=(left_ra, left_rs, schur / own if own > 0 else 0.0), z=z, schur=schur)
 
 
 def _colours(k: np.ndarray, size: int, reach: int = PROBE_REACH) -> np.ndarray:
     """A colour per value `(K,)`, greedily: values within `reach` steps of each other (a step: sharing a
     counted pixel) differ."""
-    pairs = np.unique(np.concatenate([np.stack([k[a], k[b]], 1) for a in range(len(k)) for b in range(len(k)) if a != b]),
-                      axis=0)
-    start = np.searchsorted(pairs[:, 0], np.arange(size + 1))
+    from scipy.sparse import coo_matrix, identity
+
+    rows = np.repeat(k, k.shape[0], axis=0).ravel()
+    cols = np.tile(k, (k.shape[0], 1)).ravel()
+    step = (coo_matrix((np.ones(rows.size, bool), (rows, cols)), shape=(size, size)).tocsr() + identity(size, bool, "csr"))
+    near = step
+    for _ in range(reach - 1):
+        near = (near @ step).astype(bool)
+    near = near.tocsr()
     colour = np.full(size, -1)
     for v in range(size):
-        near, frontier = {v}, [v]
-        for _ in range(reach):
-            frontier = [u for w in frontier for u in pairs[start[w]:start[w + 1], 1].tolist() if u not in near]
-            near.update(frontier)
-        taken = set(colour[list(near)].tolist())
-        c = 0
-        while c in taken:
-            c += 1
-        colour[v] = c
+        taken = colour[near.indices[near.indptr[v]:near.indptr[v + 1]]]
+        free = np.flatnonzero(np.bincount(taken[taken >= 0], minlength=taken.size + 1) == 0)
+        colour[v] = free[0]
     return colour
 
 
-def _diagonal(d: Design, h, ridge, k_host: np.ndarray, rtol) -> tuple[np.ndarray, ...]:
-    """diag(N^-1) as `(ra (3,), values (K, 3), rs (3,))`: exact (dense) or probed (module docstring)."""
-    if d.size <= DENSE_LIMIT:
-        n = np.asarray(_dense_normal(d, h, ridge), np.float64)
-        inv = np.stack([np.diag(_pinv_spd(n[c])) for c in range(3)])  # (3, K + 2)
-        return inv[:, 0], inv[:, 1:-1].T, inv[:, -1]
-    colour = _colours(k_host, d.size)
-    probes = np.stack([colour == c for c in range(colour.max() + 1)])
-    out = _probe(d, h, ridge, jnp.asarray(probes), rtol)
-    return tuple(np.asarray(x, np.float64) for x in out)
-
-
-def _pinv_spd(m: np.ndarray) -> np.ndarray:
-    """The inverse of a symmetric positive semi-definite matrix, by its eigendecomposition (inf where singular)."""
-    scale = np.sqrt(np.maximum(np.diag(m), 1e-300))
-    w, v = np.linalg.eigh(m / np.outer(scale, scale))
-    w = np.where(w > w[-1] * 1e-15, w, np.nan)
-    return (v / w) @ v.T / np.outer(scale, scale)
-
-
-def _h_search(d: Design, ridge, mean, x0, rtol, around: float | None = None):
+def _h_search(blocks: Blocks, around: float | None = None):
     """h minimising the profiled residual on `H_RANGE` (module docstring), or from a grid of 5 within 1% of
-    `around`; returns `(h, x, r, evaluations)`."""
+    `around`; returns `(h, x, r, state, evaluations)`."""
     cache = {}
 
     def at(t):
         if t not in cache:
-            x_start = min(cache.items(), key=lambda kv: abs(kv[0] - t))[1][0] if cache else x0
-            x, f, df, r, _ = _solve_at(d, np.exp(t), ridge, mean, x_start, rtol)
-            cache[t] = (x, float(f), float(df) * np.exp(t), r)  # the derivative in t = log h
+            x, f, df, r, state = blocks.solve(float(np.exp(t)))
+            cache[t] = (x, f, df * np.exp(t), r, state)  # the derivative in t = log h
         return cache[t]
 
     if around is None:
         ts = np.linspace(np.log(H_RANGE[0]), np.log(H_RANGE[1]), H_GRID)
     else:
         t0 = np.log(around)
-        ts = np.clip(np.linspace(t0 - 0.01, t0 + 0.01, 5), np.log(H_RANGE[0]), np.log(H_RANGE[1]))
-        ts = np.unique(ts)
+        ts = np.unique(np.clip(np.linspace(t0 - 0.01, t0 + 0.01, 5), np.log(H_RANGE[0]), np.log(H_RANGE[1])))
     fs = [at(float(t))[1] for t in ts]
     i = int(np.argmin(fs))
     lo, hi = float(ts[max(i - 1, 0)]), float(ts[min(i + 1, len(ts) - 1)])
-    glo, ghi = at(lo)[2], at(hi)[2]
     if i == 0 and at(lo)[2] >= 0:
         best = lo
     elif i == len(ts) - 1 and at(hi)[2] <= 0:
         best = hi
     else:
-        if glo > 0 or ghi < 0:  # the minimum at a grid point whose neighbours do not bracket f' = 0: split there
-            mid = float(ts[i])
-            lo, glo = (mid, at(mid)[2]) if at(mid)[2] < 0 else (lo, glo)
-            hi, ghi = (mid, at(mid)[2]) if at(mid)[2] > 0 else (hi, ghi)
-        side = 0
+        mid = float(ts[i])
+        lo, hi = (mid, hi) if at(mid)[2] < 0 else (lo, mid)
+        glo, ghi = at(lo)[2], at(hi)[2]
+        side, t = 0, mid
         for _ in range(H_STEPS):  # Illinois (regula falsi) on f'(t) = 0
-            t = (lo * ghi - hi * glo) / (ghi - glo) if ghi != glo else (lo + hi) / 2
+            if not (glo < 0 < ghi):
+                break
+            t = (lo * ghi - hi * glo) / (ghi - glo)
             g = at(t)[2]
             if g == 0 or hi - lo < 1e-13 * max(1.0, abs(t)):
                 break
@@ -354,9 +269,9 @@ def _h_search(d: Design, ridge, mean, x0, rtol, around: float | None = None):
                 hi, ghi = t, g
                 glo = glo / 2 if side == 1 else glo
                 side = 1
-        best = min((t for t in cache if lo - 1e-12 <= t <= hi + 1e-12), key=lambda t: cache[t][1], default=t)
-    x, _, _, r = cache[best]
-    return float(np.exp(best)), x, r, len(cache)
+        best = min((t for t in cache if lo - 1e-12 <= t <= hi + 1e-12), key=lambda t: cache[t][1], default=mid)
+    x, _, _, r, state = cache[best]
+    return float(np.exp(best)), x, r, state, len(cache)
 
 
 def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometry: dict, options: dict) -> FitResult:
@@ -390,61 +305,60 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
     template = albedo.with_values(albedo.values.astype(dtype))
     k, g = _albedo_rows(tuple(r.scene for r in rasters), np.stack([r.size for r in rasters]), face, local, view_of,
                         terms.diffuse, template, render)
-    d = Design(terms.ambient, k, g, terms.coef, terms.log, jnp.sqrt(problem.weight).T, problem.target.T, albedo.size)
-    values = np.asarray(albedo.values, np.float64)
-    mean = jnp.asarray(values.mean(0) / problem.scale, dtype)
-    from ._fit import solve_rtol
-
-    rtol = dtype.type(max(solve_rtol("lm", options.get("rtol"), dtype) ** 2, 10 * float(jnp.finfo(dtype).eps)))
-    x0 = (jnp.zeros(3, dtype), jnp.broadcast_to(mean, (albedo.size, 3)), jnp.zeros(3, dtype))
+    n = sum(v.pixels.size for v in problem.views)  # the counted rows (the padding past them is zero)
+    host = dict(k=np.asarray(k)[:, :n], g=np.asarray(g, np.float64)[..., :n],
+                ambient=np.asarray(terms.ambient, np.float64)[:, :n], w=np.asarray(problem.weight, np.float64)[:n].T,
+                y=np.asarray(problem.target, np.float64)[:n].T, coef=np.asarray(terms.coef, np.float64)[..., :n],
+                log=np.asarray(terms.log, np.float64)[:, :n])
+    mean = np.broadcast_to(np.asarray(albedo.values, np.float64).mean(0) / problem.scale, (albedo.size, 3))
     setup = time.perf_counter() - t0
     t1 = time.perf_counter()
     # The ridge is a prior N(mean, PRIOR_SD^2) on each value: its weight (s / PRIOR_SD)^2 in the normal
     # equations, with s the residual deviation; first at the floor, then (where the residuals say the
     # noise is larger) again at the s that fit leaves.
     s = PRIOR_FLOOR * problem.peak / problem.scale
-    ridge = dtype.type((s / (PRIOR_SD / problem.scale)) ** 2)
-    h, x, r, evaluations = _h_search(d, ridge, mean, x0, rtol)
-    measured = _deviation(problem, np.asarray(r), albedo.size)
+
+    def weight(s):
+        return np.full((albedo.size, 3), (s / (PRIOR_SD / problem.scale)) ** 2)
+
+    blocks = Blocks(host, albedo.size, weight(s), mean)
+    h, x, r, state, evaluations = _h_search(blocks)
+    measured = _deviation(host, r, albedo.size)
     if measured > 2 * s:
         s = measured
-        ridge = dtype.type((s / (PRIOR_SD / problem.scale)) ** 2)
-        h, x, r, more = _h_search(d, ridge, mean, x, rtol)
+        blocks = Blocks(host, albedo.size, weight(s), mean)
+        h, x, r, state, more = _h_search(blocks, around=None)
         evaluations += more
     # Which values the data determine (posterior variance at most half the prior's), and their standard
-    # errors, at this h with this prior; then the determined values without the prior (the ridge stays on
-    # the others only), so that the prior biases no value it does not decide.
-    hd = jnp.asarray(h, dtype)
-    diag = _diagonal(d, hd, ridge, np.asarray(k), rtol)
-    z, left = _h_column(d, hd, ridge, x, rtol)
-    info = [np.asarray(v, np.float64) for v in _information(d, _specular(d, hd)[0])]
-    # What the other columns leave of ra's, rs's and h's information (1 / the variance inflation).
-    left = (1 / (info[0] * diag[0]), 1 / (info[2] * diag[2]), float(left))
-    schur = float(jnp.sum(d.sqrt_w**2 * (_specular(d, hd)[1] * x[2][:, None]) ** 2)) * left[2]
-    determined = np.all(diag[1] <= 0.5 / float(ridge), axis=1)
-    h, x, r, more = _h_search(d, jnp.asarray(np.where(determined[:, None], 0.0, float(ridge)), dtype), mean, x, rtol,
-                              around=h)
-    evaluations += more
+    # errors, at this h with this prior; then the prior recentred on the determined values' estimates
+    # (iterated Tikhonov: each round shrinks what the prior pulled them by, by its share of their
+    # information), so that it biases no value it does not decide.
+    errors = _errors(blocks, state, x, probed=albedo.size > DENSE_LIMIT)
+    determined = np.all(errors["diag"][1] <= 0.5 / weight(s), axis=1)
+    for _ in range(RECENTRED if determined.any() else 0):
+        blocks.recentre(np.where(determined[:, None], x[1], mean))
+        h, x, r, state, more = _h_search(blocks, around=h)
+        evaluations += more
     t2 = time.perf_counter()
     compiling = dp.compile_wall_seconds(t1, t2)
-    return _result(problem, albedo, d, h, x, np.asarray(r), (s, diag, z, schur, left, determined), evaluations, options,
+    fitted = (blocks.ambient * x[0][:, None] + blocks.gather(x[1]) + state["spec"] * x[2][:, None]).T
+    return _result(problem, albedo, h, x, r, fitted, dict(errors, s=s, determined=determined), evaluations, options,
                    render, dict(setup_seconds=setup, compile_seconds=compiling, run_seconds=t2 - t1 - compiling))
 
 
-def _deviation(problem, r: np.ndarray, size: int) -> float:
+def _deviation(rows: dict, r: np.ndarray, size: int) -> float:
     """The residuals' deviation in the solve's units, over the residuals that count less the parameters."""
-    w2 = np.asarray(problem.weight, np.float64).T
-    return float(np.sqrt(np.sum(w2 * r * r) / max(problem.num_residuals - 3 * size - 7, 1)))
+    return float(np.sqrt(np.sum(rows["w"] * r * r) / max(int(np.sum(rows["w"] > 0)) - 3 * size - 7, 1)))
 
 
-def _result(problem, albedo, d, h, x, r, errors, evaluations, options, render, times) -> FitResult:
+def _result(problem, albedo, h, x, r, fitted, errors, evaluations, options, render, times) -> FitResult:
     scale = problem.scale
-    w2 = np.asarray(problem.weight, np.float64).T
+    n_rows = fitted.shape[0]
+    w2 = np.asarray(problem.weight, np.float64)[:n_rows].T
     rss, m = float(np.sum(w2 * r * r)), problem.num_residuals
-    ra, a, rs = (np.asarray(v, np.float64) for v in x)
+    ra, a, rs = x
     # The posterior covariance s^2 (J^T W J + (s / PRIOR_SD)^2 I)^-1, with the s the prior was weighed by.
-    s, diag, z, schur, left, determined = errors
-    z = [np.asarray(v, np.float64) for v in z]
+    s, diag, z, schur, left, determined = (errors[k] for k in ("s", "diag", "z", "schur", "left", "determined"))
     s2 = s * s
     confounded = [f"{n}_{c}" for n, frac in (("ra", left[0]), ("rs", left[1])) for c, f in zip("rgb", frac)
                   if not f >= CONFOUNDED]
@@ -454,9 +368,8 @@ def _result(problem, albedo, d, h, x, r, errors, evaluations, options, render, t
     se_h = float(np.sqrt(s2 / schur)) if h_identified else float("inf")
     fitted_values = np.where(determined[:, None], a * scale, np.nan)
     fitted_se = np.where(determined[:, None], se[1], np.nan)
-    fitted = (np.asarray(_forward(d, x, _specular(d, jnp.asarray(h, problem.target.dtype))[0]), np.float64).T * scale)
-    n_rows = sum(v.pixels.size for v in problem.views)
-    stats = _goodness(fitted[:n_rows], problem, eps=problem.resolution(0.0), robust=False,
+    fitted = fitted * scale
+    stats = _goodness(fitted, problem, eps=problem.resolution(0.0), robust=False,
                       tolerance=options.get("tolerance", DEFAULT_TOLERANCE)) if np.isfinite(rss) else {}
     names = [f"ra_{c}" for c in "rgb"] + [f"rs_{c}" for c in "rgb"] + ["h"]
     params = dict(zip(names, [*(ra * scale), *(rs * scale), h]))
@@ -493,7 +406,7 @@ def _result(problem, albedo, d, h, x, r, errors, evaluations, options, render, t
         masked_saturated=sum(v.saturated for v in problem.views),
         masked_nonfinite=sum(v.nonfinite for v in problem.views),
         masked_edges=sum(v.edges for v in problem.views),
-        model="albedo", solver="cg", options=cfg, **times, warnings=warnings,
+        model="albedo", solver="sparse-lu", options=cfg, **times, warnings=warnings,
         albedo=albedo.with_values(fitted_values), albedo_stderr=fitted_se, albedo_determined=determined,
-        **stats, _views=tuple(v for v in problem.views), _fitted=fitted[:n_rows],
+        **stats, _views=tuple(v for v in problem.views), _fitted=fitted,
     )
