@@ -266,57 +266,48 @@ def _finish(points, faces, normals, crease_angle, cache) -> Mesh:
 
 
 def load_uv(path: str | os.PathLike, mesh: Mesh | None = None) -> np.ndarray:
-    """The texture coordinates of an OBJ file per face corner, `(F, 3, 2)` float64 (for
-    `diffphong.Albedo.texture`): each `f` statement's `v/vt` pairs, polygons split into fans as
-    `load_mesh` splits them, so row f is `load_mesh(path)`'s face f. Negative (relative) indices
-    are read as OBJ defines them.
+    """A mesh file's texture coordinates per face corner, `(F, 3, 2)` float64 (for
+    `diffphong.Albedo.texture`), read with trimesh as `load_mesh` reads the file (OBJ `vt`, glTF
+    `TEXCOORD_0`, ...; (0, 0) the texture's bottom-left), so that row f belongs to `load_mesh(path)`'s
+    face f: a vertex on a UV seam has other coordinates in the faces on either side.
 
     `mesh`: the mesh the coordinates are for; its faces' corners are checked against the file's
-    (same positions in the same order), so coordinates never land on another mesh's faces.
+    (the same positions in the same order), so coordinates never land on another mesh's faces.
 
-    Raises `MeshError` naming the path where the file is not OBJ, has no `vt`, or a face lacks them.
+    Raises `MeshError` naming the path where the file cannot be read or a part has no texture coordinates.
     """
+    import trimesh
+
     path = pathlib.Path(path)
-    if path.suffix.lower() != ".obj":
-        raise MeshError(f"{path}: texture coordinates are read from OBJ files (vt); got {path.suffix or 'no extension'!r}")
+    ext = path.suffix.lower()
+    if ext not in FORMATS or not path.is_file():
+        raise MeshError(f"{path}: no such file" if ext in FORMATS else
+                        f"{path}: unsupported mesh format {ext or '(no extension)'!r}; valid: {', '.join(FORMATS)}")
+    options = {"skip_materials": True} if ext == ".obj" else {}
     try:
-        lines = path.read_text(errors="replace").splitlines()
-    except OSError as e:
-        raise MeshError(f"{path}: cannot read the file ({e.strerror or e})") from None
-    positions, coords, corners, texels = [], [], [], []
-    for number, line in enumerate(lines, 1):
-        words = line.split()
-        if not words:
+        scene = trimesh.load_scene(str(path), file_type=ext[1:], process=False, **options)
+    except Exception as e:
+        raise MeshError(f"{path}: cannot read the {ext[1:].upper()} file ({type(e).__name__}: {e})"[:300]) from None
+    corners, positions = [], []
+    for node in scene.graph.nodes_geometry:  # the parts in `_concatenate_scene`'s order
+        transform, name = scene.graph[node]
+        geometry = scene.geometry[name]
+        if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
             continue
-        if words[0] == "v":
-            positions.append([float(x) for x in words[1:4]])
-        elif words[0] == "vt":
-            coords.append([float(x) for x in words[1:3]])
-        elif words[0] == "f":
-            refs = [w.split("/") for w in words[1:]]
-            if any(len(r) < 2 or not r[1] for r in refs):
-                raise MeshError(f"{path}: line {number}: a face without texture coordinates (f v/vt ...)")
-
-            def index(text, count):
-                i = int(text)
-                return i - 1 if i > 0 else count + i
-
-            v = [index(r[0], len(positions)) for r in refs]
-            t = [index(r[1], len(coords)) for r in refs]
-            for i in range(1, len(refs) - 1):
-                corners.append([v[0], v[i], v[i + 1]])
-                texels.append([t[0], t[i], t[i + 1]])
-    if not coords:
-        raise MeshError(f"{path}: the file has no texture coordinates (vt)")
-    if not texels:
-        raise MeshError(f"{path}: the file has no faces")
-    texels, coords = np.asarray(texels), np.asarray(coords, np.float64)
-    if texels.min() < 0 or texels.max() >= len(coords):
-        raise MeshError(f"{path}: a texture coordinate index out of range (the file has {len(coords)} vt)")
+        uv = getattr(geometry.visual, "uv", None)
+        if uv is None or len(uv) != len(geometry.vertices):
+            raise MeshError(f"{path}: the part {name!r} has no texture coordinates")
+        faces = np.asarray(geometry.faces)
+        if np.linalg.det(transform[:3, :3]) < 0:
+            faces = faces[:, ::-1]
+        corners.append(np.asarray(uv, np.float64)[faces])
+        positions.append(np.asarray(geometry.vertices, np.float64)[faces] @ transform[:3, :3].T + transform[:3, 3])
+    if not corners:
+        raise MeshError(f"{path}: no faces")
+    out, positions = np.concatenate(corners), np.concatenate(positions)
     if mesh is not None:
         mine = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)]
-        if mine.shape[0] != len(corners) or not np.allclose(
-                mine, np.asarray(positions, np.float64)[np.asarray(corners)], rtol=1e-6, atol=1e-6 * np.ptp(mine)):
-            raise MeshError(f"{path}: the file's faces are not the mesh's ({len(corners)} faces against"
+        if mine.shape != positions.shape or not np.allclose(mine, positions, rtol=1e-6, atol=1e-6 * np.ptp(mine)):
+            raise MeshError(f"{path}: the file's faces are not the mesh's ({len(positions)} faces against"
                             f" {mine.shape[0]}, or other corners): its texture coordinates do not belong to this mesh")
-    return coords[texels]
+    return out

@@ -299,3 +299,32 @@ def test_albedo_fit_refuses_what_it_does_not_do():
         keywords = {"shading": "phong", "specular": "phong", **keywords}
         with pytest.raises(dp.DiffPhongError, match=message):
             fitting.fit(target, scene, **keywords)
+
+
+def test_load_uv_reads_an_objs_corners_in_load_meshs_face_order(tmp_path):
+    # Two quads sharing an edge whose vertices take other coordinates in each (a seam), one with relative indices.
+    path = tmp_path / "quads.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 2 0 0\nv 2 1 0\n"
+                    "vt 0 0\nvt 0.5 0\nvt 0.5 1\nvt 0 1\nvt 0.6 0\nvt 1 0\nvt 1 1\nvt 0.6 1\n"
+                    "f 1/1 2/2 3/3 4/4\nf -5/-4 -2/-3 -1/-2 -4/-1\n")
+    mesh = dp.load_mesh(path)
+    uv = dp.load_uv(path, mesh)
+    vt = np.array([[0, 0], [0.5, 0], [0.5, 1], [0, 1], [0.6, 0], [1, 0], [1, 1], [0.6, 1]], float)
+    position = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [1, 0, 0], [2, 0, 0], [2, 1, 0], [1, 1, 0]], float)
+    # Each of load_mesh's triangles, whatever its order, carries the coordinates of its corners' quad.
+    corners = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+    for f in range(4):
+        quad = 0 if np.all(corners[f][:, 0] <= 1) and not np.all(corners[f][:, 0] == 1) else 1
+        for c in range(3):
+            at = np.flatnonzero(np.all(position[4 * quad: 4 * quad + 4] == corners[f, c], axis=1))[0] + 4 * quad
+            np.testing.assert_array_equal(uv[f, c], vt[at])
+    other = tmp_path / "other.obj"
+    other.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/1 3/1\n")
+    with pytest.raises(dp.MeshError, match="do not belong to this mesh"):
+        dp.load_uv(other, mesh)
+    bare = tmp_path / "bare.obj"
+    bare.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(dp.MeshError, match="has no texture coordinates"):
+        dp.load_uv(bare)
+    with pytest.raises(dp.MeshError, match="no such file"):
+        dp.load_uv(tmp_path / "mesh.ply")
