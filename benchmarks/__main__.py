@@ -9,11 +9,12 @@ from ._common import BENCH_OUTPUTS, REPO, check_outputs
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
-    parser.add_argument("what", nargs="?", default="all", choices=["render", "fit", "all", "stability", "soak", "sizes", "shadows", "lights"],
+    parser.add_argument("what", nargs="?", default="all", choices=["render", "fit", "all", "stability", "soak", "sizes", "shadows", "lights", "albedo"],
                         help="render/fit/all: speed against peers (docs/benchmarks.md); stability: where methods "
                         "fail (docs/stability.md); soak: many varied fits in one process (docs/soak.md); sizes: one "
                         "study over image sizes 32²-1024² (docs/sizes.md); shadows: what cast shadows and falloff cost, beside "
-                        "Mitsuba 3 (docs/shadows.md); lights: fits with free lights (docs/lights.md); these four have their own options "
+                        "Mitsuba 3 (docs/shadows.md); lights: fits with free lights (docs/lights.md); albedo: albedo-map fits "
+                        "(docs/albedo.md); these five have their own options "
                         "(`python -m benchmarks soak --help`). Default all")
     parser.add_argument("--quick", action="store_true", help="a reduced run of about a minute")
     parser.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)  # seconds: the test suite's run
@@ -40,6 +41,10 @@ def main(argv: list[str] | None = None) -> int:
         from . import lights
 
         return lights.main(argv[1:])
+    if argv[:1] == ["albedo"]:  # its own options (`benchmarks.albedo`)
+        from . import albedo
+
+        return albedo.main(argv[1:])
     if argv[:1] == ["sizes"]:  # its own options (`benchmarks.size_study`)
         from . import size_study
 

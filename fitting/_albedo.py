@@ -14,8 +14,8 @@ through their 2x2 Schur complement, which for a new h costs one more solve with 
 (`Blocks`). `R` is a weak ridge prior on each value, `N(mean, PRIOR_SD^2)` with the template's mean
 colour, weighed against the residuals' deviation s (`R = (s / PRIOR_SD)^2`; s floored at
 `PRIOR_FLOOR` of the peak, then taken from a first fit's residuals): it decides only what the data
-leave undetermined, and is then recentred on the determined values' estimates (`RECENTRED` rounds) so
-that it does not bias them. h is found on
+leave undetermined, and is then recentred on the last estimates (`RECENTRED` rounds of iterated
+Tikhonov) so that it does not bias the values the data determine. h is found on
 `[1, 1e4]` by the profiled residual `f(h) = min_x |r|^2`: a grid in log h brackets the minimum, then
 the root of `f'(h) = 2 sum W r rs dS/dh` (exact at the linear optimum: the envelope theorem) by the
 Illinois method.
@@ -53,7 +53,7 @@ H_RANGE = (1.0, 1e4)
 H_GRID = 13  # log-spaced h of the bracketing grid
 H_STEPS = 60
 PROBE_REACH = 6  # probing's colours: values within this many steps (shared pixels) of each other differ
-RECENTRED = 3  # rounds of the prior recentred on the determined values
+RECENTRED = 3  # rounds of the prior recentred on the last estimates
 CONFOUNDED = 1e-6  # the least fraction of a global parameter's information left beside the map
 
 
@@ -330,13 +330,13 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
         h, x, r, state, more = _h_search(blocks, around=None)
         evaluations += more
     # Which values the data determine (posterior variance at most half the prior's), and their standard
-    # errors, at this h with this prior; then the prior recentred on the determined values' estimates
-    # (iterated Tikhonov: each round shrinks what the prior pulled them by, by its share of their
-    # information), so that it biases no value it does not decide.
+    # errors, at this h with this prior; then the prior recentred on the last estimates (iterated
+    # Tikhonov: each round shrinks what the prior pulled a value by, by the prior's share of its
+    # information), so that it biases no value the data decide.
     errors = _errors(blocks, state, x, probed=albedo.size > DENSE_LIMIT)
     determined = np.all(errors["diag"][1] <= 0.5 / weight(s), axis=1)
     for _ in range(RECENTRED if determined.any() else 0):
-        blocks.recentre(np.where(determined[:, None], x[1], mean))
+        blocks.recentre(x[1])
         h, x, r, state, more = _h_search(blocks, around=h)
         evaluations += more
     t2 = time.perf_counter()

@@ -1,0 +1,288 @@
+"""Albedo maps fitted with the uniform ra, rs, h (`fit(albedo=...)`): recovery, speed, Adam, coverage.
+
+`python -m benchmarks albedo [--docs] [--force] [--coverage N]` writes albedo.md and albedo.csv:
+
+- **Self-consistency** (float64, noise-free, Phong shading, two lights): a checkerboard-plus-gradient
+  texture on Spot (its own UVs, `diffphong.load_uv`; one view and three) and on the bunny (`spherical_uv`),
+  at 512². Texels *touched* are those some counted pixel reads; *determined* as the fit defines it
+  (posterior variance at most half the prior's). Reported: how many, their errors (median, 99th
+  percentile, the share within 1e-6 relative) and the global ra, rs, h.
+- **Speed**: warm medians over texture sizes 32²-512² (a 512² target) and target sizes 128²-512²
+  (a 256² texture), Spot, one view.
+- **Adam** (optax) on the same residual (the fit's rows, the same parameters, h included), from the
+  same start, until 99% of the determined texels are within 1e-4 relative, against the fit's time.
+- **Coverage** of the determined texels' 95% intervals at 1% noise (the bundled sphere at 48², an 8x16
+  texture, `--coverage` fits) and of ra, rs and h.
+"""
+
+import argparse
+import csv
+import datetime
+import pathlib
+import platform
+import time
+
+import numpy as np
+
+from ._common import REPO, check_outputs, median_seconds
+
+OUTPUTS = ("albedo.md", "albedo.csv")
+MESHES = REPO.parent / "shared" / "meshes"
+RA, RS, H = 0.2, 0.4, 25.0
+
+
+def _texture(size: int) -> np.ndarray:
+    yy, xx = np.mgrid[0:size, 0:size] / size
+    checker = np.where(((xx * 8).astype(int) + (yy * 8).astype(int)) % 2, 0.8, 0.3)
+    return checker[..., None] * np.array([1.0, 0.8, 0.6]) + 0.15 * xx[..., None] * np.array([0.2, 0.5, 1.0])
+
+
+def _views(mesh, size: int, count: int):
+    import diffphong as dp
+
+    v = np.asarray(mesh.vertices)
+    c, ext = (v.min(0) + v.max(0)) / 2, np.ptp(v, 0).max()
+    lights = dp.PointLights([c + np.array([1.5, 2, 2.5]) * ext, c + np.array([-2, 0.5, 1]) * ext],
+                            [[1, .9, .8], [.3, .3, .35]])
+    out = []
+    for azimuth in np.linspace(0.6, 0.6 + 2 * np.pi, count, endpoint=False):
+        eye = c + ext * 1.6 * np.array([np.sin(azimuth), 0.35, np.cos(azimuth)])
+        out.append(dp.Scene(mesh, dp.Camera.look_at(eye=eye, target=c, fov_y=40, width=size, height=size), lights, 0.1))
+    return out
+
+
+def _mesh_and_uv(name: str):
+    import diffphong as dp
+
+    path = MESHES / name
+    mesh = dp.load_mesh(path)
+    if name == "spot.obj":
+        return mesh, dp.load_uv(path, mesh)
+    return mesh, dp.spherical_uv(mesh.vertices, mesh.faces)
+
+
+def _touched(albedo, scenes) -> np.ndarray:
+    """Which texels some covered pixel of some view reads (`diffphong._albedo.weights`)."""
+    import diffphong as dp
+    from diffphong._albedo import weights
+
+    out = np.zeros(albedo.size, bool)
+    for s in scenes:
+        fr = dp.rasterize(s)
+        covered = np.asarray(fr.mask).reshape(-1)
+        face = np.asarray(fr.face_id).reshape(-1)[covered]
+        bary = np.asarray(fr.bary).reshape(-1, 3)[covered].T
+        k, w = weights(albedo, s.mesh.faces, face, bary)
+        out[np.asarray(k)[np.asarray(w) > 0]] = True
+    return out
+
+
+def _fit(targets, scenes, template):
+    import fitting
+
+    return fitting.fit(targets, scenes, shading="phong", specular="phong", albedo=template)
+
+
+def recovery(size: int, texture: int, repeats: int) -> list[dict]:
+    import diffphong as dp
+
+    rows = []
+    for name, count in (("spot.obj", 1), ("spot.obj", 3), ("stanford-bunny.obj", 1)):
+        mesh, uv = _mesh_and_uv(name)
+        albedo = dp.Albedo.texture(_texture(texture), uv)
+        scenes = _views(mesh, size, count)
+        material = dp.Material(RA, albedo, RS, H)
+        targets = [np.asarray(dp.render(s, material)) for s in scenes]
+        template = albedo.with_values(np.full((albedo.size, 3), 0.5))
+        result = _fit(targets, scenes, template)
+        seconds = median_seconds(lambda: _fit(targets, scenes, template), repeats)
+        touched, det = _touched(albedo, scenes), result.albedo_determined
+        error = np.abs(np.asarray(result.albedo.values) - np.asarray(albedo.values))[det] / np.asarray(albedo.values)[det]
+        rows.append(dict(section="recovery", mesh=name.split(".")[0], views=count, size=size, texels=albedo.size,
+                         touched=int(touched.sum()), determined=int(det.sum()),
+                         median=float(np.median(error)), p99=float(np.quantile(error, 0.99)),
+                         within=float(np.mean(np.max(error, axis=1) <= 1e-6)),
+                         ra=abs(result.params["ra_r"] - RA) / RA, rs=abs(result.params["rs_r"] - RS) / RS,
+                         h=abs(result.params["h"] - H) / H, seconds=seconds, success=result.success))
+        print(rows[-1], flush=True)
+    return rows
+
+
+def speed(repeats: int) -> list[dict]:
+    import diffphong as dp
+
+    mesh, uv = _mesh_and_uv("spot.obj")
+    rows = []
+    for size, texture in [(512, t) for t in (32, 64, 128, 256, 512)] + [(s, 256) for s in (128, 256)]:
+        albedo = dp.Albedo.texture(_texture(texture), uv)
+        scenes = _views(mesh, size, 1)
+        target = np.asarray(dp.render(scenes[0], dp.Material(RA, albedo, RS, H)))
+        result = _fit(target, scenes[0], albedo)
+        seconds = median_seconds(lambda: _fit(target, scenes[0], albedo), repeats)
+        rows.append(dict(section="speed", size=size, texels=albedo.size, rows=result.num_residuals // 3,
+                         determined=int(result.albedo_determined.sum()), seconds=seconds))
+        print(rows[-1], flush=True)
+    return rows
+
+
+def adam(size: int, texture: int, max_seconds: float) -> dict:
+    """optax.adam on the fit's own rows (`fitting._albedo`'s design), the same start, until 99% of the determined
+    texels are within 1e-4 relative (or `max_seconds`)."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    import diffphong as dp
+    from fitting import _albedo
+
+    mesh, uv = _mesh_and_uv("spot.obj")
+    albedo = dp.Albedo.texture(_texture(texture), uv)
+    scene = _views(mesh, size, 1)[0]
+    target = np.asarray(dp.render(scene, dp.Material(RA, albedo, RS, H)))
+    template = albedo.with_values(np.full((albedo.size, 3), 0.5))
+    captured = {}
+    original = _albedo.Blocks
+
+    class Capture(original):
+        def __init__(self, rows, *args, **kwargs):
+            captured.setdefault("rows", rows)
+            super().__init__(rows, *args, **kwargs)
+
+    _albedo.Blocks = Capture
+    try:
+        result = _fit(target, scene, template)
+    finally:
+        _albedo.Blocks = original
+    fit_seconds = median_seconds(lambda: _fit(target, scene, template), 3)
+    rows = {k: jnp.asarray(v) for k, v in captured["rows"].items()}
+    det = result.albedo_determined
+    truth = np.asarray(albedo.values)[det]
+    scale = float(np.max(target))  # the fit's units: target / a power of two near its peak
+    scale = 2.0 ** np.round(np.log2(scale))
+
+    def residual(p):
+        ra, a, rs, log_h = p
+        power = jnp.exp(jnp.exp(log_h) * rows["log"])
+        spec = jnp.einsum("jcp,jp->cp", rows["coef"], power)
+        image = rows["ambient"] * ra[:, None] + spec * rs[:, None]
+        for j in range(rows["k"].shape[0]):
+            image = image + rows["g"][j] * a[rows["k"][j]].T
+        return jnp.sum(rows["w"] * (image - rows["y"]) ** 2)
+
+    p = (jnp.zeros(3), jnp.full((albedo.size, 3), 0.5 / scale), jnp.zeros(3), jnp.log(jnp.asarray(10.0)))
+    opt = optax.adam(1e-3)
+    state = opt.init(p)
+
+    @jax.jit
+    def step(p, state):
+        g = jax.grad(residual)(p)
+        updates, state = opt.update(g, state, p)
+        return optax.apply_updates(p, updates), state
+
+    p, state = step(p, state)  # compiled before the clock starts
+    jax.block_until_ready(p)
+    t0, steps, reached = time.perf_counter(), 0, float("inf")
+    while time.perf_counter() - t0 < max_seconds:
+        for _ in range(200):
+            p, state = step(p, state)
+        steps += 200
+        err = np.abs(np.asarray(p[1])[det] * scale - truth) / truth
+        reached = float(np.quantile(np.max(err, axis=1), 0.99))
+        if reached <= 1e-4:
+            break
+    adam_seconds = time.perf_counter() - t0
+    return dict(section="adam", size=size, texels=albedo.size, determined=int(det.sum()), fit_seconds=fit_seconds,
+                adam_seconds=adam_seconds, adam_steps=steps, adam_p99=reached, ratio=adam_seconds / fit_seconds)
+
+
+def coverage(n: int) -> dict:
+    import diffphong as dp
+
+    loaded = dp.load_scene(dp.DEFAULT_SCENE)
+    camera = dp.Camera.look_at(eye=(0.3, 0.8, 3.2), target=(0, 0, 0), fov_y=40, width=48, height=48)
+    scene = dp.Scene(loaded.scene.mesh, camera, loaded.scene.lights, loaded.scene.ambient)
+    v, f = np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces)
+    albedo = dp.Albedo.texture(np.random.default_rng(0).uniform(0.1, 0.9, (8, 16, 3)), dp.spherical_uv(v, f))
+    clean = np.asarray(dp.render(scene, dp.Material(RA, albedo, RS, H)))
+    inside = total = failed = 0
+    globals_ = {"ra_r": [], "rs_r": [], "h": []}
+    t0 = time.perf_counter()
+    for seed in range(n):
+        target = clean + np.random.default_rng(seed).normal(0, 0.01 * clean.max(), clean.shape)
+        r = _fit(target, scene, albedo)
+        if not r.success:
+            failed += 1
+            continue
+        d = r.albedo_determined
+        e = np.abs(np.asarray(r.albedo.values) - np.asarray(albedo.values))[d]
+        inside, total = inside + int(np.sum(e <= 1.96 * r.albedo_stderr[d])), total + e.size
+        for name, truth in (("ra_r", RA), ("rs_r", RS), ("h", H)):
+            globals_[name].append(abs(r.params[name] - truth) <= 1.96 * r.stderr[name])
+    return dict(section="coverage", fits=n, failed=failed, values=total, texels=inside / max(total, 1),
+                **{k: float(np.mean(x)) for k, x in globals_.items()}, seconds=time.perf_counter() - t0)
+
+
+def _write(out: pathlib.Path, rec, spd, ad, cov) -> None:
+    rows = rec + spd + [ad] + ([cov] if cov else [])
+    keys = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    with open(out / "albedo.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, keys)
+        w.writeheader()
+        w.writerows(rows)
+    lines = [f"# Albedo maps (`python -m benchmarks albedo`, {datetime.date.today()})", "",
+             f"Machine: {platform.machine()}, {platform.system()}; float64; warm medians. Phong shading, two lights,"
+             f" ra = {RA}, rs = {RS}, h = {H}; a checkerboard-plus-gradient texture.", "",
+             "## Self-consistency (noise-free)", "",
+             "| mesh | views | target | texels | touched | determined | median error | 99th pct | within 1e-6 |"
+             " ra | rs | h | seconds |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rec:
+        lines.append(f"| {r['mesh']} | {r['views']} | {r['size']}² | {r['texels']} | {r['touched']} | {r['determined']} |"
+                     f" {r['median']:.1e} | {r['p99']:.1e} | {r['within']:.3f} | {r['ra']:.1e} | {r['rs']:.1e} |"
+                     f" {r['h']:.1e} | {r['seconds']:.2f} |")
+    lines += ["", "Errors are relative, over the determined texels. A texel counts as determined when its posterior"
+              " variance is at most half its prior's; those read only in a combination with a texel the data do not"
+              " fix are determined to that combination and carry its standard error (the tail of the errors).", "",
+              "## Speed (Spot, one view)", "", "| target | texels | counted pixels | determined | seconds |",
+              "|---|---|---|---|---|"]
+    lines += [f"| {r['size']}² | {r['texels']} | {r['rows']} | {r['determined']} | {r['seconds']:.2f} |" for r in spd]
+    lines += ["", f"## Adam (optax, learning rate 1e-3) on the same rows ({ad['size']}², {ad['texels']} texels)", "",
+              f"The fit: {ad['fit_seconds']:.2f} s. Adam: {ad['adam_seconds']:.1f} s, {ad['adam_steps']} steps, 99th"
+              f" percentile of the determined texels' error {ad['adam_p99']:.1e} (goal 1e-4):"
+              f" {ad['ratio']:.0f}x the fit's time" + (" (stopped before the goal)" if ad["adam_p99"] > 1e-4 else "") + "."]
+    if cov:
+        lines += ["", f"## Coverage at 1% noise ({cov['fits']} fits, the sphere at 48², an 8x16 texture)", "",
+                  f"{cov['failed']} fits did not succeed. The determined texels' 95% intervals hold the truth in"
+                  f" {cov['texels']:.3f} of {cov['values']} values; ra {cov['ra_r']:.3f}, rs {cov['rs_r']:.3f},"
+                  f" h {cov['h']:.3f}. {cov['seconds']:.0f} s."]
+    (out / "albedo.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    parser = argparse.ArgumentParser(prog="python -m benchmarks albedo", description=__doc__.splitlines()[0])
+    parser.add_argument("--size", type=int, default=512)
+    parser.add_argument("--texture", type=int, default=256)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--coverage", type=int, default=200, metavar="N")
+    parser.add_argument("--adam-seconds", type=float, default=120.0)
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"))
+    parser.add_argument("--docs", action="store_true", help="write into the repository's docs/")
+    parser.add_argument("--force", action="store_true", help="replace results already in the output folder")
+    args = parser.parse_args(argv)
+    if not MESHES.is_dir():
+        raise SystemExit(f"benchmarks: error: the shared meshes ({MESHES}) are not here")
+    out = REPO / "docs" if args.docs else args.out
+    check_outputs(out, OUTPUTS, args.force)
+    out.mkdir(parents=True, exist_ok=True)
+    rec = recovery(args.size, args.texture, args.repeats)
+    spd = speed(args.repeats)
+    ad = adam(256, 64, args.adam_seconds)
+    print(ad, flush=True)
+    cov = coverage(args.coverage) if args.coverage > 0 else None
+    _write(out, rec, spd, ad, cov)
+    print((out / "albedo.md").read_text())
+    return 0
