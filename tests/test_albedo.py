@@ -2,6 +2,8 @@
 against the model written per pixel, per-vertex colours against the seed's Gouraud rule, texel
 gradients against finite differences, and the bad input refused."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -237,6 +239,9 @@ def test_albedo_fit_recovers_each_kind(kind, shading):
     assert not np.any(determined & ~_read(albedo, scene))
     assert np.all(np.isnan(values[~determined])) and np.all(np.isnan(se[~determined]))
     assert result.options["determined"] == determined.sum() >= {"parts": 2, "vertices": 100, "texture": 40}[kind]
+    summary = json.loads(result.to_json())["albedo"]  # the JSON summarises the map; the arrays stay on the result
+    assert summary == {"kind": kind, "values": albedo.size, "determined": int(determined.sum()),
+                       "stderr_median": pytest.approx(float(np.median(se[determined])))}
 
 
 def test_gouraud_vertex_colours_take_the_highlights_place():
