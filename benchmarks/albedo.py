@@ -62,9 +62,9 @@ def _mesh_and_uv(name: str):
 
 
 def _touched(albedo, scenes) -> np.ndarray:
-    """Which texels some covered pixel of some view reads (`diffphong._albedo.weights`)."""
+    """Which texels some covered pixel of some view reads (`diffphong.lighting.albedo_weights`)."""
     import diffphong as dp
-    from diffphong._albedo import weights
+    from diffphong.lighting import albedo_weights as weights
 
     out = np.zeros(albedo.size, bool)
     for s in scenes:

@@ -121,6 +121,9 @@ class Albedo(eqx.Module):
         with the mesh's `faces` `(F, 3)`."""
         check_option("texture wrap", wrap, WRAPS)
         img = _host(image, "texture image")
+        if img.dtype.kind in "biu":
+            raise MaterialError(f"the texture image holds integers (dtype {img.dtype}): give linear floats (read_image"
+                                " decodes an 8-bit sRGB file to them)")
         if img.ndim == 2:
             img = img[:, :, None].repeat(3, 2)
         if img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 1 or img.shape[1] < 1:

@@ -15,6 +15,8 @@ has one definition in the project.
   point lifted off its flat face; the rule is in `diffphong._visibility`); `face_visibility`,
   `vertex_visibility`, `point_visibility`: each mode's visibility on its own, computed once and handed
   to `face_geometry`, `vertex_geometry`, `point_geometry` as `visible=` (e.g. once per scene for many fits).
+- `albedo_weights`: an albedo map's values and weights at points (`rd(x) = sum_j w_j a_{k_j}`), as the
+  shading reads it.
 - `canvas_face_ids`, `pixel_fragments`: visibility and fragments for an image size given as data
   (a flat canvas), so that one compiled program serves a class of image sizes.
 """
@@ -32,6 +34,7 @@ from ._lighting import (
     specular_sum as specular_sum,
     specular_sum_and_derivative as specular_sum_and_derivative,
 )
+from ._albedo import weights as albedo_weights
 from ._raster import canvas_face_ids as canvas_face_ids, pixel_fragments as pixel_fragments
 from ._visibility import lifted as lifted, visibility as visibility
 from ._shading import (

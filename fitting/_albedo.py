@@ -1,7 +1,7 @@
 """Fitting an albedo map (`diffphong.Albedo`): one colour per part, per vertex, or per texel, with the
 uniform ra, rs and h (issue 27).
 
-With `rd(x) = sum_j w_j(x) a_{k_j}` (`diffphong._albedo.weights`) the image is, per channel c,
+With `rd(x) = sum_j w_j(x) a_{k_j}` (`diffphong.lighting.albedo_weights`) the image is, per channel c,
 
     I_c(p) = A_c(p) ra_c + sum_j g_jc(p) a_{k_j c} + rs_c S_c(p; h),   g_jc = w_j D_c
 
@@ -39,8 +39,7 @@ import numpy as np
 
 import diffphong as dp
 from diffphong import jit
-from diffphong._albedo import weights
-from diffphong.lighting import front_facing, light_terms, vertex_geometry
+from diffphong.lighting import albedo_weights as weights, front_facing, light_terms, vertex_geometry
 
 from ._problem import FitError, _rasterized, _row_layout, build_problem
 from ._result import DEFAULT_TOLERANCE, FitResult, _goodness
@@ -71,11 +70,12 @@ def _albedo_rows(scenes, sizes, face, local, view_of, diffuse, albedo, options: 
         k, w = weights(albedo, scene.mesh.faces, f, b)
         if albedo.kind == "vertices" and options.shading == "gouraud":
             # Corner j's colour is lit at its vertex: g_j = b_j D(v_j).
-            light = _vertex_light(scene, options, False)
-            if options.two_sided:
-                light = jnp.where(front_facing(scene)[f][None, None], light, _vertex_light(scene, options, True))
-            g = w[:, None] * jnp.stack([jnp.take(light[j] if light.ndim == 3 else light, k[j], axis=1)
-                                        for j in range(k.shape[0])])
+            front = _vertex_light(scene, options, False)
+            lit = [jnp.take(front, k[j], axis=1) for j in range(k.shape[0])]  # (3, P) per corner
+            if options.two_sided:  # faces seen from behind are lit with the flipped normals
+                back, facing = _vertex_light(scene, options, True), front_facing(scene)[f][None]
+                lit = [jnp.where(facing, x, jnp.take(back, k[j], axis=1)) for j, x in enumerate(lit)]
+            g = w[:, None] * jnp.stack(lit)
         else:
             g = w[:, None] * diffuse[None]
         k_out = k if k_out is None else jnp.where(mine[None], k, k_out)
@@ -153,7 +153,7 @@ class Blocks:
 
     def inverse(self, state: dict, c: int, b_ra: float, y_a: np.ndarray, b_rs: float) -> tuple:
         """`N^-1 (b_ra, b_a, b_rs)` for channel c by block elimination, from `y_a = N_aa^-1 b_a`."""
-        g = np.linalg.solve(state["schur"][c], [b_ra - self.n_ra[c] @ y_a, b_rs - state["n_rs"][c] @ y_a])
+        g = _pinv2(state["schur"][c]) @ np.array([b_ra - self.n_ra[c] @ y_a, b_rs - state["n_rs"][c] @ y_a])
         return g[0], y_a - self.u_ra[c] * g[0] - state["u_rs"][c] * g[1], g[1]
 
     def solve(self, h: float) -> tuple:
@@ -179,31 +179,49 @@ class Blocks:
         return np.sum(self.lu[c].solve(probes) * probes, axis=1)
 
 
+def _pinv2(m: np.ndarray) -> np.ndarray:
+    """The inverse of a 2x2 Schur complement `(ra, rs)`, with a column that is (numerically) zero left out: no
+    ambient light in a channel, or no highlight (every specular base below 1 at a large h underflows)."""
+    keep = np.diag(m) > 1e-14 * max(float(np.max(np.abs(m))), 1e-300)
+    out = np.zeros((2, 2))
+    if keep.all():
+        return np.linalg.inv(m)
+    if keep.any():
+        i = int(np.flatnonzero(keep)[0])
+        out[i, i] = 1 / m[i, i]
+    return out
+
+
 def _errors(blocks: Blocks, state: dict, x, probed: bool) -> dict:
     """diag(N^-1) of ra, the values and rs per channel, the fraction of ra's and rs's information the map leaves
     them, h's Schur complement and `z = N^-1 J^T W g_h` (h's column), for the standard errors."""
     colours = _colours(blocks.k, blocks.size) if probed else None
     ra_d, a_d, rs_d, left_ra, left_rs = (np.zeros(3) for _ in range(5))
+    absent = np.zeros((2, 3), bool)  # a column with no information at all: no ambient light, no highlight
     a_d = np.zeros((blocks.size, 3))
     z = (np.zeros(3), np.zeros((blocks.size, 3)), np.zeros(3))
     gh = state["dspec"] * x[2][:, None]
     own = float(np.sum(blocks.w * gh * gh))
     bz = 0.0
     for c in range(3):
-        s_inv = np.linalg.inv(state["schur"][c])
+        s_inv = _pinv2(state["schur"][c])
         u = np.stack([blocks.u_ra[c], state["u_rs"][c]], 1)  # (K, 2)
         a_d[:, c] = blocks.block_diagonal(c, colours) + np.einsum("ki,ij,kj->k", u, s_inv, u)
         ra_d[c], rs_d[c] = s_inv[0, 0], s_inv[1, 1]
         a2 = float(np.sum(blocks.w[c] * blocks.ambient[c] ** 2))
         s2 = float(np.sum(blocks.w[c] * state["spec"][c] ** 2))
-        left_ra[c], left_rs[c] = 1 / (a2 * s_inv[0, 0]), 1 / (s2 * s_inv[1, 1])
+        absent[:, c] = a2 <= 0, s2 <= 0
+        with np.errstate(divide="ignore", invalid="ignore"):  # a column left out: nothing left of it (0)
+            left_ra[c], left_rs[c] = (1 / (a2 * s_inv[0, 0]) if s_inv[0, 0] > 0 else 0.0,
+                                      1 / (s2 * s_inv[1, 1]) if s_inv[1, 1] > 0 else 0.0)
         b = (float(np.sum(blocks.w[c] * blocks.ambient[c] * gh[c])), blocks.scatter(c, gh[c]),
              float(np.sum(blocks.w[c] * state["spec"][c] * gh[c])))
         zc = blocks.inverse(state, c, b[0], blocks.lu[c].solve(b[1]), b[2])
         z[0][c], z[1][:, c], z[2][c] = zc
         bz += b[0] * zc[0] + b[1] @ zc[1] + b[2] * zc[2]
     schur = own - bz
-    return dict(diag=(ra_d, a_d, rs_d), left=(left_ra, left_rs, schur / own if own > 0 else 0.0), z=z, schur=schur)
+    return dict(diag=(ra_d, a_d, rs_d), left=(left_ra, left_rs, schur / own if own > 0 else 0.0), z=z, schur=schur,
+                absent=absent)
 
 
 def _colours(k: np.ndarray, size: int, reach: int = PROBE_REACH) -> np.ndarray:
@@ -244,6 +262,10 @@ def _h_search(blocks: Blocks, around: float | None = None):
         ts = np.unique(np.clip(np.linspace(t0 - 0.01, t0 + 0.01, 5), np.log(H_RANGE[0]), np.log(H_RANGE[1])))
     fs = [at(float(t))[1] for t in ts]
     i = int(np.argmin(fs))
+    if around is not None and i in (0, len(ts) - 1) and len(ts) > 1:  # the minimum left the window: search it all
+        ts = np.linspace(np.log(H_RANGE[0]), np.log(H_RANGE[1]), H_GRID)
+        fs = [at(float(t))[1] for t in ts]
+        i = int(np.argmin(fs))
     lo, hi = float(ts[max(i - 1, 0)]), float(ts[min(i + 1, len(ts) - 1)])
     if i == 0 and at(lo)[2] >= 0:
         best = lo
@@ -310,7 +332,9 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
                 ambient=np.asarray(terms.ambient, np.float64)[:, :n], w=np.asarray(problem.weight, np.float64)[:n].T,
                 y=np.asarray(problem.target, np.float64)[:n].T, coef=np.asarray(terms.coef, np.float64)[..., :n],
                 log=np.asarray(terms.log, np.float64)[:, :n])
-    mean = np.broadcast_to(np.asarray(albedo.values, np.float64).mean(0) / problem.scale, (albedo.size, 3))
+    given = np.asarray(albedo.values, np.float64)  # a template's NaN (a fit's undetermined values) are left out
+    centre = np.nanmean(given, 0) if np.isfinite(given).any(axis=1).any() else np.full(3, 0.5)
+    mean = np.broadcast_to(np.where(np.isfinite(centre), centre, 0.5) / problem.scale, (albedo.size, 3))
     setup = time.perf_counter() - t0
     t1 = time.perf_counter()
     # The ridge is a prior N(mean, PRIOR_SD^2) on each value: its weight (s / PRIOR_SD)^2 in the normal
@@ -324,7 +348,7 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
     blocks = Blocks(host, albedo.size, weight(s), mean)
     h, x, r, state, evaluations = _h_search(blocks)
     measured = _deviation(host, r, albedo.size)
-    if measured > 2 * s:
+    if measured > s:  # the prior weighed by the residuals' own deviation
         s = measured
         blocks = Blocks(host, albedo.size, weight(s), mean)
         h, x, r, state, more = _h_search(blocks, around=None)
@@ -339,6 +363,8 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
         blocks.recentre(x[1])
         h, x, r, state, more = _h_search(blocks, around=h)
         evaluations += more
+    if RECENTRED and determined.any():  # the standard errors at the answer's h, rs and estimates
+        errors = _errors(blocks, state, x, probed=albedo.size > DENSE_LIMIT)
     t2 = time.perf_counter()
     compiling = dp.compile_wall_seconds(t1, t2)
     fitted = (blocks.ambient * x[0][:, None] + blocks.gather(x[1]) + state["spec"] * x[2][:, None]).T
@@ -347,8 +373,11 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
 
 
 def _deviation(rows: dict, r: np.ndarray, size: int) -> float:
-    """The residuals' deviation in the solve's units, over the residuals that count less the parameters."""
-    return float(np.sqrt(np.sum(rows["w"] * r * r) / max(int(np.sum(rows["w"] > 0)) - 3 * size - 7, 1)))
+    """The residuals' deviation in the solve's units, over the residuals that count less the parameters (ra, rs,
+    h and the values some counted row reads)."""
+    read = np.zeros(size, bool)
+    read[rows["k"][rows["g"].any(axis=1)]] = True
+    return float(np.sqrt(np.sum(rows["w"] * r * r) / max(int(np.sum(rows["w"] > 0)) - 3 * int(read.sum()) - 7, 1)))
 
 
 def _result(problem, albedo, h, x, r, fitted, errors, evaluations, options, render, times) -> FitResult:
@@ -360,8 +389,12 @@ def _result(problem, albedo, h, x, r, fitted, errors, evaluations, options, rend
     # The posterior covariance s^2 (J^T W J + (s / PRIOR_SD)^2 I)^-1, with the s the prior was weighed by.
     s, diag, z, schur, left, determined = (errors[k] for k in ("s", "diag", "z", "schur", "left", "determined"))
     s2 = s * s
+    absent = errors["absent"]
+    missing = {f"ra_{c}": "no ambient light in this channel: ra does not change the image"
+               for c, gone in zip("rgb", absent[0]) if gone}
+    missing |= {f"rs_{c}": "no highlight: rs does not change the image" for c, gone in zip("rgb", absent[1]) if gone}
     confounded = [f"{n}_{c}" for n, frac in (("ra", left[0]), ("rs", left[1])) for c, f in zip("rgb", frac)
-                  if not f >= CONFOUNDED]
+                  if not f >= CONFOUNDED and f"{n}_{c}" not in missing]
     h_identified = schur > 0 and left[2] >= CONFOUNDED and np.all(np.abs(rs) > 0)
     marg = [v + (zv**2 / schur if h_identified else 0) for v, zv in zip(diag, z)]  # h marginalised
     se = [np.sqrt(np.maximum(v, 0) * s2) * scale for v in marg]
@@ -376,6 +409,7 @@ def _result(problem, albedo, h, x, r, fitted, errors, evaluations, options, rend
     stderr = dict(zip(names, [*se[0], *se[2], se_h]))
     reasons = {n: "confounded with the albedo map: its values can take this column's place (less than"
                   f" {CONFOUNDED:g} of its information is left once they are fitted)" for n in confounded}
+    reasons |= missing
     if not h_identified:
         reasons["h"] = reasons.get("rs_r") or "rs ~ 0: h does not change the image"
     for n in reasons:

@@ -611,6 +611,11 @@ def fit(
       ambient) is free with no prior, rd and rs (ra) share one undetermined scale with it: the fit
       holds one at its scene value, says so and does not succeed (`options["identified"]` names
       the products the images determine).
+    - `albedo`: a `diffphong.Albedo` (parts, vertex colours or a texture) whose values are fitted with
+      uniform ra, rs and h (`fitting._albedo`); its layout is the template, its mean colour the weak
+      prior's centre. Needs a known `shading` and `specular`; the lights are known. The result's
+      `albedo` is the fitted map (NaN where the data do not determine a value), `albedo_stderr` and
+      `albedo_determined` its standard errors and mask, and `params` holds ra, rs and h.
 
     `model="auto"` (and `shading="auto"`, `specular="auto"`) chooses by BIC among the
     candidates, see `fitting._select`. A fit whose residuals the model does not explain
@@ -620,17 +625,17 @@ def fit(
     **Returns:** a `FitResult`; its `wall_seconds` is this call's, entry to return.
     """
     entry = time.perf_counter()
-    if isinstance(init, dp.Material) and isinstance(init.rd, dp.Albedo):
-        raise FitError("init's rd is an albedo map, but fit recovers one uniform rd; fitting albedo maps is"
-                       " not built yet: give a uniform rd (e.g. the map's mean colour)")
-    if isinstance(shadows, str) and shadows == "auto":
-        return _shadows_auto(entry, targets, scenes, options, **{
-            k: v for k, v in locals().items() if k not in ("entry", "targets", "scenes", "options", "shadows")})
-    if albedo is not None:
+    if albedo is not None:  # before shadows="auto": an albedo fit refuses shadows
         return _albedo_fit(entry, targets, scenes, options, albedo=albedo, shading=shading, specular=specular,
                            interpolation=interpolation, two_sided=two_sided, shadows=shadows, mask=mask,
                            weights=weights, edges=edges, loss=loss, rtol=rtol, tolerance=tolerance, free=free,
-                           priors=priors, model=model, throw=throw)
+                           priors=priors, model=model, throw=throw, init=init, starts=starts)
+    if isinstance(init, dp.Material) and isinstance(init.rd, dp.Albedo):
+        raise FitError("init's rd is an albedo map, but init takes a uniform material: an albedo map is fitted"
+                       " with fit(albedo=the map)")
+    if isinstance(shadows, str) and shadows == "auto":
+        return _shadows_auto(entry, targets, scenes, options, **{
+            k: v for k, v in locals().items() if k not in ("entry", "targets", "scenes", "options", "shadows")})
     if (free is not None and len(free)) or priors is not None:
         return _free_fit(entry, targets, scenes, options, **{
             k: v for k, v in locals().items() if k not in ("entry", "targets", "scenes", "options")})
@@ -674,9 +679,15 @@ def fit(
 
 
 def _albedo_fit(entry, targets, scenes, options, *, albedo, shading, specular, interpolation, two_sided, shadows,
-                mask, weights, edges, loss, rtol, tolerance, free, priors, model, throw) -> FitResult:
+                mask, weights, edges, loss, rtol, tolerance, free, priors, model, throw, init, starts) -> FitResult:
     """`fit` of an albedo map (`fitting._albedo`)."""
     from ._albedo import fit_albedo
+
+    if init is not None or starts != 1:
+        raise FitError("init is not taken with albedo (nor starts): the solve is exact for each h and searches"
+                       " every h; the template's mean colour is the prior's centre")
+    if shadows not in (None, False):
+        raise FitError("fitting an albedo map with cast shadows is not built yet: shadows=False")
 
     if (free is not None and len(free)) or priors is not None:
         raise FitError("an albedo map is fitted with known lights: free and priors are not taken with albedo")

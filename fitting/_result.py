@@ -155,12 +155,12 @@ class FitResult:
             return x
 
         out = {f.name: getattr(self, f.name) for f in fields(self) if not f.name.startswith("_")}
-        if self.albedo is not None:  # summarised: the arrays stay on the result (and in --albedo-out's images)
+        if self.albedo is not None:  # summarised: the arrays stay on the result
             determined = np.asarray(self.albedo_determined)
             se = np.asarray(self.albedo_stderr)[determined]
-            out["albedo"] = {"kind": self.albedo.kind, "values": self.albedo.size, "determined": int(determined.sum()),
-                             "stderr_median": float(np.median(se)) if se.size else None}
-        out.pop("albedo_stderr"), out.pop("albedo_determined")
+            out["albedo"] = {"kind": self.albedo.kind, "values": self.albedo.size}
+            out["albedo_determined"] = int(determined.sum())  # how many
+            out["albedo_stderr"] = float(np.median(se)) if se.size else None  # the determined values' median
         return clean({**out, "names": list(self.names)})
 
     def to_json(self, indent: int = 2) -> str:

@@ -144,9 +144,9 @@ def test_texel_gradients_match_finite_differences():
         return jnp.sum(weights * image**2)
 
     check_grads(loss, (albedo.values, jnp.asarray(RA)), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
-    # Texels no pixel reads get exactly zero gradient.
+    # Exactly the texels some pixel reads get a gradient.
     g = np.asarray(jax.grad(loss)(albedo.values, RA))
-    assert np.count_nonzero(np.abs(g).sum(1)) < albedo.size
+    np.testing.assert_array_equal(np.abs(g).sum(1) > 0, _read(albedo, scene))
 
 
 def test_spherical_uv_by_hand():
@@ -187,8 +187,10 @@ def test_bad_albedo_is_refused():
     mapped = dp.Material(RA, dp.Albedo.vertices(np.ones((642, 3))), RS, H)
     with pytest.raises(dp.MaterialError, match="illuminate takes a uniform material"):
         dp.illuminate(jnp.zeros((1, 3)), jnp.asarray([[0.0, 0.0, 1.0]]), jnp.asarray([[0.0, 0.0, 1.0]]), scene, mapped)
-    with pytest.raises(fitting.FitError, match="albedo map"):
+    with pytest.raises(fitting.FitError, match="init takes a uniform material"):
         fitting.fit(np.full((8, 8, 3), 0.3), scene, init=mapped, model="rgb")
+    with pytest.raises(dp.MaterialError, match="holds integers"):
+        dp.Albedo.texture(np.ones((4, 4, 3), np.uint8), np.zeros((1, 3, 2)))
 
 
 # ---- fitting an albedo map (fitting._albedo) ----
@@ -205,17 +207,27 @@ def _maps(scene):
 
 
 def _read(albedo, scene) -> np.ndarray:
-    """Which values some covered pixel's face reads `(K,)` (a superset of what counts: rim pixels may be left out)."""
-    faces = np.asarray(scene.mesh.faces)
-    seen = np.unique(np.asarray(dp.rasterize(scene).face_id))
-    seen = seen[seen >= 0]
+    """Which values some covered pixel reads with a non-zero weight `(K,)` (a superset of what counts: rim
+    pixels may be left out), from the definition: parts by the face's label, vertex colours by the face's
+    corners, texels by the four texel centres around the pixel's interpolated coordinates."""
+    fragments = dp.rasterize(scene)
+    covered = np.asarray(fragments.mask).reshape(-1)
+    face = np.asarray(fragments.face_id).reshape(-1)[covered]
     out = np.zeros(albedo.size, bool)
     if albedo.kind == "parts":
-        out[np.asarray(albedo.labels)[seen]] = True
+        out[np.asarray(albedo.labels)[face]] = True
     elif albedo.kind == "vertices":
-        out[faces[seen].ravel()] = True
+        out[np.asarray(scene.mesh.faces)[face].ravel()] = True
     else:
-        out[:] = True
+        ht, wt = albedo.shape
+        bary = np.asarray(fragments.bary).reshape(-1, 3)[covered]
+        u, v = np.einsum("pk,pkc->cp", bary, np.asarray(albedo.uv)[face])
+        x, y = u * wt - 0.5, (1 - v) * ht - 0.5
+        for dy in (0, 1):
+            for dx in (0, 1):
+                weight = (1 - np.abs(y - (np.floor(y) + dy))) * (1 - np.abs(x - (np.floor(x) + dx)))
+                i, j = (np.floor(y).astype(int) + dy) % ht, (np.floor(x).astype(int) + dx) % wt
+                out[(i * wt + j)[weight > 0]] = True
     return out
 
 
@@ -239,33 +251,52 @@ def test_albedo_fit_recovers_each_kind(kind, shading):
     assert not np.any(determined & ~_read(albedo, scene))
     assert np.all(np.isnan(values[~determined])) and np.all(np.isnan(se[~determined]))
     assert result.options["determined"] == determined.sum() >= {"parts": 2, "vertices": 100, "texture": 40}[kind]
-    summary = json.loads(result.to_json())["albedo"]  # the JSON summarises the map; the arrays stay on the result
-    assert summary == {"kind": kind, "values": albedo.size, "determined": int(determined.sum()),
-                       "stderr_median": pytest.approx(float(np.median(se[determined])))}
+    summary = json.loads(result.to_json())  # the JSON summarises the map; the arrays stay on the result
+    assert summary["albedo"] == {"kind": kind, "values": albedo.size}
+    assert summary["albedo_determined"] == determined.sum()
+    assert summary["albedo_stderr"] == pytest.approx(float(np.median(se[determined])))
 
 
 def test_gouraud_vertex_colours_take_the_highlights_place():
     """Gouraud lights per-vertex colours at the vertices, as it does the highlight: the colours can absorb
-    rs S at each vertex, so rs and h are reported not identifiable and the fit does not succeed."""
+    rs S at each vertex, so rs and h are reported not identifiable and the fit does not succeed (two-sided:
+    the back faces' corners lit with the flipped normals)."""
     scene = _sphere_scene(48)
     albedo = _maps(scene)["vertices"]
-    target = dp.render(scene, dp.Material(RA_TRUE, albedo, RS_TRUE, H_TRUE), shading="gouraud")
-    result = fitting.fit(np.asarray(target), scene, shading="gouraud", specular="phong", albedo=albedo)
+    target = dp.render(scene, dp.Material(RA_TRUE, albedo, RS_TRUE, H_TRUE), shading="gouraud", two_sided=True)
+    result = fitting.fit(np.asarray(target), scene, shading="gouraud", specular="phong", two_sided=True, albedo=albedo)
     assert not result.success and "rs_r, rs_g, rs_b not identifiable beside the albedo map" in result.message
     assert not result.identifiable["h"] and result.stderr["rs_r"] == np.inf
+
+
+def test_a_scene_without_ambient_light_leaves_ra_out():
+    scene = _sphere_scene(48)
+    scene = dp.Scene(scene.mesh, scene.camera, scene.lights, 0.0)
+    albedo = _maps(scene)["parts"]
+    target = dp.render(scene, dp.Material(RA_TRUE, albedo, RS_TRUE, H_TRUE), shading="flat")
+    result = fitting.fit(np.asarray(target), scene, shading="flat", specular="phong", albedo=albedo)
+    assert result.success, result.message
+    assert result.reasons["ra_g"].startswith("no ambient light") and result.stderr["ra_g"] == np.inf
+    assert abs(result.params["h"] - H_TRUE) <= 1e-8 * H_TRUE
+    np.testing.assert_allclose(np.asarray(result.albedo.values), np.asarray(albedo.values), rtol=1e-9)
 
 
 def test_probed_standard_errors_agree_with_the_dense_diagonal(monkeypatch):
     from fitting import _albedo
 
     scene = _sphere_scene(48)
-    albedo = _maps(scene)["texture"]
+    v, f = np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces)
+    albedo = dp.Albedo.texture(np.random.default_rng(3).uniform(0.1, 0.9, (24, 48, 3)), dp.spherical_uv(v, f))
     target = np.asarray(dp.render(scene, dp.Material(RA_TRUE, albedo, RS_TRUE, H_TRUE)))
     dense = fitting.fit(target, scene, shading="phong", specular="phong", albedo=albedo)
+    colours = []
     monkeypatch.setattr(_albedo, "DENSE_LIMIT", 0)
+    monkeypatch.setattr(_albedo, "_colours", lambda *a, f=_albedo._colours: colours.append(f(*a)) or colours[-1])
     probed = fitting.fit(target, scene, shading="phong", specular="phong", albedo=albedo)
     both = dense.albedo_determined & probed.albedo_determined
     assert both.sum() >= 0.95 * dense.albedo_determined.sum()
+    read = _read(albedo, scene)
+    assert colours and colours[0][read].max() + 1 < read.sum() / 4  # colours are shared: probing is exercised
     ratio = probed.albedo_stderr[both] / dense.albedo_stderr[both]
     assert abs(np.median(ratio) - 1) < 1e-2 and np.mean(np.abs(ratio - 1) < 0.1) >= 0.9, np.quantile(ratio, [0, .5, 1])
     for name in ("ra_r", "rs_b", "h"):  # the globals' part is exact in both
@@ -296,6 +327,8 @@ def test_albedo_fit_refuses_what_it_does_not_do():
     cases = [(dict(albedo="texture"), "albedo must be a diffphong.Albedo"),
              (dict(albedo=dp.Albedo.texture(np.ones((2, 2, 3)), np.asarray(tex.uv), ambient=True)), "ambient tied"),
              (dict(albedo=tex, shadows=True), "cast shadows is not built"),
+             (dict(albedo=tex, shadows="auto"), "cast shadows is not built"),
+             (dict(albedo=tex, init=dp.Material(0.1, 0.5)), "init is not taken with albedo"),
              (dict(albedo=tex, shading="auto"), "known shading"),
              (dict(albedo=tex, free=("lights.position",)), "free and priors are not taken"),
              (dict(albedo=tex, model="rgb"), "model='rgb' is not taken"),
