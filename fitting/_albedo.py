@@ -334,7 +334,13 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
                 log=np.asarray(terms.log, np.float64)[:, :n])
     given = np.asarray(albedo.values, np.float64)  # a template's NaN (a fit's undetermined values) are left out
     centre = np.nanmean(given, 0) if np.isfinite(given).any(axis=1).any() else np.full(3, 0.5)
-    mean = np.broadcast_to(np.where(np.isfinite(centre), centre, 0.5) / problem.scale, (albedo.size, 3))
+    # Only the values some counted row reads enter the solve (a view sees a fraction of a texture): the
+    # others are not determined, and are put back as such.
+    read = np.zeros(albedo.size, bool)
+    read[host["k"][host["g"].any(axis=1)]] = True
+    size = int(read.sum())
+    host["k"] = (np.cumsum(read) - 1).clip(0)[host["k"]]  # a row's zero-weight reads may point anywhere
+    mean = np.broadcast_to(np.where(np.isfinite(centre), centre, 0.5) / problem.scale, (size, 3))
     setup = time.perf_counter() - t0
     t1 = time.perf_counter()
     # The ridge is a prior N(mean, PRIOR_SD^2) on each value: its weight (s / PRIOR_SD)^2 in the normal
@@ -343,41 +349,52 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
     s = PRIOR_FLOOR * problem.peak / problem.scale
 
     def weight(s):
-        return np.full((albedo.size, 3), (s / (PRIOR_SD / problem.scale)) ** 2)
+        return np.full((size, 3), (s / (PRIOR_SD / problem.scale)) ** 2)
 
-    blocks = Blocks(host, albedo.size, weight(s), mean)
+    blocks = Blocks(host, size, weight(s), mean)
     h, x, r, state, evaluations = _h_search(blocks)
-    measured = _deviation(host, r, albedo.size)
+    measured = _deviation(host, r, size)
     if measured > s:  # the prior weighed by the residuals' own deviation
         s = measured
-        blocks = Blocks(host, albedo.size, weight(s), mean)
+        blocks = Blocks(host, size, weight(s), mean)
         h, x, r, state, more = _h_search(blocks, around=None)
         evaluations += more
     # Which values the data determine (posterior variance at most half the prior's), and their standard
     # errors, at this h with this prior; then the prior recentred on the last estimates (iterated
     # Tikhonov: each round shrinks what the prior pulled a value by, by the prior's share of its
     # information), so that it biases no value the data decide.
-    errors = _errors(blocks, state, x, probed=albedo.size > DENSE_LIMIT)
+    errors = _errors(blocks, state, x, probed=size > DENSE_LIMIT)
     determined = np.all(errors["diag"][1] <= 0.5 / weight(s), axis=1)
     for _ in range(RECENTRED if determined.any() else 0):
         blocks.recentre(x[1])
         h, x, r, state, more = _h_search(blocks, around=h)
         evaluations += more
     if RECENTRED and determined.any():  # the standard errors at the answer's h, rs and estimates
-        errors = _errors(blocks, state, x, probed=albedo.size > DENSE_LIMIT)
+        errors = _errors(blocks, state, x, probed=size > DENSE_LIMIT)
     t2 = time.perf_counter()
     compiling = dp.compile_wall_seconds(t1, t2)
     fitted = (blocks.ambient * x[0][:, None] + blocks.gather(x[1]) + state["spec"] * x[2][:, None]).T
+
+    def whole(values, fill=np.nan):  # the read values' rows back at their places in the map
+        out = np.full((albedo.size,) + values.shape[1:], fill, values.dtype)
+        out[read] = values
+        return out
+
+    x = (x[0], whole(x[1]), x[2])
+    errors["diag"] = (errors["diag"][0], whole(errors["diag"][1]), errors["diag"][2])
+    errors["z"] = (errors["z"][0], whole(errors["z"][1], 0.0), errors["z"][2])
+    determined = whole(determined, False)
     return _result(problem, albedo, h, x, r, fitted, dict(errors, s=s, determined=determined), evaluations, options,
                    render, dict(setup_seconds=setup, compile_seconds=compiling, run_seconds=t2 - t1 - compiling))
 
 
 def _deviation(rows: dict, r: np.ndarray, size: int) -> float:
     """The residuals' deviation in the solve's units, over the residuals that count less the parameters (ra, rs,
-    h and the values some counted row reads)."""
-    read = np.zeros(size, bool)
-    read[rows["k"][rows["g"].any(axis=1)]] = True
-    return float(np.sqrt(np.sum(rows["w"] * r * r) / max(int(np.sum(rows["w"] > 0)) - 3 * int(read.sum()) - 7, 1)))
+    h and the `size` values the rows read); 0 where fewer than a tenth of the residuals are left over (the
+    residuals then cannot tell the noise)."""
+    m = int(np.sum(rows["w"] > 0))
+    dof = m - 3 * size - 7
+    return float(np.sqrt(np.sum(rows["w"] * r * r) / dof)) if dof >= 0.1 * m else 0.0
 
 
 def _result(problem, albedo, h, x, r, fitted, errors, evaluations, options, render, times) -> FitResult:

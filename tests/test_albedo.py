@@ -295,8 +295,7 @@ def test_probed_standard_errors_agree_with_the_dense_diagonal(monkeypatch):
     probed = fitting.fit(target, scene, shading="phong", specular="phong", albedo=albedo)
     both = dense.albedo_determined & probed.albedo_determined
     assert both.sum() >= 0.95 * dense.albedo_determined.sum()
-    read = _read(albedo, scene)
-    assert colours and colours[0][read].max() + 1 < read.sum() / 4  # colours are shared: probing is exercised
+    assert colours and colours[0].max() + 1 < colours[0].size / 4  # (over the values read) shared: probing is exercised
     ratio = probed.albedo_stderr[both] / dense.albedo_stderr[both]
     assert abs(np.median(ratio) - 1) < 1e-2 and np.mean(np.abs(ratio - 1) < 0.1) >= 0.9, np.quantile(ratio, [0, .5, 1])
     for name in ("ra_r", "rs_b", "h"):  # the globals' part is exact in both
