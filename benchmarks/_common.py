@@ -210,6 +210,13 @@ def main(args: argparse.Namespace, out: pathlib.Path) -> int:
 BENCH_OUTPUTS = ("benchmarks.md", "benchmarks.csv")
 
 
+def add_output_options(parser) -> None:
+    """`--out DIR`, `--docs` (the repository's docs/) and `--force`, as `output_folder` reads them."""
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"))
+    parser.add_argument("--docs", action="store_true", help="write into the repository's docs/")
+    parser.add_argument("--force", action="store_true", help="replace results already in the output folder")
+
+
 def output_folder(args, names) -> pathlib.Path:
     """The folder a run writes `names` to (`--docs`: the repository's docs/, else `--out`), refused
     where it holds them already unless `--force` (`check_outputs`)."""

@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from ._common import REPO, check_outputs, median_seconds
+from ._common import add_output_options, median_seconds, output_folder, REPO
 
 OUTPUTS = ("albedo.md", "albedo.csv")
 MESHES = REPO.parent / "shared" / "meshes"
@@ -154,9 +154,10 @@ def adam(size: int, texture: int, max_seconds: float) -> dict:
     finally:
         _albedo.Blocks = original
     fit_seconds = median_seconds(lambda: _fit(target, scene, template), 3)
-    rows = {k: jnp.asarray(v) for k, v in captured["rows"].items()}
-    det = result.albedo_determined
-    truth = np.asarray(albedo.values)[det]
+    read = captured["rows"]["read"]  # the rows index the values they read, in order
+    rows = {k: jnp.asarray(v) for k, v in captured["rows"].items() if k != "read"}
+    det = result.albedo_determined[read]
+    truth = np.asarray(albedo.values)[read][det]
     scale = float(np.max(target))  # the fit's units: target / a power of two near its peak
     scale = 2.0 ** np.round(np.log2(scale))
 
@@ -169,7 +170,7 @@ def adam(size: int, texture: int, max_seconds: float) -> dict:
             image = image + rows["g"][j] * a[rows["k"][j]].T
         return jnp.sum(rows["w"] * (image - rows["y"]) ** 2)
 
-    p = (jnp.zeros(3), jnp.full((albedo.size, 3), 0.5 / scale), jnp.zeros(3), jnp.log(jnp.asarray(10.0)))
+    p = (jnp.zeros(3), jnp.full((int(read.sum()), 3), 0.5 / scale), jnp.zeros(3), jnp.log(jnp.asarray(10.0)))
     opt = optax.adam(1e-3)
     state = opt.init(p)
 
@@ -269,14 +270,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--coverage", type=int, default=200, metavar="N")
     parser.add_argument("--adam-seconds", type=float, default=120.0)
-    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"))
-    parser.add_argument("--docs", action="store_true", help="write into the repository's docs/")
-    parser.add_argument("--force", action="store_true", help="replace results already in the output folder")
+    add_output_options(parser)
     args = parser.parse_args(argv)
     if not MESHES.is_dir():
         raise SystemExit(f"benchmarks: error: the shared meshes ({MESHES}) are not here")
-    out = REPO / "docs" if args.docs else args.out
-    check_outputs(out, OUTPUTS, args.force)
+    out = output_folder(args, OUTPUTS)
     out.mkdir(parents=True, exist_ok=True)
     rec = recovery(args.size, args.texture, args.repeats)
     spd = speed(args.repeats)

@@ -37,7 +37,7 @@ import platform
 
 import numpy as np
 
-from ._common import REPO, check_outputs, median_seconds
+from ._common import add_output_options, median_seconds, output_folder, REPO
 
 OUTPUTS = ("lights.md", "lights.csv", "lights_coverage.csv")
 FREE = ("lights.position", "lights[1].intensity")
@@ -304,12 +304,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--coverage", type=int, default=1000, metavar="N", help="fits of the coverage study (0: none)")
     parser.add_argument("--coverage-size", type=int, default=32, metavar="PIXELS")
-    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"))
-    parser.add_argument("--docs", action="store_true", help="write into the repository's docs/")
-    parser.add_argument("--force", action="store_true", help="replace results already in the output folder")
+    add_output_options(parser)
     args = parser.parse_args(argv)
-    out = REPO / "docs" if args.docs else args.out
-    check_outputs(out, OUTPUTS, args.force)
+    out = output_folder(args, OUTPUTS)
     out.mkdir(parents=True, exist_ok=True)
     gl_rows, note = measure_opengl(args.size)
     rows = measure(args.size, args.repeats) + measure_ambient(args.size) + measure_shadows(args.size, args.repeats) + gl_rows

@@ -21,7 +21,7 @@ import platform
 
 import numpy as np
 
-from ._common import REPO, SHARED, check_outputs, median_seconds
+from ._common import add_output_options, median_seconds, output_folder, SHARED
 from . import _mitsuba
 
 OUTPUTS = ("shadows.md", "shadows.csv")
@@ -252,12 +252,9 @@ def _write(rows: list[dict], out: pathlib.Path, notes: list, repeats: int) -> No
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks shadows", description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=11)
-    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("bench-results"))
-    parser.add_argument("--docs", action="store_true", help="write into the repository's docs/")
-    parser.add_argument("--force", action="store_true", help="replace results already in the output folder")
+    add_output_options(parser)
     args = parser.parse_args(argv)
-    out = REPO / "docs" if args.docs else args.out
-    check_outputs(out, OUTPUTS, args.force)
+    out = output_folder(args, OUTPUTS)
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
     rows = agreement(out, notes) + measure(args.repeats, out, notes)

@@ -41,7 +41,8 @@ import diffphong as dp
 from diffphong import jit
 from diffphong.lighting import albedo_weights as weights, front_facing, light_terms, vertex_geometry
 
-from ._problem import FitError, _rasterized, _row_layout, build_problem
+from ._lights import _rows_of
+from ._problem import FitError, build_problem
 from ._result import DEFAULT_TOLERANCE, FitResult, _goodness
 from ._verdict import misfit_message
 
@@ -317,16 +318,10 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
     render = dp.RenderOptions(shading, specular, geometry["interpolation"], geometry["two_sided"], False)
     problem = build_problem(targets, scenes, shading=shading, specular=specular, **geometry)
     dtype = problem.target.dtype
-    rasters = [_rasterized(v.scene) for v in problem.views]
-    local, view_of = _row_layout(problem.views, problem.rows)
-    face = np.zeros_like(local)
-    for v, r in enumerate(rasters):
-        mine = view_of == v
-        face[mine] = r.face_id.reshape(-1)[local[mine]]
+    _, (scenes_, sizes, face, local, view_of, _) = _rows_of(problem)
     terms = problem.terms
     template = albedo.with_values(albedo.values.astype(dtype))
-    k, g = _albedo_rows(tuple(r.scene for r in rasters), np.stack([r.size for r in rasters]), face, local, view_of,
-                        terms.diffuse, template, render)
+    k, g = _albedo_rows(scenes_, sizes, face, local, view_of, terms.diffuse, template, render)
     n = sum(v.pixels.size for v in problem.views)  # the counted rows (the padding past them is zero)
     host = dict(k=np.asarray(k)[:, :n], g=np.asarray(g, np.float64)[..., :n],
                 ambient=np.asarray(terms.ambient, np.float64)[:, :n], w=np.asarray(problem.weight, np.float64)[:n].T,
@@ -340,6 +335,7 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
     read[host["k"][host["g"].any(axis=1)]] = True
     size = int(read.sum())
     host["k"] = (np.cumsum(read) - 1).clip(0)[host["k"]]  # a row's zero-weight reads may point anywhere
+    host["read"] = read
     mean = np.broadcast_to(np.where(np.isfinite(centre), centre, 0.5) / problem.scale, (size, 3))
     setup = time.perf_counter() - t0
     t1 = time.perf_counter()
