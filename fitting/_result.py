@@ -55,6 +55,8 @@ class FitResult:
     beyond the noise, relative to the target's peak), `tolerance` (the systematic residual below
     which no misfit is called), `outliers`.
     `images()` and `residual_images()` give the fitted and residual images per target.
+    A fit of an albedo map (`fit(albedo=...)`, `fitting._albedo`): `albedo` (the fitted `diffphong.Albedo`, NaN
+    where a value is not determined), `albedo_stderr` `(K, 3)` and `albedo_determined` `(K,)`.
 
     **Range:** a success has finite parameters inside the model's range (`in_range`): h in
     [1, 1e4] (the documented 1..1000 and a decade of margin), and every coefficient at most
