@@ -42,6 +42,14 @@ rd = [0.6, 0.4, 0.3]
 rs = 0.5
 h = 40.0
 
+# [material.albedo]             # optional, in place of material.rd: rd varies over the surface
+# texture = "spot.png"          #   an image, relative to this file, read by read_image (an 8-bit
+#                               #   file is sRGB-decoded to linear), sampled as Albedo.texture does
+# uv = "mesh"                   #   "mesh" (default): the mesh file's own texture coordinates
+#                               #   (load_uv); "spherical": spherical_uv's longitude and latitude
+# wrap = "repeat"               #   or "clamp"
+# ambient = false               #   true: ra follows the map, ra(x) = ra * rd(x) (GL_MODULATE)
+
 [render]                        # optional; each key optional
 shading = "phong"               # "flat", "gouraud" or "phong"
 specular = "phong"              # "phong" or "blinn"
@@ -79,7 +87,8 @@ _KEYS = {
     "mesh": ("path", "crease_angle", "normalize"),
     "camera": ("eye", "target", "up", "fov_y", "width", "height", "projection", "ortho_height", "near"),
     "lights": ("position", "intensity", "attenuation", "position_sigma", "intensity_sigma"),
-    "material": ("ra", "rd", "rs", "h"),
+    "material": ("ra", "rd", "rs", "h", "albedo"),
+    "material.albedo": ("texture", "uv", "wrap", "ambient"),
     "render": ("shading", "specular", "interpolation", "two_sided", "shadows"),
 }
 _RENDER_CHOICES = {"shading": SHADINGS, "specular": SPECULARS, "interpolation": INTERPOLATIONS}
@@ -98,6 +107,7 @@ class LoadedScene(NamedTuple):
     - `mesh_path`: the mesh file it names, resolved against the scene file's folder.
     - `priors`: the file's `*_sigma` keys as `fitting.fit`'s `priors` (`{"lights[0].position": sigma,
       "ambient": sigma, ...}`, sigma a `(3,)` array; centred on the file's values).
+    - `texture_path`: the image `[material.albedo]` names, resolved like `mesh_path`, or `None`.
     """
 
     scene: Scene
@@ -106,6 +116,7 @@ class LoadedScene(NamedTuple):
     path: pathlib.Path
     mesh_path: pathlib.Path
     priors: dict = {}
+    texture_path: pathlib.Path | None = None
 
 
 class _Reader:
@@ -261,7 +272,7 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
     m = r.table(data, "mesh", required=True)
     mesh_path = path.parent / r.get(m, "mesh", "path", _string, required=True)
     crease = r.get(m, "mesh", "crease_angle", _number)
-    mesh = _build(r, "[mesh]", lambda: load_mesh(mesh_path, crease_angle=crease))
+    mesh = as_read = _build(r, "[mesh]", lambda: load_mesh(mesh_path, crease_angle=crease))
     if r.get(m, "mesh", "normalize", _boolean, default=False):
         mesh = mesh.normalized()
 
@@ -310,14 +321,19 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
         priors["ambient"] = np.array(sigma)
     scene = _build(r, "", lambda: Scene(mesh, camera, point_lights, np.array(ambient)))
 
-    material = None
+    material, texture_path = None, None
     t = r.table(data, "material", required=False)
     if t is not None:
         ra = r.get(t, "material", "ra", _rgb, required=True)
-        rd = r.get(t, "material", "rd", _rgb, required=True)
+        if "albedo" in t:
+            if "rd" in t:
+                raise r.error("material.rd and [material.albedo] are both given: the albedo map is rd; give one")
+            rd, texture_path = _albedo(r, t["albedo"], mesh_path, as_read, mesh)
+        else:
+            rd = np.array(r.get(t, "material", "rd", _rgb, required=True))
         rs = r.get(t, "material", "rs", _rgb, default=[0.0] * 3)
         h = r.get(t, "material", "h", _number, default=1.0)
-        material = _build(r, "[material]", lambda: Material(np.array(ra), np.array(rd), np.array(rs), h))
+        material = _build(r, "[material]", lambda: Material(np.array(ra), rd, np.array(rs), h))
 
     options = {}
     t = r.table(data, "render", required=False)
@@ -326,7 +342,37 @@ def load_scene(path: str | os.PathLike) -> LoadedScene:
         options["two_sided"] = r.get(t, "render", "two_sided", _boolean)
         options["shadows"] = r.get(t, "render", "shadows", _boolean)
         options = {k: v for k, v in options.items() if v is not None}
-    return LoadedScene(scene, material, RenderOptions(**options), path, mesh_path, priors)
+    return LoadedScene(scene, material, RenderOptions(**options), path, mesh_path, priors, texture_path)
+
+
+UVS = ("mesh", "spherical")
+
+
+def _albedo(r: _Reader, table, mesh_path: pathlib.Path, as_read, mesh) -> tuple[Albedo, pathlib.Path]:
+    """`[material.albedo]`: the texture it names over the mesh's coordinates, and the image's path."""
+    from ._albedo import spherical_uv
+    from ._image_io import read_image
+    from ._mesh_io import load_uv
+
+    where = "material.albedo"
+    if not isinstance(table, dict):
+        raise r.error(f"{where} must be a table [{where}], got {_describe(table)}")
+    r.check_keys(table, where, _KEYS[where])
+    image_path = r.path.parent / r.get(table, where, "texture", _string, required=True)
+    uv = r.option(table, where, "uv", UVS) or "mesh"
+    wrap = r.get(table, where, "wrap", _string, default="repeat")
+    ambient = r.get(table, where, "ambient", _boolean, default=False)
+    image = _build(r, f"{where}.texture:", lambda: read_image(image_path))
+    # The file's coordinates are checked against the mesh as read (before `normalize` moves it).
+    if uv == "spherical":
+        corners = spherical_uv(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    else:
+        try:
+            corners = load_uv(mesh_path, as_read)
+        except DiffPhongError as e:
+            raise r.error(f"{where}.uv = \"mesh\": {e} (uv = \"spherical\" projects the mesh instead)") from e
+    albedo = _build(r, f"[{where}]", lambda: Albedo.texture(image, corners, wrap=wrap, ambient=ambient))
+    return albedo, image_path
 
 
 def _toml_value(value) -> str:
@@ -352,7 +398,9 @@ def _toml_text(data: dict) -> str:
             isinstance(x, dict) for x in value) else []
         for table in tables:
             lines += ["", f"[[{name}]]" if isinstance(value, list) else f"[{name}]"]
-            lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in table.items() if not isinstance(v, dict)]
+            for sub, inner in ((k, v) for k, v in table.items() if isinstance(v, dict)):  # [material.albedo]
+                lines += ["", f"[{name}.{sub}]", *(f"{k} = {_toml_value(v)}" for k, v in inner.items())]
     return "\n".join(lines) + "\n"
 
 
@@ -388,6 +436,8 @@ def save_scene(path: str | os.PathLike, loaded: LoadedScene, scene: Scene | None
         data["ambient"] = np.asarray(scene.ambient)
     if material is not None:
         data["material"] = {k: np.asarray(getattr(material, k)) for k in ("ra", "rd", "rs")} | {"h": float(material.h)}
+    elif loaded.texture_path is not None:  # the file's texture, named relative to the new file
+        data["material"]["albedo"]["texture"] = os.path.relpath(loaded.texture_path.resolve(), path.resolve().parent)
     # The top-level keys first: TOML reads a key after a table as the table's.
     top = {k: v for k, v in data.items() if not isinstance(v, dict) and not (isinstance(v, list) and v and isinstance(v[0], dict))}
     write_text_atomic(path, f"# written by diffphong from {loaded.path.name}\n" + _toml_text({**top, **{

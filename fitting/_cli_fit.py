@@ -56,6 +56,19 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene-out", type=pathlib.Path, metavar="SCENE.toml",
                         help="write the scene file with the fitted lights and material (only for a successful"
                              " fit, unless --force-output)")
+    parser.add_argument("--albedo", choices=("texture", "vertices"),
+                        help="fit an albedo map with uniform ra, rs and h: a texture (the scene file's"
+                             " [material.albedo], else a gray one of --albedo-size over the mesh's --uv) or one colour"
+                             " per vertex (default: one uniform material)")
+    parser.add_argument("--albedo-size", type=texture_size_arg, default=(256, 256), metavar="N|WxH",
+                        help="texels of the fitted texture where the scene file names none (default 256)")
+    parser.add_argument("--uv", choices=("mesh", "spherical"), default="mesh",
+                        help="texture coordinates where the scene file names no texture: the mesh file's own"
+                             " (default) or a spherical projection (diffphong.spherical_uv)")
+    parser.add_argument("--albedo-out", type=pathlib.Path, metavar="ALBEDO",
+                        help="write the fitted map: a texture as three images (ALBEDO, ALBEDO-stderr, ALBEDO-mask:"
+                             " 1 where the data determine a texel), or any map as .npz (only for a successful fit,"
+                             " unless --force-output)")
     parser.add_argument("--json", type=pathlib.Path, help="write the result as JSON (also when the fit fails)")
     parser.add_argument("--render", type=pathlib.Path, metavar="FITTED",
                         help="write the fitted image(s) (only for a successful fit, unless --force-output)")
@@ -78,6 +91,54 @@ def prior_arg(text: str) -> tuple[str, list[float]]:
     if not eq or not name.strip() or len(values) not in (1, 3):
         raise argparse.ArgumentTypeError(f"expected NAME=SIGMA, e.g. lights[0].position=0.1; got {text!r}")
     return name.strip(), values
+
+
+def texture_size_arg(text: str) -> tuple[int, int]:
+    """`argparse` type of `--albedo-size`: `N` (N x N texels) or `WxH`, each from 1 to 8192."""
+    parts = text.lower().split("x")
+    try:
+        size = [int(v) for v in parts]
+    except ValueError:
+        size = []
+    if len(size) == 1:
+        size *= 2
+    if len(size) != 2 or not all(1 <= v <= 8192 for v in size):
+        raise argparse.ArgumentTypeError(f"expected N or WxH, each from 1 to 8192 texels, e.g. 256 or 512x256; got {text!r}")
+    return size[1], size[0]  # (Ht, Wt)
+
+
+def _albedo_template(args, loaded):
+    """`fit`'s `albedo`: the scene file's texture where it names one, else a gray map of `--albedo`'s kind."""
+    import numpy as np
+
+    import diffphong as dp
+
+    from ._problem import FitError
+
+    if args.albedo is None:
+        if args.albedo_out is not None:
+            raise FitError("--albedo-out writes a fitted albedo map: give --albedo texture or vertices")
+        return None
+    if args.scene_out:
+        raise FitError("--scene-out writes a uniform material; an albedo fit writes its map with --albedo-out")
+    first = loaded[0]
+    mesh = first.scene.mesh
+    named = first.material is not None and isinstance(first.material.rd, dp.Albedo)
+    if args.albedo == "vertices":
+        return dp.Albedo.vertices(np.full((mesh.vertices.shape[0], 3), 0.5))
+    if named:
+        return first.material.rd
+    if args.uv == "spherical":
+        uv = dp.spherical_uv(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    else:
+        try:
+            uv = dp.load_uv(first.mesh_path)
+        except dp.MeshError as e:
+            raise FitError(f"--albedo texture: {e}; --uv spherical projects the mesh instead") from None
+        if uv.shape[0] != mesh.faces.shape[0]:
+            raise FitError(f"--albedo texture: {first.mesh_path} has {uv.shape[0]} faces with texture coordinates,"
+                           f" the scene's mesh {mesh.faces.shape[0]}")
+    return dp.Albedo.texture(np.full(args.albedo_size + (3,), 0.5), uv)
 
 
 def _free_and_priors(args, loaded) -> tuple:
@@ -105,6 +166,24 @@ def _outputs(path: pathlib.Path | None, n: int) -> list[pathlib.Path]:
     return [path] if n == 1 else [path.with_name(f"{path.stem}-{i}{path.suffix}") for i in range(n)]
 
 
+def _albedo_outputs(path: pathlib.Path | None, albedo) -> list[pathlib.Path]:
+    """The files `--albedo-out` writes (`FitResult.write_albedo`), its format checked first."""
+    if path is None:
+        return []
+    from diffphong._image_io import check_extension
+
+    from ._result import albedo_paths
+
+    if path.suffix.lower() == ".npz":
+        return [path]
+    check_extension(path)
+    if albedo.kind != "texture":
+        from ._problem import FitError
+
+        raise FitError(f"--albedo-out {path}: a map of {albedo.kind} is no image; give a .npz path")
+    return albedo_paths(path)
+
+
 def _as_flags(text: str) -> str:
     """The library's hints in the command line's own terms: `shading='auto'` -> `--shading auto`."""
     import re
@@ -127,11 +206,15 @@ def run(args: argparse.Namespace) -> int:
     loaded = [dp.load_scene(s) for s in args.scene]
     if args.attenuation is not None:
         loaded = [s._replace(scene=with_attenuation(s.scene, args.attenuation)) for s in loaded]
-    inputs = [*args.targets, *args.scene, *(args.mask or []), *(s.mesh_path for s in loaded)]
+    inputs = [*args.targets, *args.scene, *(args.mask or []), *(s.mesh_path for s in loaded),
+              *(s.texture_path for s in loaded if s.texture_path is not None)]
     outs = _outputs(args.render, len(args.targets))
-    written = [*outs, *([args.json] if args.json else []), *([args.scene_out] if args.scene_out else [])]
+    albedo = _albedo_template(args, loaded)
+    maps = _albedo_outputs(args.albedo_out, albedo)
+    written = [*outs, *([args.json] if args.json else []), *([args.scene_out] if args.scene_out else []), *maps]
     if len({p.resolve() for p in written}) < len(written):
-        raise dp.DiffPhongError("--json, --render and --scene-out name the same file: give each output its own path")
+        raise dp.DiffPhongError("--json, --render, --scene-out and --albedo-out name the same file: give each output"
+                                " its own path")
     free, priors = _free_and_priors(args, loaded)
     for out in written:
         check_writable_output(out, force=args.force, inputs=inputs)
@@ -147,7 +230,8 @@ def run(args: argparse.Namespace) -> int:
             [str(t) for t in args.targets], [s.scene for s in loaded], model=args.model, solver=args.solver,
             loss=args.loss, init=init, mask=[str(m) for m in args.mask] if args.mask else None,
             max_steps=args.max_steps, starts=args.starts, verbose=args.verbose, tolerance=args.tolerance, edges=args.edges,
-            free=free, priors=priors, **render_options(loaded[0].options, args),
+            free=free, priors=priors, **({"albedo": albedo} if albedo is not None else {}),
+            **render_options(loaded[0].options, args),
         )
     # Every output is written before anything is printed: a closed stdout must not cost the JSON.
     notes = []
@@ -160,6 +244,11 @@ def run(args: argparse.Namespace) -> int:
             notes.append(f"wrote {out}")
     elif outs:
         notes.append(f"not written: {', '.join(map(str, outs))} (the fit is not a success; --force-output writes it anyway)")
+    if maps and result.albedo is not None and (result.success or args.force_output):
+        notes += [f"wrote {p}" for p in result.write_albedo(args.albedo_out, force=args.force)]
+    elif maps:
+        notes.append(f"not written: {', '.join(map(str, maps))} (the fit is not a success; --force-output writes it"
+                     " anyway)")
     if args.scene_out and result.material is not None and (result.success or args.force_output):
         dp.save_scene(args.scene_out, loaded[0], result.scene, result.material, force=args.force)
         notes.append(f"wrote {args.scene_out}")

@@ -615,7 +615,10 @@ def fit(
       uniform ra, rs and h (`fitting._albedo`); its layout is the template, its mean colour the weak
       prior's centre. Needs a known `shading` and `specular`; the lights are known. The result's
       `albedo` is the fitted map (NaN where the data do not determine a value), `albedo_stderr` and
-      `albedo_determined` its standard errors and mask, and `params` holds ra, rs and h.
+      `albedo_determined` its standard errors and mask, and `params` holds ra, rs and h. A list of
+      templates, coarse to fine (e.g. `[parts, texture]`), is a ladder: one uniform material first
+      (`model` as given), then each map, climbing only where the rung below does not explain the
+      target; the first success is kept, and `candidates` and `options["albedo_path"]` say which rungs were fitted.
 
     `model="auto"` (and `shading="auto"`, `specular="auto"`) chooses by BIC among the
     candidates, see `fitting._select`. A fit whose residuals the model does not explain
@@ -625,6 +628,9 @@ def fit(
     **Returns:** a `FitResult`; its `wall_seconds` is this call's, entry to return.
     """
     entry = time.perf_counter()
+    if isinstance(albedo, (list, tuple)):  # the ladder: uniform, then each map in the order given
+        return _albedo_ladder(entry, targets, scenes, options, **{
+            k: v for k, v in locals().items() if k not in ("entry", "targets", "scenes", "options")})
     if albedo is not None:  # before shadows="auto": an albedo fit refuses shadows
         return _albedo_fit(entry, targets, scenes, options, albedo=albedo, shading=shading, specular=specular,
                            interpolation=interpolation, two_sided=two_sided, shadows=shadows, mask=mask,
@@ -702,10 +708,53 @@ def _albedo_fit(entry, targets, scenes, options, *, albedo, shading, specular, i
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
     result = fit_albedo(targets, scenes, albedo, shading=shading, specular=specular, geometry=geometry,
                         options=dict(loss=loss, rtol=rtol, tolerance=float(tolerance)))
-    result = replace(result, wall_seconds=time.perf_counter() - entry)
+    end = time.perf_counter()
+    result = replace(result, wall_seconds=end - entry, compile_wall_seconds=dp.compile_wall_seconds(entry, end))
     if throw and not result.success:
         raise FitError(f"fit failed: {result.message}")
     return result
+
+
+def _albedo_ladder(entry, targets, scenes, options, *, albedo, throw, **keywords) -> FitResult:
+    """`fit(albedo=[map, ...])`: one uniform material first (`model` as given, default its own ladder), then
+    each map in the order given, a rung climbed only where the one below does not explain the target
+    (DESIGN.md's sequential rule); the first success is kept. Where none succeeds, the fitted rung with the
+    least BIC is returned, not a success. `candidates` lists every rung fitted, with its parameter count
+    (a map's: 3 per determined value, with ra, rs and h), RSS and BIC."""
+    from ._select import _bic_of, _why_not
+
+    if not albedo or not all(isinstance(a, dp.Albedo) for a in albedo):
+        raise FitError("albedo as a ladder is a list of diffphong.Albedo templates, coarse to fine (e.g. [parts,"
+                       f" texture]); got {[type(a).__name__ for a in albedo] or 'an empty list'}")
+    for name in ("shading", "specular"):
+        if keywords[name] == "auto":
+            raise FitError(f"an albedo ladder needs a known {name}: {name}='auto' is not taken with albedo")
+    fits, rows = [], []
+    for rung in (None, *albedo):
+        if fits and fits[-1].explained is not False:
+            break  # the rung below explains the target (or failed for another reason): no higher rung pays
+        if rung is None:
+            r = fit(targets, scenes, options, throw=False, **keywords)
+            label, k = f"uniform: {r.model}", len(r.params)
+        else:
+            r = fit(targets, scenes, options, albedo=rung, throw=False,
+                    **{n: v for n, v in keywords.items() if n not in ("model",)})
+            determined = int(np.sum(r.albedo_determined)) if r.albedo_determined is not None else 0
+            label, k = f"albedo {rung.kind} ({rung.size} values)", len(r.params) + 3 * determined
+        fits.append(r)
+        rows.append(dict(label=label, model=r.model, k=k, rss=r.rmse**2 * r.num_residuals,
+                         bic=_bic_of(r.rmse, r.num_residuals, k), success=r.success, chosen=False, why=_why_not(r)))
+        if r.success:
+            break
+    chosen = next((i for i, r in enumerate(fits) if r.success), min(range(len(rows)), key=lambda i: rows[i]["bic"]))
+    rows[chosen]["chosen"] = True
+    result = fits[chosen]
+    if throw and not result.success:
+        raise FitError(f"fit failed: {result.message}")
+    end = time.perf_counter()
+    path = " -> ".join(row["label"] for row in rows)
+    return replace(result, candidates=tuple(rows), options={**result.options, "albedo_path": path},
+                   wall_seconds=end - entry, compile_wall_seconds=dp.compile_wall_seconds(entry, end))
 
 
 def _free_fit(entry, targets, scenes, options, *, free, priors, model, throw, **keywords) -> FitResult:

@@ -10,6 +10,7 @@ without it rather than through a pseudo-inverse.
 """
 
 import json
+import pathlib
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
@@ -132,6 +133,46 @@ class FitResult:
             out.append(img.reshape(v.target.shape))
         return out
 
+    def write_albedo(self, path, *, force: bool = False) -> list:
+        """Write an albedo fit's map, standard errors and mask; return the paths written.
+
+        A texture (an image extension, e.g. `albedo.exr`): three images, `path` (the fitted texels),
+        `<stem>-stderr<ext>` (their standard errors) and `<stem>-mask<ext>` (1 where the data determine
+        the texel, 0 where not); a texel not determined is 0 in the first two, since 8-bit files hold
+        no NaN. Any kind, `.npz`: one file with the arrays `values` `(K, 3)` and `stderr` (NaN where not
+        determined) and `determined` `(K,)`. Written atomically; existing files are kept unless `force`.
+        """
+        import io
+
+        from diffphong._atomic import atomic_write, check_writable_output
+
+        if self.albedo is None:
+            raise ValueError("this result is not an albedo fit: it has no map to write")
+        path = pathlib.Path(path)
+        values, se = np.asarray(self.albedo.values), np.asarray(self.albedo_stderr)
+        determined = np.asarray(self.albedo_determined)
+        if path.suffix.lower() == ".npz":
+            check_writable_output(path, force=force)
+            buffer = io.BytesIO()
+            np.savez(buffer, values=values, stderr=se, determined=determined)
+            with atomic_write(path) as tmp:
+                tmp.write_bytes(buffer.getvalue())
+            return [path]
+        from diffphong._image_io import check_extension
+
+        check_extension(path)
+        if self.albedo.kind != "texture":
+            raise dp.ImageError(f"{path}: a map of {self.albedo.kind} is no image; write it as .npz")
+        paths = albedo_paths(path)
+        for out in paths:
+            check_writable_output(out, force=force)
+        shape = self.albedo.shape + (3,)
+        images = (np.where(determined[:, None], values, 0.0), np.where(determined[:, None], se, 0.0),
+                  np.repeat(determined[:, None].astype(np.float64), 3, 1))
+        for out, image in zip(paths, images):
+            dp.write_image(out, image.reshape(shape))
+        return paths
+
     def residual_images(self) -> list[np.ndarray]:
         """`fitted - target` per target, NaN where a pixel did not count."""
         return _residual_images(self._fitted, self._views)
@@ -191,6 +232,11 @@ class FitResult:
                          + (f" the model explains the target to {100 * self.systematic:.2g}% of its peak"
                             if self.systematic > 0 else " no smooth residual beyond the noise")
                          + f" (tolerance {100 * self.tolerance:.2g}% of the peak)")
+        if self.albedo is not None:
+            determined = np.asarray(self.albedo_determined)
+            se = np.asarray(self.albedo_stderr)[determined]
+            lines.append(f"  albedo ({self.albedo.kind}): {determined.sum()} of {determined.size} values determined"
+                         + (f", median standard error {np.median(se):.3g}" if se.size else ""))
         if self.starts > 1:
             lines.append(f"  {self.starts_agreed} of {self.starts} starts reached this solution")
         if "free_selected" in self.options:
@@ -209,6 +255,11 @@ class FitResult:
             lines.append(f"  masked: {self.masked_saturated} saturated, {self.masked_nonfinite} non-finite,"
                          f" {self.masked_edges} edge pixel(s)")
         return "\n".join(lines)
+
+
+def albedo_paths(path: pathlib.Path) -> list[pathlib.Path]:
+    """`FitResult.write_albedo`'s three images for a texture written to `path`: values, standard errors, mask."""
+    return [path, *(path.with_name(f"{path.stem}-{part}{path.suffix}") for part in ("stderr", "mask"))]
 
 
 def _view_residuals(fitted, views):

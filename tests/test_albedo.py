@@ -3,6 +3,7 @@ against the model written per pixel, per-vertex colours against the seed's Goura
 gradients against finite differences, and the bad input refused."""
 
 import json
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -365,3 +366,111 @@ def test_load_uv_reads_an_objs_corners_in_load_meshs_face_order(tmp_path):
         dp.load_uv(bare)
     with pytest.raises(dp.MeshError, match="no such file"):
         dp.load_uv(tmp_path / "mesh.ply")
+
+
+def _textured_scene_file(folder, albedo_table: str) -> "pathlib.Path":
+    """The default scene at 48² (as `_sphere_scene(48)`: its fits share programs) with `albedo_table` as its
+    `[material.albedo]`."""
+    text = dp.DEFAULT_SCENE.read_text().replace('path = "sphere.obj"', f'path = "{dp.DEFAULT_SCENE.parent / "sphere.obj"}"')
+    text = text.replace("eye = [0.0, 0.8, 3.2]", "eye = [0.3, 0.8, 3.2]").replace("width = 256", "width = 48")
+    text = text.replace("height = 256", "height = 48").replace("rd = [0.7, 0.45, 0.3]\n", "")
+    path = folder / "scene.toml"
+    path.write_text(text + "\n[material.albedo]\n" + albedo_table)
+    return path
+
+
+def test_scene_file_texture_renders_and_the_cli_writes_the_fitted_map(tmp_path, capsys):
+    from diffphong._cli import main
+
+    texture = np.random.default_rng(1).uniform(0.1, 0.9, (8, 16, 3)).astype(np.float32)
+    dp.write_image(tmp_path / "texture.exr", texture)
+    path = _textured_scene_file(tmp_path, 'texture = "texture.exr"\nuv = "spherical"\nwrap = "clamp"\n')
+    loaded = dp.load_scene(path)
+    mesh = loaded.scene.mesh
+    albedo = loaded.material.rd
+    assert albedo.kind == "texture" and albedo.wrap == "clamp" and albedo.shape == (8, 16)
+    assert loaded.texture_path == tmp_path / "texture.exr"
+    np.testing.assert_array_equal(np.asarray(albedo.values), texture.reshape(-1, 3))
+    np.testing.assert_array_equal(np.asarray(albedo.uv), dp.spherical_uv(mesh.vertices, mesh.faces))
+    (tmp_path / "out").mkdir()  # written back elsewhere, the file still names the same texture
+    again = dp.load_scene(dp.save_scene(tmp_path / "out" / "copy.toml", loaded, loaded.scene))
+    assert again.texture_path.resolve() == (tmp_path / "texture.exr").resolve() and again.material.rd.wrap == "clamp"
+    np.testing.assert_array_equal(np.asarray(again.material.rd.values), texture.reshape(-1, 3))
+    # The command line renders it as the library does, and fits it back.
+    assert main(["render", str(path), "-o", str(tmp_path / "target.exr")]) == 0
+    target = dp.read_image(tmp_path / "target.exr")
+    np.testing.assert_allclose(target, dp.render(loaded.scene, loaded.material, loaded.options), atol=1e-6)
+    out = tmp_path / "fitted.exr"
+    code = main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), "--albedo", "texture",
+                 "--albedo-out", str(out), "--json", str(tmp_path / "fit.json")])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    values, se, mask = (dp.read_image(tmp_path / f"fitted{part}.exr") for part in ("", "-stderr", "-mask"))
+    summary = json.loads((tmp_path / "fit.json").read_text())
+    determined = mask[..., 0] == 1
+    assert np.all((mask == 0) | (mask == 1)) and determined.sum() == summary["albedo_determined"] >= 40
+    assert f"albedo (texture): {determined.sum()} of 128 values determined" in text
+    assert np.all(values[~determined] == 0) and np.all(se[~determined] == 0) and np.all(se[determined] > 0)
+    # The float32 target's rounding (6e-8 of its peak) is all that separates the texels from the truth.
+    error = np.abs(values - texture)[determined]
+    # Measured: median 0, the largest error 0.45 of its standard error (floored at 1e-4 of the peak).
+    assert np.median(error) <= 1e-7 and np.all(error <= se[determined]), (np.median(error), np.max(error / se[determined]))
+    assert summary["params"]["h"] == pytest.approx(35.0, rel=1e-5)
+    # As .npz: the same map with NaN where a texel is not determined.
+    assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), "--albedo", "texture",
+                 "--albedo-out", str(tmp_path / "fitted.npz")]) == 0
+    stored = np.load(tmp_path / "fitted.npz")
+    np.testing.assert_array_equal(stored["determined"], determined.reshape(-1))
+    np.testing.assert_allclose(stored["values"][stored["determined"]], values[determined], rtol=1e-6)
+    assert np.all(np.isnan(stored["stderr"][~stored["determined"]]))
+    # Nothing the user owns is overwritten; --albedo-out needs a map; a vertex map is no image.
+    before = (tmp_path / "fitted-mask.exr").read_bytes()
+    assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), "--albedo", "texture",
+                 "--albedo-out", str(out)]) == 2
+    assert "fitted" in capsys.readouterr().err and (tmp_path / "fitted-mask.exr").read_bytes() == before
+    for flags, message in ((["--albedo-out", str(tmp_path / "a.exr")], "give --albedo texture or vertices"),
+                           (["--albedo", "vertices", "--albedo-out", str(tmp_path / "a.png")], "give a .npz path"),
+                           (["--albedo", "texture", "--scene-out", str(tmp_path / "s.toml")], "--albedo-out")):
+        assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), *flags]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "a.exr").exists() and not (tmp_path / "s.toml").exists()
+
+
+def test_scene_file_albedo_errors_name_the_key(tmp_path):
+    dp.write_image(tmp_path / "texture.png", np.full((4, 4, 3), 0.5))
+    cases = [('texture = "texture.png"\n', 'uv = "spherical" projects'),  # sphere.obj has no coordinates
+             ('texture = "missing.png"\nuv = "spherical"\n', "material.albedo.texture: .*missing.png"),
+             ('texture = "texture.png"\nuv = "cube"\n', "material.albedo.uv"),
+             ('texture = "texture.png"\nuv = "spherical"\nshine = 1\n', "unknown key material.albedo.shine"),
+             ('uv = "spherical"\n', "missing required key material.albedo.texture")]
+    for table, message in cases:
+        with pytest.raises(dp.SceneFileError, match=message):
+            dp.load_scene(_textured_scene_file(tmp_path, table))
+    both = _textured_scene_file(tmp_path, 'texture = "texture.png"\nuv = "spherical"\n')
+    both.write_text(both.read_text().replace("[material]\n", "[material]\nrd = 0.5\n"))
+    with pytest.raises(dp.SceneFileError, match="material.rd and \\[material.albedo\\] are both given"):
+        dp.load_scene(both)
+
+
+def test_the_albedo_ladder_climbs_only_as_far_as_the_target_needs():
+    """At 1% noise, uniform, two-part and textured targets: the ladder [parts, texture] stops at the rung that
+    made each (20 of 20 seeds each in `python -m benchmarks albedo`; 4 here), and lists the rungs it fitted."""
+    scene = _sphere_scene(48)
+    maps = _maps(scene)
+    ladder = [maps["parts"].with_values(np.full((2, 3), 0.5)), maps["texture"].with_values(np.full((128, 3), 0.5))]
+    cases = {"uniform": (np.array([0.5, 0.4, 0.3]), 1), "parts": (maps["parts"], 2), "texture": (maps["texture"], 3)}
+    for name, (rd, rungs) in cases.items():
+        clean = np.asarray(dp.render(scene, dp.Material(RA_TRUE, rd, RS_TRUE, H_TRUE)))
+        for seed in range(4):
+            target = clean + np.random.default_rng(seed).normal(0, 0.01 * clean.max(), clean.shape)
+            # One uniform model (the default, "auto", compiles its whole ladder: the benchmark runs it).
+            result = fitting.fit(target, scene, shading="phong", specular="phong", model="rgb", albedo=ladder)
+            assert result.success, (name, seed, result.message)
+            assert len(result.candidates) == rungs and result.candidates[-1]["chosen"], (name, seed, result.candidates)
+            assert [c["success"] for c in result.candidates] == [False] * (rungs - 1) + [True]
+            assert (result.albedo.kind if result.albedo is not None else "uniform") == name
+            assert result.options["albedo_path"].startswith("uniform: rgb")
+    with pytest.raises(dp.DiffPhongError, match="list of diffphong.Albedo templates"):
+        fitting.fit(clean, scene, shading="phong", specular="phong", albedo=[])
+    with pytest.raises(dp.DiffPhongError, match="needs a known shading"):
+        fitting.fit(clean, scene, shading="auto", specular="phong", albedo=ladder)
