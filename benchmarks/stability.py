@@ -1,8 +1,10 @@
 """`python -m benchmarks stability`: where the methods fail, measured; writes docs/stability.md and its charts.
 
-Eight studies, each pinned by a test (named in the report): the basin of convergence of every
+Nine studies, each pinned by a test (named in the report): the basin of convergence of every
 solver, no highlight / rs = 0, ambient-diffuse confounding, Gouraud on coarse meshes, float32
-against float64, noise and interval calibration, LDR saturation, and Phong/Blinn mismatch.
+against float64, noise and interval calibration, LDR saturation, Phong/Blinn mismatch, and where
+albedo-map fits fail (too few views, values the prior decides, grazing texels, a texture finer
+than the view).
 `--charts` redraws the charts from an output folder's stability.csv alone, fitting nothing.
 """
 
@@ -357,35 +359,123 @@ def charts_from_csv(path: pathlib.Path) -> dict:
 
 
 def wrong_model(quick, rows, report, charts):
-    """What a fit says when the model is wrong: the verdict's false alarms and its misfit flags."""
-    from . import verdict_calibration as vc
-
-    seeds = 1 if quick else 2
-    found: list[dict] = []
-    vc.false_alarms(seeds, found)
-    vc.misfits(seeds, found)
-    rows += found
-    exact = [r for r in found if r["case"] == "exact model (catalog)"]
-    wrong = [r for r in found if r["case"] != "exact model (catalog)"]
-    lines = ["## What a fit says when the model is wrong", "",
-             "Every fit gets a verdict (`fitting._verdict`): the noise sigma is estimated robustly from the residual "
-             "image (median absolute response of a 3x3 second-difference mask) and `structure` = mean over pixels of "
-             "(the squared 3x3 local mean of the residuals) / sigma^2, about 1 for independent noise. Above 2 the fit "
-             "is `success=False`, `explained=False`, and the message names what to try. "
-             f"Seeds per noisy case: {seeds} (`python -m benchmarks.verdict_calibration --seeds N` for more).", "",
-             "False alarms on exact-model targets (the test catalog, each fitted with its own model):", "",
-             "| dtype | noise | fits | flagged | largest structure |", "|---|---|---|---|---|"]
-    lines += [f"| {r['dtype']} | {r['noise']:g} | {r['fits']} | {r['flagged']} | {r['structure_max']:.3g} |" for r in exact]
-    lines += ["", "Misfits (each must be flagged):", "",
-              "| misfit | dtype | noise | fits | flagged | smallest structure |", "|---|---|---|---|---|---|"]
-    lines += [f"| {r['case']} | {r['dtype']} | {r['noise']:g} | {r['fits']} | {r['flagged']} | {r['structure_min']:.3g} |"
-              for r in wrong]
-    missed = sorted({r["case"] + f" at noise {r['noise']:g}" for r in wrong if r["flagged"] < r["fits"]})
-    lines += ["", "Missed: " + ("; ".join(missed) if missed else "none") + ".", ""]
-    report += lines
+    """What a fit says when the model is wrong: the verdict's calibration has its own benchmark."""
+    report += ["## What a fit says when the model is wrong", "",
+               "Every fit gets a verdict (`fitting._verdict`): `success=False`, `explained=False` and a message naming"
+               " what to try where its residuals are structured beyond the noise and larger than the tolerance."
+               " Its false alarms on correct fits of images from elsewhere (8-bit and compressed files, correlated"
+               " noise, OpenGL, Mitsuba 3) and its detection of misfits are measured by `python -m"
+               " benchmarks.verdict_calibration`, in [verdict-calibration.md](verdict-calibration.md).", ""]
 
 
-STUDIES = (basin, identifiability, gouraud_bias, precision, noise, saturation, mismatch, wrong_model)
+def _texel_cosines(albedo, scenes) -> np.ndarray:
+    """Per texel, the largest |N . E| (face normal, direction to the eye) over the covered pixels that read it
+    (0 where none does): how squarely some view sees it."""
+    import diffphong as dp
+    from diffphong.lighting import albedo_weights
+
+    out = np.zeros(albedo.size)
+    for scene in scenes:
+        fr = dp.rasterize(scene)
+        covered = np.asarray(fr.mask).reshape(-1)
+        face = np.asarray(fr.face_id).reshape(-1)[covered]
+        bary = np.asarray(fr.bary).reshape(-1, 3)[covered]
+        corners = np.asarray(scene.mesh.vertices)[np.asarray(scene.mesh.faces)[face]]  # (P, 3, 3)
+        n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        e = np.asarray(scene.camera.eye) - np.einsum("pk,pkc->pc", bary, corners)
+        cos = np.abs(np.sum(n * e, 1)) / (np.linalg.norm(n, axis=1) * np.linalg.norm(e, axis=1))
+        k, w = (np.asarray(x) for x in albedo_weights(albedo, scene.mesh.faces, face, bary.T))
+        np.maximum.at(out, k[w > 0], np.broadcast_to(cos, k.shape)[w > 0])
+    return out
+
+
+def albedo_maps(quick: bool, rows: list, report: list, charts):
+    """Where albedo-map fits fail: too few views, values the prior decides, grazing texels, a texture finer than the view."""
+    import diffphong as dp
+    import fitting
+
+    from .albedo import _mesh_and_uv, _texture, _touched, _views
+
+    if not (SHARED / "spot.obj").exists():
+        report += ["## 9. Albedo maps\n\nSkipped: ../shared/meshes/spot.obj is not here.\n"]
+        return
+    mesh, uv = _mesh_and_uv("spot.obj")
+    ra, rs, h = 0.2, 0.4, 25.0
+    seeds = 3 if quick else 10
+    albedo = dp.Albedo.texture(_texture(64), uv)
+    template = albedo.with_values(np.full((albedo.size, 3), 0.5))
+    truth = np.asarray(albedo.values)
+    lines = ["## 9. Albedo maps: where map fits fail\n\nSpot with its own UVs, a 64² checkerboard-plus-gradient texture, "
+             f"Phong shading, views at 128² around it, 1% noise, {seeds} seeds; `fit(albedo=template)` "
+             "(tests/test_albedo.py pins recovery, masking and coverage on the sphere).\n",
+             "| views | texels read | determined | 95% coverage | median absolute error | h error | successes |",
+             "|---|---|---|---|---|---|---|"]
+    pooled = []  # (stderr, error, cosine) of every determined texel of the one-view fits
+    for count in (1, 2, 3):
+        scenes = _views(mesh, 128, count)
+        clean = [np.asarray(dp.render(s, dp.Material(ra, albedo, rs, h))) for s in scenes]
+        touched, cosines = _touched(albedo, scenes), _texel_cosines(albedo, scenes)
+        det, inside, total, errors, h_err, ok = 0, 0, 0, [], [], 0
+        for seed in range(seeds):
+            rng = np.random.default_rng(seed)
+            targets = [c + rng.normal(0, 0.01 * c.max(), c.shape) for c in clean]
+            r = fitting.fit(targets, scenes, shading="phong", specular="phong", albedo=template)
+            ok += r.success
+            d = r.albedo_determined
+            e = np.abs(np.asarray(r.albedo.values) - truth)[d]
+            se = r.albedo_stderr[d]
+            det += int(d.sum())
+            inside, total = inside + int(np.sum(e <= 1.96 * se)), total + e.size
+            errors.append(np.median(e))
+            h_err.append(abs(r.params["h"] - h) / h)
+            if count == 1:  # one row per determined value (texel and channel)
+                pooled.append(np.stack([se.ravel(), e.ravel(), np.repeat(cosines[d], 3)], 1))
+        row = dict(study="albedo-views", views=count, touched=int(touched.sum()), determined=det / seeds,
+                   coverage=inside / max(total, 1), median_error=float(np.median(errors)), h_error=float(np.median(h_err)),
+                   successes=ok, fits=seeds)
+        rows.append(row)
+        lines.append(f"| {count} | {row['touched']} | {row['determined']:.0f} | {row['coverage']:.3f} |"
+                     f" {row['median_error']:.2e} | {row['h_error']:.1e} | {ok} of {seeds} |")
+    lines += ["", "One view leaves the texels it sees only at the rim or beside unseen ones undetermined (reported, NaN);"
+              " more views fill them in. Per texel of the one-view fits, by its standard error (the posterior's"
+              " deviation over the prior's, 1: past 0.71 a texel is not determined) and by how squarely a view sees"
+              " it (cos: the largest |N·E| of the pixels reading it, N the face's normal, E the direction to the eye):", "",
+              "| values (texel and channel) | count | median standard error | 95% coverage | median error |",
+              "|---|---|---|---|---|"]
+    pooled = np.concatenate(pooled)
+    for label, keep in (("standard error < 0.01", pooled[:, 0] < 0.01),
+                        ("0.01-0.1", (pooled[:, 0] >= 0.01) & (pooled[:, 0] < 0.1)),
+                        ("0.1-0.71 (the prior decides much)", pooled[:, 0] >= 0.1),
+                        ("seen squarely, cos > 0.5", pooled[:, 2] > 0.5),
+                        ("obliquely, cos 0.2-0.5", (pooled[:, 2] > 0.2) & (pooled[:, 2] <= 0.5)),
+                        ("at grazing angles, cos < 0.2", pooled[:, 2] <= 0.2)):
+        sub = pooled[keep]
+        cov = float(np.mean(sub[:, 1] <= 1.96 * sub[:, 0])) if len(sub) else float("nan")
+        med = (float(np.median(sub[:, 0])), float(np.median(sub[:, 1]))) if len(sub) else (float("nan"),) * 2
+        rows.append(dict(study="albedo-texels", texels=label, count=len(sub), stderr=med[0], coverage=cov, median_error=med[1]))
+        lines.append(f"| {label} | {len(sub)} | {med[0]:.2g} | {cov:.3f} | {med[1]:.2g} |")
+    lines += ["", "A texture finer than the view: a 256² texture, one view, noise-free, the view's size varied "
+              "(texels a pixel reads beside others it reads too are told apart only through the pixels' bilinear weights):", "",
+              "| view | texels read | determined | success | h error | median texel error | within 1e-6 | within 3 SE |",
+              "|---|---|---|---|---|---|---|---|"]
+    fine = dp.Albedo.texture(_texture(256), uv)
+    for size in ((64, 128) if quick else (64, 128, 256, 512)):
+        scene = _views(mesh, size, 1)[0]
+        target = np.asarray(dp.render(scene, dp.Material(ra, fine, rs, h)))
+        r = fitting.fit(target, scene, shading="phong", specular="phong", albedo=fine.with_values(np.full((fine.size, 3), 0.5)))
+        d = r.albedo_determined
+        absolute = np.abs(np.asarray(r.albedo.values) - np.asarray(fine.values))[d]
+        e = (absolute / np.asarray(fine.values)[d]).max(1)
+        row = dict(study="albedo-fine", size=size, touched=int(_touched(fine, [scene]).sum()), determined=int(d.sum()),
+                   success=r.success, h_error=abs(r.params["h"] - h) / h, median_error=float(np.median(e)),
+                   within=float(np.mean(e <= 1e-6)), within_3se=float(np.mean(absolute <= 3 * r.albedo_stderr[d])))
+        rows.append(row)
+        lines.append(f"| {size}² | {row['touched']} | {row['determined']} | {'yes' if r.success else 'no'} |"
+                     f" {row['h_error']:.1e} | {row['median_error']:.1e} | {row['within']:.3f} | {row['within_3se']:.3f} |")
+    report += lines + [""]
+
+
+STUDIES = (basin, identifiability, gouraud_bias, precision, noise, saturation, mismatch, wrong_model, albedo_maps)
 
 
 def run(out: pathlib.Path, quick: bool) -> pathlib.Path:

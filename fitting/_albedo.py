@@ -24,7 +24,10 @@ A value is *determined* where its posterior variance is at most half its prior's
 a texel or vertex no counted pixel reads, or one read only in combinations the data cannot
 separate, is reported in `albedo_determined = False` and its value and standard error are NaN,
 never a fitted value. Standard errors are `s` times the square roots of the diagonal of
-`(J^T W J + R)^-1`, with h marginalised (its column eliminated exactly: `_errors`); the map block's
+`(J^T W J + R)^-1`, with h marginalised (its column eliminated exactly: `_errors`), except ra's and rs's:
+they couple to every value of the map, and the recentred prior leaves them the variance of the
+estimator the rounds make (`_recentred_variance`; at 1% noise their 95% intervals covered 0.91 and
+0.93 of 100 fits with the posterior's, 0.94 and 0.93 with it); the map block's
 inverse diagonal is exact (a solve per value) where the map has at most `DENSE_LIMIT` values, and
 otherwise probed (`Blocks.block_diagonal`: values coloured so that no two within `PROBE_REACH`
 steps of shared pixels share a colour, one solve per colour), the globals' low-rank part exact. Measured (Spot at 128², a 16² texture, 513 values determined): the
@@ -172,12 +175,20 @@ class Blocks:
         df = float(2 * np.sum(wr * state["dspec"] * rs[:, None]))
         return (ra, a, rs), f, df, r, state
 
-    def block_diagonal(self, c: int, colours: np.ndarray | None) -> np.ndarray:
-        """diag(N_aa^-1) `(K,)` of channel c: exact (every unit vector) where `colours` is None, else probed."""
-        if colours is None:
-            return np.diag(self.lu[c].solve(np.eye(self.size)))
-        probes = (colours[:, None] == np.arange(colours.max() + 1)[None]).astype(np.float64)
-        return np.sum(self.lu[c].solve(probes) * probes, axis=1)
+    def block_diagonal(self, c: int, probed: bool) -> np.ndarray:
+        """diag(N_aa^-1) `(K,)` of channel c: exact (every unit vector), or probed (`_colours`). It depends on the
+        factors alone, so it is kept: the recentred rounds ask again."""
+        cache = self.__dict__.setdefault("_diagonal", {})
+        if (c, probed) not in cache:
+            if not probed:
+                cache[c, probed] = np.diag(self.lu[c].solve(np.eye(self.size)))
+            else:
+                if "_colours" not in self.__dict__:
+                    self._colours = _colours(self.k, self.size)
+                colours = self._colours
+                probes = (colours[:, None] == np.arange(colours.max() + 1)[None]).astype(np.float64)
+                cache[c, probed] = np.sum(self.lu[c].solve(probes) * probes, axis=1)
+        return cache[c, probed]
 
 
 def _pinv2(m: np.ndarray) -> np.ndarray:
@@ -193,10 +204,28 @@ def _pinv2(m: np.ndarray) -> np.ndarray:
     return out
 
 
-def _errors(blocks: Blocks, state: dict, x, probed: bool) -> dict:
-    """diag(N^-1) of ra, the values and rs per channel, the fraction of ra's and rs's information the map leaves
-    them, h's Schur complement and `z = N^-1 J^T W g_h` (h's column), for the standard errors."""
-    colours = _colours(blocks.k, blocks.size) if probed else None
+def _recentred_variance(blocks: Blocks, state: dict, c: int, which: int, rounds: int) -> float:
+    """The variance (over s^2) of channel c's ra (`which` 0) or rs (1) as the prior recentred `rounds` times
+    estimates it. Each round solves `x' = N^-1 (b + R x)`, so the estimate is `M b` with
+    `M = sum_{i <= rounds} (N^-1 R)^i N^-1` and its variance `e^T M A M^T e` (A = J^T W J, the data's part):
+    between the posterior's `e^T N^-1 e` (no round) and the unregularised `e^T A^-1 e` (endless rounds).
+    The globals couple to every value of the map, so the posterior's variance understates theirs."""
+    unit = np.zeros(2)
+    unit[which] = 1.0
+    v = blocks.inverse(state, c, unit[0], np.zeros(blocks.size), unit[1])
+    u = list(v)
+    for _ in range(rounds):
+        v = blocks.inverse(state, c, 0.0, blocks.lu[c].solve(blocks.ridge[:, c] * v[1]), 0.0)
+        u = [a + b for a, b in zip(u, v)]
+    ju = (blocks.ambient[c] * u[0] + sum(blocks.g[j, c] * u[1][blocks.k[j]] for j in range(blocks.k.shape[0]))
+          + state["spec"][c] * u[2])
+    return float(np.sum(blocks.w[c] * ju * ju))
+
+
+def _errors(blocks: Blocks, state: dict, x, probed: bool, rounds: int = 0) -> dict:
+    """diag(N^-1) of ra, the values and rs per channel (ra's and rs's as `rounds` recentrings leave them:
+    `_recentred_variance`), the fraction of ra's and rs's information the map leaves them, h's Schur
+    complement and `z = N^-1 J^T W g_h` (h's column), for the standard errors."""
     ra_d, a_d, rs_d, left_ra, left_rs = (np.zeros(3) for _ in range(5))
     absent = np.zeros((2, 3), bool)  # a column with no information at all: no ambient light, no highlight
     a_d = np.zeros((blocks.size, 3))
@@ -207,8 +236,11 @@ def _errors(blocks: Blocks, state: dict, x, probed: bool) -> dict:
     for c in range(3):
         s_inv = _pinv2(state["schur"][c])
         u = np.stack([blocks.u_ra[c], state["u_rs"][c]], 1)  # (K, 2)
-        a_d[:, c] = blocks.block_diagonal(c, colours) + np.einsum("ki,ij,kj->k", u, s_inv, u)
+        a_d[:, c] = blocks.block_diagonal(c, probed) + np.einsum("ki,ij,kj->k", u, s_inv, u)
         ra_d[c], rs_d[c] = s_inv[0, 0], s_inv[1, 1]
+        if rounds:
+            ra_d[c], rs_d[c] = (_recentred_variance(blocks, state, c, i, rounds) if s_inv[i, i] > 0 else 0.0
+                                for i in (0, 1))
         a2 = float(np.sum(blocks.w[c] * blocks.ambient[c] ** 2))
         s2 = float(np.sum(blocks.w[c] * state["spec"][c] ** 2))
         absent[:, c] = a2 <= 0, s2 <= 0
@@ -353,7 +385,7 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
     if measured > s:  # the prior weighed by the residuals' own deviation
         s = measured
         blocks = Blocks(host, size, weight(s), mean)
-        h, x, r, state, more = _h_search(blocks, around=None)
+        h, x, r, state, more = _h_search(blocks, around=h)  # searched whole again where the window's edge wins
         evaluations += more
     # Which values the data determine (posterior variance at most half the prior's), and their standard
     # errors, at this h with this prior; then the prior recentred on the last estimates (iterated
@@ -366,7 +398,7 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
         h, x, r, state, more = _h_search(blocks, around=h)
         evaluations += more
     if RECENTRED and determined.any():  # the standard errors at the answer's h, rs and estimates
-        errors = _errors(blocks, state, x, probed=size > DENSE_LIMIT)
+        errors = _errors(blocks, state, x, probed=size > DENSE_LIMIT, rounds=RECENTRED)
     t2 = time.perf_counter()
     compiling = dp.compile_wall_seconds(t1, t2)
     fitted = (blocks.ambient * x[0][:, None] + blocks.gather(x[1]) + state["spec"] * x[2][:, None]).T

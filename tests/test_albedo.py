@@ -474,3 +474,33 @@ def test_the_albedo_ladder_climbs_only_as_far_as_the_target_needs():
         fitting.fit(clean, scene, shading="phong", specular="phong", albedo=[])
     with pytest.raises(dp.DiffPhongError, match="needs a known shading"):
         fitting.fit(clean, scene, shading="auto", specular="phong", albedo=ladder)
+
+
+def test_recentred_variance_matches_the_dense_formula():
+    """ra's and rs's variance after m recentrings, `e^T M A M^T e` with `M = sum_{i<=m} (N^-1 R)^i N^-1`, against
+    dense matrices built from the same rows (a small random problem: 40 values, 300 pixels, 3 reads each)."""
+    from fitting import _albedo
+
+    rng = np.random.default_rng(5)
+    size, pixels = 40, 300
+    rows = dict(k=rng.integers(0, size, (3, pixels)), g=rng.uniform(0.1, 1, (3, 3, pixels)),
+                ambient=rng.uniform(0.5, 1, (3, pixels)), w=rng.uniform(0.5, 2, (3, pixels)), y=rng.uniform(0, 1, (3, pixels)),
+                coef=rng.uniform(0, 1, (1, 3, pixels)), log=np.log(rng.uniform(0.3, 1, (1, pixels))))
+    ridge = np.full((size, 3), 0.7)
+    blocks = _albedo.Blocks(rows, size, ridge, np.full((size, 3), 0.5))
+    state = blocks.at(12.0)
+    for c in range(3):
+        jac = np.zeros((pixels, size + 2))
+        jac[:, 0] = rows["ambient"][c]
+        for j in range(3):
+            np.add.at(jac, (np.arange(pixels), 1 + rows["k"][j]), rows["g"][j, c])
+        jac[:, -1] = state["spec"][c]
+        a = jac.T @ (rows["w"][c][:, None] * jac)
+        r = np.diag(np.r_[0.0, ridge[:, c], 0.0])
+        n_inv = np.linalg.inv(a + r)
+        for rounds in (0, 1, 3):
+            m = sum(np.linalg.matrix_power(n_inv @ r, i) for i in range(rounds + 1)) @ n_inv
+            for which, index in ((0, 0), (1, size + 1)):
+                expected = (m @ a @ m.T)[index, index]
+                got = _albedo._recentred_variance(blocks, state, c, which, rounds)
+                assert got == pytest.approx(expected, rel=1e-9), (c, rounds, which)
