@@ -13,6 +13,10 @@
   same start, until 99% of the determined texels are within 1e-4 relative, against the fit's time.
 - **Coverage** of the determined texels' 95% intervals at 1% noise (the bundled sphere at 48², an 8x16
   texture, `--coverage` fits) and of ra, rs and h.
+- **OpenGL-textured targets** (`benchmarks.gl`, fixed-function Gouraud with `GL_MODULATE`): Spot at 512² with
+  a 256² texture and a small sphere, fitted back; errors on the interior texels.
+- **The ladder** (`albedo=[parts, texture]`, default `model="auto"`) at 1% noise on Spot: `--ladder` seeded
+  targets each of a uniform, a two-part and a textured material, and the rung each stops at.
 """
 
 import argparse
@@ -223,8 +227,120 @@ def coverage(n: int) -> dict:
                 **{k: float(np.mean(x)) for k, x in globals_.items()}, seconds=time.perf_counter() - t0)
 
 
-def _write(out: pathlib.Path, rec, spd, ad, cov) -> None:
-    rows = rec + spd + [ad] + ([cov] if cov else [])
+def opengl_sphere(size: int = 96):
+    """`(scene, material)`: the render benchmark's icosphere (subdivision 3) and lights with no ambient light
+    (GL_MODULATE would multiply it by the texture), a seeded 32x16 texture over `spherical_uv`, rs 0.5, h 20."""
+    import trimesh
+
+    import diffphong as dp
+
+    from .render import scene_at
+
+    tm = trimesh.creation.icosphere(subdivisions=3)
+    s = scene_at(dp.Mesh(tm.vertices, tm.faces), size, np.float64)
+    m = s.mesh
+    albedo = dp.Albedo.texture(np.random.default_rng(3).uniform(0.1, 0.9, (16, 32, 3)), dp.spherical_uv(m.vertices, m.faces))
+    return dp.Scene(m, s.camera, s.lights, 0.0), dp.Material(0.0, albedo, 0.5, 20.0)
+
+
+def opengl_scores(result, albedo, scene) -> dict:
+    """How an albedo fit of an OpenGL target did: over the determined texels that no pixel within 2 px of the
+    silhouette reads (*interior*), the median and largest relative error, the share within 1e-3 and within 3
+    standard errors, and the same for those whose standard error is at most 1e-3."""
+    import diffphong as dp
+    from diffphong.lighting import albedo_weights
+    from scipy.ndimage import binary_erosion
+
+    fr = dp.rasterize(scene)
+    covered = np.asarray(fr.mask)
+    flat = covered.reshape(-1)
+    inner = binary_erosion(covered, iterations=2).reshape(-1)[flat]
+    face, bary = np.asarray(fr.face_id).reshape(-1)[flat], np.asarray(fr.bary).reshape(-1, 3)[flat].T
+    k, w = (np.asarray(x) for x in albedo_weights(albedo, scene.mesh.faces, face, bary))
+    rim = np.zeros(albedo.size, bool)
+    rim[k[:, ~inner][w[:, ~inner] > 0]] = True
+    truth = np.asarray(albedo.values)
+    absolute = np.abs(np.asarray(result.albedo.values) - truth)
+    relative, se = (absolute / truth).max(1), np.asarray(result.albedo_stderr)
+    sel = np.asarray(result.albedo_determined) & ~rim
+    sharp = sel & (se.max(1) <= 1e-3)
+    return dict(interior=int(sel.sum()), median=float(np.median(relative[sel])), max=float(relative[sel].max()),
+                within=float(np.mean(relative[sel] <= 1e-3)), within_3se=float(np.mean(absolute[sel] <= 3 * se[sel])),
+                sharp=int(sharp.sum()), sharp_max=float(relative[sharp].max()) if sharp.any() else float("nan"))
+
+
+def opengl() -> list[dict]:
+    """OpenGL fixed-function texturing (`benchmarks.gl`: Gouraud, Blinn, GL_MODULATE, separate specular colour,
+    float32) as the target: Spot at 512² with a 256² texture, and `opengl_sphere`; fitted back."""
+    import fitting
+
+    import diffphong as dp
+
+    from .gl import GLRenderer, GLUnavailable
+
+    try:
+        gl = GLRenderer()
+    except GLUnavailable as e:
+        print(f"OpenGL: skipped ({e})")
+        return []
+    mesh, uv = _mesh_and_uv("spot.obj")
+    spot = _views(mesh, 512, 1)[0]
+    cases = [("spot", dp.Scene(spot.mesh, spot.camera, spot.lights, 0.0), dp.Material(0.0, dp.Albedo.texture(_texture(256), uv), RS, H)),
+             ("sphere", *opengl_sphere())]
+    rows = []
+    for name, scene, material in cases:
+        target = gl.render(scene, material, "gouraud").astype(np.float64)
+        ours = np.asarray(dp.render(scene, material, shading="gouraud", specular="blinn"))
+        covered = np.asarray(dp.rasterize(scene).mask)
+        diff = np.abs(target - ours).max(-1)[covered]
+        albedo = material.rd
+        t0 = time.perf_counter()
+        r = fitting.fit(target, scene, shading="gouraud", specular="blinn",
+                        albedo=albedo.with_values(np.full((albedo.size, 3), 0.5)))
+        rs, h = float(np.asarray(material.rs).max()), float(material.h)
+        rows.append(dict(section="opengl", mesh=name, size=scene.camera.width, texels=albedo.size,
+                         pixel_median=float(np.median(diff)), pixel_p99=float(np.quantile(diff, 0.99)),
+                         success=r.success, rs=abs(r.params["rs_r"] - rs) / rs, h=abs(r.params["h"] - h) / h,
+                         determined=int(r.albedo_determined.sum()), seconds=time.perf_counter() - t0,
+                         **opengl_scores(r, albedo, scene)))
+        print(rows[-1], flush=True)
+    return rows
+
+
+def ladder(n: int, size: int = 256, texture: int = 64) -> list[dict]:
+    """`fit(albedo=[parts, texture])` with the default `model="auto"` at 1% noise on Spot (its own UVs, one view):
+    `n` seeded targets each of a uniform material, two parts (faces split at the mesh's centre in x) and a
+    texture; which rung the ladder stops at."""
+    import fitting
+
+    import diffphong as dp
+
+    mesh, uv = _mesh_and_uv("spot.obj")
+    scene = _views(mesh, size, 1)[0]
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    labels = (v[f].mean(1)[:, 0] > (v.min(0)[0] + v.max(0)[0]) / 2).astype(int)
+    parts = dp.Albedo.parts(labels, [[0.8, 0.3, 0.2], [0.2, 0.4, 0.7]])
+    tex = dp.Albedo.texture(_texture(texture), uv)
+    rungs = [parts.with_values(np.full((2, 3), 0.5)), tex.with_values(np.full((tex.size, 3), 0.5))]
+    rows = []
+    for name, rd in (("uniform", np.array([0.6, 0.45, 0.3])), ("parts", parts), ("texture", tex)):
+        clean = np.asarray(dp.render(scene, dp.Material(RA, rd, RS, H)))
+        picks, seconds = [], []
+        for seed in range(n):
+            target = clean + np.random.default_rng(seed).normal(0, 0.01 * clean.max(), clean.shape)
+            t0 = time.perf_counter()
+            r = fitting.fit(target, scene, shading="phong", specular="phong", albedo=rungs)
+            seconds.append(time.perf_counter() - t0)
+            picks.append(("uniform" if r.albedo is None else r.albedo.kind) if r.success else "no success")
+        rows.append(dict(section="ladder", target=name, fits=n, size=size, texels=tex.size,
+                         **{f"picked_{k}": picks.count(k) for k in ("uniform", "parts", "texture", "no success")},
+                         median_seconds=float(np.median(seconds[1:] or seconds))))
+        print(rows[-1], flush=True)
+    return rows
+
+
+def _write(out: pathlib.Path, rec, spd, ad, cov, lad, ogl) -> None:
+    rows = rec + spd + [ad] + ([cov] if cov else []) + lad + ogl
     keys = []
     for r in rows:
         keys += [k for k in r if k not in keys]
@@ -257,6 +373,24 @@ def _write(out: pathlib.Path, rec, spd, ad, cov) -> None:
                   f"{cov['failed']} fits did not succeed. The determined texels' 95% intervals hold the truth in"
                   f" {cov['texels']:.3f} of {cov['values']} values; ra {cov['ra_r']:.3f}, rs {cov['rs_r']:.3f},"
                   f" h {cov['h']:.3f}. {cov['seconds']:.0f} s."]
+    if lad:
+        lines += ["", f"## The ladder at 1% noise (`albedo=[parts, texture]`, Spot at {lad[0]['size']}², a"
+                  f" {int(np.sqrt(lad[0]['texels']))}² texture, model=\"auto\")", "",
+                  "| target | fits | uniform | parts | texture | no success | median seconds |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['target']} | {r['fits']} | {r['picked_uniform']} | {r['picked_parts']} | {r['picked_texture']} |"
+                  f" {r['picked_no success']} | {r['median_seconds']:.2f} |" for r in lad]
+    if ogl:
+        lines += ["", "## OpenGL-textured targets (`benchmarks.gl`: fixed-function Gouraud, Blinn, `GL_MODULATE` with a"
+                  " separate specular colour, `GL_LINEAR`, float32; no ambient light)", "",
+                  "Interior texels: determined, and read by no pixel within 2 px of the silhouette; *sharp*: of those, the"
+                  " ones with a standard error of at most 1e-3.", "",
+                  "| mesh | view | texels | pixels vs ours (median, p99) | success | rs | h | interior | median error |"
+                  " within 1e-3 | within 3 SE | sharp | sharp's largest error | seconds |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['mesh']} | {r['size']}² | {r['texels']} | {r['pixel_median']:.1e}, {r['pixel_p99']:.1e} |"
+                  f" {'yes' if r['success'] else 'no'} | {r['rs']:.1e} | {r['h']:.1e} | {r['interior']} | {r['median']:.1e} |"
+                  f" {r['within']:.3f} | {r['within_3se']:.3f} | {r['sharp']} | {r['sharp_max']:.1e} | {r['seconds']:.1f} |"
+                  for r in ogl]
     (out / "albedo.md").write_text("\n".join(lines) + "\n")
 
 
@@ -270,6 +404,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--coverage", type=int, default=200, metavar="N")
     parser.add_argument("--adam-seconds", type=float, default=120.0)
+    parser.add_argument("--ladder", type=int, default=20, metavar="N", help="seeded targets of each kind for the ladder")
     add_output_options(parser)
     args = parser.parse_args(argv)
     if not MESHES.is_dir():
@@ -281,6 +416,8 @@ def main(argv: list[str] | None = None) -> int:
     ad = adam(256, 64, args.adam_seconds)
     print(ad, flush=True)
     cov = coverage(args.coverage) if args.coverage > 0 else None
-    _write(out, rec, spd, ad, cov)
+    lad = ladder(args.ladder) if args.ladder > 0 else []
+    ogl = opengl()
+    _write(out, rec, spd, ad, cov, lad, ogl)
     print((out / "albedo.md").read_text())
     return 0

@@ -169,19 +169,25 @@ class GLRenderer:
         GL.glViewport(0, 0, width, height)
         self.size = (width, height)
 
-    def upload(self, scene) -> None:
-        """Put the scene's mesh (positions, vertex normals, faces) into buffer objects."""
+    def upload(self, scene, uv=None) -> None:
+        """Put the scene's mesh (positions, vertex normals, faces) into buffer objects; with `uv` `(F, 3, 2)`
+        (a texture's coordinates per face corner), every corner is its own vertex carrying its coordinates."""
         GL = self.GL
         if self.buffers:
             GL.glDeleteBuffers(len(self.buffers), self.buffers)
         mesh = scene.mesh
-        vertices = np.ascontiguousarray(np.asarray(mesh.vertices), np.float32)
-        normals = np.ascontiguousarray(np.asarray(mesh.vertex_normals), np.float32)
-        faces = np.ascontiguousarray(np.asarray(mesh.faces), np.uint32)
-        self.buffers = list(GL.glGenBuffers(3))
-        for target, buf, data in zip(
-            (GL.GL_ARRAY_BUFFER, GL.GL_ARRAY_BUFFER, GL.GL_ELEMENT_ARRAY_BUFFER), self.buffers, (vertices, normals, faces)
-        ):
+        vertices, normals, faces = np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals), np.asarray(mesh.faces)
+        arrays = []
+        if uv is not None:  # unrolled: a vertex on a seam has other coordinates in each face
+            vertices, normals = vertices[faces].reshape(-1, 3), normals[faces].reshape(-1, 3)
+            faces = np.arange(faces.size).reshape(-1, 3)
+            arrays = [np.ascontiguousarray(np.asarray(uv).reshape(-1, 2), np.float32)]
+        vertices = np.ascontiguousarray(vertices, np.float32)
+        normals = np.ascontiguousarray(normals, np.float32)
+        faces = np.ascontiguousarray(faces, np.uint32)
+        self.buffers = list(GL.glGenBuffers(3 + len(arrays)))
+        targets = (GL.GL_ARRAY_BUFFER, GL.GL_ARRAY_BUFFER, GL.GL_ELEMENT_ARRAY_BUFFER) + (GL.GL_ARRAY_BUFFER,) * len(arrays)
+        for target, buf, data in zip(targets, self.buffers, (vertices, normals, faces, *arrays)):
             GL.glBindBuffer(target, buf)
             GL.glBufferData(target, data.nbytes, data, GL.GL_STATIC_DRAW)
         GL.glEnableClientState(GL.GL_VERTEX_ARRAY)
@@ -190,8 +196,36 @@ class GLRenderer:
         GL.glVertexPointer(3, GL.GL_FLOAT, 0, None)
         GL.glBindBuffer(GL.GL_ARRAY_BUFFER, self.buffers[1])
         GL.glNormalPointer(GL.GL_FLOAT, 0, None)
+        if arrays:
+            GL.glEnableClientState(GL.GL_TEXTURE_COORD_ARRAY)
+            GL.glBindBuffer(GL.GL_ARRAY_BUFFER, self.buffers[3])
+            GL.glTexCoordPointer(2, GL.GL_FLOAT, 0, None)
+        else:
+            GL.glDisableClientState(GL.GL_TEXTURE_COORD_ARRAY)
         GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, self.buffers[2])
         self.num_indices = faces.size
+
+    def _texture(self, albedo) -> None:
+        """A `diffphong.Albedo` texture as OpenGL's: RGB32F, `GL_LINEAR` both ways, no mipmaps, `GL_REPEAT` or
+        `GL_CLAMP_TO_EDGE`, `GL_MODULATE`d with the lit colour (the specular added after it, below)."""
+        GL = self.GL
+        if albedo is None:
+            GL.glDisable(GL.GL_TEXTURE_2D)
+            return
+        if albedo.kind != "texture":
+            raise ValueError(f"the OpenGL peer draws texture albedo only, not {albedo.kind}")
+        if getattr(self, "texture_id", None) is None:
+            self.texture_id = GL.glGenTextures(1)
+        GL.glBindTexture(GL.GL_TEXTURE_2D, self.texture_id)
+        image = np.ascontiguousarray(np.asarray(albedo.image())[::-1], np.float32)  # GL's row 0 is the bottom (v = 0)
+        GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 1)
+        GL.glTexImage2D(GL.GL_TEXTURE_2D, 0, GL.GL_RGB32F, image.shape[1], image.shape[0], 0, GL.GL_RGB, GL.GL_FLOAT, image)
+        wrap = GL.GL_REPEAT if albedo.wrap == "repeat" else GL.GL_CLAMP_TO_EDGE
+        for name, value in ((GL.GL_TEXTURE_MIN_FILTER, GL.GL_LINEAR), (GL.GL_TEXTURE_MAG_FILTER, GL.GL_LINEAR),
+                            (GL.GL_TEXTURE_WRAP_S, wrap), (GL.GL_TEXTURE_WRAP_T, wrap), (GL.GL_TEXTURE_MAX_LEVEL, 0)):
+            GL.glTexParameteri(GL.GL_TEXTURE_2D, name, value)
+        GL.glTexEnvi(GL.GL_TEXTURE_ENV, GL.GL_TEXTURE_ENV_MODE, GL.GL_MODULATE)
+        GL.glEnable(GL.GL_TEXTURE_2D)
 
     def _phong_program(self):
         if self.program is None:
@@ -232,8 +266,14 @@ class GLRenderer:
         position = np.asarray(lights.position, np.float64)
         intensity = np.asarray(lights.intensity, np.float64)
         attenuation = np.asarray(lights.attenuation, np.float64)
-        ra, rd, rs = (np.broadcast_to(np.asarray(x, np.float64), (3,)) for x in (material.ra, material.rd, material.rs))
+        albedo = material.rd if hasattr(material.rd, "kind") else None  # a diffphong.Albedo
+        if albedo is not None and (shading != "gouraud" or albedo.ambient is False and np.any(ambient != 0)):
+            raise ValueError("the OpenGL peer textures Gouraud shading only, and GL_MODULATE multiplies the ambient"
+                             " light too: the albedo needs ambient=True, or the scene no ambient light")
+        rd_gl = np.ones(3) if albedo is not None else material.rd  # GL_MODULATE: the texture is rd
+        ra, rd, rs = (np.broadcast_to(np.asarray(x, np.float64), (3,)) for x in (material.ra, rd_gl, material.rs))
         h = float(np.asarray(material.h))
+        self._texture(albedo)
         if shading == "phong":
             program = self._phong_program()
             GL.glUseProgram(program)
@@ -257,7 +297,9 @@ class GLRenderer:
         GL.glLightModelfv(GL.GL_LIGHT_MODEL_AMBIENT, [*ambient, 1.0])
         GL.glLightModeli(GL.GL_LIGHT_MODEL_LOCAL_VIEWER, GL.GL_TRUE)
         GL.glLightModeli(GL.GL_LIGHT_MODEL_TWO_SIDE, GL.GL_FALSE)
-        GL.glLightModeli(GL.GL_LIGHT_MODEL_COLOR_CONTROL, GL.GL_SINGLE_COLOR)
+        # With a texture the specular is added after GL_MODULATE (our Gouraud model's separate specular colour).
+        GL.glLightModeli(GL.GL_LIGHT_MODEL_COLOR_CONTROL,
+                         GL.GL_SINGLE_COLOR if albedo is None else GL.GL_SEPARATE_SPECULAR_COLOR)
         for i in range(8):
             GL.glDisable(GL.GL_LIGHT0 + i)
         for i, (p, c, k) in enumerate(zip(position, intensity, attenuation)):
@@ -291,7 +333,7 @@ class GLRenderer:
 
     def render(self, scene, material, shading: str = "gouraud") -> np.ndarray:
         """`upload`, `setup` and `draw` in one call."""
-        self.upload(scene)
+        self.upload(scene, getattr(material.rd, "uv", None))
         self.setup(scene, material, shading)
         return self.draw()
 

@@ -71,6 +71,8 @@ for falloff in ((1.0, 0.0, 0.0), ATTENUATION):
     scene = scene_at(dp.Mesh(tm.vertices, tm.faces), 96, np.float64, falloff)
     for shading in ("gouraud", "phong"):
         np.save(f"{sys.argv[1]}/{shading}{falloff}.npy", gl.render(scene, dp.Material(*MATERIAL), shading))
+from benchmarks.albedo import opengl_sphere
+np.save(f"{sys.argv[1]}/textured.npy", gl.render(*opengl_sphere(), "gouraud"))
 """
 
 
@@ -85,8 +87,9 @@ def opengl_images(tmp_path_factory):
         pytest.skip(f"OpenGL {run.stdout.strip()}")
     from benchmarks.render import ATTENUATION
 
-    return {(shading, falloff): np.load(folder / f"{shading}{falloff}.npy")
-            for shading in ("gouraud", "phong") for falloff in ((1.0, 0.0, 0.0), ATTENUATION)}
+    images = {(shading, falloff): np.load(folder / f"{shading}{falloff}.npy")
+              for shading in ("gouraud", "phong") for falloff in ((1.0, 0.0, 0.0), ATTENUATION)}
+    return {**images, "textured": np.load(folder / "textured.npy")}
 
 
 @pytest.mark.parametrize("falloff", [(1.0, 0.0, 0.0), "ATTENUATION"])
@@ -179,3 +182,27 @@ def test_stability_charts_are_redrawn_from_the_csv_alone(tmp_path):
     (tmp_path / "stability.csv").unlink()
     with pytest.raises(SystemExit, match="stability.csv, which does not exist"):
         main(["stability", "--charts", "--force", "--out", str(tmp_path)])
+
+
+def test_an_opengl_textured_target_is_recovered(opengl_images):
+    """OpenGL's fixed-function texturing (Gouraud, GL_MODULATE, separate specular colour, GL_LINEAR) of a sphere
+    against ours, then fitted back with `fit(albedo=...)`. Measured: pixels agree to 2.1e-7 (median) and
+    1.7e-4 (largest); rs and h to 1.5e-4 and 2.2e-4; the 46 interior texels to 9.8e-4 at most, 98.6% within 3
+    standard errors."""
+    import diffphong as dp
+    import fitting
+    from benchmarks.albedo import opengl_scores, opengl_sphere
+
+    scene, material = opengl_sphere()
+    theirs = opengl_images["textured"]
+    ours = np.asarray(dp.render(scene, material, shading="gouraud", specular="blinn"))
+    covered = np.asarray(dp.rasterize(scene).mask)
+    diff = np.abs(theirs - ours).max(-1)[covered]
+    assert np.median(diff) <= 1e-6 and diff.max() <= 5e-4, (np.median(diff), diff.max())
+    albedo = material.rd
+    result = fitting.fit(theirs.astype(np.float64), scene, shading="gouraud", specular="blinn",
+                         albedo=albedo.with_values(np.full((albedo.size, 3), 0.5)))
+    assert result.success, result.message
+    assert abs(result.params["rs_g"] - 0.5) <= 5e-4 * 0.5 and abs(result.params["h"] - 20) <= 5e-4 * 20
+    scores = opengl_scores(result, albedo, scene)
+    assert scores["interior"] >= 40 and scores["max"] <= 2e-3 and scores["within_3se"] >= 0.95, scores
