@@ -423,6 +423,20 @@ def test_scene_file_texture_renders_and_the_cli_writes_the_fitted_map(tmp_path, 
     np.testing.assert_array_equal(stored["determined"], determined.reshape(-1))
     np.testing.assert_allclose(stored["values"][stored["determined"]], values[determined], rtol=1e-6)
     assert np.all(np.isnan(stored["stderr"][~stored["determined"]]))
+    # Without a texture in the scene file: a gray one of --albedo-size over --uv. The prior's centre moves, and
+    # with it the borderline texels (2 of 128 here); the texels both determine agree within their errors.
+    plain = tmp_path / "plain.toml"
+    plain.write_text(path.read_text().split("[material.albedo]")[0].replace("[material]\n", "[material]\nrd = 0.5\n"))
+    assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(plain), "--albedo", "texture", "--uv", "spherical",
+                 "--albedo-size", "16x8", "--albedo-out", str(tmp_path / "gray.npz")]) == 0
+    gray = np.load(tmp_path / "gray.npz")
+    both = gray["determined"] & stored["determined"]
+    assert np.sum(gray["determined"] != stored["determined"]) <= 3 and both.sum() >= 40
+    shift = np.abs(gray["values"][both] - stored["values"][both]) / stored["stderr"][both]
+    assert shift.max() <= 0.03 and np.median(shift) <= 1e-6, (shift.max(), np.median(shift))  # 0.012 and 2e-7 of an SE
+    capsys.readouterr()
+    assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(plain), "--albedo", "texture"]) == 2
+    assert "--uv spherical projects the mesh instead" in capsys.readouterr().err  # sphere.obj has no coordinates
     # Nothing the user owns is overwritten; --albedo-out needs a map; a vertex map is no image.
     before = (tmp_path / "fitted-mask.exr").read_bytes()
     assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), "--albedo", "texture",
