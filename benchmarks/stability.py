@@ -472,8 +472,12 @@ def albedo_maps(quick: bool, rows: list, report: list, charts):
         rows.append(row)
         lines.append(f"| {size}² | {row['touched']} | {row['determined']} | {'yes' if r.success else 'no'} |"
                      f" {row['h_error']:.1e} | {row['median_error']:.1e} | {row['within']:.3f} | {row['within_3se']:.3f} |")
-    report += lines + [""]
+    report += lines + ["", FINE_NOTE, ""]
 
+
+FINE_NOTE = ("Where a view has fewer pixels than the texture has texels, the image can be explained (a success) while h"
+             " and the texels are off by far more than in the rows of finer views: the standard errors carry it (the last"
+             " column), the verdict cannot. Fit such a texture from more or larger views, or a coarser texture.")
 
 STUDIES = (basin, identifiability, gouraud_bias, precision, noise, saturation, mismatch, wrong_model, albedo_maps)
 
