@@ -8,7 +8,8 @@
   (posterior variance at most half the prior's). Reported: how many, their errors (median, 99th
   percentile, the share within 1e-6 relative) and the global ra, rs, h.
 - **Speed**: warm medians over texture sizes 32²-512² (a 512² target) and target sizes 128²-512²
-  (a 256² texture), Spot, one view.
+  (a 256² texture), Spot, one view; and the peak memory of a fresh process fitting a 512² texture to
+  a 1024² view.
 - **Adam** (optax) on the same residual (the fit's rows, the same parameters, h included), from the
   same start, until 99% of the determined texels are within 1e-4 relative, against the fit's time.
 - **Coverage** of the determined texels' 95% intervals at 1% noise (the bundled sphere at 48², an 8x16
@@ -307,6 +308,39 @@ def opengl() -> list[dict]:
     return rows
 
 
+_MEMORY_CHILD = """
+import resource, sys, time
+import numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+import diffphong as dp, fitting
+from benchmarks.albedo import _mesh_and_uv, _texture, _views, RA, RS, H
+size, texels = int(sys.argv[1]), int(sys.argv[2])
+mesh, uv = _mesh_and_uv("spot.obj")
+albedo = dp.Albedo.texture(_texture(texels), uv)
+scene = _views(mesh, size, 1)[0]
+target = np.asarray(dp.render(scene, dp.Material(RA, albedo, RS, H)))
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+t0 = time.perf_counter()
+r = fitting.fit(target, scene, shading="phong", specular="phong", albedo=albedo.with_values(np.full((albedo.size, 3), 0.5)))
+print(before / 1024, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, time.perf_counter() - t0, int(r.success))
+"""
+
+
+def memory(size: int = 1024, texture: int = 512) -> dict:
+    """The peak resident memory of a fresh process that renders Spot at `size`² with a `texture`² map and fits it
+    (the first fit: compilation included), and the peak before the fit."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, str(size), str(texture)], cwd=REPO, capture_output=True,
+                         text=True, check=True).stdout.split()
+    before, peak, seconds, success = (float(x) for x in out[-4:])
+    row = dict(section="memory", size=size, texels=texture * texture, before_mb=before, peak_mb=peak, seconds=seconds,
+               success=bool(success))
+    print(row, flush=True)
+    return row
+
+
 def ladder(n: int, size: int = 256, texture: int = 64) -> list[dict]:
     """`fit(albedo=[parts, texture])` with the default `model="auto"` at 1% noise on Spot (its own UVs, one view):
     `n` seeded targets each of a uniform material, two parts (faces split at the mesh's centre in x) and a
@@ -339,8 +373,8 @@ def ladder(n: int, size: int = 256, texture: int = 64) -> list[dict]:
     return rows
 
 
-def _write(out: pathlib.Path, rec, spd, ad, cov, lad, ogl) -> None:
-    rows = rec + spd + [ad] + ([cov] if cov else []) + lad + ogl
+def _write(out: pathlib.Path, rec, spd, ad, cov, lad, ogl, mem) -> None:
+    rows = rec + spd + [ad] + ([cov] if cov else []) + lad + ogl + [mem]
     keys = []
     for r in rows:
         keys += [k for k in r if k not in keys]
@@ -364,6 +398,9 @@ def _write(out: pathlib.Path, rec, spd, ad, cov, lad, ogl) -> None:
               "## Speed (Spot, one view)", "", "| target | texels | counted pixels | determined | seconds |",
               "|---|---|---|---|---|"]
     lines += [f"| {r['size']}² | {r['texels']} | {r['rows']} | {r['determined']} | {r['seconds']:.2f} |" for r in spd]
+    lines += ["", f"Memory: a fresh process rendering Spot at {mem['size']}² and fitting a {int(np.sqrt(mem['texels']))}² texture"
+              f" peaks at {mem['peak_mb']:.0f} MB resident ({mem['before_mb']:.0f} MB before the fit; the fit, compilation"
+              f" included, {mem['seconds']:.1f} s; goal 2 GB)."]
     lines += ["", f"## Adam (optax, learning rate 1e-3) on the same rows ({ad['size']}², {ad['texels']} texels)", "",
               f"The fit: {ad['fit_seconds']:.2f} s. Adam: {ad['adam_seconds']:.1f} s, {ad['adam_steps']} steps, 99th"
               f" percentile of the determined texels' error {ad['adam_p99']:.1e} (goal 1e-4):"
@@ -418,6 +455,7 @@ def main(argv: list[str] | None = None) -> int:
     cov = coverage(args.coverage) if args.coverage > 0 else None
     lad = ladder(args.ladder) if args.ladder > 0 else []
     ogl = opengl()
-    _write(out, rec, spd, ad, cov, lad, ogl)
+    mem = memory()
+    _write(out, rec, spd, ad, cov, lad, ogl, mem)
     print((out / "albedo.md").read_text())
     return 0
