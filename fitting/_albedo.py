@@ -393,12 +393,14 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
     # information), so that it biases no value the data decide.
     errors = _errors(blocks, state, x, probed=size > DENSE_LIMIT)
     determined = np.all(errors["diag"][1] <= 0.5 / weight(s), axis=1)
-    for _ in range(RECENTRED if determined.any() else 0):
+    rounds = RECENTRED if determined.any() else 0
+    for _ in range(rounds):  # at this h (one solve each), which is searched again after the last
         blocks.recentre(x[1])
+        x, _, _, r, state = blocks.solve(h)
+    if rounds:
         h, x, r, state, more = _h_search(blocks, around=h)
-        evaluations += more
-    if RECENTRED and determined.any():  # the standard errors at the answer's h, rs and estimates
-        errors = _errors(blocks, state, x, probed=size > DENSE_LIMIT, rounds=RECENTRED)
+        evaluations += rounds + more
+        errors = _errors(blocks, state, x, probed=size > DENSE_LIMIT, rounds=rounds)  # at the answer's h and estimates
     t2 = time.perf_counter()
     compiling = dp.compile_wall_seconds(t1, t2)
     fitted = (blocks.ambient * x[0][:, None] + blocks.gather(x[1]) + state["spec"] * x[2][:, None]).T

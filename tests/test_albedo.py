@@ -287,7 +287,8 @@ def test_probed_standard_errors_agree_with_the_dense_diagonal(monkeypatch):
 
     scene = _sphere_scene(48)
     v, f = np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces)
-    albedo = dp.Albedo.texture(np.random.default_rng(3).uniform(0.1, 0.9, (24, 48, 3)), dp.spherical_uv(v, f))
+    # The spherical seam turned to face the camera (the texture repeats), so that pixels read across it.
+    albedo = dp.Albedo.texture(np.random.default_rng(3).uniform(0.1, 0.9, (24, 48, 3)), dp.spherical_uv(v, f) + [0.5, 0])
     target = np.asarray(dp.render(scene, dp.Material(RA_TRUE, albedo, RS_TRUE, H_TRUE)))
     dense = fitting.fit(target, scene, shading="phong", specular="phong", albedo=albedo)
     colours = []
