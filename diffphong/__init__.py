@@ -32,7 +32,7 @@ from ._image_io import (
 )
 from ._math import normalize as normalize
 from ._mesh import Mesh as Mesh, face_normals as face_normals, vertex_normals as vertex_normals
-from ._mesh_io import load_mesh as load_mesh, load_uv as load_uv
+from ._mesh_io import load_mesh as load_mesh, load_parts as load_parts, load_uv as load_uv
 from ._raster import Fragments as Fragments, rasterize as rasterize
 from ._scene import Material as Material, PointLights as PointLights, Scene as Scene
 from ._scene_file import LoadedScene as LoadedScene, load_scene as load_scene, save_scene as save_scene

@@ -265,17 +265,9 @@ def _finish(points, faces, normals, crease_angle, cache) -> Mesh:
     return mesh
 
 
-def load_uv(path: str | os.PathLike, mesh: Mesh | None = None) -> np.ndarray:
-    """A mesh file's texture coordinates per face corner, `(F, 3, 2)` float64 (for
-    `diffphong.Albedo.texture`), read with trimesh as `load_mesh` reads the file (OBJ `vt`, glTF
-    `TEXCOORD_0`, ...; (0, 0) the texture's bottom-left), so that row f belongs to `load_mesh(path)`'s
-    face f: a vertex on a UV seam has other coordinates in the faces on either side.
-
-    `mesh`: the mesh the coordinates are for; its faces' corners are checked against the file's
-    (the same positions in the same order), so coordinates never land on another mesh's faces.
-
-    Raises `MeshError` naming the path where the file cannot be read or a part has no texture coordinates.
-    """
+def _file_parts(path: str | os.PathLike) -> list:
+    """A mesh file's triangle parts as trimesh reads them for `load_mesh` (`_concatenate_scene`'s order):
+    `(name, geometry, faces, transform)` each, the faces reversed where the transform mirrors."""
     import trimesh
 
     path = pathlib.Path(path)
@@ -288,26 +280,65 @@ def load_uv(path: str | os.PathLike, mesh: Mesh | None = None) -> np.ndarray:
         scene = trimesh.load_scene(str(path), file_type=ext[1:], process=False, **options)
     except Exception as e:
         raise MeshError(f"{path}: cannot read the {ext[1:].upper()} file ({type(e).__name__}: {e})"[:300]) from None
-    corners, positions = [], []
-    for node in scene.graph.nodes_geometry:  # the parts in `_concatenate_scene`'s order
+    parts = []
+    for node in scene.graph.nodes_geometry:
         transform, name = scene.graph[node]
         geometry = scene.geometry[name]
         if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
             continue
+        faces = np.asarray(geometry.faces)
+        parts.append((name, geometry, faces[:, ::-1] if np.linalg.det(transform[:3, :3]) < 0 else faces, transform))
+    if not parts:
+        raise MeshError(f"{path}: no faces")
+    return parts
+
+
+def _check_corners(path, mesh: Mesh | None, positions: np.ndarray, what: str) -> None:
+    """Raise `MeshError` where the file's face corners `(F, 3, 3)` are not `mesh`'s."""
+    if mesh is None:
+        return
+    mine = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)]
+    if mine.shape != positions.shape or not np.allclose(mine, positions, rtol=1e-6, atol=1e-6 * np.ptp(mine)):
+        raise MeshError(f"{path}: the file's faces are not the mesh's ({len(positions)} faces against"
+                        f" {mine.shape[0]}, or other corners): its {what} do not belong to this mesh")
+
+
+def _corner_positions(geometry, faces, transform) -> np.ndarray:
+    return np.asarray(geometry.vertices, np.float64)[faces] @ transform[:3, :3].T + transform[:3, 3]
+
+
+def load_uv(path: str | os.PathLike, mesh: Mesh | None = None) -> np.ndarray:
+    """A mesh file's texture coordinates per face corner, `(F, 3, 2)` float64 (for
+    `diffphong.Albedo.texture`), read with trimesh as `load_mesh` reads the file (OBJ `vt`, glTF
+    `TEXCOORD_0`, ...; (0, 0) the texture's bottom-left), so that row f belongs to `load_mesh(path)`'s
+    face f: a vertex on a UV seam has other coordinates in the faces on either side.
+
+    `mesh`: the mesh the coordinates are for; its faces' corners are checked against the file's
+    (the same positions in the same order), so coordinates never land on another mesh's faces.
+
+    Raises `MeshError` naming the path where the file cannot be read or a part has no texture coordinates.
+    """
+    corners, positions = [], []
+    for name, geometry, faces, transform in _file_parts(path):
         uv = getattr(geometry.visual, "uv", None)
         if uv is None or len(uv) != len(geometry.vertices):
             raise MeshError(f"{path}: the part {name!r} has no texture coordinates")
-        faces = np.asarray(geometry.faces)
-        if np.linalg.det(transform[:3, :3]) < 0:
-            faces = faces[:, ::-1]
         corners.append(np.asarray(uv, np.float64)[faces])
-        positions.append(np.asarray(geometry.vertices, np.float64)[faces] @ transform[:3, :3].T + transform[:3, 3])
-    if not corners:
-        raise MeshError(f"{path}: no faces")
-    out, positions = np.concatenate(corners), np.concatenate(positions)
-    if mesh is not None:
-        mine = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)]
-        if mine.shape != positions.shape or not np.allclose(mine, positions, rtol=1e-6, atol=1e-6 * np.ptp(mine)):
-            raise MeshError(f"{path}: the file's faces are not the mesh's ({len(positions)} faces against"
-                            f" {mine.shape[0]}, or other corners): its texture coordinates do not belong to this mesh")
-    return out
+        positions.append(_corner_positions(geometry, faces, transform))
+    _check_corners(path, mesh, np.concatenate(positions), "texture coordinates")
+    return np.concatenate(corners)
+
+
+def load_parts(path: str | os.PathLike, mesh: Mesh | None = None) -> np.ndarray:
+    """A mesh file's parts as a label per face, `(F,)` int (for `diffphong.Albedo.parts`): trimesh's
+    parts of the file (an OBJ's `usemtl` groups, a glTF's primitives, ...) numbered in `load_mesh`'s
+    face order, so that label f belongs to `load_mesh(path)`'s face f. `mesh`: checked as `load_uv` does.
+
+    Raises `MeshError` naming the path where the file cannot be read.
+    """
+    labels, positions = [], []
+    for i, (_, geometry, faces, transform) in enumerate(_file_parts(path)):
+        labels.append(np.full(len(faces), i))
+        positions.append(_corner_positions(geometry, faces, transform))
+    _check_corners(path, mesh, np.concatenate(positions), "parts")
+    return np.concatenate(labels)

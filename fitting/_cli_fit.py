@@ -56,10 +56,12 @@ def arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene-out", type=pathlib.Path, metavar="SCENE.toml",
                         help="write the scene file with the fitted lights and material (only for a successful"
                              " fit, unless --force-output)")
-    parser.add_argument("--albedo", choices=("texture", "vertices"),
-                        help="fit an albedo map with uniform ra, rs and h: a texture (the scene file's"
-                             " [material.albedo], else a gray one of --albedo-size over the mesh's --uv) or one colour"
-                             " per vertex (default: one uniform material)")
+    parser.add_argument("--albedo", choices=("parts", "vertices", "texture", "auto"),
+                        help="fit an albedo map with uniform ra, rs and h: one colour per part of the mesh file (OBJ"
+                             " usemtl groups, glTF primitives), per vertex, or a texture (the scene file's"
+                             " [material.albedo], else a gray one of --albedo-size over the mesh's --uv); auto: the"
+                             " ladder uniform, parts, texture (those the files have), climbed only as far as the target"
+                             " needs (default: one uniform material)")
     parser.add_argument("--albedo-size", type=texture_size_arg, default=(256, 256), metavar="N|WxH",
                         help="texels of the fitted texture where the scene file names none (default 256)")
     parser.add_argument("--uv", choices=("mesh", "spherical"), default="mesh",
@@ -117,15 +119,56 @@ def _albedo_template(args, loaded):
 
     if args.albedo is None:
         if args.albedo_out is not None:
-            raise FitError("--albedo-out writes a fitted albedo map: give --albedo texture or vertices")
+            raise FitError("--albedo-out writes a fitted albedo map: give --albedo parts, vertices, texture or auto")
         return None
     if args.scene_out:
         raise FitError("--scene-out writes a uniform material; an albedo fit writes its map with --albedo-out")
     first = loaded[0]
     mesh = first.scene.mesh
     named = first.material is not None and isinstance(first.material.rd, dp.Albedo)
+    if args.albedo == "auto":  # the rungs the files allow, coarse to fine
+        rungs = []
+        labels = dp.load_parts(first.mesh_path)
+        if labels.max() > 0 and labels.size == mesh.faces.shape[0]:
+            rungs.append(dp.Albedo.parts(labels, np.full((labels.max() + 1, 3), 0.5)))
+        if named or args.uv == "spherical" or _has_uv(first.mesh_path):
+            rungs.append(_texture_template(args, first, mesh, named))
+        if not rungs:
+            raise FitError(f"--albedo auto: {first.mesh_path} has one part and no texture coordinates, and the scene"
+                           " file names no texture: give --uv spherical for a texture rung, or fit --albedo vertices")
+        return rungs
     if args.albedo == "vertices":
         return dp.Albedo.vertices(np.full((mesh.vertices.shape[0], 3), 0.5))
+    if args.albedo == "parts":
+        labels = dp.load_parts(first.mesh_path)
+        if labels.size != mesh.faces.shape[0]:
+            raise FitError(f"--albedo parts: {first.mesh_path} has {labels.size} faces in its parts, the scene's mesh"
+                           f" {mesh.faces.shape[0]}")
+        if labels.max() == 0:
+            raise FitError(f"--albedo parts: {first.mesh_path} has one part (no usemtl groups or primitives to"
+                           " tell apart): a uniform material is its only part map")
+        return dp.Albedo.parts(labels, np.full((labels.max() + 1, 3), 0.5))
+    return _texture_template(args, first, mesh, named)
+
+
+def _has_uv(path) -> bool:
+    import diffphong as dp
+
+    try:
+        dp.load_uv(path)
+    except dp.MeshError:
+        return False
+    return True
+
+
+def _texture_template(args, first, mesh, named):
+    """The scene file's texture, or a gray one of `--albedo-size` over `--uv`."""
+    import numpy as np
+
+    import diffphong as dp
+
+    from ._problem import FitError
+
     if named:
         return first.material.rd
     if args.uv == "spherical":
@@ -177,10 +220,11 @@ def _albedo_outputs(path: pathlib.Path | None, albedo) -> list[pathlib.Path]:
     if path.suffix.lower() == ".npz":
         return [path]
     check_extension(path)
-    if albedo.kind != "texture":
+    kinds = [a.kind for a in albedo] if isinstance(albedo, list) else [albedo.kind]
+    if "texture" not in kinds:
         from ._problem import FitError
 
-        raise FitError(f"--albedo-out {path}: a map of {albedo.kind} is no image; give a .npz path")
+        raise FitError(f"--albedo-out {path}: a map of {kinds[-1]} is no image; give a .npz path")
     return albedo_paths(path)
 
 
@@ -244,8 +288,14 @@ def run(args: argparse.Namespace) -> int:
             notes.append(f"wrote {out}")
     elif outs:
         notes.append(f"not written: {', '.join(map(str, outs))} (the fit is not a success; --force-output writes it anyway)")
-    if maps and result.albedo is not None and (result.success or args.force_output):
+    if maps and result.albedo is not None and (result.success or args.force_output) and (
+            result.albedo.kind == "texture" or args.albedo_out.suffix.lower() == ".npz"):
         notes += [f"wrote {p}" for p in result.write_albedo(args.albedo_out, force=args.force)]
+    elif maps and result.albedo is not None and result.success:
+        notes.append(f"not written: {args.albedo_out} (the ladder stopped at a map of {result.albedo.kind}, no image:"
+                     " give a .npz path)")
+    elif maps and result.success:
+        notes.append(f"not written: {args.albedo_out} (the ladder stopped at a uniform material)")
     elif maps:
         notes.append(f"not written: {', '.join(map(str, maps))} (the fit is not a success; --force-output writes it"
                      " anyway)")

@@ -443,7 +443,7 @@ def test_scene_file_texture_renders_and_the_cli_writes_the_fitted_map(tmp_path, 
     assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), "--albedo", "texture",
                  "--albedo-out", str(out)]) == 2
     assert "fitted" in capsys.readouterr().err and (tmp_path / "fitted-mask.exr").read_bytes() == before
-    for flags, message in ((["--albedo-out", str(tmp_path / "a.exr")], "give --albedo texture or vertices"),
+    for flags, message in ((["--albedo-out", str(tmp_path / "a.exr")], "give --albedo parts, vertices, texture or auto"),
                            (["--albedo", "vertices", "--albedo-out", str(tmp_path / "a.png")], "give a .npz path"),
                            (["--albedo", "texture", "--scene-out", str(tmp_path / "s.toml")], "--albedo-out")):
         assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), *flags]) == 2
@@ -519,3 +519,46 @@ def test_recentred_variance_matches_the_dense_formula():
                 expected = (m @ a @ m.T)[index, index]
                 got = _albedo._recentred_variance(blocks, state, c, which, rounds)
                 assert got == pytest.approx(expected, rel=1e-9), (c, rounds, which)
+
+
+def test_load_parts_and_the_cli_ladder_stop_at_a_meshs_parts(tmp_path, capsys):
+    """An OBJ of the bundled sphere in two usemtl groups: `load_parts` gives each face its group (in load_mesh's
+    order; numbered as trimesh orders the parts), and `diffphong fit --albedo auto` of a two-colour target climbs
+    from a uniform material to the parts and stops there (the texture rung is not needed)."""
+    from diffphong._cli import main
+
+    sphere = dp.load_mesh(dp.DEFAULT_SCENE.parent / "sphere.obj")
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    group = (v[f].mean(1)[:, 0] > 0).astype(int)
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in v.tolist()]
+    for g in (0, 1):
+        lines += [f"usemtl part{g}"] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f[group == g].tolist()]
+    (tmp_path / "parts.obj").write_text("\n".join(lines) + "\n")
+    mesh = dp.load_mesh(tmp_path / "parts.obj")
+    labels = dp.load_parts(tmp_path / "parts.obj", mesh)
+    centroid_x = np.asarray(mesh.vertices)[np.asarray(mesh.faces)].mean(1)[:, 0]
+    assert set(labels.tolist()) == {0, 1} and len({tuple(np.unique(labels[centroid_x > 0])),
+                                                   tuple(np.unique(labels[centroid_x <= 0]))}) == 2
+    assert np.all(labels[centroid_x > 0] == labels[centroid_x > 0][0])  # one group each side, as written
+    with pytest.raises(dp.MeshError, match="parts do not belong to this mesh"):
+        dp.load_parts(tmp_path / "parts.obj", sphere.normalized())
+    path = _textured_scene_file(tmp_path, "")
+    text = path.read_text().split("[material.albedo]")[0].replace("[material]\n", "[material]\nrd = 0.5\n")
+    path.write_text(text.replace(str(dp.DEFAULT_SCENE.parent / "sphere.obj"), str(tmp_path / "parts.obj")))
+    loaded = dp.load_scene(path)
+    truth = dp.Albedo.parts(labels, [[0.8, 0.2, 0.1], [0.1, 0.3, 0.7]])
+    target = np.asarray(dp.render(loaded.scene, dp.Material(0.25, truth, 0.6, 35.0), loaded.options))
+    dp.write_image(tmp_path / "target.exr", target)
+    code = main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), "--albedo", "auto", "--model", "rgb",
+                 "--albedo-out", str(tmp_path / "parts.npz"), "--json", str(tmp_path / "fit.json")])
+    assert code == 0, capsys.readouterr().out
+    summary = json.loads((tmp_path / "fit.json").read_text())
+    assert [c["label"].split(":")[0].split(" (")[0] for c in summary["candidates"]] == ["uniform", "albedo parts"]
+    stored = np.load(tmp_path / "parts.npz")
+    np.testing.assert_allclose(stored["values"], np.asarray(truth.values), rtol=1e-5)  # a float32 target
+    capsys.readouterr()
+    bare = _textured_scene_file(tmp_path, "")
+    bare.write_text(bare.read_text().split("[material.albedo]")[0].replace("[material]\n", "[material]\nrd = 0.5\n"))
+    for kind, message in (("parts", "has one part"), ("auto", "has one part and no texture coordinates")):
+        assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(bare), "--albedo", kind]) == 2
+        assert message in capsys.readouterr().err
