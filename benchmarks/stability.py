@@ -1,10 +1,11 @@
 """`python -m benchmarks stability`: where the methods fail, measured; writes docs/stability.md and its charts.
 
-Nine studies, each pinned by a test (named in the report): the basin of convergence of every
+Eight studies, each pinned by a test (named in the report): the basin of convergence of every
 solver, no highlight / rs = 0, ambient-diffuse confounding, Gouraud on coarse meshes, float32
-against float64, noise and interval calibration, LDR saturation, Phong/Blinn mismatch, and where
-albedo-map fits fail (too few views, values the prior decides, grazing texels, a texture finer
-than the view).
+against float64, noise and interval calibration, LDR saturation and Phong/Blinn mismatch; then
+where albedo-map fits fail (too few views, values the prior decides, grazing texels, a texture
+finer than the view; tests/test_albedo.py pins the map fit itself), and a pointer to the verdict's
+calibration (`benchmarks.verdict_calibration`).
 `--charts` redraws the charts from an output folder's stability.csv alone, fitting nothing.
 """
 

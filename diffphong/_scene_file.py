@@ -410,7 +410,8 @@ def save_scene(path: str | os.PathLike, loaded: LoadedScene, scene: Scene | None
     `[material]` `material` where given (e.g. a fit's `result.scene` and `result.material`).
 
     Everything else is the source file's (the mesh and its options, the camera, the render options,
-    the `*_sigma` keys; not its comments); the mesh path is rewritten relative to `path`'s folder, and numbers are
+    the `*_sigma` keys; not its comments); the mesh path (and a `[material.albedo]` texture's, where `material`
+    does not replace it) is rewritten relative to `path`'s folder, and numbers are
     written so that `load_scene(path)` reads back the same values. The file is written atomically and
     an existing `path` is kept unless `force`; it may not be the source file itself.
 
@@ -421,7 +422,8 @@ def save_scene(path: str | os.PathLike, loaded: LoadedScene, scene: Scene | None
     path = pathlib.Path(path)
     if material is not None and isinstance(material.rd, Albedo):
         raise SceneFileError(f"{path}: a scene file holds a uniform material; this one's rd is an albedo map")
-    check_writable_output(path, force=force, inputs=[loaded.path, loaded.mesh_path])
+    check_writable_output(path, force=force, inputs=[loaded.path, loaded.mesh_path,
+                                                     *([loaded.texture_path] if loaded.texture_path else [])])
     data = _read_toml(loaded.path)
     data["mesh"] = {**data["mesh"], "path": os.path.relpath(loaded.mesh_path.resolve(), path.resolve().parent)}
     if scene is not None:

@@ -207,9 +207,12 @@ def _pinv2(m: np.ndarray) -> np.ndarray:
 def _recentred_variance(blocks: Blocks, state: dict, c: int, which: int, rounds: int) -> float:
     """The variance (over s^2) of channel c's ra (`which` 0) or rs (1) as the prior recentred `rounds` times
     estimates it. Each round solves `x' = N^-1 (b + R x)`, so the estimate is `M b` with
-    `M = sum_{i <= rounds} (N^-1 R)^i N^-1` and its variance `e^T M A M^T e` (A = J^T W J, the data's part):
-    between the posterior's `e^T N^-1 e` (no round) and the unregularised `e^T A^-1 e` (endless rounds).
-    The globals couple to every value of the map, so the posterior's variance understates theirs."""
+    `M = sum_{i <= rounds} (N^-1 R)^i N^-1` and its variance `e^T M A M^T e` (A = J^T W J, the data's part),
+    which grows with the rounds from the single solve's `e^T N^-1 A N^-1 e` towards the unregularised
+    `e^T A^-1 e`, past the posterior's `e^T N^-1 e`: the globals couple to every value of the map, and the
+    recentred prior no longer holds them. Approximations: every round is taken at the final h (the rounds
+    ran at the h before the last search, within 1% of it), and h's marginalisation (`_result`) adds the
+    single solve's `z^2 / schur`."""
     unit = np.zeros(2)
     unit[which] = 1.0
     v = blocks.inverse(state, c, unit[0], np.zeros(blocks.size), unit[1])

@@ -76,7 +76,8 @@ def arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the fitted image(s) (only for a successful fit, unless --force-output)")
     parser.add_argument("--force", action="store_true", help="overwrite existing output files")
     parser.add_argument("--force-output", action="store_true",
-                        help="write the --render image(s) even when the fit is not a success")
+                        help="write the --render image(s), --albedo-out and --scene-out even when the fit is not a"
+                             " success")
     parser.add_argument("--float32", action="store_true", help="fit in float32 (default float64)")
     parser.add_argument("--verbose", action="store_true", help="print one line per iteration")
     parser.add_argument("--quiet", action="store_true",
@@ -129,7 +130,10 @@ def _albedo_template(args, loaded):
     if args.albedo == "auto":  # the rungs the files allow, coarse to fine
         rungs = []
         labels = dp.load_parts(first.mesh_path)
-        if labels.max() > 0 and labels.size == mesh.faces.shape[0]:
+        if labels.size != mesh.faces.shape[0]:
+            raise FitError(f"--albedo auto: {first.mesh_path} has {labels.size} faces in its parts, the scene's mesh"
+                           f" {mesh.faces.shape[0]}")
+        if labels.max() > 0:
             rungs.append(dp.Albedo.parts(labels, np.full((labels.max() + 1, 3), 0.5)))
         if named or args.uv == "spherical" or _has_uv(first.mesh_path):
             rungs.append(_texture_template(args, first, mesh, named))
@@ -213,19 +217,29 @@ def _albedo_outputs(path: pathlib.Path | None, albedo) -> list[pathlib.Path]:
     """The files `--albedo-out` writes (`FitResult.write_albedo`), its format checked first."""
     if path is None:
         return []
-    from diffphong._image_io import check_extension
-
-    from ._result import albedo_paths
+    from ._result import albedo_paths, check_albedo_image
 
     if path.suffix.lower() == ".npz":
         return [path]
-    check_extension(path)
+    check_albedo_image(path)
     kinds = [a.kind for a in albedo] if isinstance(albedo, list) else [albedo.kind]
     if "texture" not in kinds:
         from ._problem import FitError
 
         raise FitError(f"--albedo-out {path}: a map of {kinds[-1]} is no image; give a .npz path")
     return albedo_paths(path)
+
+
+def _albedo_written(args, result) -> str:
+    """Write `--albedo-out` where there is a map that its format holds and the fit allows; say what happened."""
+    out = args.albedo_out
+    if result.albedo is None:
+        return f"not written: {out} (the ladder ended at a uniform material: no map)"
+    if result.albedo.kind != "texture" and out.suffix.lower() != ".npz":
+        return f"not written: {out} (the ladder ended at a map of {result.albedo.kind}, which is no image: give a .npz path)"
+    if not (result.success or args.force_output):
+        return f"not written: {out} (the fit is not a success; --force-output writes it anyway)"
+    return "\n".join(f"wrote {p}" for p in result.write_albedo(out, force=args.force))
 
 
 def _as_flags(text: str) -> str:
@@ -288,17 +302,8 @@ def run(args: argparse.Namespace) -> int:
             notes.append(f"wrote {out}")
     elif outs:
         notes.append(f"not written: {', '.join(map(str, outs))} (the fit is not a success; --force-output writes it anyway)")
-    if maps and result.albedo is not None and (result.success or args.force_output) and (
-            result.albedo.kind == "texture" or args.albedo_out.suffix.lower() == ".npz"):
-        notes += [f"wrote {p}" for p in result.write_albedo(args.albedo_out, force=args.force)]
-    elif maps and result.albedo is not None and result.success:
-        notes.append(f"not written: {args.albedo_out} (the ladder stopped at a map of {result.albedo.kind}, no image:"
-                     " give a .npz path)")
-    elif maps and result.success:
-        notes.append(f"not written: {args.albedo_out} (the ladder stopped at a uniform material)")
-    elif maps:
-        notes.append(f"not written: {', '.join(map(str, maps))} (the fit is not a success; --force-output writes it"
-                     " anyway)")
+    if maps:
+        notes.append(_albedo_written(args, result))
     if args.scene_out and result.material is not None and (result.success or args.force_output):
         dp.save_scene(args.scene_out, loaded[0], result.scene, result.material, force=args.force)
         notes.append(f"wrote {args.scene_out}")

@@ -729,6 +729,16 @@ def _albedo_ladder(entry, targets, scenes, options, *, albedo, throw, **keywords
     for name in ("shading", "specular"):
         if keywords[name] == "auto":
             raise FitError(f"an albedo ladder needs a known {name}: {name}='auto' is not taken with albedo")
+    # What the map rungs refuse is refused before the uniform rung runs, not after it.
+    refused = [(keywords["loss"] != "l2", f"loss={keywords['loss']!r} (a map's fit is least squares: loss='l2')"),
+               (keywords["starts"] != 1 or keywords["init"] is not None, "init or starts (a map's fit searches every h)"),
+               (keywords["shadows"] not in (None, False), "cast shadows"),
+               ((keywords["free"] is not None and len(keywords["free"])) or keywords["priors"] is not None,
+                "free or priors (a map is fitted with known lights)"),
+               (any(a.ambient for a in albedo), "a map with the ambient tied to it (ambient=True)")]
+    for bad, what in refused:
+        if bad:
+            raise FitError(f"an albedo ladder does not take {what}")
     fits, rows = [], []
     for rung in (None, *albedo):
         if fits and fits[-1].explained is not False:

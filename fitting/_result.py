@@ -136,7 +136,8 @@ class FitResult:
     def write_albedo(self, path, *, force: bool = False) -> list:
         """Write an albedo fit's map, standard errors and mask; return the paths written.
 
-        A texture (an image extension, e.g. `albedo.exr`): three images, `path` (the fitted texels),
+        A texture (`.exr` or `.tif`, float32: an 8-bit or RGBE file would round the standard errors away):
+        three images, `path` (the fitted texels),
         `<stem>-stderr<ext>` (their standard errors) and `<stem>-mask<ext>` (1 where the data determine
         the texel, 0 where not); a texel not determined is 0 in the first two, since 8-bit files hold
         no NaN. Any kind, `.npz`: one file with the arrays `values` `(K, 3)` and `stderr` (NaN where not
@@ -158,9 +159,7 @@ class FitResult:
             with atomic_write(path) as tmp:
                 tmp.write_bytes(buffer.getvalue())
             return [path]
-        from diffphong._image_io import check_extension
-
-        check_extension(path)
+        check_albedo_image(path)
         if self.albedo.kind != "texture":
             raise dp.ImageError(f"{path}: a map of {self.albedo.kind} is no image; write it as .npz")
         paths = albedo_paths(path)
@@ -255,6 +254,16 @@ class FitResult:
             lines.append(f"  masked: {self.masked_saturated} saturated, {self.masked_nonfinite} non-finite,"
                          f" {self.masked_edges} edge pixel(s)")
         return "\n".join(lines)
+
+
+ALBEDO_IMAGES = (".exr", ".tif", ".tiff")
+
+
+def check_albedo_image(path: pathlib.Path) -> None:
+    """Raise `ImageError` unless `path` is a float image format `write_albedo` writes a map to."""
+    if path.suffix.lower() not in ALBEDO_IMAGES:
+        raise dp.ImageError(f"{path}: an albedo map's images are float files ({', '.join(ALBEDO_IMAGES)}), or give .npz:"
+                            " an 8-bit, JPEG or RGBE file would round its standard errors and clip its values")
 
 
 def albedo_paths(path: pathlib.Path) -> list[pathlib.Path]:

@@ -444,7 +444,8 @@ def test_scene_file_texture_renders_and_the_cli_writes_the_fitted_map(tmp_path, 
                  "--albedo-out", str(out)]) == 2
     assert "fitted" in capsys.readouterr().err and (tmp_path / "fitted-mask.exr").read_bytes() == before
     for flags, message in ((["--albedo-out", str(tmp_path / "a.exr")], "give --albedo parts, vertices, texture or auto"),
-                           (["--albedo", "vertices", "--albedo-out", str(tmp_path / "a.png")], "give a .npz path"),
+                           (["--albedo", "vertices", "--albedo-out", str(tmp_path / "a.exr")], "give a .npz path"),
+                           (["--albedo", "texture", "--albedo-out", str(tmp_path / "a.png")], "are float files"),
                            (["--albedo", "texture", "--scene-out", str(tmp_path / "s.toml")], "--albedo-out")):
         assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), *flags]) == 2
         assert message in capsys.readouterr().err
@@ -489,6 +490,10 @@ def test_the_albedo_ladder_climbs_only_as_far_as_the_target_needs():
         fitting.fit(clean, scene, shading="phong", specular="phong", albedo=[])
     with pytest.raises(dp.DiffPhongError, match="needs a known shading"):
         fitting.fit(clean, scene, shading="auto", specular="phong", albedo=ladder)
+    for keywords, message in ((dict(loss="huber"), "does not take loss='huber'"), (dict(starts=3), "init or starts"),
+                              (dict(shadows=True), "cast shadows")):  # refused before the uniform rung runs
+        with pytest.raises(dp.DiffPhongError, match=message):
+            fitting.fit(clean, scene, shading="phong", specular="phong", albedo=ladder, **keywords)
 
 
 def test_recentred_variance_matches_the_dense_formula():
@@ -537,9 +542,8 @@ def test_load_parts_and_the_cli_ladder_stop_at_a_meshs_parts(tmp_path, capsys):
     mesh = dp.load_mesh(tmp_path / "parts.obj")
     labels = dp.load_parts(tmp_path / "parts.obj", mesh)
     centroid_x = np.asarray(mesh.vertices)[np.asarray(mesh.faces)].mean(1)[:, 0]
-    assert set(labels.tolist()) == {0, 1} and len({tuple(np.unique(labels[centroid_x > 0])),
-                                                   tuple(np.unique(labels[centroid_x <= 0]))}) == 2
-    assert np.all(labels[centroid_x > 0] == labels[centroid_x > 0][0])  # one group each side, as written
+    right, left = labels[centroid_x > 0], labels[centroid_x <= 0]  # one group each side, as written
+    assert np.all(right == right[0]) and np.all(left == left[0]) and {right[0], left[0]} == {0, 1}
     with pytest.raises(dp.MeshError, match="parts do not belong to this mesh"):
         dp.load_parts(tmp_path / "parts.obj", sphere.normalized())
     path = _textured_scene_file(tmp_path, "")
