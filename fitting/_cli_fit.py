@@ -213,11 +213,55 @@ def _outputs(path: pathlib.Path | None, n: int) -> list[pathlib.Path]:
     return [path] if n == 1 else [path.with_name(f"{path.stem}-{i}{path.suffix}") for i in range(n)]
 
 
+ALBEDO_IMAGES = (".exr", ".tif", ".tiff")
+
+
+def check_albedo_image(path: pathlib.Path) -> None:
+    """Raise `ImageError` unless `path` is a float image format a map is written to."""
+    import diffphong as dp
+
+    if path.suffix.lower() not in ALBEDO_IMAGES:
+        raise dp.ImageError(f"{path}: an albedo map's images are float files ({', '.join(ALBEDO_IMAGES)}), or give .npz:"
+                            " an 8-bit, JPEG or RGBE file would round its standard errors and clip its values")
+
+
+def albedo_paths(path: pathlib.Path) -> list[pathlib.Path]:
+    """The three images of a texture written to `path`: values, standard errors, mask."""
+    return [path, *(path.with_name(f"{path.stem}-{part}{path.suffix}") for part in ("stderr", "mask"))]
+
+
+def write_albedo(path: pathlib.Path, result, *, force: bool) -> list[pathlib.Path]:
+    """A map fit's outputs: a texture as `albedo_paths(path)` (`FitResult.albedo_images`), or any map as one
+    `.npz` of `values` `(K, 3)`, `stderr` (NaN where not determined) and `determined` `(K,)`; written
+    atomically, existing files kept unless `force`. Returns the paths written."""
+    import io
+
+    import numpy as np
+
+    import diffphong as dp
+    from diffphong._atomic import atomic_write, check_writable_output
+
+    if path.suffix.lower() == ".npz":
+        check_writable_output(path, force=force)
+        buffer = io.BytesIO()
+        np.savez(buffer, values=np.asarray(result.albedo.values), stderr=np.asarray(result.albedo_stderr),
+                 determined=np.asarray(result.albedo_determined))
+        with atomic_write(path) as tmp:
+            tmp.write_bytes(buffer.getvalue())
+        return [path]
+    check_albedo_image(path)
+    paths = albedo_paths(path)
+    for out in paths:
+        check_writable_output(out, force=force)
+    for out, image in zip(paths, result.albedo_images()):
+        dp.write_image(out, image)
+    return paths
+
+
 def _albedo_outputs(path: pathlib.Path | None, albedo) -> list[pathlib.Path]:
-    """The files `--albedo-out` writes (`FitResult.write_albedo`), its format checked first."""
+    """The files `--albedo-out` writes (`write_albedo`), its format checked first."""
     if path is None:
         return []
-    from ._result import albedo_paths, check_albedo_image
 
     if path.suffix.lower() == ".npz":
         return [path]
@@ -239,7 +283,7 @@ def _albedo_written(args, result) -> str:
         return f"not written: {out} (the ladder ended at a map of {result.albedo.kind}, which is no image: give a .npz path)"
     if not (result.success or args.force_output):
         return f"not written: {out} (the fit is not a success; --force-output writes it anyway)"
-    return "\n".join(f"wrote {p}" for p in result.write_albedo(out, force=args.force))
+    return "\n".join(f"wrote {p}" for p in write_albedo(out, result, force=args.force))
 
 
 def _as_flags(text: str) -> str:

@@ -10,7 +10,6 @@ without it rather than through a pseudo-inverse.
 """
 
 import json
-import pathlib
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
@@ -133,44 +132,19 @@ class FitResult:
             out.append(img.reshape(v.target.shape))
         return out
 
-    def write_albedo(self, path, *, force: bool = False) -> list:
-        """Write an albedo fit's map, standard errors and mask; return the paths written.
-
-        A texture (`.exr` or `.tif`, float32: an 8-bit or RGBE file would round the standard errors away):
-        three images, `path` (the fitted texels),
-        `<stem>-stderr<ext>` (their standard errors) and `<stem>-mask<ext>` (1 where the data determine
-        the texel, 0 where not); a texel not determined is 0 in the first two, since 8-bit files hold
-        no NaN. Any kind, `.npz`: one file with the arrays `values` `(K, 3)` and `stderr` (NaN where not
-        determined) and `determined` `(K,)`. Written atomically; existing files are kept unless `force`.
-        """
-        import io
-
-        from diffphong._atomic import atomic_write, check_writable_output
-
-        if self.albedo is None:
-            raise ValueError("this result is not an albedo fit: it has no map to write")
-        path = pathlib.Path(path)
-        values, se = np.asarray(self.albedo.values), np.asarray(self.albedo_stderr)
-        determined = np.asarray(self.albedo_determined)
-        if path.suffix.lower() == ".npz":
-            check_writable_output(path, force=force)
-            buffer = io.BytesIO()
-            np.savez(buffer, values=values, stderr=se, determined=determined)
-            with atomic_write(path) as tmp:
-                tmp.write_bytes(buffer.getvalue())
-            return [path]
-        check_albedo_image(path)
-        if self.albedo.kind != "texture":
-            raise dp.ImageError(f"{path}: a map of {self.albedo.kind} is no image; write it as .npz")
-        paths = albedo_paths(path)
-        for out in paths:
-            check_writable_output(out, force=force)
+    def albedo_images(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A texture fit's map as three `(Ht, Wt, 3)` images for `diffphong.write_image`: the fitted texels,
+        their standard errors, and the mask (1 where the data determine the texel, else 0); a texel not
+        determined is 0 in the first two (an 8-bit file holds no NaN; `albedo` and `albedo_stderr` keep
+        NaN there). Write them as float files (`.exr`, `.tif`): 8 bits round the standard errors away."""
+        if self.albedo is None or self.albedo.kind != "texture":
+            raise ValueError("this result holds no fitted texture" + ("" if self.albedo is None else
+                             f" (its map is of {self.albedo.kind}: `albedo.values`, `albedo_stderr`)"))
+        determined = np.asarray(self.albedo_determined)[:, None]
         shape = self.albedo.shape + (3,)
-        images = (np.where(determined[:, None], values, 0.0), np.where(determined[:, None], se, 0.0),
-                  np.repeat(determined[:, None].astype(np.float64), 3, 1))
-        for out, image in zip(paths, images):
-            dp.write_image(out, image.reshape(shape))
-        return paths
+        return (np.where(determined, np.asarray(self.albedo.values), 0.0).reshape(shape),
+                np.where(determined, np.asarray(self.albedo_stderr), 0.0).reshape(shape),
+                np.repeat(determined.astype(np.float64), 3, 1).reshape(shape))
 
     def residual_images(self) -> list[np.ndarray]:
         """`fitted - target` per target, NaN where a pixel did not count."""
@@ -254,21 +228,6 @@ class FitResult:
             lines.append(f"  masked: {self.masked_saturated} saturated, {self.masked_nonfinite} non-finite,"
                          f" {self.masked_edges} edge pixel(s)")
         return "\n".join(lines)
-
-
-ALBEDO_IMAGES = (".exr", ".tif", ".tiff")
-
-
-def check_albedo_image(path: pathlib.Path) -> None:
-    """Raise `ImageError` unless `path` is a float image format `write_albedo` writes a map to."""
-    if path.suffix.lower() not in ALBEDO_IMAGES:
-        raise dp.ImageError(f"{path}: an albedo map's images are float files ({', '.join(ALBEDO_IMAGES)}), or give .npz:"
-                            " an 8-bit, JPEG or RGBE file would round its standard errors and clip its values")
-
-
-def albedo_paths(path: pathlib.Path) -> list[pathlib.Path]:
-    """`FitResult.write_albedo`'s three images for a texture written to `path`: values, standard errors, mask."""
-    return [path, *(path.with_name(f"{path.stem}-{part}{path.suffix}") for part in ("stderr", "mask"))]
 
 
 def _view_residuals(fitted, views):
