@@ -405,9 +405,15 @@ def _toml_text(data: dict) -> str:
 
 
 def save_scene(path: str | os.PathLike, loaded: LoadedScene, scene: Scene | None = None,
-               material: Material | None = None, *, force: bool = False) -> pathlib.Path:
+               material: Material | None = None, *, force: bool = False, texture: str | os.PathLike | None = None,
+               uv: str | None = None) -> pathlib.Path:
     """Write the scene file `loaded` came from to `path`, with the lights and ambient of `scene` and the
     `[material]` `material` where given (e.g. a fit's `result.scene` and `result.material`).
+
+    A `material` whose rd is a texture (`Albedo.texture`) is written as `[material.albedo]`: `texture` is
+    the image file that holds its texels (e.g. `result.albedo_images()[0]` written with `write_image`),
+    `uv` how its coordinates are made (`"mesh"` or `"spherical"`; default the source file's, else
+    `"mesh"`); other albedo kinds have no scene-file form.
 
     Everything else is the source file's (the mesh and its options, the camera, the render options,
     the `*_sigma` keys; not its comments); the mesh path (and a `[material.albedo]` texture's, where `material`
@@ -420,11 +426,18 @@ def save_scene(path: str | os.PathLike, loaded: LoadedScene, scene: Scene | None
     from ._atomic import check_writable_output, write_text_atomic
 
     path = pathlib.Path(path)
-    if material is not None and isinstance(material.rd, Albedo):
-        raise SceneFileError(f"{path}: a scene file holds a uniform material; this one's rd is an albedo map")
+    albedo = material.rd if material is not None and isinstance(material.rd, Albedo) else None
+    if albedo is not None and (albedo.kind != "texture" or texture is None):
+        raise SceneFileError(f"{path}: a scene file holds a uniform material or a texture named by its image; this"
+                             f" material's rd is " + (f"a map of {albedo.kind}" if albedo.kind != "texture" else
+                                                      "a texture, and no texture= names the image holding it"))
+    if uv is not None:
+        check_option("uv", uv, UVS)
     check_writable_output(path, force=force, inputs=[loaded.path, loaded.mesh_path,
-                                                     *([loaded.texture_path] if loaded.texture_path else [])])
+                                                     *([loaded.texture_path] if loaded.texture_path else []),
+                                                     *([texture] if texture is not None else [])])
     data = _read_toml(loaded.path)
+    source_uv = data.get("material", {}).get("albedo", {}).get("uv", "mesh") if isinstance(data.get("material"), dict) else "mesh"
     data["mesh"] = {**data["mesh"], "path": os.path.relpath(loaded.mesh_path.resolve(), path.resolve().parent)}
     if scene is not None:
         lights = scene.lights
@@ -436,7 +449,11 @@ def save_scene(path: str | os.PathLike, loaded: LoadedScene, scene: Scene | None
             table.update(position=p, intensity=i, attenuation=a)
         data.pop("attenuation", None)  # each light's own now
         data["ambient"] = np.asarray(scene.ambient)
-    if material is not None:
+    if albedo is not None:
+        data["material"] = {k: np.asarray(getattr(material, k)) for k in ("ra", "rs")} | {"h": float(material.h)} | {
+            "albedo": {"texture": os.path.relpath(pathlib.Path(texture).resolve(), path.resolve().parent),
+                       "uv": uv or source_uv, "wrap": albedo.wrap, "ambient": albedo.ambient}}
+    elif material is not None:
         data["material"] = {k: np.asarray(getattr(material, k)) for k in ("ra", "rd", "rs")} | {"h": float(material.h)}
     elif loaded.texture_path is not None:  # the file's texture, named relative to the new file
         data["material"]["albedo"]["texture"] = os.path.relpath(loaded.texture_path.resolve(), path.resolve().parent)

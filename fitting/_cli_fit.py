@@ -122,8 +122,9 @@ def _albedo_template(args, loaded):
         if args.albedo_out is not None:
             raise FitError("--albedo-out writes a fitted albedo map: give --albedo parts, vertices, texture or auto")
         return None
-    if args.scene_out:
-        raise FitError("--scene-out writes a uniform material; an albedo fit writes its map with --albedo-out")
+    if args.scene_out and (args.albedo_out is None or args.albedo_out.suffix.lower() == ".npz"):
+        raise FitError("--scene-out with --albedo names the fitted texture's image in the scene file: give --albedo-out"
+                       " an image path (.exr or .tif) beside it")
     first = loaded[0]
     mesh = first.scene.mesh
     named = first.material is not None and isinstance(first.material.rd, dp.Albedo)
@@ -348,8 +349,13 @@ def run(args: argparse.Namespace) -> int:
         notes.append(f"not written: {', '.join(map(str, outs))} (the fit is not a success; --force-output writes it anyway)")
     if maps:
         notes.append(_albedo_written(args, result))
-    if args.scene_out and result.material is not None and (result.success or args.force_output):
-        dp.save_scene(args.scene_out, loaded[0], result.scene, result.material, force=args.force)
+    textured = result.albedo is not None and result.albedo.kind == "texture"
+    if args.scene_out and args.albedo is not None and not textured:
+        notes.append(f"not written: {args.scene_out} (the fit ended at " + ("a uniform material" if result.albedo is None
+                     else f"a map of {result.albedo.kind}") + ", not the texture --albedo-out names)")
+    elif args.scene_out and result.material is not None and (result.success or args.force_output):
+        texture = dict(texture=args.albedo_out, uv=None if loaded[0].texture_path else args.uv) if textured else {}
+        dp.save_scene(args.scene_out, loaded[0], result.scene, result.material, force=args.force, **texture)
         notes.append(f"wrote {args.scene_out}")
     elif args.scene_out:
         notes.append(f"not written: {args.scene_out} (the fit is not a success; --force-output writes it anyway)")

@@ -446,10 +446,18 @@ def test_scene_file_texture_renders_and_the_cli_writes_the_fitted_map(tmp_path, 
     for flags, message in ((["--albedo-out", str(tmp_path / "a.exr")], "give --albedo parts, vertices, texture or auto"),
                            (["--albedo", "vertices", "--albedo-out", str(tmp_path / "a.exr")], "give a .npz path"),
                            (["--albedo", "texture", "--albedo-out", str(tmp_path / "a.png")], "are float files"),
-                           (["--albedo", "texture", "--scene-out", str(tmp_path / "s.toml")], "--albedo-out")):
+                           (["--albedo", "texture", "--scene-out", str(tmp_path / "s.toml")], "give --albedo-out an image")):
         assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), *flags]) == 2
         assert message in capsys.readouterr().err
     assert not (tmp_path / "a.exr").exists() and not (tmp_path / "s.toml").exists()
+    # --scene-out beside --albedo-out: a scene file naming the fitted texture, which reads back as fitted.
+    assert main(["fit", str(tmp_path / "target.exr"), "--scene", str(path), "--albedo", "texture", "--albedo-out",
+                 str(tmp_path / "out" / "map.exr"), "--scene-out", str(tmp_path / "fitted.toml")]) == 0
+    back = dp.load_scene(tmp_path / "fitted.toml")
+    assert back.texture_path.resolve() == (tmp_path / "out" / "map.exr").resolve() and back.material.rd.wrap == "clamp"
+    np.testing.assert_array_equal(np.asarray(back.material.rd.values), values.reshape(-1, 3))
+    np.testing.assert_array_equal(np.asarray(back.material.rd.uv), np.asarray(albedo.uv))  # uv = "spherical", kept
+    assert float(back.material.h) == pytest.approx(summary["params"]["h"], rel=1e-12)
 
 
 def test_scene_file_albedo_errors_name_the_key(tmp_path):
