@@ -129,15 +129,8 @@ def _albedo_template(args, loaded):
     mesh = first.scene.mesh
     named = first.material is not None and isinstance(first.material.rd, dp.Albedo)
     if args.albedo == "auto":  # the rungs the files allow, coarse to fine
-        rungs = []
-        labels = dp.load_parts(first.mesh_path)
-        if labels.size != mesh.faces.shape[0]:
-            raise FitError(f"--albedo auto: {first.mesh_path} has {labels.size} faces in its parts, the scene's mesh"
-                           f" {mesh.faces.shape[0]}")
-        if labels.max() > 0:
-            rungs.append(dp.Albedo.parts(labels, np.full((labels.max() + 1, 3), 0.5)))
-        if named or args.uv == "spherical" or _has_uv(first.mesh_path):
-            rungs.append(_texture_template(args, first, mesh, named))
+        rungs = [r for r in (_parts_template(first, mesh, "auto"),
+                             _texture_template(args, first, mesh, named, required=False)) if r is not None]
         if not rungs:
             raise FitError(f"--albedo auto: {first.mesh_path} has one part and no texture coordinates, and the scene"
                            " file names no texture: give --uv spherical for a texture rung, or fit --albedo vertices")
@@ -145,29 +138,32 @@ def _albedo_template(args, loaded):
     if args.albedo == "vertices":
         return dp.Albedo.vertices(np.full((mesh.vertices.shape[0], 3), 0.5))
     if args.albedo == "parts":
-        labels = dp.load_parts(first.mesh_path)
-        if labels.size != mesh.faces.shape[0]:
-            raise FitError(f"--albedo parts: {first.mesh_path} has {labels.size} faces in its parts, the scene's mesh"
-                           f" {mesh.faces.shape[0]}")
-        if labels.max() == 0:
+        template = _parts_template(first, mesh, "parts")
+        if template is None:
             raise FitError(f"--albedo parts: {first.mesh_path} has one part (no usemtl groups or primitives to"
                            " tell apart): a uniform material is its only part map")
-        return dp.Albedo.parts(labels, np.full((labels.max() + 1, 3), 0.5))
+        return template
     return _texture_template(args, first, mesh, named)
 
 
-def _has_uv(path) -> bool:
+def _parts_template(first, mesh, flag: str):
+    """A gray map of the mesh file's parts (`load_parts`), or `None` where the file has one part."""
+    import numpy as np
+
     import diffphong as dp
 
-    try:
-        dp.load_uv(path)
-    except dp.MeshError:
-        return False
-    return True
+    from ._problem import FitError
+
+    labels = dp.load_parts(first.mesh_path)
+    if labels.size != mesh.faces.shape[0]:
+        raise FitError(f"--albedo {flag}: {first.mesh_path} has {labels.size} faces in its parts, the scene's mesh"
+                       f" {mesh.faces.shape[0]}")
+    return None if labels.max() == 0 else dp.Albedo.parts(labels, np.full((labels.max() + 1, 3), 0.5))
 
 
-def _texture_template(args, first, mesh, named):
-    """The scene file's texture, or a gray one of `--albedo-size` over `--uv`."""
+def _texture_template(args, first, mesh, named, required: bool = True):
+    """The scene file's texture, or a gray one of `--albedo-size` over `--uv`; `None` where the mesh file has no
+    texture coordinates and a texture is not `required` (the ladder then has no texture rung)."""
     import numpy as np
 
     import diffphong as dp
@@ -182,6 +178,8 @@ def _texture_template(args, first, mesh, named):
         try:
             uv = dp.load_uv(first.mesh_path)
         except dp.MeshError as e:
+            if not required:
+                return None
             raise FitError(f"--albedo texture: {e}; --uv spherical projects the mesh instead") from None
         if uv.shape[0] != mesh.faces.shape[0]:
             raise FitError(f"--albedo texture: {first.mesh_path} has {uv.shape[0]} faces with texture coordinates,"
