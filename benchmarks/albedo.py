@@ -66,19 +66,27 @@ def _mesh_and_uv(name: str):
     return mesh, dp.spherical_uv(mesh.vertices, mesh.faces)
 
 
-def _touched(albedo, scenes) -> np.ndarray:
-    """Which texels some covered pixel of some view reads (`diffphong.lighting.albedo_weights`)."""
+def reads(albedo, scene) -> tuple:
+    """What the covered pixels of one view read of a map: `(covered, face, bary, k, w)`, the coverage `(H, W)`,
+    the covered pixels' faces `(P,)` and barycentrics `(P, 3)`, and the values they read with their weights
+    `(J, P)` (`diffphong.lighting.albedo_weights`)."""
     import diffphong as dp
-    from diffphong.lighting import albedo_weights as weights
+    from diffphong.lighting import albedo_weights
 
+    fr = dp.rasterize(scene)
+    covered = np.asarray(fr.mask)
+    flat = covered.reshape(-1)
+    face, bary = np.asarray(fr.face_id).reshape(-1)[flat], np.asarray(fr.bary).reshape(-1, 3)[flat]
+    k, w = (np.asarray(x) for x in albedo_weights(albedo, scene.mesh.faces, face, bary.T))
+    return covered, face, bary, k, w
+
+
+def _touched(albedo, scenes) -> np.ndarray:
+    """Which texels some covered pixel of some view reads."""
     out = np.zeros(albedo.size, bool)
     for s in scenes:
-        fr = dp.rasterize(s)
-        covered = np.asarray(fr.mask).reshape(-1)
-        face = np.asarray(fr.face_id).reshape(-1)[covered]
-        bary = np.asarray(fr.bary).reshape(-1, 3)[covered].T
-        k, w = weights(albedo, s.mesh.faces, face, bary)
-        out[np.asarray(k)[np.asarray(w) > 0]] = True
+        *_, k, w = reads(albedo, s)
+        out[k[w > 0]] = True
     return out
 
 
@@ -248,16 +256,10 @@ def opengl_scores(result, albedo, scene) -> dict:
     """How an albedo fit of an OpenGL target did: over the determined texels that no pixel within 2 px of the
     silhouette reads (*interior*), the median and largest relative error, the share within 1e-3 and within 3
     standard errors, and the same for those whose standard error is at most 1e-3."""
-    import diffphong as dp
-    from diffphong.lighting import albedo_weights
     from scipy.ndimage import binary_erosion
 
-    fr = dp.rasterize(scene)
-    covered = np.asarray(fr.mask)
-    flat = covered.reshape(-1)
-    inner = binary_erosion(covered, iterations=2).reshape(-1)[flat]
-    face, bary = np.asarray(fr.face_id).reshape(-1)[flat], np.asarray(fr.bary).reshape(-1, 3)[flat].T
-    k, w = (np.asarray(x) for x in albedo_weights(albedo, scene.mesh.faces, face, bary))
+    covered, _, _, k, w = reads(albedo, scene)
+    inner = binary_erosion(covered, iterations=2)[covered]
     rim = np.zeros(albedo.size, bool)
     rim[k[:, ~inner][w[:, ~inner] > 0]] = True
     truth = np.asarray(albedo.values)

@@ -372,20 +372,15 @@ def wrong_model(quick, rows, report, charts):
 def _texel_cosines(albedo, scenes) -> np.ndarray:
     """Per texel, the largest |N . E| (face normal, direction to the eye) over the covered pixels that read it
     (0 where none does): how squarely some view sees it."""
-    import diffphong as dp
-    from diffphong.lighting import albedo_weights
+    from .albedo import reads
 
     out = np.zeros(albedo.size)
     for scene in scenes:
-        fr = dp.rasterize(scene)
-        covered = np.asarray(fr.mask).reshape(-1)
-        face = np.asarray(fr.face_id).reshape(-1)[covered]
-        bary = np.asarray(fr.bary).reshape(-1, 3)[covered]
+        _, face, bary, k, w = reads(albedo, scene)
         corners = np.asarray(scene.mesh.vertices)[np.asarray(scene.mesh.faces)[face]]  # (P, 3, 3)
         n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
         e = np.asarray(scene.camera.eye) - np.einsum("pk,pkc->pc", bary, corners)
         cos = np.abs(np.sum(n * e, 1)) / (np.linalg.norm(n, axis=1) * np.linalg.norm(e, axis=1))
-        k, w = (np.asarray(x) for x in albedo_weights(albedo, scene.mesh.faces, face, bary.T))
         np.maximum.at(out, k[w > 0], np.broadcast_to(cos, k.shape)[w > 0])
     return out
 
