@@ -146,6 +146,12 @@ class FitResult:
                 np.where(determined, np.asarray(self.albedo_stderr), 0.0).reshape(shape),
                 np.repeat(determined.astype(np.float64), 3, 1).reshape(shape))
 
+    def _albedo_counts(self) -> tuple[int, float | None]:
+        """An albedo fit's number of determined values and their standard errors' median (`None` if none)."""
+        determined = np.asarray(self.albedo_determined)
+        se = np.asarray(self.albedo_stderr)[determined]
+        return int(determined.sum()), (float(np.median(se)) if se.size else None)
+
     def residual_images(self) -> list[np.ndarray]:
         """`fitted - target` per target, NaN where a pixel did not count."""
         return _residual_images(self._fitted, self._views)
@@ -172,11 +178,9 @@ class FitResult:
 
         out = {f.name: getattr(self, f.name) for f in fields(self) if not f.name.startswith("_")}
         if self.albedo is not None:  # summarised: the arrays stay on the result
-            determined = np.asarray(self.albedo_determined)
-            se = np.asarray(self.albedo_stderr)[determined]
             out["albedo"] = {"kind": self.albedo.kind, "values": self.albedo.size}
-            out["albedo_determined"] = int(determined.sum())  # how many
-            out["albedo_stderr"] = float(np.median(se)) if se.size else None  # the determined values' median
+            # How many values are determined, and their standard errors' median.
+            out["albedo_determined"], out["albedo_stderr"] = self._albedo_counts()
         return clean({**out, "names": list(self.names)})
 
     def to_json(self, indent: int = 2) -> str:
@@ -206,10 +210,9 @@ class FitResult:
                             if self.systematic > 0 else " no smooth residual beyond the noise")
                          + f" (tolerance {100 * self.tolerance:.2g}% of the peak)")
         if self.albedo is not None:
-            determined = np.asarray(self.albedo_determined)
-            se = np.asarray(self.albedo_stderr)[determined]
-            lines.append(f"  albedo ({self.albedo.kind}): {determined.sum()} of {determined.size} values determined"
-                         + (f", median standard error {np.median(se):.3g}" if se.size else ""))
+            count, median = self._albedo_counts()
+            lines.append(f"  albedo ({self.albedo.kind}): {count} of {self.albedo.size} values determined"
+                         + (f", median standard error {median:.3g}" if median is not None else ""))
         if self.starts > 1:
             lines.append(f"  {self.starts_agreed} of {self.starts} starts reached this solution")
         if "free_selected" in self.options:
