@@ -3,10 +3,14 @@ import pathlib
 import shutil
 import tempfile
 
-import jax
-import pytest
+import xla_flags  # tests/: the flags the tests compile with, set before jax's backend starts
 
-from diffphong import _cache
+xla_flags.apply()
+
+import jax  # noqa: E402  (after XLA_FLAGS: XLA reads them when its backend starts)
+import pytest  # noqa: E402
+
+from diffphong import _cache  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -23,6 +23,8 @@ import subprocess
 import sys
 import time
 
+import xla_flags  # tests/: the flags the tests compile with
+
 HERE = pathlib.Path(__file__).resolve().parent
 # Files in order of their measured test time (one run on 2 cores, 2026-12-16), largest first.
 HEAVY = ["test_catalog.py", "test_render.py", "test_raster_backends.py", "test_fit_speed.py", "test_fit.py",
@@ -57,6 +59,7 @@ def main(argv=None) -> int:
     if not args.timeout > 0:
         parser.error(f"--timeout must be positive, got {args.timeout}")
     start, failed, paths = time.perf_counter(), [], files()
+    xla_flags.accepted()  # asked once here, not by every file's process
     with cf.ThreadPoolExecutor(args.jobs) as pool:
         for future in cf.as_completed([pool.submit(run_file, p, extra, args.timeout) for p in paths]):
             path, code, seconds, output = future.result()
