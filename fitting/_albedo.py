@@ -45,7 +45,7 @@ from diffphong import jit
 from diffphong.lighting import albedo_weights as weights, front_facing, light_terms, vertex_geometry
 
 from ._lights import _rows_of
-from ._problem import FitError, build_problem
+from ._problem import build_problem
 from ._result import DEFAULT_TOLERANCE, FitResult, _goodness
 from ._verdict import misfit_message
 
@@ -335,18 +335,7 @@ def _h_search(blocks: Blocks, around: float | None = None):
 def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometry: dict, options: dict) -> FitResult:
     """The albedo map's values with the uniform ra, rs and h (module docstring); a `FitResult` whose `albedo`
     is the fitted map, `albedo_stderr` `(K, 3)` and `albedo_determined` `(K,)`."""
-    t0 = time.perf_counter()
-    if not isinstance(albedo, dp.Albedo):
-        raise FitError(f"albedo must be a diffphong.Albedo (its layout: parts, vertices or texture), got {type(albedo).__name__}")
-    if albedo.ambient:
-        raise FitError("fitting an albedo map with the ambient tied to it (ambient=True) is not built yet;"
-                       " fit with ambient=False (a uniform ra)")
-    if geometry.get("shadows"):
-        raise FitError("fitting an albedo map with cast shadows is not built yet: shadows=False")
-    if "auto" in (shading, specular):
-        raise FitError("fitting an albedo map takes a known shading and specular (not 'auto')")
-    if options.get("loss", "l2") != "l2":
-        raise FitError("fitting an albedo map is a least-squares fit: loss='l2'")
+    t0 = time.perf_counter()  # what it does not take was refused before (fitting._fit._check_albedo_fit)
     scene_list = list(scenes) if isinstance(scenes, (list, tuple)) else [scenes]
     for s in scene_list:
         albedo.check(s.mesh.vertices.shape[0], s.mesh.faces.shape[0])

@@ -684,24 +684,43 @@ def fit(
     return replace(result, wall_seconds=end - entry, compile_wall_seconds=dp.compile_wall_seconds(entry, end))
 
 
+def _check_albedo_fit(albedos, options, *, shading, specular, interpolation, two_sided, shadows, loss, init, starts,
+                      free, priors, model=None) -> tuple:
+    """Refuses what a fit of albedo maps does not take, one condition and message each: for `fit(albedo=map)`,
+    and for a ladder before its uniform rung runs (`model=None`: the ladder passes `model` to that rung).
+    Returns the render options resolved against `options` (`_render_options`)."""
+    for a in albedos:
+        if not isinstance(a, dp.Albedo):
+            raise FitError(f"albedo must be a diffphong.Albedo (its layout: parts, vertices or texture), got {type(a).__name__}")
+    cast = shadows not in (None, False)  # shadows="auto" too, before options resolve (they refuse "auto")
+    resolved = _render_options(options, shading=shading, specular=specular, interpolation=interpolation,
+                               two_sided=two_sided, shadows=None if cast else shadows)
+    refused = (
+        ("auto" in resolved[:2], "fitting an albedo map takes a known shading and specular (not 'auto')"),
+        (loss != "l2", f"fitting an albedo map is a least-squares fit: loss='l2', not loss={loss!r}"),
+        (init is not None or starts != 1, "init and starts are not taken with albedo: the solve is exact for each h"
+         " and searches every h; the template's mean colour is the prior's centre"),
+        (cast or resolved[4], "fitting an albedo map with cast shadows is not built yet: shadows=False"),
+        ((free is not None and len(free)) or priors is not None,
+         "an albedo map is fitted with known lights: free and priors are not taken with albedo"),
+        (any(a.ambient for a in albedos), "fitting an albedo map with the ambient tied to it (ambient=True) is not"
+         " built yet; fit with ambient=False (a uniform ra)"),
+        (model not in (None, "auto", "albedo"), f"an albedo map's fit has its own model (RGB ra and rs, h, the map):"
+         f" model={model!r} is not taken with albedo"))
+    for bad, message in refused:
+        if bad:
+            raise FitError(message)
+    return resolved
+
+
 def _albedo_fit(entry, targets, scenes, options, *, albedo, shading, specular, interpolation, two_sided, shadows,
                 mask, weights, edges, loss, rtol, tolerance, free, priors, model, throw, init, starts) -> FitResult:
     """`fit` of an albedo map (`fitting._albedo`)."""
     from ._albedo import fit_albedo
 
-    if init is not None or starts != 1:
-        raise FitError("init is not taken with albedo (nor starts): the solve is exact for each h and searches"
-                       " every h; the template's mean colour is the prior's centre")
-    if shadows not in (None, False):
-        raise FitError("fitting an albedo map with cast shadows is not built yet: shadows=False")
-
-    if (free is not None and len(free)) or priors is not None:
-        raise FitError("an albedo map is fitted with known lights: free and priors are not taken with albedo")
-    if model not in ("auto", "albedo"):
-        raise FitError(f"an albedo map's fit has its own model (RGB ra and rs, h, the map): model={model!r} is not"
-                       " taken with albedo")
-    shading, specular, interpolation, two_sided, shadows = _render_options(
-        options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided, shadows=shadows)
+    shading, specular, interpolation, two_sided, shadows = _check_albedo_fit(
+        [albedo], options, shading=shading, specular=specular, interpolation=interpolation, two_sided=two_sided,
+        shadows=shadows, loss=loss, init=init, starts=starts, free=free, priors=priors, model=model)
     dp.check_option("edges", edges, ("auto", "exclude", "keep"))
     geometry = dict(interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights, edges=edges,
                     shadows=shadows)
@@ -726,19 +745,8 @@ def _albedo_ladder(entry, targets, scenes, options, *, albedo, throw, **keywords
     if not albedo or not all(isinstance(a, dp.Albedo) for a in albedo):
         raise FitError("albedo as a ladder is a list of diffphong.Albedo templates, coarse to fine (e.g. [parts,"
                        f" texture]); got {[type(a).__name__ for a in albedo] or 'an empty list'}")
-    for name in ("shading", "specular"):
-        if keywords[name] == "auto":
-            raise FitError(f"an albedo ladder needs a known {name}: {name}='auto' is not taken with albedo")
-    # What the map rungs refuse is refused before the uniform rung runs, not after it.
-    refused = [(keywords["loss"] != "l2", f"loss={keywords['loss']!r} (a map's fit is least squares: loss='l2')"),
-               (keywords["starts"] != 1 or keywords["init"] is not None, "init or starts (a map's fit searches every h)"),
-               (keywords["shadows"] not in (None, False), "cast shadows"),
-               ((keywords["free"] is not None and len(keywords["free"])) or keywords["priors"] is not None,
-                "free or priors (a map is fitted with known lights)"),
-               (any(a.ambient for a in albedo), "a map with the ambient tied to it (ambient=True)")]
-    for bad, what in refused:
-        if bad:
-            raise FitError(f"an albedo ladder does not take {what}")
+    _check_albedo_fit(albedo, options, **{name: keywords[name] for name in (  # before the uniform rung runs
+        "shading", "specular", "interpolation", "two_sided", "shadows", "loss", "init", "starts", "free", "priors")})
     fits, rows = [], []
     for rung in (None, *albedo):
         if fits and fits[-1].explained is not False:

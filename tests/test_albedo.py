@@ -329,7 +329,8 @@ def test_albedo_fit_refuses_what_it_does_not_do():
              (dict(albedo=dp.Albedo.texture(np.ones((2, 2, 3)), np.asarray(tex.uv), ambient=True)), "ambient tied"),
              (dict(albedo=tex, shadows=True), "cast shadows is not built"),
              (dict(albedo=tex, shadows="auto"), "cast shadows is not built"),
-             (dict(albedo=tex, init=dp.Material(0.1, 0.5)), "init is not taken with albedo"),
+             (dict(albedo=tex, options=dp.RenderOptions("phong", "phong", shadows=True)), "cast shadows is not built"),
+             (dict(albedo=tex, init=dp.Material(0.1, 0.5)), "init and starts are not taken"),
              (dict(albedo=tex, shading="auto"), "known shading"),
              (dict(albedo=tex, free=("lights.position",)), "free and priors are not taken"),
              (dict(albedo=tex, model="rgb"), "model='rgb' is not taken"),
@@ -496,9 +497,9 @@ def test_the_albedo_ladder_climbs_only_as_far_as_the_target_needs():
             assert result.options["albedo_path"].startswith("uniform: rgb")
     with pytest.raises(dp.DiffPhongError, match="list of diffphong.Albedo templates"):
         fitting.fit(clean, scene, shading="phong", specular="phong", albedo=[])
-    with pytest.raises(dp.DiffPhongError, match="needs a known shading"):
+    with pytest.raises(dp.DiffPhongError, match="known shading"):
         fitting.fit(clean, scene, shading="auto", specular="phong", albedo=ladder)
-    for keywords, message in ((dict(loss="huber"), "does not take loss='huber'"), (dict(starts=3), "init or starts"),
+    for keywords, message in ((dict(loss="huber"), "not loss='huber'"), (dict(starts=3), "init and starts are not taken"),
                               (dict(shadows=True), "cast shadows")):  # refused before the uniform rung runs
         with pytest.raises(dp.DiffPhongError, match=message):
             fitting.fit(clean, scene, shading="phong", specular="phong", albedo=ladder, **keywords)
