@@ -14,9 +14,9 @@ from diffphong import _cache  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
-# No persistent compilation cache in the test process: CI's clone starts cold, so it saved
-# little, and it serialised every compilation (min compile time 0), one more place where a
-# long process crashed inside XLA (see run_suite.py). The command line's child processes
+# No persistent compilation cache in the test process: CI's clone starts cold, so it saves
+# little (one cache shared by every file: 1,044 s against 1,034 s without, 2026-12-22), and it
+# would serialise every compilation (min compile time 0). The command line's child processes
 # still use one, private to this test process, so that two test processes never read an
 # entry the other is writing and the user's own ~/.cache/diffphong is left alone.
 os.environ["DIFFPHONG_CACHE_DIR"] = _CHILD_CACHE = tempfile.mkdtemp(prefix="diffphong-test-cache-")
