@@ -126,10 +126,17 @@ def _lattices(dtype) -> list:
            ("srgb16", lambda x: _on_srgb_lattice(x, 65535.0, 2e-2)),
            ("rgbe", _on_rgbe_lattice)]
     if np.finfo(dtype).bits > 16:
-        out.append(("half", lambda x: bool(np.all(x.astype(np.float16) == x))))
+        out.append(("half", lambda x: _exact_in(x, np.float16)))
     if np.finfo(dtype).bits > 32:
-        out.append(("float32", lambda x: bool(np.all(x.astype(np.float32) == x))))
+        out.append(("float32", lambda x: _exact_in(x, np.float32)))
     return out
+
+
+def _exact_in(x: np.ndarray, dtype) -> bool:
+    """Whether every value of `x` is one of `dtype`'s; a value past its range is not (its cast's
+    overflow to inf is the answer, not a warning for the user)."""
+    with np.errstate(over="ignore"):
+        return bool(np.all(x.astype(dtype) == x))
 
 
 def detect(a: np.ndarray) -> Encoding:

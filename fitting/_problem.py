@@ -206,9 +206,10 @@ def bleeds(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) 
     a, b = a[np.all(np.isfinite(a), axis=-1)], b[np.all(np.isfinite(b), axis=-1)]
     if len(a) < 8 or len(b) < 8:
         return True
-    spread = np.sqrt(np.var(a, axis=0) / len(a) + np.var(b, axis=0) / len(b))  # the difference's standard error
     scale = max(float(np.max(np.abs(a))), float(np.max(np.abs(b))), 1e-300)
-    return bool(np.any(np.abs(a.mean(axis=0) - b.mean(axis=0)) > BLEED * spread + 1e-12 * scale))
+    a, b = a / scale, b / scale  # a peak of 1: the variances' squares cannot overflow
+    spread = np.sqrt(np.var(a, axis=0) / len(a) + np.var(b, axis=0) / len(b))  # the difference's standard error
+    return bool(np.any(np.abs(a.mean(axis=0) - b.mean(axis=0)) > BLEED * spread + 1e-12))
 
 
 def rim_as_background(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) -> np.ndarray:

@@ -337,6 +337,7 @@ def test_fit_never_claims_success_with_non_finite_parameters(sphere_scene, kind,
 
 # Targets of extreme magnitude: the fit solves for target / scale (a power of two).
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # and tells the user nothing numpy's overflow would
 @pytest.mark.parametrize("kind, exponent", [("huge", 154), ("noise-scaled", 200)])
 def test_fit_survives_targets_whose_squares_overflow(sphere_scene, kind, exponent):
     result = _fit_or_refuse(_hostile(sphere_scene, kind, exponent, 0), sphere_scene)
