@@ -435,6 +435,7 @@ dp.on_release(lambda: _COMPILED.clear())  # with JAX's caches, when the program 
 
 
 _COMPILER: list = []  # the thread `_prefetch` compiles in, made on first use
+_PENDING: dict = {}  # compile key -> the future of a solve `_prefetch` queued and the thread has not finished
 
 
 def _prefetch(cfg: _Config, args):
@@ -448,8 +449,11 @@ def _prefetch(cfg: _Config, args):
     programs compiled side by side 1.16 s against 1.35 s one after the other.
     `args`: the solve's arguments, the start as a `jax.ShapeDtypeStruct`.
     """
-    if _batch.active() or cfg.verbose or _COMPILED.lookup(_compile_key(cfg, args, "solve")) is not None:
+    key = _compile_key(cfg, args, "solve")
+    if _batch.active() or cfg.verbose or _COMPILED.lookup(key) is not None:
         return None
+    if key in _PENDING:  # queued already (`prefetch_solves`): the same compile, not a second one
+        return _PENDING[key]
     if not _COMPILER:
         import concurrent.futures
 
@@ -461,7 +465,29 @@ def _prefetch(cfg: _Config, args):
         with jax.enable_x64(x64):
             return _compiled(cfg, args)
 
-    return _COMPILER[0].submit(contextvars.copy_context().run, compile_in_thread)
+    future = _COMPILER[0].submit(contextvars.copy_context().run, compile_in_thread)
+    _PENDING[key] = future
+    future.add_done_callback(lambda _: _PENDING.pop(key, None))
+    return future
+
+
+def prefetch_solves(problem: Problem, models, *, solver="lm", loss="l2", rtol=None, max_steps=256, verbose=False,
+                    **_) -> None:
+    """Queue the solve programs of `models` on `problem` in `_prefetch`'s thread, in that order (model
+    selection's ladder, which fits every rung: each rung's solve then compiles while the rungs before
+    it start and run, instead of beside its own start only). `fit_problem` waits for its own."""
+    dtype = problem.target.dtype
+    for name in models:
+        mdl = get_model(name)
+        shapes = (problem.terms, problem.target, problem.weight, jax.ShapeDtypeStruct((len(mdl.names),), dtype),
+                  jax.ShapeDtypeStruct((2,), dtype))
+        _prefetch(_config(problem, mdl, solver, loss, rtol, max_steps, verbose), shapes)
+
+
+def _config(problem: Problem, mdl: Model, solver, loss, rtol, max_steps, verbose) -> _Config:
+    """The static options of `mdl`'s solve on `problem` (its compiled program's key with the shapes)."""
+    return _Config(mdl.name, solver, loss, float(solve_rtol(solver, rtol, problem.target.dtype)), max_steps,
+                   bool(verbose), problem.unit_weight)
 
 
 def _compile_key(cfg: _Config, args, name: str) -> tuple:
@@ -927,7 +953,7 @@ def fit_problem(
     if init is not None:
         theta0 = _check_init(init, mdl)
         theta0[: mdl.num_linear] /= problem.scale  # the solve sees target / scale
-    cfg = _Config(mdl.name, solver, loss, float(rtol), max_steps, bool(verbose), problem.unit_weight)
+    cfg = _config(problem, mdl, solver, loss, rtol, max_steps, verbose)
     consts = np.asarray([loss_scale, atol], dtype)
     # The solve's program is compiled (if it is not yet) in a thread while the start is computed here.
     prefetched = _prefetch(cfg, (terms, target, weight, jax.ShapeDtypeStruct((len(mdl.names),), dtype), consts))

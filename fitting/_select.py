@@ -25,7 +25,12 @@ its own linear coefficients at the h the rung below found (rgb-white-specular at
 rgb at rgb-white-specular's), so only diffuse and gray run the start grid; `init=` or a
 rung below whose h the image does not pin down falls back to the usual start. The whole
 ladder then cost 1.6-1.7 times one `model="rgb"` fit at 256² on the default scene, noise-free
-and at 1% noise (benchmarks/auto_cost.py).
+and at 1% noise (benchmarks/auto_cost.py). Every rung is fitted, so all their solve programs are
+queued in the compile thread when the ladder starts (`_fit.prefetch_solves`): a first ladder
+compiles each while the rungs before it start and run. A first `fit` of the default scene at 256²
+(1% noise) in a fresh process took 10.1 s against 11.3 s with each solve compiled beside its own
+start only (medians of 5 alternating runs, 2026-12-22); nearly all of it is still compiling (15
+programs).
 
 **Limits:** BIC assumes independent residuals. Correlated noise (demosaicing, compression,
 blur) makes m overstate the information and BIC then over-selects; and the specular-free
@@ -40,7 +45,7 @@ from dataclasses import replace
 import numpy as np
 
 from ._batch import sharing
-from ._fit import fit_problem, solve_rtol
+from ._fit import fit_problem, prefetch_solves, solve_rtol
 from ._model import get_model
 from ._problem import build_problem
 from ._progress import stage
@@ -107,9 +112,10 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                 rtol = solve_rtol(options["solver"], options["rtol"], problem.target.dtype)
                 floor = ROUNDING * problem.resolution(rtol) * problem.peak
                 below = None  # the rung below's h: its neighbour starts there (no start grid)
-                for name in models:
-                    if not get_model(name).has_h and sp != speculars[0]:
-                        continue  # no specular term: the specular form makes no difference
+                # No specular term: the specular form makes no difference.
+                rungs = [name for name in models if get_model(name).has_h or sp == speculars[0]]
+                prefetch_solves(problem, rungs, **options)  # every rung is fitted: their solves compile meanwhile
+                for name in rungs:
                     label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
                     stage(f"{label} ({len(candidates) + 1} of {total})")  # the progress line's, if one is shown
                     labels = dict(shading=sh, specular=sp, interpolation=geometry["interpolation"],

@@ -126,6 +126,40 @@ def test_a_first_fit_compiles_its_solve_in_a_thread_beside_the_start(scene, monk
         _assert_same(r, inline, tol=0)
 
 
+def test_the_ladder_queues_every_rungs_solve_before_its_first_start(scene, monkeypatch):
+    """model="auto" fits every rung: their solves are queued in the compile thread at once
+    (`_fit.prefetch_solves`), so that each compiles while the rungs before it start and run; each
+    is traced once, in the thread, and the fit equals one whose solves compile beside their own starts."""
+    import threading
+
+    from fitting import _fit, _select
+
+    target = _targets(scene, 0.01)[1]
+    traced, seen = [], []
+    solve, start = _fit._solve, _fit._start
+
+    def spy_solve(*a, **k):
+        traced.append((k["cfg"].model, threading.current_thread().name))
+        return solve(*a, **k)
+
+    def spy_start(name, *a, **k):  # what is queued or compiled when each rung starts
+        seen.append({key[1].model for key in list(_fit._PENDING)} | {m for m, _ in traced})
+        return start(name, *a, **k)
+
+    monkeypatch.setattr(_fit, "_solve", spy_solve)
+    monkeypatch.setattr(_fit, "_start", spy_start)
+    monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
+    queued = fitting.fit(target, scene)
+    assert seen[0] == set(_select.LADDER), seen
+    assert sorted(m for m, _ in traced) == sorted(_select.LADDER), traced
+    assert all(name.startswith("fitting-compile") for _, name in traced), traced
+    monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
+    monkeypatch.setattr(_select, "prefetch_solves", lambda *a, **k: None)
+    alone = fitting.fit(target, scene)
+    assert queued.model == alone.model and queued.candidates == alone.candidates
+    _assert_same(queued, alone, tol=0)
+
+
 def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, scene, monkeypatch):
     target = _targets(scene, 0.01)[0]
     from fitting import _fit, _problem
