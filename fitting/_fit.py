@@ -439,7 +439,7 @@ _PENDING: dict = {}  # compile key -> the future of a solve `_prefetch` queued a
 
 
 def _prefetch(cfg: _Config, args):
-    """A future of `_compiled(cfg, args)` (the solve), compiled in a thread of its own, or `None`
+    """A future of `_compiled(cfg, args)` (the solve) and when it ended, compiled in a thread of its own, or `None`
     where it is compiled already (or is batched, or prints per step, and compiled as usual).
 
     A first fit of new shapes would otherwise trace and compile the start's program and then
@@ -463,7 +463,8 @@ def _prefetch(cfg: _Config, args):
 
     def compile_in_thread():
         with jax.enable_x64(x64):
-            return _compiled(cfg, args)
+            compiled, seconds = _compiled(cfg, args)
+        return compiled, seconds, time.perf_counter()  # and when it ended
 
     future = _COMPILER[0].submit(contextvars.copy_context().run, compile_in_thread)
     _PENDING[key] = future
@@ -929,6 +930,7 @@ def fit_problem(
     `start_h` (model selection's ladder): without `init`, start from the exact NNLS solution
     at this h instead of the start grid (e.g. the h of the rung below).
     """
+    entered = time.perf_counter()
     mdl = get_model(model)
     dtype = problem.target.dtype
     # optimistix stops when every residual and parameter changed by less than
@@ -968,7 +970,10 @@ def fit_problem(
     for theta in thetas:
         args = (terms, target, weight, theta if isinstance(theta, jax.Array) else np.asarray(theta, dtype), consts)
         if prefetched is not None:  # wait for the thread's compile, which `_compiled` then finds
-            compile_seconds += prefetched.result()[1]
+            _, seconds, ended = prefetched.result()
+            # Only its part within this call: a solve queued by the ladder (`prefetch_solves`) may have
+            # compiled while the rungs before ran, whose own parts count that time already.
+            compile_seconds += max(0.0, ended - max(ended - seconds, entered))
             prefetched = None
         compiled, seconds = _compiled(cfg, args)
         compile_seconds += seconds
