@@ -22,7 +22,13 @@ correlated over at most that (binning, demosaicing; a 3x3 blur's correlation at 
 `var_box = (1.4826 median|N_4 * B| / 6)^2 / 81`, whatever the correlation inside a box. Where
 that leaves fewer than `MIN_PIXELS` responses (an object of under ~20 pixels across: the taps
 span 11), taps `NARROW` = 3 apart (adjacent boxes, a 9-pixel span) are used instead: exact for
-noise correlated within a box, a little low for noise correlated across neighbours. For
+noise correlated within a box, a little low for noise correlated across neighbours. Where even
+those are too few (an object under ~10 pixels across, or thin), three adjacent boxes in a line,
+along rows and along columns (a 9 x 3 span): their second difference `(1, -2, 1)` has deviation
+`sqrt(6) sd(B)`, so `var_box = (1.4826 median|r|)^2 / 6 / 81`. Over 80 fits of the calibration's
+scenes with blurred or binned 1% noise (sizes 40²-256²) it took the false alarms from 5 to 1, the
+four it removed all of objects at 40² that had no estimate before. A smooth misfit leaks into it
+more than into the nine-box estimate, so it lowers a small object's misfit's structure more too. For
 white noise it equals `sigma^2 / 9`; `noise_correlation = 9 var_box / sigma^2` (1 for white
 noise) is reported. A misfit leaks into it more than into `N` (its taps span 11 pixels: on a
 40-pixel object a moved highlight raises it to 2-3 over white noise, which halves the
@@ -128,6 +134,8 @@ class Neighbourhoods:
     num_counted: int
     spaced: np.ndarray
     narrow: np.ndarray
+    rows: np.ndarray
+    columns: np.ndarray
 
     @classmethod
     def of(cls, counted: np.ndarray) -> "Neighbourhoods":
@@ -135,11 +143,12 @@ class Neighbourhoods:
         inverse = np.where(counted, 1.0 / np.maximum(counts, 1).astype(np.float64), 0.0)
         whole = (counts == 9).astype(np.float32)
         return cls(counted, counts, np.flatnonzero(counts == 9), inverse, int(counted.sum()), _taps(whole, SPACING),
-                   _taps(whole, NARROW))
+                   _taps(whole, NARROW), *_line_taps(whole, NARROW))
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.counted, self.counts, self.full, self.inverse, self.spaced, self.narrow))
+        return sum(a.nbytes for a in (self.counted, self.counts, self.full, self.inverse, self.spaced, self.narrow,
+                                      self.rows, self.columns))
 
 
 def _taps(whole: np.ndarray, k: int) -> np.ndarray:
@@ -150,6 +159,24 @@ def _taps(whole: np.ndarray, k: int) -> np.ndarray:
     rows = p[:, :n] + p[:, k : k + n] + p[:, 2 * k :]
     n = p.shape[0] - 2 * k
     return np.flatnonzero(rows[:n] + rows[k : k + n] + rows[2 * k :] == 9)
+
+
+def _line_taps(whole: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices where three full boxes `k` apart lie along the row, and along the column."""
+    p = _pad(whole, k)
+    h, w = whole.shape[:2]
+    rows = p[k : k + h, :w] + p[k : k + h, k : k + w] + p[k : k + h, 2 * k :]
+    columns = p[:h, k : k + w] + p[k : k + h, k : k + w] + p[2 * k :, k : k + w]
+    return np.flatnonzero(rows == 3), np.flatnonzero(columns == 3)
+
+
+def _line_difference(a: np.ndarray, k: int, axis: int) -> np.ndarray:
+    """The correlation of `a` (H, W, C), zeros outside, with (1, -2, 1) taps `k` apart along `axis`."""
+    p = _pad(a, k)
+    h, w = a.shape[:2]
+    if axis == 1:
+        return p[k : k + h, :w] - 2 * p[k : k + h, k : k + w] + p[k : k + h, 2 * k :]
+    return p[:h, k : k + w] - 2 * p[k : k + h, k : k + w] + p[2 * k :, k : k + w]
 
 
 def noise_sigma(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[float, int]:
@@ -173,10 +200,15 @@ def box_variance(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[
         r = [np.take(_second_difference(_box(x), k), getattr(nb, at)) for x, nb in zip(values, near)]
         r = np.abs(np.concatenate(r)) if r else np.zeros(0)
         if r.size >= MIN_PIXELS:
-            break
+            return (1.4826 * _median(r) / 6.0) ** 2 / 81.0, int(r.size)
+    # Too small an object for nine boxes: three adjacent ones in a line, along rows and columns
+    # (a 9 x 3 span). Their second difference has deviation sqrt(6) sd(B).
+    r = [np.take(_line_difference(b, NARROW, axis), getattr(nb, at)) for x, nb in zip(values, near)
+         for b in [_box(x)] for axis, at in ((1, "rows"), (0, "columns"))]
+    r = np.abs(np.concatenate(r)) if r else np.zeros(0)
     if r.size == 0:
         return float("nan"), 0
-    return (1.4826 * _median(r) / 6.0) ** 2 / 81.0, int(r.size)
+    return (1.4826 * _median(r)) ** 2 / 6.0 / 81.0, int(r.size)
 
 
 def structure(values: list[np.ndarray], near: list[Neighbourhoods], var_box: float, floors: list,
