@@ -785,13 +785,17 @@ def test_a_truth_at_h_one_under_noise_is_found_at_the_bound():
     assert 1.0 <= min(hs) and np.median(hs) < 1.01
 
 
-def test_correlated_noise_on_a_small_object_is_explained():
-    """A cone 40 pixels across, with 1% noise blurred by a 3x3 binomial: its 3x3-mean noise
-    estimate with taps 4 apart has 18 responses, too few (it fell back to white noise: structure
-    121), so taps 3 apart are used (`fitting._verdict.NARROW`): structure 0.81. A moved light on
-    the same target is still flagged (54)."""
+@pytest.mark.parametrize("distance", [1.0, 1.4])
+def test_correlated_noise_on_a_small_object_is_explained(distance):
+    """A cone in a 40-pixel image, with 1% noise blurred by a 3x3 binomial. At distance 1 (268
+    pixels) its 3x3-mean noise estimate with taps 4 apart has 18 responses, too few (it fell back
+    to white noise: structure 121), so taps 3 apart are used (`fitting._verdict.NARROW`):
+    structure 0.81. At 1.4 (132 pixels) those have none either, so three boxes in a line are
+    used: structure 0.70 (it read as white noise before, and was flagged). A moved light on the
+    same target is still flagged (54 and 39)."""
     mesh = dp.load_mesh(DATA / "cone.obj").normalized()
-    cam = dp.Camera.look_at((0.6, 1.0, 2.8), (0.0, 0.0, 0.0), fov_y=50, width=40, height=40)
+    cam = dp.Camera.look_at((0.6 * distance, 1.0 * distance, 2.8 * distance), (0.0, 0.0, 0.0), fov_y=50,
+                            width=40, height=40)
     scene = dp.Scene(mesh, cam, dp.PointLights([[2.0, 2.0, 3.0]], [1.0]), 0.15)
     truth = dp.Material(0.25, 0.6, 0.45, 25.0)
     t = np.asarray(dp.render(scene, truth))
@@ -800,4 +804,4 @@ def test_correlated_noise_on_a_small_object_is_explained():
     assert r.success and r.explained and r.structure < 1.5 and r.noise_correlation > 50, (r.structure, r.message)
     moved = dp.Scene(mesh, cam, dp.PointLights([[2.5, 2.0, 3.0]], [1.0]), 0.15)
     wrong = fitting.fit(np.asarray(dp.render(moved, truth)) + noise, scene, model="gray")
-    assert wrong.explained is False and wrong.structure > 10
+    assert wrong.explained is False and wrong.structure > 20
