@@ -91,21 +91,25 @@ def _pad(a: np.ndarray, k: int = 1) -> np.ndarray:
     return out
 
 
+def _three(a: np.ndarray, k: int, axis: int, middle: float) -> np.ndarray:
+    """The correlation of `a` (H, W, ...), zeros outside, with the taps `(1, middle, 1)` `k` pixels
+    apart along `axis` (1: along rows, 0: along columns); `(H, W, ...)`."""
+    p = _pad(a, k)
+    h, w = a.shape[:2]
+    p0, p1, p2 = ((p[k : k + h, :w], p[k : k + h, k : k + w], p[k : k + h, 2 * k :]) if axis == 1 else
+                  (p[:h, k : k + w], p[k : k + h, k : k + w], p[2 * k :, k : k + w]))
+    return p0 + (p1 if middle == 1 else middle * p1) + p2
+
+
 def _second_difference(a: np.ndarray, k: int = 1) -> np.ndarray:
     """The correlation of `a` (H, W, C), zeros outside, with N = outer((1, -2, 1), (1, -2, 1))
     dilated by `k` (taps `k` pixels apart): rows, then columns."""
-    p = _pad(a, k)
-    n = p.shape[1] - 2 * k
-    rows = p[:, :n] - 2 * p[:, k : k + n] + p[:, 2 * k :]
-    n = p.shape[0] - 2 * k
-    return rows[:n] - 2 * rows[k : k + n] + rows[2 * k :]
+    return _three(_three(a, k, 1, -2), k, 0, -2)
 
 
 def _box(a: np.ndarray):
     """3x3 sums of `a` (H, W, C) with zeros outside: `(H, W, C)`."""
-    p = _pad(a)
-    rows = p[:, :-2] + p[:, 1:-1] + p[:, 2:]
-    return rows[:-2] + rows[1:-1] + rows[2:]
+    return _three(_three(a, 1, 1, 1), 1, 0, 1)
 
 
 def _median(a: np.ndarray) -> float:
@@ -154,29 +158,12 @@ class Neighbourhoods:
 def _taps(whole: np.ndarray, k: int) -> np.ndarray:
     """Flat indices where the mask dilated by `k` reads nine full boxes: where the 3x3 sum, taps
     `k` apart, of the full-box indicators `whole` is 9."""
-    p = _pad(whole, k)
-    n = p.shape[1] - 2 * k
-    rows = p[:, :n] + p[:, k : k + n] + p[:, 2 * k :]
-    n = p.shape[0] - 2 * k
-    return np.flatnonzero(rows[:n] + rows[k : k + n] + rows[2 * k :] == 9)
+    return np.flatnonzero(_three(_three(whole, k, 1, 1), k, 0, 1) == 9)
 
 
 def _line_taps(whole: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Flat indices where three full boxes `k` apart lie along the row, and along the column."""
-    p = _pad(whole, k)
-    h, w = whole.shape[:2]
-    rows = p[k : k + h, :w] + p[k : k + h, k : k + w] + p[k : k + h, 2 * k :]
-    columns = p[:h, k : k + w] + p[k : k + h, k : k + w] + p[2 * k :, k : k + w]
-    return np.flatnonzero(rows == 3), np.flatnonzero(columns == 3)
-
-
-def _line_difference(a: np.ndarray, k: int, axis: int) -> np.ndarray:
-    """The correlation of `a` (H, W, C), zeros outside, with (1, -2, 1) taps `k` apart along `axis`."""
-    p = _pad(a, k)
-    h, w = a.shape[:2]
-    if axis == 1:
-        return p[k : k + h, :w] - 2 * p[k : k + h, k : k + w] + p[k : k + h, 2 * k :]
-    return p[:h, k : k + w] - 2 * p[k : k + h, k : k + w] + p[2 * k :, k : k + w]
+    return tuple(np.flatnonzero(_three(whole, k, axis, 1) == 3) for axis in (1, 0))
 
 
 def noise_sigma(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[float, int]:
@@ -203,7 +190,7 @@ def box_variance(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[
             return (1.4826 * _median(r) / 6.0) ** 2 / 81.0, int(r.size)
     # Too small an object for nine boxes: three adjacent ones in a line, along rows and columns
     # (a 9 x 3 span). Their second difference has deviation sqrt(6) sd(B).
-    r = [np.take(_line_difference(b, NARROW, axis), getattr(nb, at)) for x, nb in zip(values, near)
+    r = [np.take(_three(b, NARROW, axis, -2), getattr(nb, at)) for x, nb in zip(values, near)
          for b in [_box(x)] for axis, at in ((1, "rows"), (0, "columns"))]
     r = np.abs(np.concatenate(r)) if r else np.zeros(0)
     if r.size == 0:
