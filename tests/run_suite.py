@@ -37,22 +37,24 @@ SECONDS = {"test_fit_speed.py": 87, "test_render.py": 81, "test_shadows.py": 73,
            "test_cli.py": 14, "test_mesh.py": 12, "test_cache.py": 11, "test_scene_file.py": 5, "test_image_io.py": 4}
 
 
+def seconds(path: pathlib.Path) -> float:
+    """A file's measured time (`SECONDS`), or the median of them where it is not listed."""
+    return SECONDS.get(path.name, sorted(SECONDS.values())[len(SECONDS) // 2])
+
+
 def files() -> list[pathlib.Path]:
     """The test files, the longest first (measured, `SECONDS`)."""
-    found = sorted(HERE.glob("test_*.py"))
-    default = sorted(SECONDS.values())[len(SECONDS) // 2]
-    return sorted(found, key=lambda p: -SECONDS.get(p.name, default))
+    return sorted(sorted(HERE.glob("test_*.py")), key=lambda p: -seconds(p))
 
 
 def groups(paths: list[pathlib.Path], n: int) -> list[list[pathlib.Path]]:
     """`paths` (the longest first) in `n` groups of about equal measured time: each file goes to the group
     with the least time so far (longest processing time first)."""
-    default = sorted(SECONDS.values())[len(SECONDS) // 2]
     out, totals = [[] for _ in range(n)], [0.0] * n
     for p in paths:
         i = totals.index(min(totals))
         out[i].append(p)
-        totals[i] += SECONDS.get(p.name, default)
+        totals[i] += seconds(p)
     return [g for g in out if g]
 
 
@@ -85,9 +87,9 @@ def main(argv=None) -> int:
     batches = [[p] for p in paths] if args.per_file else groups(paths, args.jobs)
     with cf.ThreadPoolExecutor(args.jobs) as pool:
         for future in cf.as_completed([pool.submit(run, b, extra, args.timeout) for b in batches]):
-            name, code, seconds, output = future.result()
+            name, code, took, output = future.result()
             last = output.strip().splitlines()[-1] if output.strip() else "(no output)"
-            print(f"{name:28s} {seconds:6.1f} s  {last}", flush=True)
+            print(f"{name:28s} {took:6.1f} s  {last}", flush=True)
             if code not in (0, 5):  # 5: no test collected (e.g. all deselected by -k)
                 failed.append((name, code, output))
     for name, code, output in failed:
