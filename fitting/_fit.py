@@ -472,11 +472,11 @@ def _prefetch(cfg: _Config, args):
     return future
 
 
-def prefetch_solves(problem: Problem, models, *, solver="lm", loss="l2", rtol=None, max_steps=256, verbose=False,
-                    **_) -> None:
+def prefetch_solves(problem: Problem, models, *, solver, loss, rtol, max_steps, verbose, **_) -> None:
     """Queue the solve programs of `models` on `problem` in `_prefetch`'s thread, in that order (model
     selection's ladder, which fits every rung: each rung's solve then compiles while the rungs before
-    it start and run, instead of beside its own start only). `fit_problem` waits for its own."""
+    it start and run, instead of beside its own start only). `fit_problem` waits for its own. The options
+are those model selection passes to `fit_problem` (the rest, `**_`, do not change the program)."""
     dtype = problem.target.dtype
     for name in models:
         mdl = get_model(name)

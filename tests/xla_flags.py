@@ -2,7 +2,7 @@
 
 The tests check numbers, not speed, and compiling dominates their time: they compile with LLVM's
 optimisations off and XLA's CPU loop emitters in one piece (the fitter's own choice,
-`diffphong.compiler_options`), which roughly halves each file's time. Neither turns on fast-math:
+`diffphong.compiler_options`), which roughly halves each file's time. None of them turns on fast-math:
 renders and fits of the default scene agree with those under XLA's defaults to 1e-13 (relative: a
 few ulps, from other instruction choices), far inside every tolerance in the tests.
 
