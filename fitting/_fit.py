@@ -288,8 +288,8 @@ def _finished(terms, target, weight, consts, theta, result, steps, *, cfg: _Conf
     passed through).
 
     A program of its own, compiled and run only when a fit needs it: most answers lie off
-    their bounds, and the solve's program then holds no copy of it (its compile time, two
-    passes over the pixels for the candidates, three for their losses).
+    their bounds, and the solve's program then holds no copy of it (its compile time: one
+    NNLS with its pass over the pixels, the candidates' losses, a polish step and the answer).
     """
     from ._closed_form import evaluate
 
@@ -299,17 +299,17 @@ def _finished(terms, target, weight, consts, theta, result, steps, *, cfg: _Conf
     loss_of = _loss_of(model, cfg, terms, target, weight, scale)
     h = theta[-1] if model.has_h else jnp.ones((), theta.dtype)
     tol = _bound_tol(target.dtype)
-    profile = None
-    if model.has_h and cfg.loss == "l2":
-        profile = jax.lax.cond(_near_bound(theta, model, tol)[1],
-                               lambda: _profile_near_one(model, terms, logb, target, weight, h, tol),
-                               lambda: (theta[: model.num_linear], h))
-    theta = _finish_at_bounds(theta, model, _linear_candidates(model, terms, logb, target, weight, h), loss_of, tol,
-                              profile)
+    xs, profile = _exact_at_bounds(model, terms, logb, target, weight, h, _near_bound(theta, model, tol)[1], tol,
+                                   model.has_h and cfg.loss == "l2")
+    theta = _finish_at_bounds(theta, model, xs, loss_of, tol, profile if model.has_h and cfg.loss == "l2" else None)
     robust = None if cfg.loss == "l2" else (lambda r: _robust(r, cfg.loss, scale))
 
     def polish(th):
-        return _polish(th, model, lambda t: evaluate(model, terms, target, jnp.sqrt(weight), t, robust)[1:3], loss_of)
+        def at(t):  # the loss and normal equations of the (robust) residuals: one pass
+            r, gram, grad, _, _ = evaluate(model, terms, target, jnp.sqrt(weight), t, robust, image=False)
+            return 0.5 * jnp.sum(r * r), gram, grad
+
+        return _polish(th, model, at)
 
     theta = jax.lax.cond(jnp.any(_held(theta, model)), polish, lambda th: th, theta)
     return _answer(model, cfg, terms, target, weight, scale, theta, result, steps)
@@ -329,88 +329,105 @@ def _bound_tol(dtype) -> float:
     return 1e-3
 
 
-def _polish(theta, model, normal_of, loss_of, steps: int = 3):
+def _polish(theta, model, at, steps: int = 3):
     """Gauss-Newton steps on the parameters off their bounds, those exactly on one held there.
 
     Run (by `_finished`) only where `_finish_at_bounds` put a parameter on its bound: the solve
     stopped while it crept there, so the others may still be a little off. A step
-    is kept only if it stays feasible and lowers the loss. `normal_of(theta)` gives the
-    `(J^T J, J^T r)` of the (robust) residuals.
+    is kept only if it stays feasible and lowers the loss. `at(theta)` gives the loss and the
+    `(J^T J, J^T r)` of the (robust) residuals in one pass, so each step costs one pass: the
+    loop's first turn evaluates `theta` itself (a zero step, always kept), and each later
+    turn the step from the best point so far (one copy of the pass in the program).
     """
     n = model.num_linear
     held = _held(theta, model)
+    inf = jnp.asarray(jnp.inf, theta.dtype)
+    eye = jnp.eye(theta.shape[0], dtype=theta.dtype)
 
-    def step(_, carry):
-        best, best_loss = carry
-        gram, grad = normal_of(best)
+    def step(i, carry):
+        best, best_loss, gram, grad = carry
         gram = jnp.where(held[:, None] | held[None, :], 0, gram)
         d = jnp.sqrt(jnp.diagonal(gram))
         safe = jnp.where(d > 0, d, 1)
         # Unit-normalised columns, and the held (or empty) ones as identity rows: a zero step there.
         g = gram / jnp.outer(safe, safe) + jnp.diag(jnp.where(d > 0, 0, 1).astype(theta.dtype))
         delta = spd_solve(g, jnp.where(held, 0, grad) / safe) / safe
-        cand = best - jnp.where(held, 0, delta)
-        cand_loss = loss_of(cand)
-        ok = jnp.all(jnp.isfinite(cand)) & jnp.all(cand[:n] >= 0) & jnp.all(cand[n:] >= 1) & (cand_loss < best_loss)
-        return jnp.where(ok, cand, best), jnp.where(ok, cand_loss, best_loss)
+        cand = best - jnp.where((i == 0) | held, 0, delta)
+        cand_loss, cand_gram, cand_grad = at(cand)
+        ok = (i == 0) | (jnp.all(jnp.isfinite(cand)) & jnp.all(cand[:n] >= 0) & jnp.all(cand[n:] >= 1)
+                         & (cand_loss < best_loss))
+        keep = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
+        return keep(cand, best), keep(cand_loss, best_loss), keep(cand_gram, gram), keep(cand_grad, grad)
 
-    return jax.lax.fori_loop(0, steps, step, (theta, loss_of(theta)))[0]
-
-
-def _linear_candidates(model: Model, terms, logb, target, weight, h):
-    """The exact NNLS answers `_finish_at_bounds` tries, at the solve's `h` and at h = 1: two
-    passes over the pixels and two NNLS, in one `lax.map`. **Returns:** `(xs (2, n), rss (2,))`."""
-    blocks = channel_blocks(model)
-    return jax.lax.map(lambda a: nnls(*normal_equations(model, terms, target, weight, a, logb), None, blocks),
-                       jnp.stack([h, jnp.ones_like(h)]))
+    return jax.lax.fori_loop(0, steps + 1, step, (theta, inf, eye, jnp.zeros_like(theta)))[0]
 
 
-GOLDEN = 40  # golden-section steps of `_profile_near_one`: its bracket shrinks 0.618^40 ~ 4e-9 times
+GOLDEN = 40  # golden-section steps of the profile near h = 1: its bracket shrinks 0.618^40 ~ 4e-9 times
 NEAR_ONE = 8.0  # its bracket: [1, 1 + NEAR_ONE max(h - 1, bound_tol)]
 
 
-def _profile_near_one(model: Model, terms, logb, target, weight, h, bound_tol):
-    """The exact minimum of the least-squares profile `RSS(h) = min_{x >= 0} |r(x, h)|^2` over
-    `[1, 1 + NEAR_ONE max(h - 1, bound_tol)]` by golden section (a fit's answer near h = 1).
+def _exact_at_bounds(model: Model, terms, logb, target, weight, h, near_one, bound_tol, profile: bool):
+    """The exact NNLS answers `_finish_at_bounds` tries, all from one copy of the NNLS in the program.
 
-    Near h = 1 the softplus that keeps h >= 1 flattens the loss in the solver's coordinates
-    (dh/dy -> 0), so a solve stalls there short of a minimum at h = 1.0001 (7 of 100 fits at
-    40x40 with 1% noise, before this). In h itself the profile is smooth and, over so short a
-    bracket, unimodal; at each h the coefficients are an exact NNLS. **Returns:** `(x, h)`.
+    Always the NNLS solutions at the solve's `h` and at h = 1. With `profile` (least squares,
+    a model with h) and where `near_one` (the solve's h is next to 1), also the exact minimum
+    of the profile `RSS(h) = min_{x >= 0} |r(x, h)|^2` over `[1, 1 + NEAR_ONE max(h - 1, bound_tol)]`
+    by golden section. Near h = 1 the softplus that keeps h >= 1 flattens the loss in the
+    solver's coordinates (dh/dy -> 0), so a solve stalls there short of a minimum at h = 1.0001
+    (7 of 100 fits at 40x40 with 1% noise, before the profile); in h itself the profile is
+    smooth and, over so short a bracket, unimodal.
+
+    One loop evaluates the NNLS at a schedule of h: the solve's h, 1, the bracket's two inner
+    points, then one point per golden-section step (the point that step places). Each of
+    those was a copy of its own (a pass over the pixels and the NNLS enumeration: six in
+    all), which made this program the largest of a fit. **Returns:** `(xs (2, n), (x, h))`:
+    the answers at the solve's h and at 1, and the profile's minimum (the answer at 1 where no
+    profile was run).
     """
     blocks = channel_blocks(model)
-
-    def rss(a):
-        return nnls(*normal_equations(model, terms, target, weight, a, logb), None, blocks)[1]
-
     ratio = 0.5 * (np.sqrt(5.0) - 1.0)
     lo, hi = jnp.ones_like(h), 1 + NEAR_ONE * jnp.maximum(h - 1, bound_tol)
     a, b = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+    x0 = jnp.zeros((model.num_linear,), h.dtype)
+    inf = jnp.asarray(jnp.inf, h.dtype)
 
-    def step(_, carry):
-        lo, hi, a, b, fa, fb = carry
-        left = fa <= fb  # the minimum lies in [lo, b]: b becomes the new right point
-        lo, hi = jnp.where(left, lo, a), jnp.where(left, b, hi)
-        a2, b2 = jnp.where(left, hi - ratio * (hi - lo), b), jnp.where(left, a, lo + ratio * (hi - lo))
-        f_new = rss(jnp.where(left, a2, b2))
-        return lo, hi, a2, b2, jnp.where(left, f_new, fb), jnp.where(left, fa, f_new)
+    def body(i, carry):
+        xs, lo, hi, a, b, fa, fb, xa, xb = carry
+        # The golden-section step (for i >= 4): the minimum lies in [lo, b] where f(a) <= f(b).
+        left = fa <= fb
+        lo2, hi2 = jnp.where(left, lo, a), jnp.where(left, b, hi)
+        a2, b2 = jnp.where(left, hi2 - ratio * (hi2 - lo2), b), jnp.where(left, a, lo2 + ratio * (hi2 - lo2))
+        at = jnp.select([i == 0, i == 1, i == 2, i == 3], [h, jnp.ones_like(h), a, b], jnp.where(left, a2, b2))
+        x, f = nnls(*normal_equations(model, terms, target, weight, at, logb), None, blocks)
+        xs = jnp.where(i < 2, xs.at[jnp.minimum(i, 1)].set(x), xs)
+        step = i >= 4
+        lo, hi = jnp.where(step, lo2, lo), jnp.where(step, hi2, hi)
+        a, b = jnp.where(step, a2, a), jnp.where(step, b2, b)
+        # The new point becomes a (left) or b; the other keeps its old value, moved over.
+        fa, xa, fb, xb = (jnp.where(i == 2, f, jnp.where(step, jnp.where(left, f, fb), fa)),
+                          jnp.where(i == 2, x, jnp.where(step, jnp.where(left, x, xb), xa)),
+                          jnp.where(i == 3, f, jnp.where(step, jnp.where(left, fa, f), fb)),
+                          jnp.where(i == 3, x, jnp.where(step, jnp.where(left, xa, x), xb)))
+        return xs, lo, hi, a, b, fa, fb, xa, xb
 
-    lo, hi, a, b, fa, fb = jax.lax.fori_loop(0, GOLDEN, step, (lo, hi, a, b, rss(a), rss(b)))
-    best = jnp.where(fa <= fb, a, b)
-    x, _ = nnls(*normal_equations(model, terms, target, weight, best, logb), None, blocks)
-    return x, best
+    count = jnp.where(near_one, 4 + GOLDEN, 2) if profile else 2
+    xs, _, _, a, b, fa, fb, xa, xb = jax.lax.fori_loop(
+        0, count, body, (jnp.zeros((2, model.num_linear), h.dtype), lo, hi, a, b, inf, inf, x0, x0))
+    ran = count > 2
+    x = jnp.where(ran, jnp.where(fa <= fb, xa, xb), xs[1])
+    return xs, (x, jnp.where(ran, jnp.where(fa <= fb, a, b), jnp.ones_like(h)))
 
 
-def _finish_at_bounds(theta, model, candidates, loss_of, bound_tol, profile=None):
+def _finish_at_bounds(theta, model, xs, loss_of, bound_tol, profile=None):
     """Put parameters the solve left next to a bound exactly on it, when that lowers the loss.
 
     The linear coefficients at a fixed h are an exact NNLS problem, so the candidates are
     the NNLS solution at the solve's h (any coefficient near 0) and at h = 1 (h near 1); the
     best of them and the solve's own answer is kept. `diagnose` then checks it is a minimum.
-    `profile` (least squares): `_profile_near_one`'s `(x, h)`, a candidate too where h is near 1.
+    `xs` `(2, n)`: those two (`_exact_at_bounds`); `profile` (least squares): its profile
+    minimum `(x, h)`, a candidate too where h is near 1.
     """
     n = model.num_linear
-    xs, _ = candidates
     near_zero, near_one = _near_bound(theta, model, bound_tol)
     options = [(jnp.concatenate([xs[0], theta[n:]]), near_zero)]
     if model.has_h:

@@ -155,7 +155,9 @@ def test_terms_carry_the_log_of_their_base_and_its_powers_are_safe_pow():
     base, log = np.asarray(terms.base), np.asarray(terms.log)
     assert problem.rows > problem.num_residuals // 3 and np.all(base[:, problem.num_residuals // 3:] == 0)
     assert np.any(base == 0) and np.any(base > 0)
-    np.testing.assert_array_equal(log[base > 0], np.log(base[base > 0]))
+    # XLA's log and NumPy's are different implementations: equal to 1 ulp (measured: 1 of 252 values
+    # differs, by 1.6e-16 relative, on an AMD EPYC), not bitwise.
+    np.testing.assert_allclose(log[base > 0], np.log(base[base > 0]), rtol=2 * np.finfo(np.float64).eps, atol=0)
     assert np.all(log[base == 0] == LOG_ZERO)
     taken = terms.take(jnp.arange(0, problem.rows, 7))
     np.testing.assert_array_equal(taken.log, log[:, ::7])

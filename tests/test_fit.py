@@ -770,7 +770,7 @@ def test_a_truth_at_h_one_under_noise_is_found_at_the_bound():
     """h = 1 (the model's bound) at 1% noise, 100 seeded fits at 40x40: the softplus that keeps
     h >= 1 flattens the loss near it, and 9 of these 100 (counting edge pixels) stalled at h ~ 1.0007 or at 1
     with the loss still decreasing ("stopped away from a minimum"); the finish now minimises the
-    exact least-squares profile in h over a bracket at 1 (`_profile_near_one`). Measured: 0 of 100."""
+    exact least-squares profile in h over a bracket at 1 (`_exact_at_bounds`). Measured: 0 of 100."""
     scene, _, _ = case_problem(SPHERE)
     truth = dict(ra=0.25, rd=0.6, rs=0.45, h=1.0)
     target = np.asarray(dp.render(scene, dp.Material(**truth)))

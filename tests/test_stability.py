@@ -54,7 +54,7 @@ def test_stalled_at_the_bound_h_1_is_reported():
     noisy = t + 0.01 * t.max() * rng.standard_normal(t.shape)
     far = dict(ra=0.5, rd=0.5, rs=0.01, h=30.0)  # Gauss-Newton's first step throws h onto its bound
     r = fitting.fit(noisy, scene, solver="gauss-newton", init=far, model="gray")
-    # Stalled at the bound; the finish's exact profile search near h = 1 (`fitting._fit._profile_near_one`)
+    # Stalled at the bound; the finish's exact profile search near h = 1 (`fitting._fit._exact_at_bounds`)
     # moves it to the end of its bracket, 1 + 8e-3, and no further: the minimum (h ~ 25) lies far beyond.
     assert r.params["h"] <= 1.008 + 1e-9
     assert not r.success and "stopped away from a minimum" in r.message and "along h" in r.message
