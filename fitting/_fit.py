@@ -628,7 +628,8 @@ def fit(
       (seeded by `seed`); the best solution is kept and `starts_agreed` says how many of
       the starts reached it.
     - `edges`: `"exclude"` leaves out the covered pixels whose footprint may cross a silhouette
-      or an occluding edge (`fitting._problem.partial_pixels`, from the rasterizer's depth), and
+      or an occluding edge (`fitting._problem.partial_pixels`, from the rasterizer's depth), or a
+      crease where the shading normal jumps (`fitting._problem.crease_pixels`: a cylinder's rim), and
       with `shadows` and Phong shading a shadow's edge (`fitting._problem.shadow_edges`): an
       antialiased target (a photograph, most renderers) averages them over two surfaces, or light
       and shadow, which the point-sampled model cannot reproduce; `"keep"` fits them; `"auto"` (the default)

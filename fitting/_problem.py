@@ -146,6 +146,37 @@ def partial_pixels(depth: np.ndarray) -> np.ndarray:
     return covered & (_near(~covered, 2) | _near(jump, 1))
 
 
+def crease_pixels(face_id: np.ndarray, faces: np.ndarray, source: np.ndarray) -> np.ndarray:
+    """Covered pixels `(H, W)` bool whose footprint may cross a crease (a sharp edge: a cylinder's
+    or a cone's rim), where the shading normal jumps: an antialiased image averages such a
+    pixel over both sides' shading, which no point-sampled model reproduces.
+
+    A mesh keeps an edge sharp by splitting its vertices (`Mesh.source_vertex`: copies share a
+    source). A pixel and an 8-neighbour of it lie either side of a crease when their faces
+    touch in the mesh as given (they share a source vertex) but not in the split one (they
+    share no vertex): both are marked. Faces that share neither (smaller than a pixel) are
+    not: the surface between them is not known to be sharp. None where nothing was split.
+    """
+    h, w = face_id.shape
+    out = np.zeros((h, w), bool)
+    if np.array_equal(source, np.arange(source.shape[0])):
+        return out
+    covered = face_id >= 0
+    corners = np.where(covered[..., None], faces[np.maximum(face_id, 0)], -1)  # (H, W, 3) split vertices
+    origins = np.where(covered[..., None], source[np.maximum(corners, 0)], -1)
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        ys, yq = slice(0, h - dy), slice(dy, h)
+        xs, xq = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
+        a, b = corners[ys, xs], corners[yq, xq]
+        pair = covered[ys, xs] & covered[yq, xq] & (face_id[ys, xs] != face_id[yq, xq])
+        shared = (a[..., :, None] == b[..., None, :]).any(axis=(-1, -2))
+        touch = (origins[ys, xs][..., :, None] == origins[yq, xq][..., None, :]).any(axis=(-1, -2))
+        across = pair & touch & ~shared
+        out[ys, xs] |= across
+        out[yq, xq] |= across
+    return out
+
+
 def _near(a: np.ndarray, r: int) -> np.ndarray:
     """Pixels within `r` (Chebyshev distance) of a true pixel of `a` `(H, W)` bool: the square
     dilation, as one along the rows and one along the columns."""
@@ -484,7 +515,8 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
         if edges == "auto":
             rings = shared(("rings", id(scene)), lambda: _of_scene(_RINGS, scene, lambda: background_rings(covered)))
         if edges == "exclude" or (edges == "auto" and bleeds(img, covered, rings)):
-            compute = lambda: partial_pixels(raster.depth_image())  # noqa: E731
+            compute = lambda: partial_pixels(raster.depth_image()) | crease_pixels(  # noqa: E731
+                raster.face_id, np.asarray(scene.mesh.faces), np.asarray(scene.mesh.source_vertex))
             partial = shared(("partial", id(scene)), lambda: _of_scene(_PARTIAL, scene, compute))
             if shadows and shading == "phong":  # the footprints a hard shadow's edge crosses are partial too
                 partial = partial | shadow_edges(raster, _visibility_of(raster, options))

@@ -711,6 +711,47 @@ def test_partial_pixels_cover_every_footprint_that_crosses_a_silhouette():
         assert np.sum(got) <= 2.5 * np.sum(truth), (name, got.sum(), truth.sum())  # measured 1.7-2.1x
 
 
+def test_pixels_across_a_crease_are_left_out_of_an_antialiased_target():
+    """A cylinder's rim is a crease: an antialiased target averages the pixels across it over
+    the cap's shading and the side's. `fitting._problem.crease_pixels` against the footprints
+    (8x8 point samples a pixel, as above): every covered pixel whose samples hold both a cap face
+    and a side face is marked by it or by `partial_pixels` (measured: all of 12, 26 and 20 from
+    three eyes; the crease rule alone misses 7, 0 and 2, pixels within 2 of the silhouette), and it
+    marks at most 2.5 times those (measured 0.8-2.3x). The sphere has no crease: nothing marked.
+    A matte target supersampled 4x4 (`render(samples=4)`) from the second eye, fitted with the
+    defaults: explained, ra to 0.43% and rd to 5e-5 (measured); before the crease rule it was
+    flagged (structure 2.8e8, systematic 9.4e-3 of the peak) with ra 16% off."""
+    from fitting._problem import crease_pixels, partial_pixels
+
+    k, size, light = 8, 48, dp.PointLights([[2.0, 2.0, 3.0]], [1.0])
+    sphere = dp.load_mesh(f"{DATA}/sphere.obj")
+    flat = np.zeros((2, 2), np.int32)
+    assert not crease_pixels(flat, np.asarray(sphere.faces), np.asarray(sphere.source_vertex)).any()
+    mesh = dp.load_mesh(f"{DATA}/cylinder.obj", crease_angle=30).normalized()
+    v, f, source = np.asarray(mesh.vertices), np.asarray(mesh.faces), np.asarray(mesh.source_vertex)
+    normal = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    cap = np.abs(normal[:, 1]) > 0.9 * np.linalg.norm(normal, axis=1)  # its axis is y
+    eyes = ((0.6, 1.0, 2.8), (0.3, 1.6, 2.4), (1.2, -1.0, 2.5))
+
+    def scene(eye, n):
+        return dp.Scene(mesh, dp.Camera.look_at(eye, (0.0, 0.0, 0.0), fov_y=50, width=n, height=n), light, 0.2)
+
+    for eye in eyes:
+        coarse, fine = dp.rasterize(scene(eye, size)), dp.rasterize(scene(eye, k * size))
+        ids = np.asarray(fine.face_id).reshape(size, k, size, k).transpose(0, 2, 1, 3).reshape(size, size, k * k)
+        on_cap = cap[np.maximum(ids, 0)]
+        truth = np.all(ids >= 0, -1) & np.any(on_cap, -1) & np.any(~on_cap, -1)
+        got = crease_pixels(np.asarray(coarse.face_id), f, source)
+        assert truth.sum() >= 10 and not np.any(truth & ~got & ~partial_pixels(np.asarray(coarse.depth))), eye
+        assert got.sum() <= 2.5 * truth.sum(), (eye, got.sum(), truth.sum())
+    matte = dict(ra=0.25, rd=0.6)
+    target = np.asarray(dp.render(scene(eyes[1], size), dp.Material(rs=0.0, **matte), samples=4))
+    r = fitting.fit(target, scene(eyes[1], size), model="diffuse")
+    assert r.success and r.explained, r.message
+    errors = relative_errors(r.params, matte)
+    assert errors["ra"] < 1e-2 and errors["rd"] < 2e-4, errors
+
+
 def test_edge_pixels_are_left_out_of_an_antialiased_target():
     """`edges="exclude"` counts no partial pixel (`masked_edges` of them), `"keep"` every covered
     one, and the default `"auto"` keeps them in a point-sampled target (ours: the background next
