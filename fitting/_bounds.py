@@ -11,20 +11,24 @@ import jax.numpy as jnp
 import optimistix as optx
 
 
-def settled_at_bounds(old, new, n: int, has_h: bool, specular: tuple, bound_tol, rtol, atol):
+def settled_at_bounds(old, new, n: int, has_h: bool, specular: tuple, bound_tol, rtol, atol, active=None):
     """Whether a step from physical `old` to `new` leaves the fit settled with some parameter at its bound.
 
     Every parameter either moved by less than `atol + rtol |theta|` or is within `bound_tol`
-    of its bound and still moving towards it, and at least one is at its bound.
+    of its bound and still moving towards it, and at least one is at its bound. `active`
+    (`(n,)` bool, traced; a family's program, `fitting._model.Tied`): only those coefficients
+    count, the others are unused slots.
     """
-    scale = jnp.max(new[:n])
-    at_bound = (new[:n] <= bound_tol * scale) & (new[:n] <= old[:n])
+    used = jnp.ones((n,), bool) if active is None else active[:n]
+    scale = jnp.max(jnp.where(used, new[:n], 0))
+    at_bound = used & (new[:n] <= bound_tol * scale) & (new[:n] <= old[:n])
     # Linear coefficients need only settle roughly: the finish solves them exactly (NNLS).
-    settled = jnp.abs(new[:n] - old[:n]) <= bound_tol * scale
+    settled = ~used | (jnp.abs(new[:n] - old[:n]) <= bound_tol * scale)
     if has_h:
         h_at_bound = (new[-1] - 1 <= bound_tol) & (new[-1] <= old[-1])
-        # h has no effect once every specular coefficient is at 0.
-        no_effect = jnp.all(at_bound[jnp.asarray(specular)])
+        # h has no effect once every specular coefficient (that the model uses) is at 0.
+        spec = jnp.asarray(specular)
+        no_effect = jnp.all(at_bound[spec] | ~used[spec])
         # Beside a coefficient still creeping to its bound, h drifts by a little each step
         # for as long as it creeps (softplus: a few per cent a step); `_polish` then
         # settles h with that coefficient held on the bound.

@@ -25,7 +25,7 @@ from diffphong.lighting import light_sum
 
 from ._bounds import settled_at_bounds
 from ._linear import assemble, products, spd_solve
-from ._model import Model, softplus, softplus_inverse
+from ._model import Model, Tied, softplus, softplus_inverse
 from ._terms import LogBase, Terms, log_base
 
 
@@ -136,6 +136,7 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
     normal: Callable = eqx.field(static=True)
     physical: Callable | None = eqx.field(static=True, default=None)
     bounds: Any = eqx.field(static=True, default=None)  # (num_linear, has_h, specular indices, bound_tol)
+    active: Any = None  # the used parameters (a family's program, `fitting._model.Tied`), for the bound rule
     verbose: Callable | None = eqx.field(static=True, default=None)
     damping: float = 1e-4  # mu's start: about the Gauss-Newton step (the default start is close; far starts raise it)
     norm: Callable = eqx.field(static=True, default=optx.max_norm)
@@ -186,7 +187,7 @@ class ClosedFormLM(optx.AbstractLeastSquaresSolver):
         if self.physical is not None:
             num_linear, has_h, specular, bound_tol = self.bounds
             stop = settled_at_bounds(self.physical(y), self.physical(y_trial), num_linear, has_h, specular, bound_tol,
-                                     self.rtol, self.atol)
+                                     self.rtol, self.atol, self.active)
             terminate = terminate | (~first & accept & stop)
         factor = jnp.maximum(1 / 3, 1 - (2 * ratio - 1) ** 3)
         damping = jnp.where(first, state.damping, jnp.where(accept, state.damping * factor, state.damping * state.growth))
@@ -245,6 +246,11 @@ def normal_in_y(model: Model, robust: Callable | None = None):
         rho = None if robust is None else (lambda r: robust(r, scale))
         r, gram, grad, _, peak = evaluate(model, terms, target, sqrt_w, theta, rho, image=False)
         slope = jax.nn.sigmoid(y)  # d theta / d y
-        return r, gram * jnp.outer(slope, slope), grad * slope, (gram, grad, peak)
+        gram_y, grad_y = gram * jnp.outer(slope, slope), grad * slope
+        if isinstance(model, Tied):  # an unused slot: an identity row and no gradient, so it never moves
+            used = model.active
+            gram_y = jnp.where(used[:, None] & used[None, :], gram_y, jnp.eye(len(used), dtype=gram_y.dtype))
+            grad_y = jnp.where(used, grad_y, 0)
+        return r, gram_y, grad_y, (gram, grad, peak)
 
     return normal

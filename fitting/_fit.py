@@ -16,7 +16,7 @@ from diffphong import compiler_options, exported, jit
 
 from . import _batch
 from ._linear import channel_blocks, grid_start, nnls, normal_equations, solve_linear, spd_solve
-from ._model import MODELS, Model, from_physical, get_model, predict, to_physical
+from ._model import MODELS, Model, Tied, family, family_slots, family_tie, from_physical, get_model, predict, to_physical
 from ._problem import _LRU, FitError, Problem, build_problem
 from ._result import FitResult, diagnose
 from ._verdict import DEFAULT_TOLERANCE
@@ -36,6 +36,7 @@ class _Config:
     max_steps: int
     verbose: bool
     unit_weight: bool = False  # `Problem.unit_weight`: the closed-form passes apply no weights
+    tied: bool = False  # `model` is a family's carrier and the solve takes the fitted model's ties as data (`_plan`)
 
 
 def _robust(r, loss: str, scale):
@@ -141,14 +142,17 @@ def _print_step(step, loss, theta, names):
     print(f"step {int(step):4d}  loss {float(loss):.6e}  {values}", flush=True)
 
 
-def _solve(terms, target, weight, theta0, consts, *, cfg: _Config) -> Solved:
-    """One jit-compiled solve from the physical start `theta0`; `consts = (loss scale, atol)`."""
+def _solve(terms, target, weight, theta0, consts, tie=None, *, cfg: _Config) -> Solved:
+    """One jit-compiled solve from the physical start `theta0`; `consts = (loss scale, atol)`.
+
+    `tie` (`cfg.tied`): the fitted model's ties in the slots of its family's carrier
+    (`fitting._model.family_tie`): `theta0` and the answer are then in the carrier's slots."""
     import optimistix as optx
 
     from ._bounds import StopAtBounds
     from ._closed_form import ClosedFormLM, normal_in_y
 
-    model = get_model(cfg.model)
+    model = get_model(cfg.model) if tie is None else Tied(jnp.asarray(tie), get_model(cfg.model))
     scale, atol = consts[0], consts[1]
     sqrt_w = jnp.sqrt(weight)
     varpro = cfg.solver == "varpro"
@@ -182,6 +186,7 @@ def _solve(terms, target, weight, theta0, consts, *, cfg: _Config) -> Solved:
         robust = None if cfg.loss == "l2" else (lambda r, s: _robust(r, cfg.loss, s))
         solver = ClosedFormLM(rtol=cfg.rtol, atol=atol, normal=normal_in_y(model, robust),
                               physical=partial(to_physical, model), bounds=(model.num_linear, model.has_h, spec_idx, bound_tol),
+                              active=model.active if isinstance(model, Tied) else None,
                               verbose=_lm_verbose(model) if cfg.verbose else None)
     else:
         solver = _solver(cfg, atol, verbose if cfg.verbose else False)
@@ -492,18 +497,63 @@ def _prefetch(cfg: _Config, args):
 def prefetch_solves(problem: Problem, models, *, solver, loss, rtol, max_steps, verbose, **_) -> None:
     """Queue the solve programs of `models` on `problem` in `_prefetch`'s thread, in that order (model
     selection's ladder, which fits every rung: each rung's solve then compiles while the rungs before
-    it start and run, instead of beside its own start only). `fit_problem` waits for its own. The options
-are those model selection passes to `fit_problem` (the rest, `**_`, do not change the program)."""
-    dtype = problem.target.dtype
+    it start and run, instead of beside its own start only; rungs of one family share one). `fit_problem`
+    waits for its own. The options are those model selection passes to `fit_problem` (the rest, `**_`,
+    do not change the program)."""
     for name in models:
-        mdl = get_model(name)
-        shapes = (problem.terms, problem.target, problem.weight, jax.ShapeDtypeStruct((len(mdl.names),), dtype),
-                  jax.ShapeDtypeStruct((2,), dtype))
-        _prefetch(_config(problem, mdl, solver, loss, rtol, max_steps, verbose), shapes)
+        plan = _plan(problem, get_model(name), solver, loss, rtol, max_steps, verbose)
+        _prefetch(plan.cfg, plan.shapes(problem))
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """How a model's solve runs on a problem: its program's static options (`cfg`) and, where the
+    solve is its family's (`tie` not None), the model's ties and its parameters' slots there."""
+
+    cfg: _Config
+    tie: np.ndarray | None = None
+    slots: np.ndarray | None = None
+
+    def shapes(self, problem: Problem) -> tuple:
+        """The solve's arguments, the start and the ties as `jax.ShapeDtypeStruct`s (`_prefetch`'s)."""
+        dtype = problem.target.dtype
+        k = get_model(self.cfg.model).num_params
+        out = (problem.terms, problem.target, problem.weight, jax.ShapeDtypeStruct((k,), dtype),
+               jax.ShapeDtypeStruct((2,), dtype))
+        return out if self.tie is None else out + (jax.ShapeDtypeStruct(self.tie.shape, self.tie.dtype),)
+
+    def args(self, problem: Problem, theta, consts) -> tuple:
+        """The solve's arguments from a start `theta` in the model's own parameters."""
+        base = (problem.terms, problem.target, problem.weight)
+        if self.tie is None:
+            return base + (theta if isinstance(theta, jax.Array) else np.asarray(theta, problem.target.dtype), consts)
+        full = np.zeros(get_model(self.cfg.model).num_params, problem.target.dtype)
+        full[self.slots] = np.asarray(theta)  # unused slots: 0 (held there; no effect on the image)
+        return base + (full, consts, self.tie)
+
+    def own(self, out: Solved) -> Solved:
+        """A family's answer (host arrays) in the model's own parameters."""
+        if self.tie is None:
+            return out
+        s = self.slots
+        return replace(out, theta=out.theta[s], jtj=out.jtj[np.ix_(s, s)], grad=out.grad[s])
+
+
+def _plan(problem: Problem, mdl: Model, solver, loss, rtol, max_steps, verbose) -> _Plan:
+    """`mdl`'s solve on `problem`. With the default solver (`"lm"`, not verbose) it runs in its
+    family's program (`fitting._model.family`: one for the models with h, one for the matte
+    ones), its ties given as data, so that the models of a family compile one solve, not one
+    each: an auto ladder's five rungs compile two. Other solvers compile per model."""
+    rtol = float(solve_rtol(solver, rtol, problem.target.dtype))
+    if isinstance(solver, str) and solver == "lm" and not verbose:
+        carrier = family(mdl)
+        cfg = _Config(carrier.name, solver, loss, rtol, max_steps, False, problem.unit_weight, tied=True)
+        return _Plan(cfg, family_tie(mdl, problem.target.dtype), family_slots(mdl))
+    return _Plan(_Config(mdl.name, solver, loss, rtol, max_steps, bool(verbose), problem.unit_weight))
 
 
 def _config(problem: Problem, mdl: Model, solver, loss, rtol, max_steps, verbose) -> _Config:
-    """The static options of `mdl`'s solve on `problem` (its compiled program's key with the shapes)."""
+    """The static options of `mdl`'s own (untied) programs on `problem` (their compiled programs' key with the shapes)."""
     return _Config(mdl.name, solver, loss, float(solve_rtol(solver, rtol, problem.target.dtype)), max_steps,
                    bool(verbose), problem.unit_weight)
 
@@ -973,10 +1023,11 @@ def fit_problem(
     if init is not None:
         theta0 = _check_init(init, mdl)
         theta0[: mdl.num_linear] /= problem.scale  # the solve sees target / scale
-    cfg = _config(problem, mdl, solver, loss, rtol, max_steps, verbose)
+    cfg = _config(problem, mdl, solver, loss, rtol, max_steps, verbose)  # the finish's
+    plan = _plan(problem, mdl, solver, loss, rtol, max_steps, verbose)  # the solve's
     consts = np.asarray([loss_scale, atol], dtype)
     # The solve's program is compiled (if it is not yet) in a thread while the start is computed here.
-    prefetched = _prefetch(cfg, (terms, target, weight, jax.ShapeDtypeStruct((len(mdl.names),), dtype), consts))
+    prefetched = _prefetch(plan.cfg, plan.shapes(problem))
     if init is None:
         h = None if start_h is None or not mdl.has_h else jax.device_put(np.asarray(start_h, dtype))
         theta0 = _start(mdl.name, problem, h)  # left on the device: the solve reads it there
@@ -986,18 +1037,18 @@ def fit_problem(
         thetas = [theta0] + [_random_start(mdl, theta0, rng) for _ in range(starts - 1)]
     compile_seconds, run_seconds, outs = 0.0, 0.0, []
     for theta in thetas:
-        args = (terms, target, weight, theta if isinstance(theta, jax.Array) else np.asarray(theta, dtype), consts)
+        args = plan.args(problem, theta, consts)
         if prefetched is not None:  # wait for the thread's compile, which `_compiled` then finds
             _, seconds, ended = prefetched.result()
             # Only its part within this call: a solve queued by the ladder (`prefetch_solves`) may have
             # compiled while the rungs before ran, whose own parts count that time already.
             compile_seconds += max(0.0, ended - max(ended - seconds, entered))
             prefetched = None
-        compiled, seconds = _compiled(cfg, args)
+        compiled, seconds = _compiled(plan.cfg, args)
         compile_seconds += seconds
         jax.block_until_ready(theta)  # the start's own time is not the solve's
         t1 = time.perf_counter()
-        out = jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args)))
+        out = plan.own(jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args))))
         run_seconds += time.perf_counter() - t1
         if any(_near_bound(out.theta, mdl, _bound_tol(dtype))):  # next to a bound: try it (`_finished`)
             finish_args = (terms, target, weight, consts, out.theta, out.result, out.steps)

@@ -18,7 +18,7 @@ import numpy as np
 
 from diffphong.lighting import light_sum
 
-from ._model import Model, specular_sum
+from ._model import Model, Tied, specular_sum
 from ._terms import LogBase, Terms, log_base
 
 
@@ -80,6 +80,11 @@ def assemble(model: Model, gram_c, grad_c):
         cross = gram_c[:, :3, 3].T.reshape(9, 1)
         gram = jnp.block([[gram, cross], [cross.T, jnp.sum(gram_c[:, 3, 3]).reshape(1, 1)]])
         grad = jnp.append(grad, jnp.sum(grad_c[:, 3]))
+    if isinstance(model, Tied):  # the ties are data (the family's program): the same products, traced
+        t = model.tie.astype(gram.dtype)
+        if k == 4:
+            t = jnp.block([[t, jnp.zeros((9, 1), t.dtype)], [jnp.zeros((1, t.shape[1]), t.dtype), jnp.ones((1, 1), t.dtype)]])
+        return t.T @ gram @ t, t.T @ grad
     t = _tie_with_h(model) if k == 4 else model.tie_matrix(np.float64)
     if t.shape[0] == t.shape[1] and np.array_equal(t, np.eye(len(t))):  # rgb: every slot its own parameter
         return gram, grad  # what the products with the identity give, without their kernels

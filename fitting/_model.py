@@ -12,6 +12,7 @@ inverse `softplus^-1(z) = z + log(-expm1(-z))` is exact and finite for large `z`
 from dataclasses import dataclass
 from functools import partial
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -104,6 +105,77 @@ def get_model(name: str) -> Model:
     return Model(name=name, linear_names=names, tie=tie, has_h=modes[2] != "none")
 
 
+# The carrier of each family of models: a model's solve runs in its family's program, with the
+# model's ties as data (`Tied`), so one program serves every model of a family.
+FAMILIES = {True: "rgb", False: "rgb-diffuse"}  # has_h -> the carrier, whose slots hold every model's parameters
+
+
+def family(model: Model) -> Model:
+    """The carrier model of `model`'s family: `rgb` for models with h, `rgb-diffuse` for matte ones."""
+    return get_model(FAMILIES[model.has_h])
+
+
+def family_slots(model: Model) -> np.ndarray:
+    """Where each of `model`'s parameters sits among its family's: `(num_params,)` int.
+
+    A free coefficient takes the slot of the first per-channel coefficient it is tied to (gray
+    ra: ra_r's; rgb-white-specular's rs: rs_r's), h the carrier's last; the other slots are
+    unused (their tie columns zero)."""
+    carrier = family(model)
+    first = {row: col for row, col in enumerate(carrier.tie) if col >= 0}  # per-channel row -> carrier slot
+    linear = [first[model.tie.index(i)] for i in range(model.num_linear)]
+    return np.asarray(linear + ([carrier.num_params - 1] if model.has_h else []), np.int64)
+
+
+def family_tie(model: Model, dtype) -> np.ndarray:
+    """`model`'s ties in its family's slots: `(9, carrier.num_linear)`, zero columns at unused slots."""
+    carrier = family(model)
+    out = np.zeros((9, carrier.num_linear), dtype)
+    out[:, family_slots(model)[: model.num_linear]] = model.tie_matrix(dtype)
+    return out
+
+
+class Tied(eqx.Module):
+    """A model inside its family's program: the carrier's slots, tied as the model ties them (data).
+
+    Stands for a `Model` wherever the solve reads one: `coefficients`, `num_linear` (the
+    carrier's), `has_h`, `names`. `tie` `(9, K)` is `family_tie`'s; a slot whose column is
+    zero is unused (`active` False): it has no effect on the image, and the solve holds it.
+    """
+
+    tie: jax.Array
+    carrier: Model = eqx.field(static=True)
+
+    @property
+    def name(self) -> str:
+        return self.carrier.name
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.carrier.names
+
+    @property
+    def num_linear(self) -> int:
+        return self.carrier.num_linear
+
+    @property
+    def num_params(self) -> int:
+        return self.carrier.num_params
+
+    @property
+    def has_h(self) -> bool:
+        return self.carrier.has_h
+
+    @property
+    def active(self) -> jax.Array:
+        """`(num_params,)` bool: the slots the model uses (h always, where the family has it)."""
+        used = jnp.any(self.tie != 0, axis=0)
+        return jnp.append(used, True) if self.has_h else used
+
+    def coefficients(self, x: jax.Array) -> jax.Array:
+        return (self.tie.astype(x.dtype) @ x).reshape(3, 3)
+
+
 def specular_sum(terms: Terms, h) -> jax.Array:
     """`S(h)`: `(3, P)`."""
     return lighting.specular_sum(terms.coef, terms.base, h)
@@ -141,6 +213,9 @@ def _model_image_jvp(model: Model, primals, tangents):
 
 def predict(model: Model, terms: Terms, theta: jax.Array) -> jax.Array:
     """The model image `(P, 3)`, one RGB row per pixel, at physical parameters `theta`."""
+    if isinstance(model, Tied):  # its tie is data, not a static argument of `model_image` (no custom JVP)
+        c = model.coefficients(theta[: model.num_linear])
+        return _image(model, terms, c, specular_sum(terms, theta[-1]) if model.has_h else None).T
     return model_image(model, terms, theta).T
 
 

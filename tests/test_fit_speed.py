@@ -128,11 +128,13 @@ def test_a_first_fit_compiles_its_solve_in_a_thread_beside_the_start(scene, monk
 
 def test_the_ladder_queues_every_rungs_solve_before_its_first_start(scene, monkeypatch):
     """model="auto" fits every rung: their solves are queued in the compile thread at once
-    (`_fit.prefetch_solves`), so that each compiles while the rungs before it start and run; each
-    is traced once, in the thread, and the fit equals one whose solves compile beside their own starts."""
+    (`_fit.prefetch_solves`), so that each compiles while the rungs before it start and run. The
+    rungs of a family share its program (`fitting._model.family`): the five rungs trace two solves,
+    once each, in the thread, and the fit equals one whose solves compile beside their own starts."""
     import threading
 
     from fitting import _fit, _select
+    from fitting._model import family, get_model
 
     target = _targets(scene, 0.01)[1]
     traced, seen = [], []
@@ -150,14 +152,36 @@ def test_the_ladder_queues_every_rungs_solve_before_its_first_start(scene, monke
     monkeypatch.setattr(_fit, "_start", spy_start)
     monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
     queued = fitting.fit(target, scene)
-    assert seen[0] == set(_select.LADDER), seen
-    assert sorted(m for m, _ in traced) == sorted(_select.LADDER), traced
+    families = {family(get_model(name)).name for name in _select.LADDER}
+    assert families == {"rgb", "rgb-diffuse"} and seen[0] == families, seen
+    assert sorted(m for m, _ in traced) == sorted(families), traced
     assert all(name.startswith("fitting-compile") for _, name in traced), traced
     monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
     monkeypatch.setattr(_select, "prefetch_solves", lambda *a, **k: None)
     alone = fitting.fit(target, scene)
     assert queued.model == alone.model and queued.candidates == alone.candidates
     _assert_same(queued, alone, tol=0)
+
+
+@pytest.mark.parametrize("loss", ["l2", "huber"])
+def test_a_model_fitted_in_its_familys_program_equals_its_own(scene, monkeypatch, loss):
+    """Every model's default solve runs in its family's program, with its ties as data
+    (`fitting._fit._plan`); the same fit with the model's own program (as before families, and as
+    other solvers still compile): the same parameters to 1e-9 relative and the same standard
+    errors and verdict (measured: within 2e-13 over the default scene's fits at bounds)."""
+    from fitting import _fit
+
+    targets = _targets(scene, 0.01)
+    family = {m: fitting.fit(targets[i % len(targets)], scene, model=m, loss=loss) for i, m in enumerate(fitting.MODELS)}
+
+    def own(problem, mdl, solver, loss, rtol, max_steps, verbose):
+        return _fit._Plan(_fit._config(problem, mdl, solver, loss, rtol, max_steps, verbose))
+
+    monkeypatch.setattr(_fit, "_plan", own)
+    for i, m in enumerate(fitting.MODELS):
+        alone = fitting.fit(targets[i % len(targets)], scene, model=m, loss=loss)
+        assert alone.success or loss != "l2", (m, alone.message)
+        _assert_same(family[m], alone, tol=1e-9)
 
 
 def test_stored_programs_give_the_same_fit_in_a_later_process_state(tmp_path, scene, monkeypatch):
