@@ -59,7 +59,9 @@ class Solved(eqx.Module):
     `RESULTS` item, -1 for one not named there); `steps` (int);
     `jtj` `(k, k)` and `grad` `(k,)` (`J^T J`, `J^T r` of the weighted residuals at `theta`);
     `rss`, `loss` (`0.5 sum rho(r)`); `peak` (peak specular / peak diffuse term, 0 without h);
-    `fitted` `(P, 3)`.
+    `fitted` `(P, 3)`; `loss_normal`: with a robust loss, `(J^T J, J^T r)` of its residuals
+    `sign(r) sqrt(2 rho(r))` (`_robust`), whose gradient the minimum zeroes (`diagnose` tests
+    that); `None` for least squares, where they are `jtj`, `grad`.
     """
 
     theta: jax.Array
@@ -71,6 +73,7 @@ class Solved(eqx.Module):
     loss: jax.Array
     peak: jax.Array
     fitted: jax.Array
+    loss_normal: tuple | None = None
 
 
 # optimistix's RESULTS items by name. The solve returns the index of its item here, so that a
@@ -261,12 +264,16 @@ def _answer(model: Model, cfg: _Config, terms, target, weight, scale, theta, res
         r = terms.untile(r)
         image = r + target.T if cfg.unit_weight else model_image_of(model, terms, theta)
     loss = 0.5 * jnp.sum(_robust(r, cfg.loss, scale) ** 2)
+    loss_normal = None
+    if cfg.loss != "l2":  # the robust loss's own normal equations: one more pass
+        loss_normal = evaluate(model, terms, target, jnp.sqrt(weight), theta, lambda x: _robust(x, cfg.loss, scale),
+                               image=False)[1:3]
     if model.has_h:
         peak = spec_peak / jnp.maximum(jnp.max(jnp.where(counted, terms.diffuse, 0)), 1e-300)
     else:
         peak = jnp.zeros((), theta.dtype)
     return Solved(theta=theta, result=result, steps=steps, jtj=jtj, grad=grad, rss=jnp.sum(r * r), loss=loss, peak=peak,
-                  fitted=image.T)
+                  fitted=image.T, loss_normal=loss_normal)
 
 
 def _near_bound(theta, model: Model, bound_tol: float):
@@ -536,7 +543,9 @@ class _Plan:
         if self.tie is None:
             return out
         s = self.slots
-        return replace(out, theta=out.theta[s], jtj=out.jtj[np.ix_(s, s)], grad=out.grad[s])
+        ix = np.ix_(s, s)
+        normal = None if out.loss_normal is None else (out.loss_normal[0][ix], out.loss_normal[1][s])
+        return replace(out, theta=out.theta[s], jtj=out.jtj[ix], grad=out.grad[s], loss_normal=normal)
 
 
 def _plan(problem: Problem, mdl: Model, solver, loss, rtol, max_steps, verbose) -> _Plan:

@@ -432,7 +432,10 @@ def stationarity(out, model: Model, problem, ignore=()) -> str:
     residual and each column. Parameters in `ignore` (those the image does not pin down, e.g.
     h when rs ~ 0) are not tested for the cosine: the loss along them is flat within the noise;
     `in_range` holds every parameter, those included, inside the model's range (a run-away start
-    on a specular-free target once reported h = 3e5, rs = 6e83 as a success).
+    on a specular-free target once reported h = 3e5, rs = 6e83 as a success). With a robust
+    loss, `r` is its residual `sign(r) sqrt(2 rho(r))` and the columns its Jacobian's
+    (`Solved.loss_normal`): the least-squares gradient is not zero at a robust minimum (every
+    noisy robust fit was once reported stopped away from one).
     """
     theta = np.asarray(out.theta, np.float64)
     dtype = np.asarray(problem.target).dtype
@@ -440,8 +443,10 @@ def stationarity(out, model: Model, problem, ignore=()) -> str:
     scale = problem.peak / problem.scale  # the largest counted target value, in the solve's units
     if not np.sqrt(rss / max(problem.num_residuals, 1)) > 1e3 * np.finfo(dtype).eps * scale:
         return ""  # an exact fit: the residual is rounding noise
-    g = np.asarray(out.grad, np.float64)
-    jtj = np.asarray(out.jtj, np.float64)
+    g, jtj = np.asarray(out.grad, np.float64), np.asarray(out.jtj, np.float64)
+    if getattr(out, "loss_normal", None) is not None:  # a robust loss: the gradient of its own residuals
+        jtj, g = (np.asarray(x, np.float64) for x in out.loss_normal)
+        rss = 2 * float(out.loss)
     d = np.sqrt(np.maximum(np.diag(jtj), 0))
     cos = np.where(d > 0, np.abs(g) / np.maximum(d * np.sqrt(rss), 1e-300), 0)
     n = model.num_linear

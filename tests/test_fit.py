@@ -391,8 +391,11 @@ def test_robust_losses_resist_outliers(loss):
     for i, j in covered[rng.choice(len(covered), len(covered) // 20, replace=False)]:
         t[i, j] = 3.0  # specks far brighter than anything the material makes
     l2 = max(relative_errors(fitting.fit(t, scene, model="gray").params, case_truth(SPHERE)).values())
-    robust = max(relative_errors(fitting.fit(t, scene, loss=loss, model="gray").params, case_truth(SPHERE)).values())
+    fitted = fitting.fit(t, scene, loss=loss, model="gray")
+    robust = max(relative_errors(fitted.params, case_truth(SPHERE)).values())
     assert robust < 0.05 and robust < l2 / 20
+    # A minimum of the robust loss (its own gradient zero), not of least squares.
+    assert fitted.success or "stopped away" not in fitted.message, fitted.message
 
 
 def test_throw_and_failure_reporting():

@@ -168,7 +168,9 @@ def test_a_model_fitted_in_its_familys_program_equals_its_own(scene, monkeypatch
     """Every model's default solve runs in its family's program, with its ties as data
     (`fitting._fit._plan`); the same fit with the model's own program (as before families, and as
     other solvers still compile): the same parameters to 1e-9 relative and the same standard
-    errors and verdict (measured: within 2e-13 over the default scene's fits at bounds)."""
+    errors and verdict (measured: within 2e-13 over the default scene's fits at bounds). With
+    huber's loss every one of these noisy fits was reported "stopped away from a minimum" (the
+    stationarity test read the least-squares gradient): now the four whose minimum the solve reaches succeed."""
     from fitting import _fit
 
     targets = _targets(scene, 0.01)
@@ -180,7 +182,9 @@ def test_a_model_fitted_in_its_familys_program_equals_its_own(scene, monkeypatch
     monkeypatch.setattr(_fit, "_plan", own)
     for i, m in enumerate(fitting.MODELS):
         alone = fitting.fit(targets[i % len(targets)], scene, model=m, loss=loss)
-        assert alone.success or loss != "l2", (m, alone.message)
+        # Under huber's loss, diffuse (a misfit of these specular targets) stops from its default start
+        # where the loss still falls (0.1335; other starts reach 0.1295): rightly not a success.
+        assert alone.success or (loss, m) == ("huber", "diffuse"), (m, alone.message)
         _assert_same(family[m], alone, tol=1e-9)
 
 
