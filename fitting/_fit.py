@@ -214,6 +214,18 @@ def _solve(terms, target, weight, theta0, consts, tie=None, *, cfg: _Config) -> 
                    normal)
 
 
+def _exact(terms, target, weight, consts, *, cfg: _Config) -> Solved:
+    """A matte model's least-squares fit, solved exactly: with no h the image is linear in the
+    coefficients, so the fit is one non-negative least-squares problem (`solve_linear`: one pass
+    over the pixels for the normal equations, then the exact enumeration), and the answer is
+    its solution, bounds included. No start, no iterations, no finish: one program, where an
+    iterative solve took three (the start, which is this NNLS already, the solve and the finish)."""
+    model = get_model(cfg.model)
+    x, _ = solve_linear(model, terms, target, weight, jnp.ones((), target.dtype))
+    zero = jnp.zeros((), jnp.int32)
+    return _answer(model, cfg, terms, target, weight, consts[0], x, zero, zero)
+
+
 def _solver_start(model: Model, theta) -> jax.Array:
     """The solver coordinates of a start `theta`, moved off the bounds first: softplus is flat
     there (a coefficient at 0, h at 1), and a solver started on them barely moves."""
@@ -467,7 +479,7 @@ _COMPILER: list = []  # the thread `_prefetch` compiles in, made on first use
 _PENDING: dict = {}  # compile key -> the future of a solve `_prefetch` queued and the thread has not finished
 
 
-def _prefetch(cfg: _Config, args):
+def _prefetch(cfg: _Config, args, name: str = "solve"):
     """A future of `_compiled(cfg, args)` (the solve) and when it ended, compiled in a thread of its own, or `None`
     where it is compiled already (or is batched, or prints per step, and compiled as usual).
 
@@ -478,7 +490,7 @@ def _prefetch(cfg: _Config, args):
     programs compiled side by side 1.16 s against 1.35 s one after the other.
     `args`: the solve's arguments, the start as a `jax.ShapeDtypeStruct`.
     """
-    key = _compile_key(cfg, args, "solve")
+    key = _compile_key(cfg, args, name)
     if _batch.active() or cfg.verbose or _COMPILED.lookup(key) is not None:
         return None
     if key in _PENDING:  # queued already (`prefetch_solves`): the same compile, not a second one
@@ -492,7 +504,7 @@ def _prefetch(cfg: _Config, args):
 
     def compile_in_thread():
         with jax.enable_x64(x64):
-            compiled, seconds = _compiled(cfg, args)
+            compiled, seconds = _compiled(cfg, args, name)
         return compiled, seconds, time.perf_counter()  # and when it ended
 
     future = _COMPILER[0].submit(contextvars.copy_context().run, compile_in_thread)
@@ -509,7 +521,7 @@ def prefetch_solves(problem: Problem, models, *, solver, loss, rtol, max_steps, 
     do not change the program)."""
     for name in models:
         plan = _plan(problem, get_model(name), solver, loss, rtol, max_steps, verbose)
-        _prefetch(plan.cfg, plan.shapes(problem))
+        _prefetch(plan.cfg, plan.shapes(problem), plan.program)
 
 
 @dataclass(frozen=True)
@@ -520,10 +532,13 @@ class _Plan:
     cfg: _Config
     tie: np.ndarray | None = None
     slots: np.ndarray | None = None
+    program: str = "solve"  # or "exact" (`_exact`: a matte least-squares fit, no start)
 
     def shapes(self, problem: Problem) -> tuple:
         """The solve's arguments, the start and the ties as `jax.ShapeDtypeStruct`s (`_prefetch`'s)."""
         dtype = problem.target.dtype
+        if self.program == "exact":
+            return problem.terms, problem.target, problem.weight, jax.ShapeDtypeStruct((2,), dtype)
         k = get_model(self.cfg.model).num_params
         out = (problem.terms, problem.target, problem.weight, jax.ShapeDtypeStruct((k,), dtype),
                jax.ShapeDtypeStruct((2,), dtype))
@@ -532,6 +547,8 @@ class _Plan:
     def args(self, problem: Problem, theta, consts) -> tuple:
         """The solve's arguments from a start `theta` in the model's own parameters."""
         base = (problem.terms, problem.target, problem.weight)
+        if self.program == "exact":
+            return base + (consts,)
         if self.tie is None:
             return base + (theta if isinstance(theta, jax.Array) else np.asarray(theta, problem.target.dtype), consts)
         full = np.zeros(get_model(self.cfg.model).num_params, problem.target.dtype)
@@ -552,9 +569,13 @@ def _plan(problem: Problem, mdl: Model, solver, loss, rtol, max_steps, verbose) 
     """`mdl`'s solve on `problem`. With the default solver (`"lm"`, not verbose) it runs in its
     family's program (`fitting._model.family`: one for the models with h, one for the matte
     ones), its ties given as data, so that the models of a family compile one solve, not one
-    each: an auto ladder's five rungs compile two. Other solvers compile per model."""
+    each. A matte model's least-squares fit is solved exactly instead (`_exact`), in its own
+    program. Other solvers compile per model."""
     rtol = float(solve_rtol(solver, rtol, problem.target.dtype))
-    if isinstance(solver, str) and solver == "lm" and not verbose:
+    default = isinstance(solver, str) and solver == "lm" and not verbose
+    if default and not mdl.has_h and loss == "l2":
+        return _Plan(_Config(mdl.name, solver, loss, rtol, max_steps, False, problem.unit_weight), program="exact")
+    if default:
         carrier = family(mdl)
         cfg = _Config(carrier.name, solver, loss, rtol, max_steps, False, problem.unit_weight, tied=True)
         return _Plan(cfg, family_tie(mdl, problem.target.dtype), family_slots(mdl))
@@ -572,9 +593,9 @@ def _compile_key(cfg: _Config, args, name: str) -> tuple:
 
 
 def _compiled(cfg: _Config, args, name: str = "solve"):
-    """The compiled program `name` (`"solve"`: `_solve`; `"finish"`: `_finished`) for these static
+    """The compiled program `name` (`"solve"`: `_solve`; `"finish"`: `_finished`; `"exact"`: `_exact`) for these static
     options and argument shapes, compiled on first use. **Returns:** `(program, compile seconds)`."""
-    fun = partial(_solve if name == "solve" else _finished, cfg=cfg)
+    fun = partial({"solve": _solve, "finish": _finished, "exact": _exact}[name], cfg=cfg)
     if _batch.active() and not cfg.verbose:  # fit_many: run with the batch's other solves
         return (lambda *a: _batch.batched(name, cfg, fun, a)), 0.0
     key = _compile_key(cfg, args, name)
@@ -1036,12 +1057,14 @@ def fit_problem(
     plan = _plan(problem, mdl, solver, loss, rtol, max_steps, verbose)  # the solve's
     consts = np.asarray([loss_scale, atol], dtype)
     # The solve's program is compiled (if it is not yet) in a thread while the start is computed here.
-    prefetched = _prefetch(plan.cfg, plan.shapes(problem))
-    if init is None:
+    prefetched = _prefetch(plan.cfg, plan.shapes(problem), plan.program)
+    if plan.program == "exact":  # no start: the answer is exact (every start reaches it)
+        theta0 = None
+    elif init is None:
         h = None if start_h is None or not mdl.has_h else jax.device_put(np.asarray(start_h, dtype))
         theta0 = _start(mdl.name, problem, h)  # left on the device: the solve reads it there
     thetas = [theta0]
-    if starts > 1:
+    if starts > 1 and theta0 is not None:
         rng, theta0 = np.random.default_rng(seed), np.asarray(theta0)
         thetas = [theta0] + [_random_start(mdl, theta0, rng) for _ in range(starts - 1)]
     compile_seconds, run_seconds, outs = 0.0, 0.0, []
@@ -1053,13 +1076,13 @@ def fit_problem(
             # compiled while the rungs before ran, whose own parts count that time already.
             compile_seconds += max(0.0, ended - max(ended - seconds, entered))
             prefetched = None
-        compiled, seconds = _compiled(plan.cfg, args)
+        compiled, seconds = _compiled(plan.cfg, args, plan.program)
         compile_seconds += seconds
         jax.block_until_ready(theta)  # the start's own time is not the solve's
         t1 = time.perf_counter()
         out = plan.own(jax.tree.map(np.asarray, jax.block_until_ready(compiled(*args))))
         run_seconds += time.perf_counter() - t1
-        if any(_near_bound(out.theta, mdl, _bound_tol(dtype))):  # next to a bound: try it (`_finished`)
+        if plan.program == "solve" and any(_near_bound(out.theta, mdl, _bound_tol(dtype))):  # try the bound (`_finished`)
             finish_args = (terms, target, weight, consts, out.theta, out.result, out.steps)
             compiled, seconds = _compiled(cfg, finish_args, "finish")
             compile_seconds += seconds
@@ -1070,7 +1093,7 @@ def fit_problem(
     ok = [converged(o) for o in outs]
     good = [o for o, c in zip(outs, ok) if c and np.all(np.isfinite(o.theta))] or outs
     out = min(good, key=lambda o: float(o.loss) if np.isfinite(o.loss) else np.inf)
-    agreed = sum(c and _agree(o.theta, out.theta) for o, c in zip(outs, ok))
+    agreed = starts if theta0 is None else sum(c and _agree(o.theta, out.theta) for o, c in zip(outs, ok))
     result = diagnose(
         out, mdl, problem, cfg=dict(model=mdl.name, solver=solver_name(solver), loss=loss, **(labels or {})),
         compile_seconds=compile_seconds, run_seconds=run_seconds, setup_seconds=setup_seconds,

@@ -20,17 +20,18 @@ fewest parameters; remaining ties go to the smaller BIC. The table of candidates
 RSS, BIC, chosen) is in `FitResult.candidates` and in `summary()`.
 
 **Cost:** the candidates of one (shading, specular) share one problem (rasterization and
-terms, built once), and each rung with h above gray starts from the exact NNLS solution of
-its own linear coefficients at the h the rung below found (rgb-white-specular at gray's,
-rgb at rgb-white-specular's), so only diffuse and gray run the start grid; `init=` or a
-rung below whose h the image does not pin down falls back to the usual start. The whole
-ladder then cost 1.6-1.7 times one `model="rgb"` fit at 256² on the default scene, noise-free
-and at 1% noise (benchmarks/auto_cost.py). Every rung is fitted, so all their solve programs are
-queued in the compile thread when the ladder starts (`_fit.prefetch_solves`): a first ladder
-compiles each while the rungs before it start and run. A first `fit` of the default scene at 256²
-(1% noise) in a fresh process took 10.1 s against 11.3 s with each solve compiled beside its own
-start only (medians of 5 alternating runs, 2026-12-22); nearly all of it is still compiling (15
-programs).
+terms, built once); the matte rungs are solved exactly (one NNLS each: `_fit._exact`), and each
+rung with h above gray starts from the exact NNLS solution of its own linear coefficients at
+the h the rung below found (rgb-white-specular at gray's, rgb at rgb-white-specular's), so only
+gray runs the start grid; `init=` or a rung below whose h the image does not pin down falls
+back to the usual start. The rungs with h share one solve program, their family's
+(`fitting._model.family`). The whole ladder, warm, cost 4.1-4.3 times one `model="rgb"` fit at
+256² on the default scene, noise-free and at 1% noise (47-49 ms; `python -m benchmarks.auto_cost`,
+2026-12-24). Every rung is fitted, so all their programs are queued in the compile thread when
+the ladder starts (`_fit.prefetch_solves`): a first ladder compiles each while the rungs before
+it start and run. A first `fit` of the default scene in a fresh process took 3.59 s at 256² and
+5.03 s at 1024², compiling 10 programs (`python -m benchmarks.first_fit`, medians of 5,
+2026-12-24).
 
 **Limits:** BIC assumes independent residuals. Correlated noise (demosaicing, compression,
 blur) makes m overstate the information and BIC then over-selects; and the specular-free

@@ -527,9 +527,9 @@ def test_default_model_is_auto(monkeypatch):
     r = fitting.fit(target, scene)
     assert r.options["selected_by"] == "BIC" and len(r.candidates) == 5 and r.model == "gray"
     assert r.success and max(relative_errors(r.params, case_truth(SPHERE)).values()) <= 1e-10
-    # The rungs above gray start from the rung below's h: only the two without h (one NNLS) and
-    # gray run the start grid.
-    assert grids == ["diffuse", "rgb-diffuse", "gray"]
+    # The rungs above gray start from the rung below's h, and the two without h are solved
+    # exactly (one NNLS, no start): only gray runs the start grid.
+    assert grids == ["gray"]
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.01])

@@ -119,7 +119,7 @@ def test_a_first_fit_compiles_its_solve_in_a_thread_beside_the_start(scene, monk
     assert len(traced) == 1 and traced[0].startswith("fitting-compile"), traced
     assert threaded.compile_seconds > 0 and again.compile_seconds == 0.0
     monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
-    monkeypatch.setattr(_fit, "_prefetch", lambda cfg, args: None)
+    monkeypatch.setattr(_fit, "_prefetch", lambda *a: None)
     inline = fitting.fit(target, scene, model="gray")
     assert len(traced) == 2 and traced[1] == threading.current_thread().name
     for r in (threaded, again):
@@ -127,35 +127,38 @@ def test_a_first_fit_compiles_its_solve_in_a_thread_beside_the_start(scene, monk
 
 
 def test_the_ladder_queues_every_rungs_solve_before_its_first_start(scene, monkeypatch):
-    """model="auto" fits every rung: their solves are queued in the compile thread at once
+    """model="auto" fits every rung: their programs are queued in the compile thread at once
     (`_fit.prefetch_solves`), so that each compiles while the rungs before it start and run. The
-    rungs of a family share its program (`fitting._model.family`): the five rungs trace two solves,
-    once each, in the thread, and the fit equals one whose solves compile beside their own starts."""
+    rungs with h share their family's solve (`fitting._model.family`), and the matte ones are
+    solved exactly (`_fit._exact`, no start): the five rungs trace three programs, once each, in
+    the thread, and the fit equals one whose programs compile beside their own starts."""
     import threading
 
     from fitting import _fit, _select
-    from fitting._model import family, get_model
 
     target = _targets(scene, 0.01)[1]
     traced, seen = [], []
-    solve, start = _fit._solve, _fit._start
+    solve, exact, start = _fit._solve, _fit._exact, _fit._start
 
-    def spy_solve(*a, **k):
-        traced.append((k["cfg"].model, threading.current_thread().name))
-        return solve(*a, **k)
+    def spy(name, fun):
+        def program(*a, **k):
+            traced.append((name, k["cfg"].model, threading.current_thread().name))
+            return fun(*a, **k)
 
-    def spy_start(name, *a, **k):  # what is queued or compiled when each rung starts
-        seen.append({key[1].model for key in list(_fit._PENDING)} | {m for m, _ in traced})
+        return program
+
+    def spy_start(name, *a, **k):  # what is queued or compiled when the first rung with a start starts
+        seen.append({key[1].model for key in list(_fit._PENDING)} | {m for _, m, _ in traced})
         return start(name, *a, **k)
 
-    monkeypatch.setattr(_fit, "_solve", spy_solve)
+    monkeypatch.setattr(_fit, "_solve", spy("solve", solve))
+    monkeypatch.setattr(_fit, "_exact", spy("exact", exact))
     monkeypatch.setattr(_fit, "_start", spy_start)
     monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
     queued = fitting.fit(target, scene)
-    families = {family(get_model(name)).name for name in _select.LADDER}
-    assert families == {"rgb", "rgb-diffuse"} and seen[0] == families, seen
-    assert sorted(m for m, _ in traced) == sorted(families), traced
-    assert all(name.startswith("fitting-compile") for _, name in traced), traced
+    assert seen[0] == {"rgb", "diffuse", "rgb-diffuse"}, seen
+    assert sorted(t[:2] for t in traced) == [("exact", "diffuse"), ("exact", "rgb-diffuse"), ("solve", "rgb")], traced
+    assert all(name.startswith("fitting-compile") for _, _, name in traced), traced
     monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
     monkeypatch.setattr(_select, "prefetch_solves", lambda *a, **k: None)
     alone = fitting.fit(target, scene)
@@ -166,9 +169,9 @@ def test_the_ladder_queues_every_rungs_solve_before_its_first_start(scene, monke
 @pytest.mark.parametrize("loss", ["l2", "huber"])
 def test_a_model_fitted_in_its_familys_program_equals_its_own(scene, monkeypatch, loss):
     """Every model's default solve runs in its family's program, with its ties as data
-    (`fitting._fit._plan`); the same fit with the model's own program (as before families, and as
-    other solvers still compile): the same parameters to 1e-9 relative and the same standard
-    errors and verdict (measured: within 2e-13 over the default scene's fits at bounds). With
+    (`fitting._fit._plan`), and a matte model's least squares is solved exactly (`_exact`); the
+    same fit with the model's own iterative program (as before families, and as other solvers
+    still compile): the same parameters to 1e-9 relative and the same standard errors and verdict (measured: within 2e-13 over the default scene's fits at bounds). With
     huber's loss every one of these noisy fits was reported "stopped away from a minimum" (the
     stationarity test read the least-squares gradient): now the four whose minimum the solve reaches succeed."""
     from fitting import _fit
