@@ -206,3 +206,16 @@ def test_an_opengl_textured_target_is_recovered(opengl_images):
     assert abs(result.params["rs_g"] - 0.5) <= 5e-4 * 0.5 and abs(result.params["h"] - 20) <= 5e-4 * 20
     scores = opengl_scores(result, albedo, scene)
     assert scores["interior"] >= 40 and scores["max"] <= 2e-3 and scores["within_3se"] >= 0.95, scores
+
+
+def test_first_fit_benchmark_times_a_fresh_process(capsys):
+    """`python -m benchmarks.first_fit` (the README's first-fit figure): one fresh process at 48²
+    prints its row, a positive wall time, the programs it compiled and the ladder's choice."""
+    import fitting
+    from benchmarks import first_fit
+
+    assert first_fit.main(["--runs", "1", "--sizes", "48"]) == 0
+    row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 48²")]
+    assert len(row) == 1, row
+    cells = [c.strip() for c in row[0].strip("|").split("|")]
+    assert float(cells[1]) > 0 and int(cells[3]) >= 3 and cells[5] in fitting.MODELS, cells
