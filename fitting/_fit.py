@@ -570,11 +570,13 @@ def _plan(problem: Problem, mdl: Model, solver, loss, rtol, max_steps, verbose) 
     family's program (`fitting._model.family`: one for the models with h, one for the matte
     ones), its ties given as data, so that the models of a family compile one solve, not one
     each. A matte model's least-squares fit is solved exactly instead (`_exact`), in its own
-    program. Other solvers compile per model."""
+    program, for `"lm"` and for `"varpro"` (whose projection of the linear part is that exact
+    solve, and leaves nothing else without h). Other solvers compile per model."""
     rtol = float(solve_rtol(solver, rtol, problem.target.dtype))
     default = isinstance(solver, str) and solver == "lm" and not verbose
-    if default and not mdl.has_h and loss == "l2":
-        return _Plan(_Config(mdl.name, solver, loss, rtol, max_steps, False, problem.unit_weight), program="exact")
+    if isinstance(solver, str) and solver in ("lm", "varpro") and not verbose and not mdl.has_h and loss == "l2":
+        # One program whichever of the two asked for it (the solver is not in it).
+        return _Plan(_Config(mdl.name, "lm", loss, rtol, max_steps, False, problem.unit_weight), program="exact")
     if default:
         carrier = family(mdl)
         cfg = _Config(carrier.name, solver, loss, rtol, max_steps, False, problem.unit_weight, tied=True)

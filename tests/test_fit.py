@@ -364,8 +364,10 @@ def test_stored_and_correlated_targets_are_explained(tmp_path):
 
 
 def test_varpro_fits_the_diffuse_model():
-    """varpro on a model without h: its solver coordinate is a dummy, and the answer is (ra, rd)
-    alone (it once came back with a spurious h, and the diagnostics failed on the shapes)."""
+    """varpro on a model without h: the answer is (ra, rd) alone (it once came back with a
+    spurious h, and the diagnostics failed on the shapes). A matte least-squares fit, lm's or
+    varpro's, is solved exactly (`fitting._fit._exact`): it equals NumPy's least squares on the
+    ambient and diffuse images rendered alone (both coefficients positive: no bound active)."""
     scene, _, _ = case_problem(SPHERE)
     truth = dict(ra=0.25, rd=0.6)
     target = np.asarray(dp.render(scene, dp.Material(rs=0.0, h=1.0, **truth)))
@@ -380,6 +382,10 @@ def test_varpro_fits_the_diffuse_model():
         assert abs(r.params[name] - value) <= 3 * r.stderr[name], (name, r.params[name], value, r.stderr[name])
     lm = fitting.fit(noisy, scene, model="diffuse")
     assert all(r.params[n] == pytest.approx(lm.params[n], rel=1e-8) for n in truth), (r.params, lm.params)
+    covered = np.asarray(dp.rasterize(scene).mask)
+    columns = [np.asarray(dp.render(scene, dp.Material(ra=a, rd=d, rs=0.0, h=1.0)))[covered].ravel() for a, d in ((1, 0), (0, 1))]
+    reference = np.linalg.lstsq(np.stack(columns, 1), noisy[covered].ravel(), rcond=None)[0]
+    assert r.params["ra"] == pytest.approx(reference[0], rel=1e-9) and r.params["rd"] == pytest.approx(reference[1], rel=1e-9)
 
 
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
