@@ -13,6 +13,7 @@ import numpy as np
 
 import diffphong as dp
 from diffphong import compiler_options, exported, jit
+from diffphong._programs import program_dir
 
 from . import _batch
 from ._linear import channel_blocks, grid_start, nnls, normal_equations, solve_linear, spd_solve
@@ -495,6 +496,12 @@ def _prefetch(cfg: _Config, args, name: str = "solve"):
         return None
     if key in _PENDING:  # queued already (`prefetch_solves`): the same compile, not a second one
         return _PENDING[key]
+    return _in_thread(key, lambda: _compiled(cfg, args, name))
+
+
+def _in_thread(key, compile_fn):
+    """Queue `compile_fn()` (`-> (program, seconds)`) in the compile thread under `key` (`_PENDING`):
+    a future of `(program, seconds, when it ended)`."""
     if not _COMPILER:
         import concurrent.futures
 
@@ -504,7 +511,7 @@ def _prefetch(cfg: _Config, args, name: str = "solve"):
 
     def compile_in_thread():
         with jax.enable_x64(x64):
-            compiled, seconds = _compiled(cfg, args, name)
+            compiled, seconds = compile_fn()
         return compiled, seconds, time.perf_counter()  # and when it ended
 
     future = _COMPILER[0].submit(contextvars.copy_context().run, compile_in_thread)
@@ -1117,11 +1124,51 @@ def solve_rtol(solver, rtol, dtype) -> float:
 
 def _start(model_name: str, problem: Problem, h=None):
     """The default start (`_grid_start`, on the problem's start sample), or the NNLS solution at a
-    given `h` (`_linear_start`): batched in fit_many, a stored program for the command line."""
+    given `h` (`_linear_start`): batched in fit_many, a stored program for the command line, and
+    otherwise compiled once per shape (`_start_compiled`: one the ladder queued, `prefetch_starts`)."""
     name, fun, args = start_program(model_name, problem, h)
     if _batch.active():
         return _batch.batched(name, model_name, fun, args)
-    return exported(name, fun, args, static=model_name)(*args)
+    if program_dir() is not None:
+        return exported(name, fun, args, static=model_name)(*args)
+    return _start_compiled(name, model_name, fun, args)(*args)
+
+
+def _start_key(name: str, model_name: str, args) -> tuple:
+    return (name, model_name, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
+
+
+def _start_compiled(name: str, model_name: str, fun, args):
+    """The compiled start program for these shapes: cached with the solves (`_COMPILED`), or the one
+    the compile thread has queued (waited for)."""
+    key = _start_key(name, model_name, args)
+    compiled = _COMPILED.lookup(key)
+    if compiled is None:
+        pending = _PENDING.get(key)
+        compiled = pending.result()[0] if pending is not None else _compile_start(key, fun, args)[0]
+    return compiled
+
+
+def _compile_start(key, fun, args):
+    start = time.perf_counter()
+    compiled = jax.jit(fun, compiler_options=compiler_options()).lower(*args).compile()
+    _COMPILED[key] = compiled
+    return compiled, time.perf_counter() - start
+
+
+def prefetch_starts(problem: Problem, models, h) -> None:
+    """Queue in the compile thread the NNLS start at a given h (`_linear_start`) of each of `models`
+    on `problem`: the rungs of model selection's ladder that start at the h of the rung below,
+    known to be needed once that rung's h is (library use only: the command line stores its
+    programs, and `fit_many` batches them)."""
+    if _batch.active() or program_dir() is not None:
+        return
+    h = jax.ShapeDtypeStruct((), problem.target.dtype) if h is None else h
+    for model_name in models:
+        name, fun, args = start_program(model_name, problem, h)
+        key = _start_key(name, model_name, args)
+        if _COMPILED.lookup(key) is None and key not in _PENDING:
+            _in_thread(key, lambda fun=fun, args=args, key=key: _compile_start(key, fun, args))
 
 
 def start_program(model_name: str, problem: Problem, h=None) -> tuple:

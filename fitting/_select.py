@@ -29,9 +29,9 @@ back to the usual start. The rungs with h share one solve program, their family'
 256² on the default scene, noise-free and at 1% noise (47-49 ms; `python -m benchmarks.auto_cost`,
 2026-12-24). Every rung is fitted, so all their programs are queued in the compile thread when
 the ladder starts (`_fit.prefetch_solves`): a first ladder compiles each while the rungs before
-it start and run. A first `fit` of the default scene in a fresh process took 3.59 s at 256² and
-5.03 s at 1024², compiling 10 programs (`python -m benchmarks.first_fit`, medians of 5,
-2026-12-24).
+it start and run, and so are the NNLS starts of the rungs above gray (`_fit.prefetch_starts`). A
+first `fit` of the default scene in a fresh process took 3.22 s at 256² and 4.74 s at 1024²,
+compiling 10 programs (`python -m benchmarks.first_fit`, medians of 5, 2026-12-24).
 
 **Limits:** BIC assumes independent residuals. Correlated noise (demosaicing, compression,
 blur) makes m overstate the information and BIC then over-selects; and the specular-free
@@ -46,7 +46,7 @@ from dataclasses import replace
 import numpy as np
 
 from ._batch import sharing
-from ._fit import fit_problem, prefetch_solves, solve_rtol
+from ._fit import fit_problem, prefetch_solves, prefetch_starts, solve_rtol
 from ._model import get_model
 from ._problem import build_problem
 from ._progress import stage
@@ -116,6 +116,8 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                 # No specular term: the specular form makes no difference.
                 rungs = [name for name in models if get_model(name).has_h or sp == speculars[0]]
                 prefetch_solves(problem, rungs, **options)  # every rung is fitted: their solves compile meanwhile
+                if options.get("init") is None:  # and the rungs above gray start at the h of the one below
+                    prefetch_starts(problem, [b for a, b in zip(rungs, rungs[1:]) if a in WARM], None)
                 for name in rungs:
                     label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
                     stage(f"{label} ({len(candidates) + 1} of {total})")  # the progress line's, if one is shown

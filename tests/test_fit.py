@@ -527,8 +527,14 @@ def test_reparametrisation_is_stable_and_inverts_exactly():
 
 def test_default_model_is_auto(monkeypatch):
     grids = []
-    original = fit_module._grid_start
-    monkeypatch.setattr(fit_module, "_grid_start", lambda name, *a: grids.append(name) or original(name, *a))
+    original = fit_module._start
+
+    def start(name, problem, h=None):  # a start without h is the start grid
+        if h is None:
+            grids.append(name)
+        return original(name, problem, h)
+
+    monkeypatch.setattr(fit_module, "_start", start)
     scene, truth, target = case_problem(SPHERE)
     r = fitting.fit(target, scene)
     assert r.options["selected_by"] == "BIC" and len(r.candidates) == 5 and r.model == "gray"

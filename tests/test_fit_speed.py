@@ -129,8 +129,9 @@ def test_a_first_fit_compiles_its_solve_in_a_thread_beside_the_start(scene, monk
 def test_the_ladder_queues_every_rungs_solve_before_its_first_start(scene, monkeypatch):
     """model="auto" fits every rung: their programs are queued in the compile thread at once
     (`_fit.prefetch_solves`), so that each compiles while the rungs before it start and run. The
-    rungs with h share their family's solve (`fitting._model.family`), and the matte ones are
-    solved exactly (`_fit._exact`, no start): the five rungs trace three programs, once each, in
+    rungs with h share their family's solve (`fitting._model.family`), the matte ones are solved
+    exactly (`_fit._exact`, no start), and the starts of the two above gray (`_fit.prefetch_starts`)
+    are queued too: the five rungs compile six programs, once each, all but gray's start grid in
     the thread, and the fit equals one whose programs compile beside their own starts."""
     import threading
 
@@ -148,19 +149,30 @@ def test_the_ladder_queues_every_rungs_solve_before_its_first_start(scene, monke
         return program
 
     def spy_start(name, *a, **k):  # what is queued or compiled when the first rung with a start starts
-        seen.append({key[1].model for key in list(_fit._PENDING)} | {m for _, m, _ in traced})
+        seen.append({key[1].model for key in list(_fit._PENDING) if key[0] in ("solve", "exact")}
+                    | {m for _, m, _ in traced})
         return start(name, *a, **k)
 
+    def spy_compile_start(key, *a):  # the starts at the rung below's h (`prefetch_starts`)
+        traced.append((key[0], key[1], threading.current_thread().name))
+        return compile_start(key, *a)
+
+    compile_start = _fit._compile_start
     monkeypatch.setattr(_fit, "_solve", spy("solve", solve))
     monkeypatch.setattr(_fit, "_exact", spy("exact", exact))
     monkeypatch.setattr(_fit, "_start", spy_start)
+    monkeypatch.setattr(_fit, "_compile_start", spy_compile_start)
     monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
     queued = fitting.fit(target, scene)
     assert seen[0] == {"rgb", "diffuse", "rgb-diffuse"}, seen
-    assert sorted(t[:2] for t in traced) == [("exact", "diffuse"), ("exact", "rgb-diffuse"), ("solve", "rgb")], traced
-    assert all(name.startswith("fitting-compile") for _, _, name in traced), traced
+    assert sorted(t[:2] for t in traced) == [("exact", "diffuse"), ("exact", "rgb-diffuse"), ("grid_start", "gray"),
+                                             ("linear_start", "rgb"), ("linear_start", "rgb-white-specular"),
+                                             ("solve", "rgb")], traced
+    # All in the thread but gray's start grid, which the main thread compiles beside the solve.
+    assert all(name.startswith("fitting-compile") == (kind != "grid_start") for kind, _, name in traced), traced
     monkeypatch.setattr(_fit, "_COMPILED", _fit._LRU(32))
     monkeypatch.setattr(_select, "prefetch_solves", lambda *a, **k: None)
+    monkeypatch.setattr(_select, "prefetch_starts", lambda *a, **k: None)
     alone = fitting.fit(target, scene)
     assert queued.model == alone.model and queued.candidates == alone.candidates
     _assert_same(queued, alone, tol=0)
