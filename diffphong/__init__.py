@@ -70,6 +70,7 @@ from ._programs import (
     exported as exported,
     jit as jit,
     program_cache as program_cache,
+    program_dir as program_dir,
 )
 from ._constants import MAX_PIXELS as MAX_PIXELS
 from ._version import __version__ as __version__

@@ -12,8 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffphong as dp
-from diffphong import compiler_options, exported, jit
-from diffphong._programs import program_dir
+from diffphong import compiler_options, exported, jit, program_dir
 
 from . import _batch
 from ._linear import channel_blocks, grid_start, nnls, normal_equations, solve_linear, spd_solve
