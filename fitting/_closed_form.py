@@ -247,9 +247,11 @@ def normal_in_y(model: Model, robust: Callable | None = None):
         r, gram, grad, _, peak = evaluate(model, terms, target, sqrt_w, theta, rho, image=False)
         slope = jax.nn.sigmoid(y)  # d theta / d y
         gram_y, grad_y = gram * jnp.outer(slope, slope), grad * slope
-        if isinstance(model, Tied):  # an unused slot: an identity row and no gradient, so it never moves
+        if isinstance(model, Tied):  # an unused slot: a diagonal row and no gradient, so it never moves
             used = model.active
-            gram_y = jnp.where(used[:, None] & used[None, :], gram_y, jnp.eye(len(used), dtype=gram_y.dtype))
+            # The diagonal at the largest used one's, so that LM's damping floor (eps of the largest) is the model's own.
+            unit = jnp.maximum(jnp.max(jnp.where(used, jnp.diagonal(gram_y), 0)), jnp.finfo(gram_y.dtype).tiny)
+            gram_y = jnp.where(used[:, None] & used[None, :], gram_y, unit * jnp.eye(len(used), dtype=gram_y.dtype))
             grad_y = jnp.where(used, grad_y, 0)
         return r, gram_y, grad_y, (gram, grad, peak)
 

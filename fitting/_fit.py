@@ -219,9 +219,23 @@ def _exact(terms, target, weight, consts, *, cfg: _Config) -> Solved:
     coefficients, so the fit is one non-negative least-squares problem (`solve_linear`: one pass
     over the pixels for the normal equations, then the exact enumeration), and the answer is
     its solution, bounds included. No start, no iterations, no finish: one program, where an
-    iterative solve took three (the start, which is this NNLS already, the solve and the finish)."""
+    iterative solve took three (the start, which is this NNLS already, the solve and the finish).
+
+    The NNLS solves the normal equations, whose rounding is cond(G) eps: in float32 2e-4 off on the
+    default scene (rgb-diffuse, noise-free). Two Gauss-Newton steps on the free coefficients, from
+    residuals computed directly (`_polish`, the bounds the NNLS put at 0 held), refine it as an
+    iterative solve would: 1.0e-6 there (the LM solve: 5.1e-7). In float64 they change ~nothing.
+    """
+    from ._closed_form import evaluate
+
     model = get_model(cfg.model)
     x, _ = solve_linear(model, terms, target, weight, jnp.ones((), target.dtype))
+
+    def at(t):  # the loss and normal equations of the residuals: one pass
+        r, gram, grad, _, _ = evaluate(model, terms, target, jnp.sqrt(weight), t, image=False)
+        return 0.5 * jnp.sum(r * r), gram, grad
+
+    x = _polish(x, model, at, steps=2)
     zero = jnp.zeros((), jnp.int32)
     return _answer(model, cfg, terms, target, weight, consts[0], x, zero, zero)
 
@@ -582,7 +596,8 @@ def _plan(problem: Problem, mdl: Model, solver, loss, rtol, max_steps, verbose) 
     default = isinstance(solver, str) and solver == "lm" and not verbose
     if isinstance(solver, str) and solver in ("lm", "varpro") and not verbose and not mdl.has_h and loss == "l2":
         # One program whichever of the two asked for it (the solver is not in it).
-        return _Plan(_Config(mdl.name, "lm", loss, rtol, max_steps, False, problem.unit_weight), program="exact")
+        # Nor do the solver's tolerance and step limit: no iterations.
+        return _Plan(_Config(mdl.name, "lm", loss, 0.0, 0, False, problem.unit_weight), program="exact")
     if default:
         carrier = family(mdl)
         cfg = _Config(carrier.name, solver, loss, rtol, max_steps, False, problem.unit_weight, tied=True)
@@ -1134,7 +1149,8 @@ def _start(model_name: str, problem: Problem, h=None):
 
 
 def _start_key(name: str, model_name: str, args) -> tuple:
-    return (name, model_name, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
+    x64 = bool(jax.dtypes.canonicalize_dtype(np.float64) == np.float64)  # traced in this mode
+    return (name, model_name, x64, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
 
 
 def _start_compiled(name: str, model_name: str, fun, args):
@@ -1144,7 +1160,10 @@ def _start_compiled(name: str, model_name: str, fun, args):
     compiled = _COMPILED.lookup(key)
     if compiled is None:
         pending = _PENDING.get(key)
-        compiled = pending.result()[0] if pending is not None else _compile_start(key, fun, args)[0]
+        if pending is not None:
+            compiled = pending.result()[0]
+        else:  # (the thread may have finished it since the first look)
+            compiled = _COMPILED.lookup(key) or _compile_start(key, fun, args)[0]
     return compiled
 
 

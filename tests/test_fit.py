@@ -386,6 +386,14 @@ def test_varpro_fits_the_diffuse_model():
     columns = [np.asarray(dp.render(scene, dp.Material(ra=a, rd=d, rs=0.0, h=1.0)))[covered].ravel() for a, d in ((1, 0), (0, 1))]
     reference = np.linalg.lstsq(np.stack(columns, 1), noisy[covered].ravel(), rcond=None)[0]
     assert r.params["ra"] == pytest.approx(reference[0], rel=1e-9) and r.params["rd"] == pytest.approx(reference[1], rel=1e-9)
+    # A float32 problem (scene and target): the NNLS of the normal equations alone is 1.7e-4 off here;
+    # the exact fit refines it from the residuals (measured: 7.2e-7).
+    to32 = lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
+    scene32, colour = jax.tree.map(to32, scene), dict(ra=(0.25, 0.2, 0.15), rd=(0.6, 0.45, 0.3))
+    single = np.asarray(dp.render(scene32, jax.tree.map(to32, dp.Material(rs=0.0, h=1.0, **colour))))
+    r32 = fitting.fit(single, scene32, model="rgb-diffuse")
+    worst = max(abs(r32.params[f"{k}_{c}"] - v[i]) / v[i] for k, v in colour.items() for i, c in enumerate("rgb"))
+    assert single.dtype == np.float32 and r32.success and worst < 2e-6, (worst, r32.message)
 
 
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
