@@ -193,6 +193,7 @@ def _near(a: np.ndarray, r: int) -> np.ndarray:
 
 
 BLEED = 4.0  # standard errors of the far ring's mean
+BLEED_PIXELS, BLEED_SHARE = 8, 0.05  # near-ring pixels off an exact one-valued background that make a bleed
 
 
 def shadow_edges(raster: "Raster", visible) -> np.ndarray:
@@ -229,7 +230,9 @@ def bleeds(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) 
     OpenGL without multisampling) both hold the same background (zero, or zero plus noise);
     an antialiased image's near ring holds part of the object. True when a channel's near mean
     differs from the far one by more than `BLEED` standard errors (and rounding); also when
-    there is no far ring to compare with (the object fills the image), where it cannot be told.
+    there is no far ring to compare with (the object fills the image), where it cannot be told;
+    and when the far ring holds one exact value and at least `BLEED_PIXELS` (and `BLEED_SHARE`) of
+    the near ring's pixels differ from it.
     """
     ring, far = background_rings(covered) if rings is None else rings
     flat = np.asarray(target).reshape(-1, np.shape(target)[-1])
@@ -237,6 +240,12 @@ def bleeds(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) 
     a, b = a[np.all(np.isfinite(a), axis=-1)], b[np.all(np.isfinite(b), axis=-1)]
     if len(a) < 8 or len(b) < 8:
         return True
+    if np.all(b == b[0]):  # a background of one exact value (no noise): any bleed is exact too
+        # A point-sampled renderer leaves the near ring at that value (OpenGL: 0 of ~90 pixels in
+        # each of 120 renders at 40²); an antialiased one leaves part of the object in it where the
+        # silhouette is lit (Mitsuba at 40²: 16-35 of ~100, too sparse for the means' test below).
+        if np.sum(np.any(a != b[0], axis=-1)) >= max(BLEED_PIXELS, BLEED_SHARE * len(a)):
+            return True
     scale = max(float(np.max(np.abs(a))), float(np.max(np.abs(b))), 1e-300)
     a, b = a / scale, b / scale  # a peak of 1: the variances' squares cannot overflow
     spread = np.sqrt(np.var(a, axis=0) / len(a) + np.var(b, axis=0) / len(b))  # the difference's standard error

@@ -775,6 +775,28 @@ def test_pixels_across_a_crease_are_left_out_of_an_antialiased_target():
     assert errors["ra"] < 1e-2 and errors["rd"] < 2e-4, errors
 
 
+def test_a_sparse_exact_bleed_on_a_one_valued_background_is_antialiasing():
+    """`fitting._problem.bleeds` on a background of one exact value (noise-free): a near ring that
+    holds the object in a few of its pixels only (a silhouette lit along a short arc, as Mitsuba's
+    renders at 40² left it: 16-35 of ~100 pixels, the means' test missed 7 of 60) is a bleed; a
+    ring equal to the background (every point-sampled render: ours, OpenGL's) or one off in fewer
+    than 8 pixels (a rasterization rule's sliver) is not."""
+    from fitting._problem import background_rings, bleeds
+
+    yy, xx = np.mgrid[:40, :40]
+    covered = (yy - 20) ** 2 + (xx - 20) ** 2 < 12**2
+    ring, far = background_rings(covered)
+    target = np.zeros((40, 40, 3))
+    target[covered] = 0.5
+    assert not bleeds(target, covered)
+    flat = target.reshape(-1, 3)  # one arc of the near ring, its values falling off fast (one bright, many faint)
+    flat[ring[:16]] = (0.3 * 0.5 ** np.arange(16))[:, None]
+    old_rule = abs(flat[ring].mean()) > 4.0 * np.sqrt(flat[ring].var() / len(ring))  # the means' test alone
+    assert not old_rule and bleeds(target, covered)
+    flat[ring[7:16]] = 0.0  # 7 pixels off: a sliver
+    assert not bleeds(target, covered)
+
+
 def test_edge_pixels_are_left_out_of_an_antialiased_target():
     """`edges="exclude"` counts no partial pixel (`masked_edges` of them), `"keep"` every covered
     one, and the default `"auto"` keeps them in a point-sampled target (ours: the background next
