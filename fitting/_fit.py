@@ -226,16 +226,9 @@ def _exact(terms, target, weight, consts, *, cfg: _Config) -> Solved:
     residuals computed directly (`_polish`, the bounds the NNLS put at 0 held), refine it as an
     iterative solve would: 1.0e-6 there (the LM solve: 5.1e-7). In float64 they change ~nothing.
     """
-    from ._closed_form import evaluate
-
     model = get_model(cfg.model)
     x, _ = solve_linear(model, terms, target, weight, jnp.ones((), target.dtype))
-
-    def at(t):  # the loss and normal equations of the residuals: one pass
-        r, gram, grad, _, _ = evaluate(model, terms, target, jnp.sqrt(weight), t, image=False)
-        return 0.5 * jnp.sum(r * r), gram, grad
-
-    x = _polish(x, model, at, steps=2)
+    x = _polish(x, model, _loss_and_normal_of(model, terms, target, weight), steps=2)
     zero = jnp.zeros((), jnp.int32)
     return _answer(model, cfg, terms, target, weight, consts[0], x, zero, zero)
 
@@ -269,6 +262,18 @@ def _loss_of(model: Model, cfg: _Config, terms, target, weight, scale):
         return terms.over_rows(one, target, weight)[1][0]
 
     return loss
+
+
+def _loss_and_normal_of(model, terms, target, weight, robust=None):
+    """`theta -> (0.5 |r|^2, J^T J, J^T r)` of the (robust: `robust` maps the weighted residuals)
+    residuals, in one pass over the pixels (`_polish`'s `at`)."""
+    from ._closed_form import evaluate
+
+    def at(theta):
+        r, gram, grad, _, _ = evaluate(model, terms, target, jnp.sqrt(weight), theta, robust, image=False)
+        return 0.5 * jnp.sum(r * r), gram, grad
+
+    return at
 
 
 def _answer(model: Model, cfg: _Config, terms, target, weight, scale, theta, result, steps,
@@ -329,27 +334,19 @@ def _finished(terms, target, weight, consts, theta, result, steps, *, cfg: _Conf
     their bounds, and the solve's program then holds no copy of it (its compile time: one
     NNLS with its pass over the pixels, the candidates' losses, a polish step and the answer).
     """
-    from ._closed_form import evaluate
-
     model = get_model(cfg.model)
     scale = consts[0]
     logb = log_base(terms)
     loss_of = _loss_of(model, cfg, terms, target, weight, scale)
     h = theta[-1] if model.has_h else jnp.ones((), theta.dtype)
     tol = _bound_tol(target.dtype)
+    profiled = model.has_h and cfg.loss == "l2"
     xs, profile = _exact_at_bounds(model, terms, logb, target, weight, h, _near_bound(theta, model, tol)[1], tol,
-                                   model.has_h and cfg.loss == "l2")
-    theta = _finish_at_bounds(theta, model, xs, loss_of, tol, profile if model.has_h and cfg.loss == "l2" else None)
+                                   profiled)
+    theta = _finish_at_bounds(theta, model, xs, loss_of, tol, profile if profiled else None)
     robust = None if cfg.loss == "l2" else (lambda r: _robust(r, cfg.loss, scale))
-
-    def polish(th):
-        def at(t):  # the loss and normal equations of the (robust) residuals: one pass
-            r, gram, grad, _, _ = evaluate(model, terms, target, jnp.sqrt(weight), t, robust, image=False)
-            return 0.5 * jnp.sum(r * r), gram, grad
-
-        return _polish(th, model, at)
-
-    theta = jax.lax.cond(jnp.any(_held(theta, model)), polish, lambda th: th, theta)
+    at = _loss_and_normal_of(model, terms, target, weight, robust)
+    theta = jax.lax.cond(jnp.any(_held(theta, model)), lambda th: _polish(th, model, at), lambda th: th, theta)
     return _answer(model, cfg, terms, target, weight, scale, theta, result, steps)
 
 
@@ -602,7 +599,7 @@ def _plan(problem: Problem, mdl: Model, solver, loss, rtol, max_steps, verbose) 
         carrier = family(mdl)
         cfg = _Config(carrier.name, solver, loss, rtol, max_steps, False, problem.unit_weight, tied=True)
         return _Plan(cfg, family_tie(mdl, problem.target.dtype), family_slots(mdl))
-    return _Plan(_Config(mdl.name, solver, loss, rtol, max_steps, bool(verbose), problem.unit_weight))
+    return _Plan(_config(problem, mdl, solver, loss, rtol, max_steps, verbose))
 
 
 def _config(problem: Problem, mdl: Model, solver, loss, rtol, max_steps, verbose) -> _Config:
@@ -1150,7 +1147,7 @@ def _start(model_name: str, problem: Problem, h=None):
 
 def _start_key(name: str, model_name: str, args) -> tuple:
     x64 = bool(jax.dtypes.canonicalize_dtype(np.float64) == np.float64)  # traced in this mode
-    return (name, model_name, x64, jax.tree.structure(args), tuple((x.shape, x.dtype) for x in jax.tree.leaves(args)))
+    return _compile_key((model_name, x64), args, name)
 
 
 def _start_compiled(name: str, model_name: str, fun, args):

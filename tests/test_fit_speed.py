@@ -154,7 +154,7 @@ def test_the_ladder_queues_every_rungs_solve_before_its_first_start(scene, monke
         return start(name, *a, **k)
 
     def spy_compile_start(key, *a):  # the starts at the rung below's h (`prefetch_starts`)
-        traced.append((key[0], key[1], threading.current_thread().name))
+        traced.append((key[0], key[1][0], threading.current_thread().name))  # key[1]: (model, x64)
         return compile_start(key, *a)
 
     compile_start = _fit._compile_start
