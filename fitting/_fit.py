@@ -590,12 +590,12 @@ def _plan(problem: Problem, mdl: Model, solver, loss, rtol, max_steps, verbose) 
     program, for `"lm"` and for `"varpro"` (whose projection of the linear part is that exact
     solve, and leaves nothing else without h). Other solvers compile per model."""
     rtol = float(solve_rtol(solver, rtol, problem.target.dtype))
-    default = isinstance(solver, str) and solver == "lm" and not verbose
-    if isinstance(solver, str) and solver in ("lm", "varpro") and not verbose and not mdl.has_h and loss == "l2":
+    named = solver if isinstance(solver, str) and not verbose else None
+    if named in ("lm", "varpro") and not mdl.has_h and loss == "l2":
         # One program whichever of the two asked for it (the solver is not in it).
         # Nor do the solver's tolerance and step limit: no iterations.
         return _Plan(_Config(mdl.name, "lm", loss, 0.0, 0, False, problem.unit_weight), program="exact")
-    if default:
+    if named == "lm":
         carrier = family(mdl)
         cfg = _Config(carrier.name, solver, loss, rtol, max_steps, False, problem.unit_weight, tied=True)
         return _Plan(cfg, family_tie(mdl, problem.target.dtype), family_slots(mdl))
@@ -1171,14 +1171,14 @@ def _compile_start(key, fun, args):
     return compiled, time.perf_counter() - start
 
 
-def prefetch_starts(problem: Problem, models, h) -> None:
+def prefetch_starts(problem: Problem, models) -> None:
     """Queue in the compile thread the NNLS start at a given h (`_linear_start`) of each of `models`
     on `problem`: the rungs of model selection's ladder that start at the h of the rung below,
     known to be needed once that rung's h is (library use only: the command line stores its
     programs, and `fit_many` batches them)."""
     if _batch.active() or program_dir() is not None:
         return
-    h = jax.ShapeDtypeStruct((), problem.target.dtype) if h is None else h
+    h = jax.ShapeDtypeStruct((), problem.target.dtype)  # known once the rung below has run
     for model_name in models:
         name, fun, args = start_program(model_name, problem, h)
         key = _start_key(name, model_name, args)

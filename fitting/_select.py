@@ -117,7 +117,7 @@ def select(targets, scenes, *, model, shading, specular, geometry, options):
                 rungs = [name for name in models if get_model(name).has_h or sp == speculars[0]]
                 prefetch_solves(problem, rungs, **options)  # every rung is fitted: their solves compile meanwhile
                 if options.get("init") is None:  # and the rungs above gray start at the h of the one below
-                    prefetch_starts(problem, [b for a, b in zip(rungs, rungs[1:]) if a in WARM], None)
+                    prefetch_starts(problem, [b for a, b in zip(rungs, rungs[1:]) if a in WARM])
                 for name in rungs:
                     label = name + (f" / {sh}" if len(shadings) > 1 else "") + (f" / {sp}" if len(speculars) > 1 else "")
                     stage(f"{label} ({len(candidates) + 1} of {total})")  # the progress line's, if one is shown
