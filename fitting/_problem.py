@@ -194,6 +194,7 @@ def _near(a: np.ndarray, r: int) -> np.ndarray:
 
 BLEED = 4.0  # standard errors of the far ring's mean
 BLEED_PIXELS, BLEED_SHARE = 8, 0.05  # near-ring pixels off an exact one-valued background that make a bleed
+LAGS, BAND, MIN_BAND = 2, 6, 50  # `mean_difference_spread`: the lags, the band's outer edge, its fewest pixels
 
 
 def shadow_edges(raster: "Raster", visible) -> np.ndarray:
@@ -215,10 +216,13 @@ def shadow_edges(raster: "Raster", visible) -> np.ndarray:
     return out & covered
 
 
-def background_rings(covered: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The uncovered pixels touching the silhouette (8-neighbours of a covered pixel), and those
-    3-4 pixels out, as flat pixel indices: what `bleeds` compares."""
-    return np.flatnonzero(~covered & _near(covered, 1)), np.flatnonzero(_near(covered, 4) & ~_near(covered, 2))
+def background_rings(covered: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The uncovered pixels touching the silhouette (8-neighbours of a covered pixel), those 3-4
+    pixels out, and the band 3-`BAND` pixels out, as flat pixel indices: what `bleeds` compares, and
+    where it reads the noise's autocovariance (`mean_difference_spread`)."""
+    beyond = ~_near(covered, 2)
+    return (np.flatnonzero(~covered & _near(covered, 1)), np.flatnonzero(_near(covered, 4) & beyond),
+            np.flatnonzero(_near(covered, BAND) & beyond))
 
 
 def bleeds(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) -> bool:
@@ -234,10 +238,11 @@ def bleeds(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) 
     and when the far ring holds one exact value and at least `BLEED_PIXELS` (and `BLEED_SHARE`) of
     the near ring's pixels differ from it.
     """
-    ring, far = background_rings(covered) if rings is None else rings
+    ring, far, band = background_rings(covered) if rings is None else rings
     flat = np.asarray(target).reshape(-1, np.shape(target)[-1])
     a, b = (np.take(flat, m, axis=0).astype(np.float64) for m in (ring, far))  # the two rings' pixels only
-    a, b = a[np.all(np.isfinite(a), axis=-1)], b[np.all(np.isfinite(b), axis=-1)]
+    ok_a, ok_b = np.all(np.isfinite(a), axis=-1), np.all(np.isfinite(b), axis=-1)
+    a, b, kept = a[ok_a], b[ok_b], (ring[ok_a], far[ok_b])
     if len(a) < 8 or len(b) < 8:
         return True
     if np.all(b == b[0]):  # a background of one exact value (no noise): any bleed is exact too
@@ -249,7 +254,61 @@ def bleeds(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) 
     scale = max(float(np.max(np.abs(a))), float(np.max(np.abs(b))), 1e-300)
     a, b = a / scale, b / scale  # a peak of 1: the variances' squares cannot overflow
     spread = np.sqrt(np.var(a, axis=0) / len(a) + np.var(b, axis=0) / len(b))  # the difference's standard error
+    # ... for correlated noise, from the background's autocovariance (the larger: no bleed from a lower one)
+    correlated = mean_difference_spread(target, covered.shape, band, *kept)
+    if correlated is not None:
+        spread = np.maximum(spread, correlated / scale)
     return bool(np.any(np.abs(a.mean(axis=0) - b.mean(axis=0)) > BLEED * spread + 1e-12))
+
+
+def mean_difference_spread(target: np.ndarray, shape: tuple, band: np.ndarray, a: np.ndarray,
+                           b: np.ndarray) -> np.ndarray | None:
+    """Per channel, the standard deviation of (mean over pixel set `a`) - (mean over `b`) (flat indices) for
+    noise of the background's own autocovariance `C` at lags up to `LAGS` (zero beyond), estimated over the
+    `band` (flat indices: `background_rings`' third, 3-`BAND` pixels from the object, where no
+    antialiasing reaches) of an image of `shape` `(H, W)`: `Var = sum C(p - q) w_p w_q` over
+    the pairs of `a` and `b` (weights `1/|a|`, `-1/|b|`), counted per lag by shifting their masks. None
+    where the band holds fewer than `MIN_BAND` pixels.
+
+    `bleeds` compares the two rings' means. Their standard error as for independent pixels is too small
+    for blurred or binned noise (a demosaiced photograph, a resampled render), which has fewer
+    independent pixels: with it, 1% noise blurred by the 3x3 binomial kernel read as a bleed in 14 of 200
+    of the calibration's point-sampled scenes, binned 2x2 in 8, and their silhouettes were left out."""
+    h, w = shape
+    values = np.asarray(target).reshape(h * w, -1)
+    inside = values[band].astype(np.float64)
+    finite = np.all(np.isfinite(inside), axis=-1)
+    at, inside = band[finite], inside[finite]
+    if at.size < MIN_BAND:
+        return None
+    e = inside - inside.mean(axis=0)
+    unit = max(float(np.max(np.abs(e))), 1e-300)
+    e = e / unit  # a peak of 1: the products cannot overflow (targets of 1e200)
+    index = np.full(h * w, -1, np.int64)  # a pixel's place in the band
+    index[at] = np.arange(at.size)
+    weight = np.zeros(h * w)
+    weight[a] = 1.0 / len(a)
+    weight[b] = -1.0 / len(b)
+    sets = np.concatenate([a, b])
+    var = np.zeros(values.shape[-1])
+
+    def moved(p, dy, dx):  # the flat indices p that have a pixel (dy, dx) on in the image, and those pixels
+        y, x = np.divmod(p, w)
+        ok = (y + dy < h) & (x + dx >= 0) & (x + dx < w)
+        return p[ok], (p + dy * w + dx)[ok]
+
+    for dy in range(0, LAGS + 1):
+        for dx in range(-LAGS if dy else 0, LAGS + 1):
+            p, q = moved(at, dy, dx)
+            p, q = index[p], index[q]
+            p = p[q >= 0], q[q >= 0]
+            if p[0].size < MIN_BAND:
+                continue
+            c = np.sum(e[p[0]] * e[p[1]], axis=0) / p[0].size  # C(dy, dx)
+            p, q = moved(sets, dy, dx)
+            times = float(np.sum(weight[p] * weight[q]))  # sum over p of w_p w_(p + lag)
+            var += c * times * (1 if dy == dx == 0 else 2)  # the lag and its opposite
+    return unit * np.sqrt(np.maximum(var, 0.0))
 
 
 def rim_as_background(target: np.ndarray, covered: np.ndarray, rings: tuple | None = None) -> np.ndarray:
@@ -259,13 +318,60 @@ def rim_as_background(target: np.ndarray, covered: np.ndarray, rings: tuple | No
     of the sphere's 47,000 at 256², which put ra 1e-3 off in a fit). None unless every pixel of the far
     background ring (`background_rings`) holds that one value (a noisy background has no exact value)."""
     out = np.zeros(covered.shape, bool)
-    _, far = background_rings(covered) if rings is None else rings
+    _, far, _ = background_rings(covered) if rings is None else rings
     flat = np.asarray(target).reshape(-1, np.shape(target)[-1])
     b = np.take(flat, far, axis=0)
     if len(b) < 8 or not np.all(b == b[0]):
         return out
     rim = covered & _near(~covered, 1)
     return rim & np.all(np.asarray(target).reshape(covered.shape + (-1,)) == b[0], axis=-1)
+
+
+TIE_SHIFT = 1 / 128  # pixels: twice the vertex snapping of a rasterizer with 8 subpixel bits (OpenGL's, Direct3D's)
+
+
+def shifted_cameras(camera: dp.Camera, shift: float = TIE_SHIFT) -> list[dp.Camera]:
+    """The camera with its image moved by `shift` pixels left, right, up and down: a perspective camera
+    turned about its eye by `shift / f` (f the focal length in pixels; about its true up or right axis,
+    so the image does not roll), which moves a point's image by `shift (1 + t^2)` (t the tangent of its
+    angle off the axis along the move: at most 1.2 shift at fov 50); an orthographic one moved across
+    its view by `shift` pixels' width."""
+    eye, target = np.asarray(camera.eye, np.float64), np.asarray(camera.target, np.float64)
+    f = (target - eye) / np.linalg.norm(target - eye)  # `Camera.frame`, on the host (no programs)
+    s = np.cross(f, np.asarray(camera.up, np.float64))
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    if camera.projection == "perspective":
+        step = shift * 2 * np.tan(np.deg2rad(float(camera.fov_y)) / 2) / camera.height * np.linalg.norm(target - eye)
+        moved = [(eye, target + sign * step * axis) for axis in (s, u) for sign in (-1, 1)]
+    else:
+        step = shift * float(camera.ortho_height) / camera.height
+        moved = [(eye + sign * step * axis, target + sign * step * axis) for axis in (s, u) for sign in (-1, 1)]
+    up = u.astype(np.asarray(camera.up).dtype)  # the true up: a turn then neither rolls the image nor stretches it
+    return [dp.Camera(e.astype(camera.eye.dtype), t.astype(camera.target.dtype), up, camera.fov_y, camera.width, camera.height,
+                      camera.projection, camera.ortho_height, camera.near) for e, t in moved]
+
+
+def tie_pixels(face_id: np.ndarray, shifted: list[np.ndarray], faces: np.ndarray, smooth: bool) -> np.ndarray:
+    """Covered pixels `(H, W)` bool whose surface a rasterizer's rounding may change: a sample point
+    moved by `TIE_SHIFT` pixels (`shifted`: the face ids `(H, W)` under `shifted_cameras`) falls on
+    another face that the shading does not continue across: a face behind or in front (an occluding
+    edge or a sliver of a nearer surface), across a crease, or (`smooth` False: flat shading) any
+    other face. With smooth (Gouraud or Phong) shading a face that shares an edge with the pixel's
+    own continues its shading. A point-sampled renderer whose vertices snap to 1/256 pixel (OpenGL)
+    gives such a pixel the other surface: measured on the OpenGL peer's renders, one pixel in a
+    few hundred renders, off by 10-70% of the peak, was all that separated them from ours."""
+    flat = face_id.reshape(-1)
+    out = np.zeros(face_id.shape, bool)
+    for other in shifted:
+        other = other.reshape(-1)
+        at = np.flatnonzero((other != flat) & (other >= 0) & (flat >= 0))
+        if smooth:
+            a, b = faces[flat[at]], faces[other[at]]
+            shared = (a[:, :, None] == b[:, None, :]).any(axis=-1).sum(axis=-1)
+            at = at[shared < 2]
+        out.reshape(-1)[at] = True
+    return out
 
 
 def _per_view(value, n: int, name: str, shapes) -> tuple[list, list]:
@@ -369,15 +475,26 @@ def _rasterized(scene) -> Raster:
     hit = _RASTERIZED.lookup(id(scene))
     if hit is not None and hit[0] is scene:
         return hit[1]
+    out = _raster_of(scene)
+    if _nbytes(out) <= _REUSE_BYTES:
+        _RASTERIZED[id(scene)] = (scene, out)
+    return out
+
+
+def _raster_of(scene) -> Raster:
     h, w = scene.camera.shape
     capacity = row_class(h * w)  # the canvas: the same classes as the rows (`fitting._tiles`)
     size = np.asarray([w, h], np.int32)
     args = (canonical(scene), size, np.int32(tiles_for(h * w, capacity)))
     face_id, depth = exported("rasterize", partial(_rasterize, capacity=capacity), args, static=capacity)(*args)
-    out = Raster(np.asarray(face_id)[: h * w].reshape(h, w), depth, args[0], size)
-    if _nbytes(out) <= _REUSE_BYTES:
-        _RASTERIZED[id(scene)] = (scene, out)
-    return out
+    return Raster(np.asarray(face_id)[: h * w].reshape(h, w), depth, args[0], size)
+
+
+def _ties(scene, raster: Raster, smooth: bool) -> np.ndarray:
+    """`tie_pixels` of the scene's view: four more runs of its rasterization program (`shifted_cameras`)."""
+    shifted = [_raster_of(dp.Scene(scene.mesh, c, scene.lights, scene.ambient)).face_id
+               for c in shifted_cameras(scene.camera)]
+    return tie_pixels(raster.face_id, shifted, np.asarray(scene.mesh.faces), smooth)
 
 
 @jit(static_argnames="options")
@@ -474,6 +591,7 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
 
 _PARTIAL = _LRU(4)  # id(scene) -> (scene, partial pixels), as `_RASTERIZED`
 _RINGS = _LRU(4)  # id(scene) -> (scene, background_rings), as `_RASTERIZED`
+_TIES = {smooth: _LRU(4) for smooth in (False, True)}  # id(scene) -> (scene, tie_pixels), as `_RASTERIZED`
 
 
 def _of_scene(cache: _LRU, scene, make):
@@ -531,8 +649,11 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
                 partial = partial | shadow_edges(raster, _visibility_of(raster, options))
             if np.any(partial & covered) and not np.all(partial | ~covered):  # keep them where nothing else is
                 covered, edge = covered & ~partial, int(np.sum(partial & covered))
-        elif edges == "auto":  # point-sampled: only the rim pixels that hold the background's own value
-            hole = rim_as_background(img, covered, rings)
+        elif edges == "auto":  # point-sampled: the rim pixels that hold the background's own value, and ties
+            smooth = shading != "flat"
+            ties = shared(("ties", id(scene), smooth),
+                          lambda: _of_scene(_TIES[smooth], scene, lambda: _ties(scene, raster, smooth)))
+            hole = rim_as_background(img, covered, rings) | ties
             if np.any(hole) and not np.all(hole | ~covered):
                 covered, edge = covered & ~hole, int(np.sum(hole))
         if w is None and m is None and finite.all():

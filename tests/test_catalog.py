@@ -41,7 +41,8 @@ def test_precomputed_terms_reproduce_the_renderer(shading, two_sided):
     eye = (0.2, 2.5, 1.5)  # sees the inside of the torus, where faces turn away
     scene = case_scene(case, scene.mesh, eye=eye)
     target = dp.render(scene, truth, shading=shading, specular="blinn", two_sided=two_sided)
-    r = fitting.fit(target, scene, shading=shading, specular="blinn", model="rgb", two_sided=two_sided, max_steps=1, init=truth)
+    r = fitting.fit(target, scene, shading=shading, specular="blinn", model="rgb", two_sided=two_sided, max_steps=1, init=truth,
+                    edges="keep")  # every covered pixel: the default leaves out flat shading's ties
     (image,) = r.images()
     np.testing.assert_allclose(image, np.asarray(target), rtol=1e-12, atol=1e-13)
 

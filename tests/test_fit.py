@@ -785,7 +785,7 @@ def test_a_sparse_exact_bleed_on_a_one_valued_background_is_antialiasing():
 
     yy, xx = np.mgrid[:40, :40]
     covered = (yy - 20) ** 2 + (xx - 20) ** 2 < 12**2
-    ring, far = background_rings(covered)
+    ring, far, _ = background_rings(covered)
     target = np.zeros((40, 40, 3))
     target[covered] = 0.5
     assert not bleeds(target, covered)
@@ -795,6 +795,39 @@ def test_a_sparse_exact_bleed_on_a_one_valued_background_is_antialiasing():
     assert not old_rule and bleeds(target, covered)
     flat[ring[7:16]] = 0.0  # 7 pixels off: a sliver
     assert not bleeds(target, covered)
+
+
+def test_correlated_background_noise_is_not_a_bleed():
+    """`bleeds` compares the two background rings' means; blurred or binned noise has fewer
+    independent pixels than the rings hold, so the standard error of their difference is the one
+    `mean_difference_spread` sums from the background's own autocovariance. Against Monte Carlo
+    (300 draws of 3x3-blurred noise round a disc): within 15% of the spread of the difference
+    (measured 1.6%; the independent-pixel one is 1.8x too small). The calibration's point-sampled scenes with 1% blurred
+    noise read as antialiased in 14 of 200 with that one, binned in 8 (and were then fitted without
+    their silhouettes); here 40 seeds of each on the catalog sphere read as none, while the same
+    blurred noise on an antialiased render (`samples=4`) is still a bleed in at least 36 of 40 (measured 40)."""
+    from benchmarks.verdict_calibration import _binned, _blur
+    from fitting._problem import background_rings, bleeds, mean_difference_spread
+
+    yy, xx = np.mgrid[:64, :64]
+    disc = (yy - 32) ** 2 + (xx - 30) ** 2 < 14**2
+    ring, far, band = background_rings(disc)
+    rng = np.random.default_rng(0)
+    draws = [_blur(rng.standard_normal((64, 64, 3))) for _ in range(300)]
+    flat = [d.reshape(-1, 3) for d in draws]
+    actual = np.std([f[ring].mean(0) - f[far].mean(0) for f in flat])
+    estimated = np.median([mean_difference_spread(d, disc.shape, band, ring, far) for d in draws])
+    independent = np.median([np.sqrt(f[ring].var(0) / len(ring) + f[far].var(0) / len(far)) for f in flat])
+    assert abs(estimated / actual - 1) < 0.15 and actual / independent > 1.4, (estimated, actual, independent)
+    scene, truth, target = case_problem(SPHERE)
+    covered = np.asarray(dp.rasterize(scene).mask)
+    smooth = np.asarray(dp.render(scene, truth, samples=4), np.float64)
+    sigma = 0.01 * float(np.max(target))
+    point = [bleeds(np.asarray(target) + sigma * noise(np.random.default_rng(seed), target.shape), covered)
+             for seed in range(40) for noise in (lambda g, s: _blur(g.standard_normal(s)), _binned)]
+    aa = [bleeds(smooth + sigma * _blur(np.random.default_rng(seed).standard_normal(smooth.shape)), covered)
+          for seed in range(40)]
+    assert not any(point) and sum(aa) >= 36, (sum(point), sum(aa))
 
 
 def test_edge_pixels_are_left_out_of_an_antialiased_target():
@@ -850,6 +883,70 @@ def test_rim_pixels_another_renderer_left_uncovered_are_left_out():
     assert max(relative_errors(auto.params, case_truth(SPHERE)).values()) < 1e-10, auto.params
     assert max(relative_errors(kept.params, case_truth(SPHERE)).values()) > 1e-2 and not kept.success, kept.params
     assert not rim_as_background(_noisy(holed, 1e-3, 0), covered).any()
+
+
+def _crease_on_a_pixel_column(shading="phong"):
+    """A unit cube turned 45 degrees about y, seen head-on by an orthographic 41x41 camera: its
+    front crease projects to x = 20.5 pixels, the centres of column 20 (rows 10-30 covered); lit
+    from the left, so the faces either side of it differ by most of the peak."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    c = np.sqrt(0.5)
+    turned = np.asarray(box.vertices) @ np.array([[c, 0.0, -c], [0.0, 1.0, 0.0], [c, 0.0, c]])
+    mesh = dp.Mesh(turned, np.asarray(box.faces), crease_angle=30)
+    camera = dp.Camera.orthographic((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), ortho_height=2.0, width=41, height=41)
+    return dp.Scene(mesh, camera, dp.PointLights([[-3.0, 0.5, 2.0]], [1.0]), 0.3)
+
+
+def test_pixels_a_rasterizer_may_give_another_surface_are_left_out_of_a_point_sampled_target():
+    """A point-sampled renderer whose vertices snap to 1/256 pixel (OpenGL's: 8 subpixel bits) may
+    give a pixel whose centre lies that near an occluding edge or a crease the other surface: on
+    the OpenGL peer's renders that one pixel (off by 10-70% of the peak) was all that made 16 of
+    1,600 correct fits of the calibration fail. `fitting._problem.tie_pixels` marks the pixels
+    whose face changes, across a crease or to a face with which it shares no edge, when the sample
+    moves by `TIE_SHIFT` (`shifted_cameras`); `edges="auto"` leaves them out of a point-sampled
+    target. Here the cube's crease runs through the centres of column 20: exactly its 21 covered
+    pixels are ties with Phong shading (the faces either side of each quad's diagonal share an
+    edge: not ties), and flat shading adds the pixels that near a diagonal. A target whose
+    column 20 shows the other face (our render with the camera moved by 1/256 pixel): the default
+    fit recovers the truth (measured 2e-14) and explains it; `edges="keep"` fits those pixels and is
+    flagged (systematic 8.4e-2 of the peak), rd 4% off and the highlight lost (rs 0; measured)."""
+    from fitting._problem import TIE_SHIFT, shifted_cameras, tie_pixels
+
+    scene = _crease_on_a_pixel_column()
+    for camera in (scene.camera, dp.Camera.look_at((0.5, 1.0, 3.0), (0.0, 0.0, 0.0), fov_y=40, width=64, height=48)):
+        points = np.array([[0.3, 0.2, 0.1], [-0.4, 0.1, -0.5], [0.0, -0.3, 0.6]])
+        x, y, _ = (np.asarray(a, np.float64) for a in camera.to_pixels(points))
+        moved = [np.asarray(c.to_pixels(points)[:2], np.float64) for c in shifted_cameras(camera)]
+        for (mx, my), (dx, dy) in zip(moved, ((-1, 0), (1, 0), (0, -1), (0, 1))):  # left, right, up, down
+            # By the shift (1 + t^2) along the move (t below 0.2 here), float32's rounding (1e-2 of it) across.
+            np.testing.assert_allclose(np.abs(mx - x), abs(dx) * TIE_SHIFT, rtol=4e-2, atol=1e-2 * TIE_SHIFT)
+            np.testing.assert_allclose(np.abs(my - y), abs(dy) * TIE_SHIFT, rtol=4e-2, atol=1e-2 * TIE_SHIFT)
+    faces = np.asarray(scene.mesh.faces)
+    base = np.asarray(dp.rasterize(scene).face_id)
+    shifted = [np.asarray(dp.rasterize(dp.Scene(scene.mesh, c, scene.lights, scene.ambient)).face_id)
+               for c in shifted_cameras(scene.camera)]
+    column = np.zeros(base.shape, bool)
+    column[10:31, 20] = True
+    assert np.array_equal(base >= 0, np.pad(np.ones((21, 29), bool), ((10, 10), (6, 6)))), "the cube's footprint"
+    assert np.array_equal(tie_pixels(base, shifted, faces, smooth=True), column)
+    flat = tie_pixels(base, shifted, faces, smooth=False)
+    assert np.all(flat[column]) and flat.sum() > column.sum()
+    truth = dict(ra=0.2, rd=0.6, rs=0.3, h=20.0)
+    ours = np.asarray(dp.render(scene, dp.Material(**truth)), np.float64)
+    c = scene.camera
+    nudged = [dp.Scene(scene.mesh, dp.Camera.orthographic(np.array(c.eye) + d, np.array(c.target) + d, ortho_height=2.0,
+                                                          width=41, height=41), scene.lights, scene.ambient)
+              for d in (np.array([2.0 / 41 / 256, 0.0, 0.0]), np.array([-2.0 / 41 / 256, 0.0, 0.0]))]
+    other = [np.asarray(dp.render(s, dp.Material(**truth)), np.float64) for s in nudged]
+    other = next(o for o in other if np.any(np.abs(o - ours)[column] > 0.1 * ours.max()))
+    target = np.where(column[..., None], other, ours)  # another rasterizer's choice at the crease only
+    auto = fitting.fit(target, scene, model="gray")
+    kept = fitting.fit(target, scene, model="gray", edges="keep")
+    assert auto.masked_edges == 21 and auto.success and auto.explained, auto.message
+    assert max(relative_errors(auto.params, truth).values()) < 1e-10, auto.params
+    assert kept.masked_edges == 0 and kept.explained is False and relative_errors(kept.params, truth)["rd"] > 2e-2
 
 
 def test_a_truth_at_h_one_under_noise_is_found_at_the_bound():
