@@ -734,9 +734,12 @@ def fit(
       antialiased target (a photograph, most renderers) averages them over two surfaces, or light
       and shadow, which the point-sampled model cannot reproduce; `"keep"` fits them; `"auto"` (the default)
       excludes them where the target bleeds into the background next to its silhouette
-      (`fitting._problem.bleeds`: antialiased), and keeps them in a point-sampled target but for
-      the covered rim pixels that hold exactly the value of a background of one value (another
-      renderer's rasterization rule left them uncovered: `fitting._problem.rim_as_background`).
+      (`fitting._problem.bleeds`: antialiased, against the background noise's own correlation), and
+      keeps them in a point-sampled target but for the covered rim pixels that hold exactly the
+      value of a background of one value (another renderer's rasterization rule left them
+      uncovered: `fitting._problem.rim_as_background`) and the ties, whose surface changes when the
+      sample moves by 1/128 pixel (another rasterizer's rounding may give them the other surface:
+      `fitting._problem.tie_pixels`).
     - `tolerance`: the systematic residual, relative to the target's peak, below which the
       verdict calls no misfit however significant (`fitting._verdict`); default 1e-3, above the
       ~1e-7 by which float32 renderers (ours, OpenGL's) differ from the float64 model and the
