@@ -729,7 +729,9 @@ def fit(
       the starts reached it.
     - `edges`: `"exclude"` leaves out the covered pixels whose footprint may cross a silhouette
       or an occluding edge (`fitting._problem.partial_pixels`, from the rasterizer's depth), or a
-      crease where the shading normal jumps (`fitting._problem.crease_pixels`: a cylinder's rim), and
+      crease where the shading normal jumps (`fitting._problem.crease_pixels`: a cylinder's rim), a
+      face that turns from a light its shading normal still faces, with smooth shading and no
+      `shadows` (`fitting._problem.terminator_pixels`: a renderer with shadow rays darkens it), and
       with `shadows` and Phong shading a shadow's edge (`fitting._problem.shadow_edges`): an
       antialiased target (a photograph, most renderers) averages them over two surfaces, or light
       and shadow, which the point-sampled model cannot reproduce; `"keep"` fits them; `"auto"` (the default)

@@ -177,6 +177,28 @@ def crease_pixels(face_id: np.ndarray, faces: np.ndarray, source: np.ndarray) ->
     return out
 
 
+def terminator_pixels(face_id: np.ndarray, scene: dp.Scene) -> np.ndarray:
+    """Covered pixels `(H, W)` bool on a face that turns its back to a light while a vertex's
+    shading normal still faces it (the shadow terminator of a mesh with smooth normals): the model
+    lights the face (its shading normal sees the light), while a renderer that traces shadow rays
+    from the face itself or asks its geometric normal (Mitsuba 3) leaves it dark. Each light's
+    direction from the face's centroid. On the calibration's Mitsuba renders of convex meshes
+    (cylinders, spheres, icospheres) they held the systematic residual of 7 of its 17 false alarms
+    (1.0-8.3e-3 of the peak: up to 526 pixels at 256²). (Faces whose shading normal turns from the
+    eye, where Mitsuba's BSDF is zero too, lie within `partial_pixels`' 2 pixels of the silhouette
+    there: leaving them out changed none of those fits.)"""
+    v = np.asarray(scene.mesh.vertices, np.float64)
+    f = np.asarray(scene.mesh.faces)
+    n = np.asarray(scene.mesh.vertex_normals, np.float64)[f]  # (F, 3, 3)
+    geometric = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    centroid = v[f].mean(axis=1)
+    turned = np.zeros(len(f), bool)
+    for light in np.asarray(scene.lights.position, np.float64):
+        to = light - centroid
+        turned |= (np.einsum("fc,fc->f", geometric, to) < 0) & np.any(np.einsum("fkc,fc->fk", n, to) > 0, axis=1)
+    return (face_id >= 0) & turned[np.maximum(face_id, 0)]
+
+
 def _near(a: np.ndarray, r: int) -> np.ndarray:
     """Pixels within `r` (Chebyshev distance) of a true pixel of `a` `(H, W)` bool: the square
     dilation, as one along the rows and one along the columns."""
@@ -591,6 +613,7 @@ def build_problem(targets, scenes, *, shading, specular, interpolation, two_side
 
 _PARTIAL = _LRU(4)  # id(scene) -> (scene, partial pixels), as `_RASTERIZED`
 _RINGS = _LRU(4)  # id(scene) -> (scene, background_rings), as `_RASTERIZED`
+_TERMINATOR = _LRU(4)  # id(scene) -> (scene, terminator_pixels), as `_RASTERIZED`
 _TIES = {smooth: _LRU(4) for smooth in (False, True)}  # id(scene) -> (scene, tie_pixels), as `_RASTERIZED`
 
 
@@ -645,6 +668,9 @@ def _build_problem(targets, scenes, *, shading, specular, interpolation, two_sid
             compute = lambda: partial_pixels(raster.depth_image()) | crease_pixels(  # noqa: E731
                 raster.face_id, np.asarray(scene.mesh.faces), np.asarray(scene.mesh.source_vertex))
             partial = shared(("partial", id(scene)), lambda: _of_scene(_PARTIAL, scene, compute))
+            if shading != "flat" and not shadows:  # with shadows the model's own visibility decides them
+                partial = partial | shared(("terminator", id(scene)), lambda: _of_scene(
+                    _TERMINATOR, scene, lambda: terminator_pixels(raster.face_id, scene)))
             if shadows and shading == "phong":  # the footprints a hard shadow's edge crosses are partial too
                 partial = partial | shadow_edges(raster, _visibility_of(raster, options))
             if np.any(partial & covered) and not np.all(partial | ~covered):  # keep them where nothing else is

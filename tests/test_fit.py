@@ -775,6 +775,44 @@ def test_pixels_across_a_crease_are_left_out_of_an_antialiased_target():
     assert errors["ra"] < 1e-2 and errors["rd"] < 2e-4, errors
 
 
+def test_terminator_pixels_are_those_a_shadow_ray_from_the_face_itself_darkens():
+    """`fitting._problem.terminator_pixels` against a plain ray test: on a convex icosphere, a face
+    is marked where a segment from its centroid to a light crosses another face of the mesh (a
+    renderer tracing shadow rays from the face itself darkens it: Mitsuba 3) while one of its
+    vertex normals faces that light (the model lights it). Both lights of the scene; pixels are
+    the visible faces' (here 430 of the 2,064 covered: a coarse mesh's terminator band is wide)."""
+    from fitting._problem import terminator_pixels
+
+    import trimesh
+
+    ico = trimesh.creation.icosphere(subdivisions=2)
+    mesh = dp.Mesh(ico.vertices, ico.faces)
+    lights = dp.PointLights([[3.0, 1.0, 2.0], [-2.0, 2.5, 1.0]], [0.6, 0.3])
+    scene = dp.Scene(mesh, dp.Camera.look_at((0.5, 0.8, 3.0), (0.0, 0.0, 0.0), fov_y=45, width=64, height=64), lights, 0.1)
+    v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
+    n = np.asarray(mesh.vertex_normals, np.float64)[f]
+    a, e1, e2 = v[f[:, 0]], v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]
+    centroid = v[f].mean(axis=1)
+    marked = np.zeros(len(f), bool)
+    for light in np.asarray(lights.position, np.float64):
+        for i, c in enumerate(centroid):  # Moller-Trumbore: does the segment c -> light cross another face?
+            d = light - c
+            p = np.cross(d, e2)
+            det = np.einsum("fc,fc->f", e1, p)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t0 = c - a
+                u = np.einsum("fc,fc->f", t0, p) / det
+                q = np.cross(t0, e1)
+                w = (q @ d) / det
+                t = np.einsum("fc,fc->f", e2, q) / det
+            hit = (np.abs(det) > 1e-12) & (u >= 0) & (w >= 0) & (u + w <= 1) & (t > 1e-9) & (t < 1)
+            hit[i] = False
+            marked[i] |= hit.any() and bool(np.any(n[i] @ d > 0))
+    face_id = np.asarray(dp.rasterize(scene).face_id)
+    want = (face_id >= 0) & marked[np.maximum(face_id, 0)]
+    assert want.sum() > 0 and np.array_equal(terminator_pixels(face_id, scene), want), (want.sum(),)
+
+
 def test_a_sparse_exact_bleed_on_a_one_valued_background_is_antialiasing():
     """`fitting._problem.bleeds` on a background of one exact value (noise-free): a near ring that
     holds the object in a few of its pixels only (a silhouette lit along a short arc, as Mitsuba's
@@ -831,7 +869,7 @@ def test_correlated_background_noise_is_not_a_bleed():
 
 
 def test_edge_pixels_are_left_out_of_an_antialiased_target():
-    """`edges="exclude"` counts no partial pixel (`masked_edges` of them), `"keep"` every covered
+    """`edges="exclude"` counts no partial pixel nor a terminator face's (`masked_edges` of them), `"keep"` every covered
     one, and the default `"auto"` keeps them in a point-sampled target (ours: the background next
     to the silhouette is the far background, zero or noise) and leaves them out of an antialiased
     one (`render(samples=4)`: the object bleeds into its background ring). The antialiased matte
@@ -839,11 +877,12 @@ def test_edge_pixels_are_left_out_of_an_antialiased_target():
     shading's curvature (2.1e-4 of the peak on this 30-pixel sphere, over the default tolerance:
     so 1e-3 here); with its edges left out it is explained and (ra, rd) recovered to 2e-3, with
     them kept the partial pixels leave 1.3e-2 of the peak and ra 27% off."""
-    from fitting._problem import bleeds, partial_pixels
+    from fitting._problem import bleeds, partial_pixels, terminator_pixels
 
     scene, truth, target = case_problem(SPHERE)
     frags = dp.rasterize(scene)
     covered, partial = np.asarray(frags.mask), partial_pixels(np.asarray(frags.depth))
+    partial = partial | terminator_pixels(np.asarray(frags.face_id), scene)  # the terminator's faces are left out too
     out = fitting.fit(target, scene, model="gray", edges="exclude")
     kept = fitting.fit(target, scene, model="gray", edges="keep")
     auto = fitting.fit(_noisy(target, 0.01 * float(np.max(target)), 0), scene, model="gray")
