@@ -22,7 +22,11 @@ correlated over at most that (binning, demosaicing; a 3x3 blur's correlation at 
 `var_box = (1.4826 median|N_4 * B| / 6)^2 / 81`, whatever the correlation inside a box. Where
 that leaves fewer than `MIN_PIXELS` responses (an object of under ~20 pixels across: the taps
 span 11), taps `NARROW` = 3 apart (adjacent boxes, a 9-pixel span) are used instead: exact for
-noise correlated within a box, a little low for noise correlated across neighbours. Where even
+noise correlated within a box; noise correlated across the boxes' border (a blur) leaves adjacent
+boxes correlated, which the second difference cancels in part (a 3x3 binomial blur read 0.6 of its
+variance), so it is divided by that share, from the noise's correlation at 1 and 2 pixels along
+rows and columns (`_adjacent`): over 400 of the calibration's blurred scenes the false alarms went
+from 11 to 3, all at 40-64². Where even
 those are too few (an object under ~10 pixels across, or thin), three adjacent boxes in a line,
 along rows and along columns (a 9 x 3 span): their second difference `(1, -2, 1)` has deviation
 `sqrt(6) sd(B)`, so `var_box = (1.4826 median|r|)^2 / 6 / 81`. Over 80 fits of the calibration's
@@ -187,7 +191,8 @@ def box_variance(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[
         r = [np.take(_second_difference(_box(x), k), getattr(nb, at)) for x, nb in zip(values, near)]
         r = np.abs(np.concatenate(r)) if r else np.zeros(0)
         if r.size >= MIN_PIXELS:
-            return (1.4826 * _median(r) / 6.0) ** 2 / 81.0, int(r.size)
+            shared = 1.0 if k == SPACING else _adjacent(values, near, 1) * _adjacent(values, near, 0)
+            return (1.4826 * _median(r) / 6.0) ** 2 / 81.0 / shared, int(r.size)
     # Too small an object for nine boxes: three adjacent ones in a line, along rows and columns
     # (a 9 x 3 span). Their second difference has deviation sqrt(6) sd(B).
     r = [np.take(_three(b, NARROW, axis, -2), getattr(nb, at)) for x, nb in zip(values, near)
@@ -195,7 +200,35 @@ def box_variance(values: list[np.ndarray], near: list[Neighbourhoods]) -> tuple[
     r = np.abs(np.concatenate(r)) if r else np.zeros(0)
     if r.size == 0:
         return float("nan"), 0
-    return (1.4826 * _median(r)) ** 2 / 6.0 / 81.0, int(r.size)
+    shared = np.sqrt(_adjacent(values, near, 1) * _adjacent(values, near, 0))
+    return (1.4826 * _median(r)) ** 2 / 6.0 / 81.0 / shared, int(r.size)
+
+
+def _adjacent(values: list[np.ndarray], near: list[Neighbourhoods], axis: int) -> float:
+    """What the second difference of adjacent 3x3 sums (`NARROW` apart) keeps along `axis` of the
+    variance it would have for independent boxes, `(6 c0 - 8 c1) / (6 c0)`: adjacent boxes share the
+    noise's correlation across their border (`c1 = rho1 + 2 rho2`, `c0 = 3 + 4 rho1 + 2 rho2` in a
+    pixel's variance). The noise's correlations at 1 and 2 pixels along the axis come from the robust
+    variances `V_k` of the residual's second differences `k` apart (1, 2, 3), which cancel a linear
+    trend as `N` does: `V_k = 6 C0 - 8 C(k) + 2 C(2k)` with `C(3) = C(4) = 0`. 1 where there are too
+    few responses. A 3x3 binomial blur keeps 0.78 (its `rho` 2/3 and 1/6), so the estimate from
+    adjacent boxes read it 0.6 of its size."""
+    v = []
+    for k in (1, 2, 3):
+        r = [np.take(_three(x, k, axis, -2), np.flatnonzero(_three(nb.counted.astype(np.float32), k, axis, 1) == 3))
+             for x, nb in zip(values, near)]
+        r = np.abs(np.concatenate(r)) if r else np.zeros(0)
+        if r.size < MIN_PIXELS:
+            return 1.0
+        v.append((1.4826 * _median(r)) ** 2)
+    c0 = v[2] / 6
+    if not c0 > 0:
+        return 1.0
+    c2 = (v[2] - v[1]) / 8
+    c1 = (v[2] + 2 * c2 - v[0]) / 8
+    rho1, rho2 = (float(np.clip(c / c0, 0.0, 0.99)) for c in (c1, c2))
+    box0, box1 = 3 + 4 * rho1 + 2 * rho2, rho1 + 2 * rho2
+    return (6 * box0 - 8 * box1) / (6 * box0)
 
 
 def structure(values: list[np.ndarray], near: list[Neighbourhoods], var_box: float, floors: list,
