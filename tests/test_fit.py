@@ -1007,14 +1007,41 @@ def test_a_truth_at_h_one_under_noise_is_found_at_the_bound():
     assert 1.0 <= min(hs) and np.median(hs) < 1.01
 
 
+def test_the_share_of_adjacent_boxes_follows_the_noise_correlation():
+    """`fitting._verdict._adjacent` (what the second difference of adjacent 3x3 sums keeps of the
+    variance independent boxes would give) against its formula with the known correlations, over
+    30 draws on a 20x20 patch: a 3x3 binomial blur (rho 2/3 and 1/6 along each axis: 0.778), 2x2
+    binning (rho 1/2 on average: 0.867) and white noise (1). Medians within 0.04 (measured
+    0.78, 0.85-0.86 and 0.96-0.99)."""
+    from benchmarks.verdict_calibration import _binned, _blur
+    from fitting._verdict import Neighbourhoods, _adjacent
+
+    counted = np.zeros((40, 40, 3), bool)
+    counted[10:30, 10:30] = True
+    near = Neighbourhoods.of(counted)
+
+    def share(rho1, rho2):
+        box0, box1 = 3 + 4 * rho1 + 2 * rho2, rho1 + 2 * rho2
+        return (6 * box0 - 8 * box1) / (6 * box0)
+
+    for noise, want in ((lambda g: _blur(g.standard_normal((40, 40, 3))), share(2 / 3, 1 / 6)),
+                        (lambda g: _binned(g, (40, 40, 3)), share(0.5, 0.0)),
+                        (lambda g: g.standard_normal((40, 40, 3)), 1.0)):
+        draws = [np.where(counted, noise(np.random.default_rng(seed)), 0.0) for seed in range(30)]
+        for axis in (0, 1):
+            got = np.median([_adjacent([x], [near], axis) for x in draws])
+            assert abs(got - want) < 0.04, (axis, got, want)
+
+
 @pytest.mark.parametrize("distance", [1.0, 1.4])
 def test_correlated_noise_on_a_small_object_is_explained(distance):
     """A cone in a 40-pixel image, with 1% noise blurred by a 3x3 binomial. At distance 1 (268
     pixels) its 3x3-mean noise estimate with taps 4 apart has 18 responses, too few (it fell back
-    to white noise: structure 121), so taps 3 apart are used (`fitting._verdict.NARROW`):
-    structure 0.81. At 1.4 (132 pixels) those have none either, so three boxes in a line are
-    used: structure 0.70 (it read as white noise before, and was flagged). A moved light on the
-    same target is still flagged (54 and 39)."""
+    to white noise: structure 121), so taps 3 apart are used (`fitting._verdict.NARROW`), divided
+    by the share adjacent boxes keep (`_adjacent`): structure 0.44 (0.81 undivided). At 1.4 (132
+    pixels) those have none either, so three boxes in a line are used: structure 0.55 (0.70
+    undivided; it read as white noise before, and was flagged). A moved light on the same target
+    is still flagged (54 and 39)."""
     mesh = dp.load_mesh(DATA / "cone.obj").normalized()
     cam = dp.Camera.look_at((0.6 * distance, 1.0 * distance, 2.8 * distance), (0.0, 0.0, 0.0), fov_y=50,
                             width=40, height=40)
