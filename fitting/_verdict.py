@@ -26,7 +26,7 @@ noise correlated within a box; noise correlated across the boxes' border (a blur
 boxes correlated, which the second difference cancels in part (a 3x3 binomial blur read 0.6 of its
 variance), so it is divided by that share, from the noise's correlation at 1 and 2 pixels along
 rows and columns (`_adjacent`): over 400 of the calibration's blurred scenes the false alarms went
-from 11 to 3, all at 40-64². Where even
+from 11 to 4. Where even
 those are too few (an object under ~10 pixels across, or thin), three adjacent boxes in a line,
 along rows and along columns (a 9 x 3 span): their second difference `(1, -2, 1)` has deviation
 `sqrt(6) sd(B)`, so `var_box = (1.4826 median|r|)^2 / 6 / 81`. Over 80 fits of the calibration's
@@ -83,6 +83,7 @@ STRUCTURE_MAX = 2.0
 DEFAULT_TOLERANCE = 1e-3
 SPACING = 4
 NARROW = 3  # the box estimate's taps where SPACING leaves fewer than MIN_PIXELS responses (small objects)
+SMOOTH = 1.6  # `_adjacent`: V_3 / V_2 beyond this is a smooth residual, not noise (noise within 2 pixels: 1-1.3)
 CORRELATED = (4.0, 400.0)  # the box estimate over the white-noise one read as correlated noise between these
 ROUNDING = 64
 OUTLIER = 5.0
@@ -211,7 +212,8 @@ def _adjacent(values: list[np.ndarray], near: list[Neighbourhoods], axis: int) -
     pixel's variance). The noise's correlations at 1 and 2 pixels along the axis come from the robust
     variances `V_k` of the residual's second differences `k` apart (1, 2, 3), which cancel a linear
     trend as `N` does: `V_k = 6 C0 - 8 C(k) + 2 C(2k)` with `C(3) = C(4) = 0`. 1 where there are too
-    few responses. A 3x3 binomial blur keeps 0.78 (its `rho` 2/3 and 1/6), so the estimate from
+    few responses, or where `V_3 > SMOOTH V_2`: a smooth residual's grow as `k^4` (a misfit, which the
+    division would hide: it cost 11 of 400 moved-light detections at 1% before this test, 2 with it). A 3x3 binomial blur keeps 0.78 (its `rho` 2/3 and 1/6), so the estimate from
     adjacent boxes read it 0.6 of its size."""
     v = []
     for k in (1, 2, 3):
@@ -222,7 +224,7 @@ def _adjacent(values: list[np.ndarray], near: list[Neighbourhoods], axis: int) -
             return 1.0
         v.append((1.4826 * _median(r)) ** 2)
     c0 = v[2] / 6
-    if not c0 > 0:
+    if not c0 > 0 or v[2] > SMOOTH * v[1]:  # a smooth residual's (a misfit's) grow as k^4: 81 / 16
         return 1.0
     c2 = (v[2] - v[1]) / 8
     c1 = (v[2] + 2 * c2 - v[0]) / 8
