@@ -1038,8 +1038,8 @@ def test_correlated_noise_on_a_small_object_is_explained(distance):
     """A cone in a 40-pixel image, with 1% noise blurred by a 3x3 binomial. At distance 1 (268
     pixels) its 3x3-mean noise estimate with taps 4 apart has 18 responses, too few (it fell back
     to white noise: structure 121), so taps 3 apart are used (`fitting._verdict.NARROW`), divided
-    by the share adjacent boxes keep (`_adjacent`): structure 0.44 (0.81 undivided). At 1.4 (132
-    pixels) those have none either, so three boxes in a line are used: structure 0.55 (0.70
+    by the share adjacent boxes keep (`_adjacent`): structure 0.62 (0.81 undivided). At 1.4 (132
+    pixels) those have none either, so three boxes in a line are used: structure 0.65 (0.70
     undivided; it read as white noise before, and was flagged). A moved light on the same target
     is still flagged (54 and 39)."""
     mesh = dp.load_mesh(DATA / "cone.obj").normalized()
