@@ -194,3 +194,26 @@ class CompileCounter:
 
     def _on(self, event, duration, **kwargs):
         self.n += event == "/jax/core/compile/backend_compile_duration"
+
+
+def blocked_by_hand(origins, skips, light, vertices, faces, offset) -> np.ndarray:
+    """The slow reference: each segment origin -> light against every triangle (numpy float64,
+    Moller-Trumbore), hits nearer than `offset` to the origin and the point's own face not counted."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    e1, e2 = b - a, c - a
+    out = np.zeros(len(origins), bool)
+    for i, (o, skip) in enumerate(zip(origins, skips)):
+        d = light - o
+        p = np.cross(d, e2)
+        det = np.einsum("fk,fk->f", e1, p)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = o - a
+            u = np.einsum("fk,fk->f", s, p) / det
+            q = np.cross(s, e1)
+            v = (q @ d) / det
+            t = np.einsum("fk,fk->f", e2, q) / det
+            hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > offset / np.linalg.norm(d)) & (t < 1)
+        if skip >= 0:
+            hit[skip] = False
+        out[i] = hit.any()
+    return out

@@ -11,7 +11,7 @@ import fitting
 from fitting import _fit as fit_module
 from fitting._model import get_model, predict
 
-from helpers import DATA, Case, case_problem, case_truth, relative_errors
+from helpers import DATA, Case, blocked_by_hand, case_problem, case_truth, relative_errors
 
 SPHERE = Case("sphere.obj", "phong", "phong", "gray", "two-coloured")
 
@@ -791,23 +791,11 @@ def test_terminator_pixels_are_those_a_shadow_ray_from_the_face_itself_darkens()
     scene = dp.Scene(mesh, dp.Camera.look_at((0.5, 0.8, 3.0), (0.0, 0.0, 0.0), fov_y=45, width=64, height=64), lights, 0.1)
     v, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
     n = np.asarray(mesh.vertex_normals, np.float64)[f]
-    a, e1, e2 = v[f[:, 0]], v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]
     centroid = v[f].mean(axis=1)
     marked = np.zeros(len(f), bool)
-    for light in np.asarray(lights.position, np.float64):
-        for i, c in enumerate(centroid):  # Moller-Trumbore: does the segment c -> light cross another face?
-            d = light - c
-            p = np.cross(d, e2)
-            det = np.einsum("fc,fc->f", e1, p)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t0 = c - a
-                u = np.einsum("fc,fc->f", t0, p) / det
-                q = np.cross(t0, e1)
-                w = (q @ d) / det
-                t = np.einsum("fc,fc->f", e2, q) / det
-            hit = (np.abs(det) > 1e-12) & (u >= 0) & (w >= 0) & (u + w <= 1) & (t > 1e-9) & (t < 1)
-            hit[i] = False
-            marked[i] |= hit.any() and bool(np.any(n[i] @ d > 0))
+    for light in np.asarray(lights.position, np.float64):  # a segment from the centroid to the light crosses another face
+        shadowed = blocked_by_hand(centroid, np.arange(len(f)), light, v, f, offset=1e-9)
+        marked |= shadowed & np.any(np.einsum("fkc,fc->fk", n, light - centroid) > 0, axis=1)
     face_id = np.asarray(dp.rasterize(scene).face_id)
     want = (face_id >= 0) & marked[np.maximum(face_id, 0)]
     assert want.sum() > 0 and np.array_equal(terminator_pixels(face_id, scene), want), (want.sum(),)

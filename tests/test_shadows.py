@@ -10,6 +10,8 @@ import diffphong as dp
 import fitting
 from diffphong import _compiled, lighting
 
+from helpers import blocked_by_hand
+
 LIGHTS = dp.PointLights([[1.0, 4.0, 1.5], [-3.0, 1.5, 2.0]], [[1.0, 0.9, 0.8], [0.35, 0.3, 0.45]])
 MATERIAL = dp.Material(0.2, (0.6, 0.5, 0.4), 0.4, 30.0)
 SHADOWS = dp.RenderOptions(shadows=True)
@@ -53,29 +55,6 @@ def _scene(tm: trimesh.Trimesh, size: int = 56, crease: float | None = None, ins
         lights = dp.PointLights(np.concatenate([np.asarray(LIGHTS.position), [inside]]),
                                 np.concatenate([np.asarray(LIGHTS.intensity), [[0.5, 0.5, 0.5]]]))
     return dp.Scene(mesh, camera, lights, 0.1)
-
-
-def _blocked_by_hand(origins, skips, light, vertices, faces, offset) -> np.ndarray:
-    """The slow reference: each segment origin -> light against every triangle (numpy float64,
-    Moller-Trumbore), hits nearer than `offset` to the origin and the point's own face not counted."""
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    e1, e2 = b - a, c - a
-    out = np.zeros(len(origins), bool)
-    for i, (o, skip) in enumerate(zip(origins, skips)):
-        d = light - o
-        p = np.cross(d, e2)
-        det = np.einsum("fk,fk->f", e1, p)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = o - a
-            u = np.einsum("fk,fk->f", s, p) / det
-            q = np.cross(s, e1)
-            v = (q @ d) / det
-            t = np.einsum("fk,fk->f", e2, q) / det
-            hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > offset / np.linalg.norm(d)) & (t < 1)
-        if skip >= 0:
-            hit[skip] = False
-        out[i] = hit.any()
-    return out
 
 
 def _reference_points(scene: dp.Scene, shading: str):
@@ -131,7 +110,7 @@ def test_visibility_matches_the_ray_caster(name, shading):
     agree, total, shadowed = 0, 0, 0
     for m, light in enumerate(np.asarray(scene.lights.position)):
         faces_light = np.einsum("pc,pc->p", normal, light - origin) > 0
-        want = faces_light & ~_blocked_by_hand(origin, skip, light, v, np.asarray(scene.mesh.faces), offset)
+        want = faces_light & ~blocked_by_hand(origin, skip, light, v, np.asarray(scene.mesh.faces), offset)
         got = ours[m] > 0
         active = faces_light  # where the light does not face the normal, the model's terms are 0 either way
         agree += int(np.sum((want == got) & active))
