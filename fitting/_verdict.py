@@ -213,8 +213,9 @@ def _adjacent(values: list[np.ndarray], near: list[Neighbourhoods], axis: int) -
     variances `V_k` of the residual's second differences `k` apart (1, 2, 3), which cancel a linear
     trend as `N` does: `V_k = 6 C0 - 8 C(k) + 2 C(2k)` with `C(3) = C(4) = 0`. 1 where there are too
     few responses, or where `V_3 > SMOOTH V_2`: a smooth residual's grow as `k^4` (a misfit, which the
-    division would hide: it cost 11 of 400 moved-light detections at 1% before this test, 2 with it). A 3x3 binomial blur keeps 0.78 (its `rho` 2/3 and 1/6), so the estimate from
-    adjacent boxes read it 0.6 of its size."""
+    division would hide: it cost 11 of 400 moved-light detections at 1% before this test, 2 with it).
+    A 3x3 binomial blur keeps 0.78 (its `rho` 2/3 and 1/6), so the estimate from adjacent boxes read
+    it 0.6 of its size."""
     v = []
     for k in (1, 2, 3):
         r = [np.take(_three(x, k, axis, -2), np.flatnonzero(_three(nb.counted.astype(np.float32), k, axis, 1) == 3))
