@@ -12,7 +12,8 @@ what the fit is told; fitted with model "rgb" and `free=("lights.position", "lig
 - Cost, warm (medians of `--repeats` calls after a warm-up, interleaved): the joint fit (its first
   step, the fit with the scene's lights, included) against the material-only fit of the same target
   with the true lights given, and against `scipy.optimize.least_squares` (trf, 2-point differences)
-  on the same joint residual (our compiled model image, rasterization done for it) from the same start.
+  on the same joint residual (our compiled model image, the rasterization and the rows' frames done for it)
+  from the same start.
 - An OpenGL fixed-function target (`benchmarks.gl`: Gouraud, Blinn highlights, float32) of the same
   moved and brightened scene, model rgb, `shading="gouraud"`, `specular="blinn"`: fitted with the same
   free parameters and position priors `N(scene file's value, SIGMA)` per axis (largest relative error
@@ -87,15 +88,18 @@ def measure(size: int, repeats: int) -> list[dict]:
     sqrt_w, goal = jnp.sqrt(problem.weight), problem.target
     live = layout.live
 
+    data = (*rows, (None,))
+    frames = _lights._frames(options, data)  # the rows' frames, computed once as the joint solve does
+
     @jax.jit
-    def residual(theta, z):
-        image = _lights._image_rows(model, options, (*rows, (None,)), theta, base + tie @ z)
+    def residual(theta, z, frames):
+        image = _lights._image_rows(model, options, data, frames, theta, base + tie @ z)
         return (sqrt_w * (image - goal)).reshape(-1)
 
     def scipy_residual(x):
         z = np.zeros(base.shape[0])
         z[live] = x[10:]
-        return np.asarray(residual(jnp.asarray(x[:10]), jnp.asarray(z)))
+        return np.asarray(residual(jnp.asarray(x[:10]), jnp.asarray(z), frames))
 
     start = fitting.fit(target, told, **kw)  # ours starts from this fit's material too
     x0 = np.r_[model.theta_from_material(start.material) / np.r_[np.full(9, problem.scale), 1.0],

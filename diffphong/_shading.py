@@ -255,6 +255,22 @@ def _point_frame(scene: Scene, face, bary, options: RenderOptions, facing) -> tu
     return position, normal, flip
 
 
+def point_frame(
+    scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions, facing=None
+) -> tuple[Float[Array, "3 P"], ...]:
+    """What `point_geometry` lights at `P` pixels, apart from the lights: the interpolated position,
+    the unit normal (negated where a two-sided face is shaded from behind) and the unit view
+    direction, `(3, P)` each. `point_terms` lights them; computed once, they serve any lights."""
+    position, normal, _ = _point_frame(scene, face, bary, options, facing)
+    return position, normal, view_points(scene.camera, position)
+
+
+def point_terms(position, normal, view, lights: PointLights, specular, visible=None) -> tuple[Float[Array, "M P"], ...]:
+    """`point_geometry`'s `(n_dot_l, base, weight)` from `point_frame`'s `(position, normal, view)` and
+    `lights`; `visible` `(M, P)`: with shadows, the visibility there (`point_visibility`)."""
+    return _point_terms(position, normal, view, lights, specular, None if visible is None else _given(visible))
+
+
 def point_geometry(
     scene: Scene, face: Int[Array, "P"], bary: Float[Array, "3 P"], options: RenderOptions, facing=None,
     covered=None, backend: str = "auto", visible=None,

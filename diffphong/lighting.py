@@ -5,7 +5,8 @@ once (e.g. `fitting`) uses them instead of reaching into private modules, so the
 has one definition in the project.
 
 - `face_geometry`, `vertex_geometry`, `point_geometry`: the material-independent terms
-  `(n_dot_l, base, weight)` of flat, Gouraud and Phong shading; `pixel_samples` the pixels' corner
+  `(n_dot_l, base, weight)` of flat, Gouraud and Phong shading (Phong's in two parts: `point_frame`,
+  what does not depend on the lights, and `point_terms`, which lights it); `pixel_samples` the pixels' corner
   gathers; `front_facing` which faces face the camera.
 - `falloff`: each light's distance falloff `1 / (kc + kl d + kq d^2)` at points, the weight
   `w_i` that `light_coefficients` folds into the intensities.
@@ -42,7 +43,9 @@ from ._shading import (
     face_visibility as face_visibility,
     front_facing as front_facing,
     pixel_samples as pixel_samples,
+    point_frame as point_frame,
     point_geometry as point_geometry,
+    point_terms as point_terms,
     point_visibility as point_visibility,
     vertex_geometry as vertex_geometry,
     vertex_visibility as vertex_visibility,

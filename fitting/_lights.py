@@ -1,8 +1,9 @@
 """Lights fitted with the material: `fit(..., free=..., priors=...)`.
 
-The camera's rasterization does not depend on the lights, so it is done once, as for a material fit;
-each iteration shades the counted pixels again with the current lights (`fitting._problem._terms_at`,
-the renderer's own lighting functions) and the solve is one jit-compiled optimistix
+The camera's rasterization does not depend on the lights, so it is done once, as for a material fit,
+and so are the rows' fragments and (Phong shading) their shading points, normals and view directions
+(`_frames`, once per solve); each iteration lights them again with the current lights (the renderer's
+own lighting functions, `point_terms` or the per-vertex and per-face geometry) and the solve is one jit-compiled optimistix
 Levenberg-Marquardt over the material and the free light parameters together, its Jacobian by
 forward-mode derivatives. Cast shadows move with a light but have no derivative: they are held at
 the visibility of the current lights during a solve and computed again between solves, until they
@@ -47,12 +48,13 @@ import numpy as np
 
 import diffphong as dp
 from diffphong import jit
-from diffphong.lighting import specular_sum_and_derivative
+from diffphong.lighting import front_facing, pixel_fragments, point_frame, point_terms, specular_sum_and_derivative
 
 from ._linear import products
 from ._model import get_model, softplus, softplus_inverse
-from ._problem import FitError, _rasterized, _row_layout, _terms_at, build_problem, visibility_at
+from ._problem import FitError, _rasterized, _row_layout, build_problem, visibility_at
 from ._result import FitResult, _goodness
+from ._terms import pixel_terms, scene_geometry
 from ._verdict import misfit_message
 
 SHADOW_ROUNDS = 8
@@ -240,34 +242,74 @@ def _alone(scene: dp.Scene, full, i: int) -> dp.Scene:
     return dp.Scene(scene.mesh, scene.camera, lights, jnp.zeros(3, dtype))
 
 
-def _light_terms(options, data, full, i: int, dtype):
-    """Light i's terms at unit intensity (`_terms_at` of the views lit by it alone): its diffuse
-    `(3, P)`, and its specular coefficients and bases; the visibility is its own row of `data`'s."""
-    scenes, sizes, face, local, view_of, tiles, visible = data
-    mine = tuple(jax.tree.map(lambda a: a[i : i + 1], v) for v in visible)
-    terms, _ = _terms_at(tuple(_alone(s, full, i) for s in scenes), sizes, face, local, view_of, tiles, mine,
-                         options=options, dtype=dtype)
-    return terms.diffuse, terms.coef, terms.base
+def _frames(options, data) -> tuple:
+    """What the rows' terms need of the views alone, no light: computed once per solve, where each
+    step would otherwise fragment and interpolate every row again for each light and direction.
+
+    `data` is `_terms_at`'s `(scenes, sizes, face, local, view_of, tiles, visible)`. Returns `(valid,
+    per_view)`: `valid` `(P,)` the rows that are not padding, and per view `(mine, face, bary)` at
+    its rows (elsewhere its first row's), with Phong shading also `point_frame`'s position, normal
+    and view direction there and the visibility `(M, P)` gathered at the rows (`None` without shadows).
+    """
+    scenes, sizes, face, local, view_of, _, visible = data
+    screen = options.interpolation == "screen"
+    per_view = []
+    for v, scene in enumerate(scenes):
+        mine = view_of == v
+        first = jnp.argmax(mine)
+        f, p = jnp.where(mine, face, face[first]), jnp.where(mine, local, local[first])
+        bary, lam, _ = pixel_fragments(scene, f, p, sizes[v])
+        b = lam if screen else bary
+        if options.shading != "phong":
+            per_view.append((mine, f, b, None, visible[v]))
+            continue
+        facing = front_facing(scene) if options.two_sided else None
+        seen = None if visible[v] is None else jnp.take(visible[v], p, axis=1).astype(b.dtype)
+        per_view.append((mine, f, b, point_frame(scene, f, b, options, facing), seen))
+    return view_of >= 0, tuple(per_view)
 
 
-def _basis(model, options, data, theta, full):
+def _light_terms(options, data, frames, full, i: int, dtype):
+    """Light i's terms at unit intensity in every view's rows (`frames`): its diffuse `(1, P)`, and its
+    specular coefficients `(J, 1, P)` and bases `(J, P)`; one channel, since a white unit light's terms
+    are the same in all three. Phong shading lights `point_frame`'s points (`point_terms`); Gouraud
+    and flat shading take the scene's per-vertex or per-face geometry with the light alone, at the
+    rows' faces and weights (`pixel_terms`); the visibility is the light's own row of `frames`'."""
+    scenes = data[0]
+    valid, per_view = frames
+    out = None
+    for scene, (mine, f, b, frame, visible) in zip(scenes, per_view):
+        alone = _alone(scene, full, i)
+        if frame is not None:
+            seen = None if visible is None else visible[i : i + 1]
+            n_dot_l, base, weight = point_terms(*frame, alone.lights, options.specular, seen)
+            terms = (weight * jnp.maximum(n_dot_l, 0), weight[:, None], base)
+        else:
+            mine_vis = None if visible is None else jax.tree.map(lambda a: a[i : i + 1], visible)
+            t = pixel_terms(scene_geometry(alone, options, mine_vis), alone, f, b, options)
+            terms = (t.diffuse[:1], t.coef[:, :1], t.base)
+        out = terms if out is None else tuple(jnp.where(mine, x, y) for x, y in zip(terms, out))
+    return tuple(jnp.where(valid, x, 0).astype(dtype) for x in out)
+
+
+def _basis(model, options, data, frames, theta, full):
     """The model image `(3, P)` at physical material `theta` and lighting `full` (`_full`'s vector),
     `I = Ia ra A + sum_i I_i (rd D_i + rs S_i(h))` (`D_i`, `S_i` light i's terms at unit intensity,
-    `A` 1 on the rows that count), and the images `(3, P)` its derivative is a sum of: `A`, then per
+    `A` 1 on the rows that count), and the images `(1, P)` its derivative is a sum of: `A`, then per
     light `D_i`, `S_i`, `dS_i/dh` and the derivatives of `D_i` (then `S_i`) along each axis of its
     position (`S_i`'s are left out without h). Each light's terms and their 3 position derivatives
-    come from one forward-mode pass over its pixels."""
+    come from one forward-mode pass over its rows (`frames`: `_frames`)."""
     dtype = theta.dtype
     num = data[0][0].lights.position.shape[0]
     c = model.coefficients(theta[: model.num_linear])
     h = theta[-1] if model.has_h else None
-    valid = (data[4] >= 0).astype(dtype)[None]  # view_of: -1 on the padding rows
+    valid = frames[0].astype(dtype)[None]
     image = valid * (full[6 * num :] * c[0])[:, None]
-    basis = [jnp.broadcast_to(valid, image.shape)]
+    basis = [valid]
     for i in range(num):
 
         def light(p, i=i):
-            d, coef, base = _light_terms(options, data, full.at[3 * i : 3 * i + 3].set(p), i, dtype)
+            d, coef, base = _light_terms(options, data, frames, full.at[3 * i : 3 * i + 3].set(p), i, dtype)
             return (d, *specular_sum_and_derivative(coef, base, h)) if model.has_h else (d,)
 
         position = full[3 * i : 3 * i + 3]
@@ -301,46 +343,49 @@ def _coefficients(model, theta, full, dtheta, dfull):
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _joint_image(model, options, data, theta, full):
+def _joint_image(model, options, data, frames, theta, full):
     """`_basis`'s model image `(3, P)`; equal to `_image` of the scene's `_terms_at`. Its derivative is
-    `_coefficients`' sum of `_basis`'s images."""
-    return _basis(model, options, data, theta, full)[0]
+    `_coefficients`' sum of `_basis`'s images (none along `data` and `frames`)."""
+    return _basis(model, options, data, frames, theta, full)[0]
 
 
 @_joint_image.defjvp
 def _joint_image_jvp(model, options, primals, tangents):
-    data, theta, full = primals
-    _, dtheta, dfull = tangents
-    image, basis = _basis(model, options, data, theta, full)
+    data, frames, theta, full = primals
+    _, _, dtheta, dfull = tangents
+    image, basis = _basis(model, options, data, frames, theta, full)
     weights = _coefficients(model, theta, full, dtheta, dfull)
     return image, sum(w[:, None] * b for w, b in zip(weights, basis))
 
 
-def _image_rows(model, options, data, theta, full):
-    """The model image `(P, 3)` at physical material `theta` and lighting `full` (`_full`'s vector)."""
-    return _joint_image(model, options, data, theta, full).T
+def _image_rows(model, options, data, frames, theta, full):
+    """The model image `(P, 3)` at physical material `theta` and lighting `full` (`_full`'s vector);
+    `frames`: `_frames(options, data)`."""
+    return _joint_image(model, options, data, frames, theta, full).T
 
 
 def _residual(model, options, y, args):
     """The weighted data residuals (flat) and the prior rows at solver coordinates `y`."""
-    data, target, sqrt_w, (base, tie), (mean, weight) = args
+    data, frames, target, sqrt_w, (base, tie), (mean, weight) = args
     k = model.num_params
     z = y[k:]
-    r = sqrt_w * (_image_rows(model, options, data, _theta_of(model, y[:k]), base + tie @ z) - target)
+    r = sqrt_w * (_image_rows(model, options, data, frames, _theta_of(model, y[:k]), base + tie @ z) - target)
     return jnp.concatenate([r.reshape(-1), (z - mean) * weight])
 
 
-def _data_normal(model, options, data, target, sqrt_w, layout, theta, z):
+def _data_normal(model, options, data, frames, target, sqrt_w, layout, theta, z):
     """The weighted data residuals `(3, P)`, the image `(3, P)`, and `J^T J`, `J^T r` of the residuals
     in `(theta, z)` (physical material, lighting slots): per channel, the products of `_basis`'s
-    weighted images (one pass over the pixels), mapped to the parameters by `_coefficients`'
-    Jacobian (a few numbers)."""
+    weighted images (one pass over the pixels; once for all three channels where the weights
+    `sqrt_w` are one column, the same in every channel), mapped to the parameters by
+    `_coefficients`' Jacobian (a few numbers)."""
     base, tie = layout
     full = base + tie @ z
-    image, basis = _basis(model, options, data, theta, full)
+    image, basis = _basis(model, options, data, frames, theta, full)
     w = sqrt_w.T
     r = w * (image - target.T)
-    gram, grad = products([b * w for b in basis], r)  # (3, K, K), (3, K)
+    gram, grad = products([b * w for b in basis], r)  # (3 or 1, K, K), (3, K)
+    gram = jnp.broadcast_to(gram, (3, *gram.shape[1:]))
     k = theta.size
     t = jax.jacfwd(lambda dx: _coefficients(model, theta, full, dx[:k], tie @ dx[k:]))(jnp.zeros(k + z.size, theta.dtype))
     return r, image, jnp.einsum("kcy,ckl,lcz->yz", t, gram, t), jnp.einsum("kcy,ck->y", t, grad)
@@ -353,11 +398,11 @@ def _normal(model, options):
     reports), so the answer needs no pass of its own."""
 
     def normal(y, args):
-        data, target, sqrt_w, layout, (mean, weight) = args
+        data, frames, target, sqrt_w, layout, (mean, weight) = args
         k = model.num_params
         u, z = y[:k], y[k:]
         theta, slope = jax.jvp(partial(_theta_of, model), (u,), (jnp.ones_like(u),))  # element-wise: its slopes
-        r, image, jtj, jtr = _data_normal(model, options, data, target, sqrt_w, layout, theta, z)
+        r, image, jtj, jtr = _data_normal(model, options, data, frames, target, sqrt_w, layout, theta, z)
         chain = jnp.concatenate([slope, jnp.ones_like(z)])
         prior = (z - mean) * weight
         gram = (jtj * jnp.outer(chain, chain)).at[k:, k:].add(jnp.diag(weight * weight))
@@ -378,7 +423,7 @@ def _solve(data, target, sqrt_w, layout, prior, z0, rtol, atol, *, model_name, o
 
     model = get_model(model_name)
     k = model.num_params
-    args = (data, target, sqrt_w, layout, prior)
+    args = (data, _frames(options, data), target, sqrt_w, layout, prior)
     solver = ClosedFormLM(rtol=rtol, atol=atol, normal=_normal(model, options))
     sol = optx.least_squares(partial(_residual, model, options), solver, z0, args, max_steps=max_steps, throw=False)
     y = sol.value
@@ -480,7 +525,11 @@ def fit_free(targets, scenes, *, free, priors, model: str, shading, specular, ge
 
     rtol = solve_rtol("lm", options.get("rtol"), dtype)
     atol = options.get("atol") or 100 * float(jnp.finfo(dtype).eps) * problem.weighted_peak
-    sqrt_w = jnp.sqrt(problem.weight)
+    # One column where every channel of a row weighs the same (always, but for per-channel weights or
+    # non-finite values): the Gram matrix of the derivative images is then formed once for the three.
+    w = np.asarray(problem.weight)
+    same = problem.unit_weight or np.array_equal(w, np.broadcast_to(w[:, :1], w.shape))
+    sqrt_w = jnp.sqrt(problem.weight[:, :1] if same else problem.weight)
     tied = (layout.base.astype(dtype), layout.tie.astype(dtype))
     visible = tuple(visibility_at(r, render, r.scene) for r in rasters)
     statics = dict(model_name=mdl.name, options=render)

@@ -27,11 +27,17 @@ def products(cols: list, r) -> tuple[jax.Array, jax.Array]:
 
     One variadic reduction over the pixels, so XLA reads each column once for all the
     products (an einsum or a matmul of these skinny shapes runs 2-3 times slower on CPU).
+    Columns of one channel `(1, P)` against `r` `(3, P)` (columns the same in every channel) give
+    the Gram matrices once, `(1, K, K)`, in a reduction of their own.
     """
     k = len(cols)
     pairs = [(i, j) for i in range(k) for j in range(i, k)]
-    products = [cols[i] * cols[j] for i, j in pairs] + [x * r for x in cols]
-    sums = _sum_last(tuple(products))
+    products = [cols[i] * cols[j] for i, j in pairs]
+    crosses = [x * r for x in cols]
+    if crosses[0].shape == products[0].shape:
+        sums = _sum_last(tuple(products + crosses))
+    else:
+        sums = _sum_last(tuple(products)) + _sum_last(tuple(crosses))
     gram = [[None] * k for _ in range(k)]
     for (i, j), total in zip(pairs, sums):
         gram[i][j] = gram[j][i] = total

@@ -114,34 +114,40 @@ def test_a_prior_adds_its_precision_to_the_information():
     assert np.all(np.abs(err) < 5 * se[[names.index(f"lights[0].position_{c}") for c in "xyz"]])
 
 
-def test_the_joint_residual_has_the_derivatives_of_finite_differences():
-    """Forward-mode derivatives of the model image in every lighting component (positions,
-    intensities, ambient) and the material, against central differences, with falloff and both
-    specular forms (the joint solve's Jacobian is this one)."""
+@pytest.mark.parametrize("shading, specular, two_sided, views", [
+    ("phong", "phong", False, 1), ("phong", "blinn", False, 1), ("gouraud", "phong", False, 1),
+    ("flat", "blinn", True, 1), ("phong", "phong", True, 2)])
+def test_the_joint_residual_is_the_fits_model_image_with_the_derivatives_of_finite_differences(
+        shading, specular, two_sided, views):
+    """The joint solve's model image (the rows' frames computed once, each light's terms from them)
+    is the fit's own model image of the scene's terms; its forward-mode derivatives in every lighting
+    component (positions, intensities, ambient) and the material match central differences; with
+    falloff, both specular forms, each shading, two-sided shading and two views."""
     scene = dp.Scene(_scene().mesh, _scene().camera, dp.PointLights(LIGHTS, INTENSITY, (1.0, 0.1, 0.05)), 0.15)
-    target = _target(scene)
-    for specular in ("phong", "blinn"):
-        problem = fitting._problem.build_problem(target, scene, shading="phong", specular=specular,
-                                                 interpolation="perspective", two_sided=False, mask=None, weights=None)
-        _, rows = _lights._rows_of(problem)
-        options = dp.RenderOptions("phong", specular)
-        model = get_model("rgb")
-        theta = jnp.asarray(model.theta_from_material(MATERIAL) / np.r_[np.full(9, problem.scale), 1.0])
-        full = jnp.asarray(_lights._full(scene))
-
-        def image(x):
-            return _lights._image_rows(model, options, (*rows, (None,)), x[:10], x[10:])
-
-        x = jnp.concatenate([theta, full])
-        # the per-light composition is the fit's own model image of the scene's terms
-        whole = fitting._model.model_image(model, problem.terms, theta).T
-        assert float(jnp.max(jnp.abs(image(x) - whole))) <= 1e-12 * float(jnp.max(jnp.abs(whole)))
-        for i in range(x.size):
-            e = jnp.zeros_like(x).at[i].set(1.0)
-            _, tangent = jax.jvp(image, (x,), (e,))
-            step = 1e-6 * max(1.0, abs(float(x[i])))
-            fd = (image(x + step * e) - image(x - step * e)) / (2 * step)
-            assert float(jnp.max(jnp.abs(tangent - fd))) <= 1e-6 * max(1.0, float(jnp.max(jnp.abs(fd)))), (specular, i)
+    other = dp.Scene(scene.mesh, dp.Camera.look_at(eye=(1.5, 0.8, 2.5), target=(0.0, 0.0, 0.0), fov_y=40.0,
+                                                   width=SIZE - 8, height=SIZE), scene.lights, scene.ambient)
+    scenes = [scene, other][:views]
+    targets = [np.asarray(dp.render(s, MATERIAL, shading=shading, specular=specular, two_sided=two_sided))
+               for s in scenes]
+    problem = fitting._problem.build_problem(targets, scenes, shading=shading, specular=specular,
+                                             interpolation="perspective", two_sided=two_sided, mask=None, weights=None)
+    _, rows = _lights._rows_of(problem)
+    options = dp.RenderOptions(shading, specular, two_sided=two_sided)
+    model = get_model("rgb")
+    theta = jnp.asarray(model.theta_from_material(MATERIAL) / np.r_[np.full(9, problem.scale), 1.0])
+    full = jnp.asarray(_lights._full(scene))
+    data = (*rows, (None,) * views)
+    frames = _lights._frames(options, data)
+    image = jax.jit(lambda x: _lights._image_rows(model, options, data, frames, x[:10], x[10:]))
+    tangent_of = jax.jit(lambda x, e: jax.jvp(image, (x,), (e,))[1])
+    x = jnp.concatenate([theta, full])
+    whole = fitting._model.model_image(model, problem.terms, theta).T
+    assert float(jnp.max(jnp.abs(image(x) - whole))) <= 1e-12 * float(jnp.max(jnp.abs(whole)))
+    for i in range(x.size):
+        e = jnp.zeros_like(x).at[i].set(1.0)
+        step = 1e-6 * max(1.0, abs(float(x[i])))
+        fd = (image(x + step * e) - image(x - step * e)) / (2 * step)
+        assert float(jnp.max(jnp.abs(tangent_of(x, e) - fd))) <= 1e-6 * max(1.0, float(jnp.max(jnp.abs(fd)))), i
 
 
 def test_auto_frees_nothing_where_the_scenes_lights_explain_the_target():
