@@ -7,10 +7,13 @@ own lighting functions, `point_terms` or the per-vertex and per-face geometry) a
 Levenberg-Marquardt over the material and the free light parameters together, its Jacobian by
 forward-mode derivatives. Cast shadows move with a light but have no derivative: they are held at
 the visibility of the current lights during a solve and computed again between solves, until they
-no longer change (at most `SHADOW_ROUNDS` solves). While they move, the pixels they move over had the
-wrong visibility in the last solve, and their residuals (a light's whole term) hold the lights back:
-the next solve weighs each row down by its residual in the last (Cauchy weights, `_outlying`); once
-the shadows settle, a last solve weighs every row as given, and its answer is the fit's.
+no longer change at any counted row (at most `SHADOW_ROUNDS` solves, and a last one). While they move,
+the pixels they move over had the wrong visibility in the last solve, and their residuals (a light's
+whole term) hold the lights back: the next solve weighs each row down by its residual in the last
+(Cauchy weights, `_outlying`). Once a solve changes the visibility of at most `EDGE_FLIPS` of the
+rows, those rows lie on a shadow's edge and are left out (`options["shadow_edge_rows"]`, counted in
+`masked_edges`): weighed down, they would still pull each solve a hair off and flip back and forth.
+Once the shadows settle, a last solve weighs every row as given, and its answer is the fit's.
 
 Free parameters (`free`), each of every view's lights (the views must share one lighting):
 
@@ -58,6 +61,9 @@ from ._terms import pixel_terms, scene_geometry
 from ._verdict import misfit_message
 
 SHADOW_ROUNDS = 8
+# A solve after which at most this share of the counted rows changes visibility: the shadows have all
+# but settled, and those rows, on a shadow's edge, are left out (`fit_free`).
+EDGE_FLIPS = 0.01
 PRIOR_FLOOR = 1e-6  # the least noise, relative to the target's peak, by which priors' rows are weighed
 KINDS = ("position", "intensity")
 _NAME = re.compile(r"lights(?:\[(\d+)\])?\.(position|intensity)")
@@ -489,6 +495,43 @@ def _rows_of(problem):
                      problem.terms.tiles)
 
 
+def _flipped(moved, visible, rows, shading: str, faces) -> np.ndarray:
+    """`(P,)` bool: the rows whose visibility (any light) differs between `moved` and `visible` (per view,
+    `visibility_at`'s): Phong shading's at the row's pixel, Gouraud's at any corner of its face (front
+    or back), flat shading's at its face; `faces` `(F, 3)` per view."""
+    _, _, face, local, view_of, _ = rows
+    out = np.zeros(view_of.shape, bool)
+    for v, (m, w) in enumerate(zip(moved, visible)):
+        mine = np.flatnonzero(view_of == v)
+        if shading == "phong":
+            changed = np.any(np.asarray(m) != np.asarray(w), axis=0)[local[mine]]
+        elif shading == "flat":
+            changed = np.any(np.asarray(m) != np.asarray(w), axis=0)[face[mine]]
+        else:
+            corner = np.zeros(np.asarray(m[0]).shape[1], bool)
+            for a, b in zip(m, w):
+                if a is not None:
+                    corner |= np.any(np.asarray(a) != np.asarray(b), axis=0)
+            changed = np.any(corner[np.asarray(faces[v])[face[mine]]], axis=1)
+        out[mine] = changed
+    return out
+
+
+def _without(problem, rows: np.ndarray):
+    """`problem` with the rows `rows` (`(P,)` bool, stacked) left out: their weights 0, counted as
+    edges of their views."""
+    views, start = [], 0
+    for v in problem.views:
+        n = v.pixels.size
+        out = rows[start : start + n]
+        views.append(replace(v, weight=np.where(out[:, None], 0.0, v.weight), edges=v.edges + int(out.sum())))
+        start += n
+    keep = jnp.asarray(~rows[:, None], problem.weight.dtype)
+    dropped = int(np.sum(np.asarray(problem.weight)[rows] > 0))
+    return replace(problem, views=tuple(views), weight=problem.weight * keep, num_residuals=problem.num_residuals - dropped,
+                   unit_weight=False)
+
+
 def fit_free(targets, scenes, *, free, priors, model: str, shading, specular, geometry: dict, options: dict,
              start: FitResult) -> FitResult:
     """The joint fit of the material and the free scene parameters (module docstring), from `start`:
@@ -532,11 +575,13 @@ def fit_free(targets, scenes, *, free, priors, model: str, shading, specular, ge
     sqrt_w = jnp.sqrt(problem.weight[:, :1] if same else problem.weight)
     tied = (layout.base.astype(dtype), layout.tie.astype(dtype))
     visible = tuple(visibility_at(r, render, r.scene) for r in rasters)
+    faces, edge_rows = [r.scene.mesh.faces for r in rasters], 0
+    counted = np.asarray(jnp.any(problem.weight > 0, axis=-1))
     statics = dict(model_name=mdl.name, options=render)
     setup = time.perf_counter() - t0
     run_seconds, compile_seconds, steps, converged, rounds, theta, settled = 0.0, 0.0, 0, False, 0, theta0, True
     weight, robust = sqrt_w, False  # robust: this solve's weights are `_outlying`'s
-    for rounds in range(1, SHADOW_ROUNDS + 1):
+    for rounds in range(1, SHADOW_ROUNDS + 2):  # and a last solve weighing every row as given
         t1, weighted = time.perf_counter(), robust
         theta, z, ok, n, (image, jtj) = jax.tree.map(np.asarray, _solve(
             (*rows, visible), problem.target, weight, tied, (mean.astype(dtype), (inv_sigma * noise).astype(dtype)),
@@ -550,18 +595,28 @@ def fit_free(targets, scenes, *, free, priors, model: str, shading, specular, ge
             break
         lit = layout.base + layout.tie @ z
         moved = tuple(visibility_at(r, render, _lighting(r.scene, jnp.asarray(lit))) for r in rasters)
-        settled = all(all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(m), jax.tree.leaves(v)))
-                      for m, v in zip(moved, visible))
-        if settled and not robust:
+        flipped = _flipped(moved, visible, rows, shading, faces) & counted
+        settled = not flipped.any()
+        if (settled and not robust) or rounds > SHADOW_ROUNDS:
             break
-        # Where the shadows moved, the pixels they moved over, and those they will, had the wrong
-        # visibility in this solve, and their residuals (the size of a light's whole term) held the
-        # lights back. The next solve weighs each row down by its residual here (Cauchy weights);
-        # once the shadows settle, a last solve weighs every row as given.
-        weight, robust = (sqrt_w * _outlying(sqrt_w * (image - problem.target)), True) if not settled else (sqrt_w, False)
+        if settled:  # after a robust solve: a last one weighs every row as given
+            weight, robust = sqrt_w, False
+        else:
+            if flipped.sum() <= EDGE_FLIPS * counted.sum():
+                # The shadows have all but settled: the few rows whose visibility the last solve
+                # changed lie on a shadow's edge, and there, weighed down, they can still pull each
+                # solve a hair off, so that they flip back and forth and the shadows never settle.
+                # They are left out, as the rows beside a shadow's edge are.
+                problem, counted, edge_rows = _without(problem, flipped), counted & ~flipped, edge_rows + int(flipped.sum())
+                sqrt_w = sqrt_w * jnp.asarray(~flipped[:, None], sqrt_w.dtype)
+            # Where the shadows moved, the pixels they moved over, and those they will, had the wrong
+            # visibility in this solve, and their residuals (the size of a light's whole term) held the
+            # lights back. The next solve weighs each row down by its residual here (Cauchy weights).
+            weight, robust = sqrt_w * _outlying(sqrt_w * (image - problem.target)), True
         visible = moved
     labels = dict(shading=shading, specular=specular, **{k: geometry[k] for k in ("interpolation", "two_sided", "shadows")})
     labels["shadows_settled"] = settled and not weighted  # the answer is a solve with the given weights
+    labels["shadow_edge_rows"] = edge_rows  # left out as they flipped when the shadows all but settled
     times = dict(setup_seconds=setup + start.setup_seconds, compile_seconds=compile_seconds, run_seconds=run_seconds)
     return _result(problem, mdl, layout, blocks, ambiguous, prior, theta, z, image, jtj, inv_sigma, converged, steps,
                    rounds, start, options, times, labels)

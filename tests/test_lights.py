@@ -225,20 +225,25 @@ def test_the_command_line_frees_lights_takes_the_files_sigmas_and_writes_a_scene
         assert again.params[name] == pytest.approx(fitted["params"][name], rel=1e-6)
 
 
-def test_cast_shadows_are_cast_again_between_solves_until_they_settle():
-    """A shadowed target (a sphere on a plane, `benchmarks lights`' scene at 64²) whose two lights are
-    both moved by ~0.4: each solve holds the shadows of its start's lights, so the first ends far off
-    the truth (light 1 at x = -0.75 for -1.8); cast again from the fitted lights, with the rows weighed
-    down by their last residuals while the shadows move (8 solves without that reweighting left 7
-    pixels' visibility wrong: measured), the shadows settle and a last plain solve recovers both
-    lights exactly."""
+@pytest.mark.parametrize("size", [40, 64, 96])
+def test_cast_shadows_are_cast_again_between_solves_until_they_settle(size):
+    """A shadowed target (a sphere on a plane, `benchmarks lights`' scene) whose two lights are both
+    moved by ~0.4: each solve holds the shadows of its start's lights, so the first ends far off the
+    truth (light 1 at x = -0.75 for -1.8 at 64²); cast again from the fitted lights, with the rows
+    weighed down by their last residuals while the shadows move (8 solves without that reweighting
+    left 7 pixels' visibility wrong at 64²: measured), the shadows settle and a last plain solve
+    recovers both lights exactly. Once at most 1% of the rows flip in a solve, those (on a shadow's
+    edge) are left out: without that, at 96² (and at 256², the benchmark's size) a few rows flipped
+    back and forth until the rounds ran out, 9% off at 96²; and at 40² the 8th solve settled with no
+    solve left to weigh the rows as given (measured)."""
     from benchmarks.lights import SHADOW_LIGHTS, SHADOW_MOVED, _shadow_scene
 
-    truth, scene = _shadow_scene(64, SHADOW_MOVED), _shadow_scene(64, SHADOW_LIGHTS)
+    truth, scene = _shadow_scene(size, SHADOW_MOVED), _shadow_scene(size, SHADOW_LIGHTS)
     target = np.asarray(dp.render(truth, MATERIAL, shading="phong", shadows=True))
     r = fitting.fit(target, scene, shading="phong", specular="phong", model="rgb", shadows=True, free="lights.position")
     assert r.success, r.message
-    assert 3 <= r.options["shadow_rounds"] <= _lights.SHADOW_ROUNDS and r.options["shadows_settled"]
+    assert 3 <= r.options["shadow_rounds"] <= _lights.SHADOW_ROUNDS + 1 and r.options["shadows_settled"]
+    assert r.options["shadow_edge_rows"] <= 0.01 * r.num_residuals / 3
     got = np.array([[r.params[f"lights[{i}].position_{c}"] for c in "xyz"] for i in range(2)])
     assert np.max(np.abs(got / SHADOW_MOVED - 1)) < 1e-8
     assert r.params["h"] == pytest.approx(25.0, rel=1e-8)
