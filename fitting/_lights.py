@@ -58,6 +58,7 @@ from ._model import get_model, softplus, softplus_inverse
 from ._problem import FitError, _rasterized, _row_layout, build_problem, visibility_at
 from ._result import FitResult, _goodness
 from ._terms import pixel_terms, scene_geometry
+from ._tiles import over_tiles, rows_slice, tile_rows, untile
 from ._verdict import misfit_message
 
 SHADOW_ROUNDS = 8
@@ -252,14 +253,16 @@ def _frames(options, data) -> tuple:
     """What the rows' terms need of the views alone, no light: computed once per solve, where each
     step would otherwise fragment and interpolate every row again for each light and direction.
 
-    `data` is `_terms_at`'s `(scenes, sizes, face, local, view_of, tiles, visible)`. Returns `(valid,
-    per_view)`: `valid` `(P,)` the rows that are not padding, and per view `(mine, face, bary)` at
-    its rows (elsewhere its first row's), with Phong shading also `point_frame`'s position, normal
-    and view direction there and the visibility `(M, P)` gathered at the rows (`None` without shadows).
+    `data` is `_terms_at`'s `(scenes, sizes, face, local, view_of, tiles, visible)`. Returns `((valid,
+    per_view), per_scene)`: `valid` `(P,)` the rows that are not padding; per view, at its rows
+    (elsewhere at its first row's), `(mine, face, bary, frame, seen)`: with Phong shading `frame`
+    is `point_frame`'s position, normal and view direction and `seen` the visibility `(M, P)` (or
+    `None` without shadows); otherwise both are `None` and `per_scene` holds the view's per-vertex or
+    per-face visibility. Everything in `(valid, per_view)` has its rows on the last axis (`_tile_of`).
     """
     scenes, sizes, face, local, view_of, _, visible = data
     screen = options.interpolation == "screen"
-    per_view = []
+    per_view, per_scene = [], []
     for v, scene in enumerate(scenes):
         mine = view_of == v
         first = jnp.argmax(mine)
@@ -267,12 +270,20 @@ def _frames(options, data) -> tuple:
         bary, lam, _ = pixel_fragments(scene, f, p, sizes[v])
         b = lam if screen else bary
         if options.shading != "phong":
-            per_view.append((mine, f, b, None, visible[v]))
+            per_view.append((mine, f, b, None, None))
+            per_scene.append(visible[v])
             continue
         facing = front_facing(scene) if options.two_sided else None
         seen = None if visible[v] is None else jnp.take(visible[v], p, axis=1).astype(b.dtype)
         per_view.append((mine, f, b, point_frame(scene, f, b, options, facing), seen))
-    return view_of >= 0, tuple(per_view)
+        per_scene.append(None)
+    return (view_of >= 0, tuple(per_view)), tuple(per_scene)
+
+
+def _tile_of(frames, start, tile: int):
+    """`frames` (`_frames`) at the rows `start .. start + tile` only."""
+    rows, per_scene = frames
+    return jax.tree.map(lambda x: rows_slice(x, start, tile, -1), rows), per_scene
 
 
 def _light_terms(options, data, frames, full, i: int, dtype):
@@ -282,13 +293,13 @@ def _light_terms(options, data, frames, full, i: int, dtype):
     and flat shading take the scene's per-vertex or per-face geometry with the light alone, at the
     rows' faces and weights (`pixel_terms`); the visibility is the light's own row of `frames`'."""
     scenes = data[0]
-    valid, per_view = frames
+    (valid, per_view), per_scene = frames
     out = None
-    for scene, (mine, f, b, frame, visible) in zip(scenes, per_view):
+    for scene, (mine, f, b, frame, seen), visible in zip(scenes, per_view, per_scene):
         alone = _alone(scene, full, i)
         if frame is not None:
-            seen = None if visible is None else visible[i : i + 1]
-            n_dot_l, base, weight = point_terms(*frame, alone.lights, options.specular, seen)
+            n_dot_l, base, weight = point_terms(*frame, alone.lights, options.specular,
+                                                None if seen is None else seen[i : i + 1])
             terms = (weight * jnp.maximum(n_dot_l, 0), weight[:, None], base)
         else:
             mine_vis = None if visible is None else jax.tree.map(lambda a: a[i : i + 1], visible)
@@ -309,7 +320,7 @@ def _basis(model, options, data, frames, theta, full):
     num = data[0][0].lights.position.shape[0]
     c = model.coefficients(theta[: model.num_linear])
     h = theta[-1] if model.has_h else None
-    valid = frames[0].astype(dtype)[None]
+    valid = frames[0][0].astype(dtype)[None]
     image = valid * (full[6 * num :] * c[0])[:, None]
     basis = [valid]
     for i in range(num):
@@ -387,10 +398,18 @@ def _data_normal(model, options, data, frames, target, sqrt_w, layout, theta, z)
     `_coefficients`' Jacobian (a few numbers)."""
     base, tie = layout
     full = base + tie @ z
-    image, basis = _basis(model, options, data, frames, theta, full)
-    w = sqrt_w.T
-    r = w * (image - target.T)
-    gram, grad = products([b * w for b in basis], r)  # (3 or 1, K, K), (3, K)
+    tiles, capacity = data[5], target.shape[0]
+    tile = capacity if tiles is None else tile_rows(capacity)
+
+    def piece(start):  # the rows of one tile: its images and their products
+        image, basis = _basis(model, options, data, _tile_of(frames, start, tile), theta, full)
+        w = rows_slice(sqrt_w, start, tile, 0).T
+        r = w * (image - rows_slice(target, start, tile, 0).T)
+        return (r, image), products([b * w for b in basis], r), ()  # (3 or 1, K, K), (3, K)
+
+    # Over the tiles that hold rows only (a size class's capacity may be up to 4 times its rows).
+    (r, image), (gram, grad), _ = over_tiles(piece, 1 if tiles is None else tiles, tile, capacity)
+    r, image = untile(r), untile(image)
     gram = jnp.broadcast_to(gram, (3, *gram.shape[1:]))
     k = theta.size
     t = jax.jacfwd(lambda dx: _coefficients(model, theta, full, dx[:k], tie @ dx[k:]))(jnp.zeros(k + z.size, theta.dtype))

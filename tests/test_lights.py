@@ -148,6 +148,22 @@ def test_the_joint_residual_is_the_fits_model_image_with_the_derivatives_of_fini
         step = 1e-6 * max(1.0, abs(float(x[i])))
         fd = (image(x + step * e) - image(x - step * e)) / (2 * step)
         assert float(jnp.max(jnp.abs(tangent_of(x, e) - fd))) <= 1e-6 * max(1.0, float(jnp.max(jnp.abs(fd)))), i
+    # The solve's normal equations (tile by tile over the rows, the Gram matrix once for the three
+    # channels where the weights are one column) are J^T J and J^T r of the dense Jacobian, off the truth.
+    if shading == "phong" and views == 1:
+        return  # (Gouraud's and two views' suffice: the products do not depend on the shading)
+    layout = (jnp.zeros(full.size), jnp.eye(full.size))  # (base, tie): every slot free
+    moved = x.at[10 + 1].add(0.3).at[3].add(-0.05)
+    for sqrt_w in (jnp.sqrt(problem.weight), jnp.sqrt(problem.weight)[:, :1]):
+        def residual(y):
+            return (sqrt_w * (image(y) - problem.target)).T.reshape(-1)
+
+        jac, r = jax.jacfwd(residual)(moved), residual(moved)
+        _, _, jtj, jtr = jax.jit(lambda y, w: _lights._data_normal(model, options, data, frames, problem.target, w,
+                                                                   layout, y[:10], y[10:]))(moved, sqrt_w)
+        assert np.allclose(jtj, jac.T @ jac, rtol=1e-10, atol=1e-10 * float(jnp.max(jnp.abs(jtj))))
+        assert np.allclose(jtr, jac.T @ r, rtol=1e-10, atol=1e-10 * float(jnp.max(jnp.abs(jtr))))
+    assert rows[5] is not None and int(rows[5]) >= 1  # the rows' tiles: the normal equations loop over them
 
 
 def test_auto_frees_nothing_where_the_scenes_lights_explain_the_target():
