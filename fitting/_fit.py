@@ -17,7 +17,7 @@ from diffphong import compiler_options, exported, jit, program_dir
 from . import _batch
 from ._linear import channel_blocks, grid_start, nnls, normal_equations, solve_linear, spd_solve
 from ._model import MODELS, Model, Tied, family, family_slots, family_tie, from_physical, get_model, predict, to_physical
-from ._problem import _LRU, FitError, Problem, build_problem
+from ._problem import _LRU, FitError, Problem, build_problem, one_call
 from ._result import FitResult, diagnose
 from ._verdict import DEFAULT_TOLERANCE
 from ._terms import log_base
@@ -937,20 +937,21 @@ def _free_fit(entry, targets, scenes, options, *, free, priors, model, throw, **
     if not blocks:
         raise FitError("priors were given but free names no parameter: name the parameters to fit in free")
     priors_of(priors, blocks, first)  # a bad name or sigma fails here, before any fit
-    start = fit(targets, scenes, options, model=model, throw=False, **keywords)
-    names = tuple(b.name for b in blocks)
-    if model == "auto" and start.success:
-        why = "the scene's lights explain the target: none of " + ", ".join(names) + " freed"
-        return replace(start, options={**start.options, "free": (), "free_selected": why})
-    if start.material is None:
-        return start
-    o = start.options
-    geometry = dict(interpolation=o["interpolation"], two_sided=o["two_sided"], mask=keywords["mask"],
-                    weights=keywords["weights"], edges=keywords["edges"], shadows=o["shadows"])
-    limits = dict(rtol=keywords["rtol"], atol=keywords["atol"], max_steps=keywords["max_steps"],
-                  tolerance=start.tolerance)
-    result = fit_free(targets, scenes, free=free, priors=priors, model=start.model, shading=o["shading"],
-                      specular=o["specular"], geometry=geometry, options=limits, start=start)
+    with one_call():  # the joint fit's problem is the start's
+        start = fit(targets, scenes, options, model=model, throw=False, **keywords)
+        names = tuple(b.name for b in blocks)
+        if model == "auto" and start.success:
+            why = "the scene's lights explain the target: none of " + ", ".join(names) + " freed"
+            return replace(start, options={**start.options, "free": (), "free_selected": why})
+        if start.material is None:
+            return start
+        o = start.options
+        geometry = dict(interpolation=o["interpolation"], two_sided=o["two_sided"], mask=keywords["mask"],
+                        weights=keywords["weights"], edges=keywords["edges"], shadows=o["shadows"])
+        limits = dict(rtol=keywords["rtol"], atol=keywords["atol"], max_steps=keywords["max_steps"],
+                      tolerance=start.tolerance)
+        result = fit_free(targets, scenes, free=free, priors=priors, model=start.model, shading=o["shading"],
+                          specular=o["specular"], geometry=geometry, options=limits, start=start)
     if model == "auto":
         why = f"the scene's lights do not explain the target ({start.message}): freed " + ", ".join(names)
         result = replace(result, options={**result.options, "free_selected": why}, candidates=start.candidates)

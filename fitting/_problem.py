@@ -1,5 +1,7 @@
 """Turning targets and scenes into a fit problem: the pixels that count, their weights and terms."""
 
+import contextlib
+import contextvars
 import os
 import threading
 from collections import OrderedDict
@@ -602,13 +604,37 @@ def _terms_reused(rasters, local, view_of, tiles: int, options, dtype) -> tuple:
     return out
 
 
+_ONE_CALL: contextvars.ContextVar = contextvars.ContextVar("fitting_one_call", default=None)
+
+
+@contextlib.contextmanager
+def one_call():
+    """Within the block, `build_problem` with the same arguments (the same target, scene, mask and
+    weights objects) returns the problem it built before: a fit that builds one problem twice
+    (`fit(free=...)`: the fit with the scene's lights, then the joint fit) builds it once. Only
+    within the block, so a target changed in place between two calls is read again."""
+    token = _ONE_CALL.set([])
+    try:
+        yield
+    finally:
+        _ONE_CALL.reset(token)
+
+
 def build_problem(targets, scenes, *, shading, specular, interpolation, two_sided, mask, weights,
                   edges="auto", shadows=False) -> Problem:
+    key, built = (shading, specular, interpolation, two_sided, edges, shadows), _ONE_CALL.get()
+    objects = [tuple(x) if isinstance(x, (list, tuple)) else (x,) for x in (targets, scenes, mask, weights)]
+    for k, o, problem in built or ():
+        if k == key and all(len(a) == len(b) and all(x is y for x, y in zip(a, b)) for a, b in zip(o, objects)):
+            return problem
     # Inside a batched fit_many, a fit replayed after its batch reuses the problem it built.
-    return recorded(("build_problem", shading, specular, interpolation, two_sided, edges, shadows),
-                    lambda: _build_problem(targets, scenes, shading=shading, specular=specular,
-                                           interpolation=interpolation, two_sided=two_sided, mask=mask, weights=weights,
-                                           edges=edges, shadows=shadows))
+    problem = recorded(("build_problem", *key),
+                       lambda: _build_problem(targets, scenes, shading=shading, specular=specular,
+                                              interpolation=interpolation, two_sided=two_sided, mask=mask,
+                                              weights=weights, edges=edges, shadows=shadows))
+    if built is not None:
+        built.append((key, objects, problem))
+    return problem
 
 
 _PARTIAL = _LRU(4)  # id(scene) -> (scene, partial pixels), as `_RASTERIZED`

@@ -166,6 +166,20 @@ def test_the_joint_residual_is_the_fits_model_image_with_the_derivatives_of_fini
     assert rows[5] is not None and int(rows[5]) >= 1  # the rows' tiles: the normal equations loop over them
 
 
+def test_a_joint_fit_builds_its_problem_once_and_a_later_fit_reads_its_target_again(monkeypatch):
+    """The fit with the scene's lights and the joint fit share one problem (`_problem.one_call`), and
+    only within one call: a target changed in place before the next fit is read again."""
+    built = []
+    build = fitting._problem._build_problem
+    monkeypatch.setattr(fitting._problem, "_build_problem", lambda *a, **k: built.append(1) or build(*a, **k))
+    target, scene = _target(_scene(MOVED)), _scene()
+    first = _fit(target, scene, free="lights.position")
+    assert len(built) == 1 and first.success, first.message
+    target *= 1.5  # the same array, brighter: a study reusing its buffer
+    second = _fit(target, scene, free="lights.position")
+    assert len(built) == 2 and second.params["rd_r"] == pytest.approx(1.5 * first.params["rd_r"], rel=1e-6)
+
+
 def test_auto_frees_nothing_where_the_scenes_lights_explain_the_target():
     target = _target(_scene(), noise=0.002)
     r = fitting.fit(target, _scene(), shading="phong", specular="phong", free="lights.position")
