@@ -1,7 +1,7 @@
 """Lights fitted with the material (issue 26): `fit(..., free=..., priors=...)`.
 
-Every fit here is of one scene, model and size, so that the joint solve compiles once for the file
-(the free parameters are data to it, `fitting._lights.Layout`)."""
+Most fits here are of one scene, model and size, so that the joint solve compiles once for them (the
+free parameters are data to it, `fitting._lights.Layout`); the shadowed scene is fitted at three sizes."""
 
 import json
 
