@@ -398,7 +398,10 @@ def _data_normal(model, options, data, frames, target, sqrt_w, layout, theta, z)
     `_coefficients`' Jacobian (a few numbers)."""
     base, tie = layout
     full = base + tie @ z
-    tiles, capacity = data[5], target.shape[0]
+    # Phong shading's rows tile by tile, over the tiles that hold rows only (a size class's capacity may
+    # be up to 4 times its rows); Gouraud and flat shading's in one pass, as a tile would compute the
+    # mesh's per-vertex or per-face geometry again.
+    tiles, capacity = data[5] if options.shading == "phong" else None, target.shape[0]
     tile = capacity if tiles is None else tile_rows(capacity)
 
     def piece(start):  # the rows of one tile: its images and their products
@@ -407,7 +410,6 @@ def _data_normal(model, options, data, frames, target, sqrt_w, layout, theta, z)
         r = w * (image - rows_slice(target, start, tile, 0).T)
         return (r, image), products([b * w for b in basis], r), ()  # (3 or 1, K, K), (3, K)
 
-    # Over the tiles that hold rows only (a size class's capacity may be up to 4 times its rows).
     (r, image), (gram, grad), _ = over_tiles(piece, 1 if tiles is None else tiles, tile, capacity)
     r, image = untile(r), untile(image)
     gram = jnp.broadcast_to(gram, (3, *gram.shape[1:]))

@@ -163,7 +163,8 @@ def test_the_joint_residual_is_the_fits_model_image_with_the_derivatives_of_fini
                                                                    layout, y[:10], y[10:]))(moved, sqrt_w)
         assert np.allclose(jtj, jac.T @ jac, rtol=1e-10, atol=1e-10 * float(jnp.max(jnp.abs(jtj))))
         assert np.allclose(jtr, jac.T @ r, rtol=1e-10, atol=1e-10 * float(jnp.max(jnp.abs(jtr))))
-    assert rows[5] is not None and int(rows[5]) >= 1  # the rows' tiles: the normal equations loop over them
+    if shading == "phong":  # Phong's normal equations loop over the tiles that hold rows: here more than one
+        assert int(rows[5]) > 1, int(rows[5])
 
 
 def test_a_joint_fit_builds_its_problem_once_and_a_later_fit_reads_its_target_again(monkeypatch):
