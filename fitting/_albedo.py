@@ -5,7 +5,8 @@ With `rd(x) = sum_j w_j(x) a_{k_j}` (`diffphong.lighting.albedo_weights`) the im
 
     I_c(p) = A_c(p) ra_c + sum_j g_jc(p) a_{k_j c} + rs_c S_c(p; h),   g_jc = w_j D_c
 
-(Gouraud with per-vertex colours: `g_jc = b_j D_c(v_j)`, the light of corner j), linear in
+(Gouraud with per-vertex colours: `g_jc = b_j D_c(v_j)`, the light of corner j; with `shadows=True`,
+D and S carry each light's visibility, as the uniform fit's terms do), linear in
 `x = (ra, a, rs)` for a fixed h, with at most 4 non-zeros a row besides ra and rs. The normal
 equations of each channel, `(J^T W J + R) x = J^T W y`, are solved by block elimination: the map's
 block `N_aa` is sparse (values couple only through the pixels they share) and the same for every
@@ -339,7 +340,7 @@ def fit_albedo(targets, scenes, albedo: dp.Albedo, *, shading, specular, geometr
     scene_list = list(scenes) if isinstance(scenes, (list, tuple)) else [scenes]
     for s in scene_list:
         albedo.check(s.mesh.vertices.shape[0], s.mesh.faces.shape[0])
-    render = dp.RenderOptions(shading, specular, geometry["interpolation"], geometry["two_sided"], False)
+    render = dp.RenderOptions(shading, specular, geometry["interpolation"], geometry["two_sided"], geometry["shadows"])
     problem = build_problem(targets, scenes, shading=shading, specular=specular, **geometry)
     dtype = problem.target.dtype
     _, (scenes_, sizes, face, local, view_of, _) = _rows_of(problem)
@@ -464,7 +465,7 @@ def _result(problem, albedo, h, x, r, fitted, errors, evaluations, options, rend
     warnings: tuple = ()
     cfg = dict(model="albedo", albedo=albedo.kind, albedo_size=albedo.size, h_evaluations=evaluations,
                shading=render.shading, specular=render.specular, interpolation=render.interpolation,
-               two_sided=render.two_sided, shadows=False, determined=int(determined.sum()))
+               two_sided=render.two_sided, shadows=render.shadows, determined=int(determined.sum()))
     if stats.get("explained") is False:
         warnings = (misfit_message(stats, "rgb", cfg),)
         success, message = False, warnings[0]

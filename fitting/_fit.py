@@ -763,7 +763,8 @@ def fit(
       the products the images determine).
     - `albedo`: a `diffphong.Albedo` (parts, vertex colours or a texture) whose values are fitted with
       uniform ra, rs and h (`fitting._albedo`); its layout is the template, its mean colour the weak
-      prior's centre. Needs a known `shading` and `specular`; the lights are known. The result's
+      prior's centre. Needs a known `shading` and `specular` (and `shadows` True or False); the lights
+      are known. The result's
       `albedo` is the fitted map (NaN where the data do not determine a value), `albedo_stderr` and
       `albedo_determined` its standard errors and mask, and `params` holds ra, rs and h. A list of
       templates, coarse to fine (e.g. `[parts, texture]`), is a ladder: one uniform material first
@@ -781,7 +782,7 @@ def fit(
     if isinstance(albedo, (list, tuple)):  # the ladder: uniform, then each map in the order given
         return _albedo_ladder(entry, targets, scenes, options, **{
             k: v for k, v in locals().items() if k not in ("entry", "targets", "scenes", "options")})
-    if albedo is not None:  # before shadows="auto": an albedo fit refuses shadows
+    if albedo is not None:  # before shadows="auto": an albedo fit refuses "auto"
         return _albedo_fit(entry, targets, scenes, options, albedo=albedo, shading=shading, specular=specular,
                            interpolation=interpolation, two_sided=two_sided, shadows=shadows, mask=mask,
                            weights=weights, edges=edges, loss=loss, rtol=rtol, tolerance=tolerance, free=free,
@@ -842,15 +843,15 @@ def _check_albedo_fit(albedos, options, *, shading, specular, interpolation, two
     for a in albedos:
         if not isinstance(a, dp.Albedo):
             raise FitError(f"albedo must be a diffphong.Albedo (its layout: parts, vertices or texture), got {type(a).__name__}")
-    cast = shadows not in (None, False)  # shadows="auto" too, before options resolve (they refuse "auto")
+    auto = isinstance(shadows, str)  # "auto", before options resolve (they refuse it)
     resolved = _render_options(options, shading=shading, specular=specular, interpolation=interpolation,
-                               two_sided=two_sided, shadows=None if cast else shadows)
+                               two_sided=two_sided, shadows=None if auto else shadows)
     refused = (
         ("auto" in resolved[:2], "fitting an albedo map takes a known shading and specular (not 'auto')"),
         (loss != "l2", f"fitting an albedo map is a least-squares fit: loss='l2', not loss={loss!r}"),
         (init is not None or starts != 1, "init and starts are not taken with albedo: the solve is exact for each h"
          " and searches every h; the template's mean colour is the prior's centre"),
-        (cast or resolved[4], "fitting an albedo map with cast shadows is not built yet: shadows=False"),
+        (auto, "fitting an albedo map takes known shadows: shadows=True or False, not 'auto'"),
         ((free is not None and len(free)) or priors is not None,
          "an albedo map is fitted with known lights: free and priors are not taken with albedo"),
         (any(a.ambient for a in albedos), "fitting an albedo map with the ambient tied to it (ambient=True) is not"

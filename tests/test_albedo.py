@@ -258,6 +258,35 @@ def test_albedo_fit_recovers_each_kind(kind, shading):
     assert summary["albedo_stderr"] == pytest.approx(float(np.median(se[determined])))
 
 
+@pytest.mark.parametrize("kind", ["parts", "texture"])
+def test_an_albedo_map_is_fitted_under_cast_shadows(kind):
+    """A sphere on a plane (`benchmarks lights`' scene), the sphere's shadow on the plane, its colours a map:
+    with `shadows=True` the map's fit is exact (ra, rs, h to 1e-8; the determined values within 3 of their
+    standard errors, most to 1e-9, as without shadows); with `shadows=False` the shadow is not explained,
+    and the fit says so."""
+    from benchmarks.lights import SHADOW_LIGHTS, _shadow_scene
+
+    scene = _shadow_scene(48, SHADOW_LIGHTS)
+    v, f = np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces)
+    on_plane = v[f].mean(1)[:, 1] <= v[:, 1].min() + 1e-9
+    if kind == "parts":
+        albedo = dp.Albedo.parts(on_plane.astype(int), [[0.8, 0.3, 0.2], [0.3, 0.5, 0.6]])
+    else:
+        albedo = dp.Albedo.texture(np.random.default_rng(5).uniform(0.2, 0.8, (6, 12, 3)), dp.spherical_uv(v, f))
+    target = np.asarray(dp.render(scene, dp.Material(RA_TRUE, albedo, RS_TRUE, H_TRUE), shading="phong", shadows=True))
+    template = albedo.with_values(np.full((albedo.size, 3), 0.5))
+    shadowed = fitting.fit(target, scene, shading="phong", specular="phong", albedo=template, shadows=True)
+    assert shadowed.success and shadowed.options["shadows"] is True, shadowed.message
+    for name, truth in (("ra_r", RA_TRUE), ("rs_g", RS_TRUE), ("h", H_TRUE)):
+        assert abs(shadowed.params[name] - truth) <= 1e-8 * truth, (name, shadowed.params[name])
+    determined = shadowed.albedo_determined
+    assert determined.sum() >= {"parts": 2, "texture": 30}[kind]
+    error = np.abs(np.asarray(shadowed.albedo.values) - np.asarray(albedo.values))[determined]
+    assert np.all(error <= 3 * shadowed.albedo_stderr[determined]) and np.median(error) <= 1e-9, np.median(error)
+    plain = fitting.fit(target, scene, shading="phong", specular="phong", albedo=template, shadows=False)
+    assert not plain.success and plain.explained is False, plain.message
+
+
 def test_gouraud_vertex_colours_take_the_highlights_place():
     """Gouraud lights per-vertex colours at the vertices, as it does the highlight: the colours can absorb
     rs S at each vertex, so rs and h are reported not identifiable and the fit does not succeed (two-sided:
@@ -327,9 +356,7 @@ def test_albedo_fit_refuses_what_it_does_not_do():
     tex = _maps(scene)["texture"]
     cases = [(dict(albedo="texture"), "albedo must be a diffphong.Albedo"),
              (dict(albedo=dp.Albedo.texture(np.ones((2, 2, 3)), np.asarray(tex.uv), ambient=True)), "ambient tied"),
-             (dict(albedo=tex, shadows=True), "cast shadows is not built"),
-             (dict(albedo=tex, shadows="auto"), "cast shadows is not built"),
-             (dict(albedo=tex, options=dp.RenderOptions("phong", "phong", shadows=True)), "cast shadows is not built"),
+             (dict(albedo=tex, shadows="auto"), "known shadows: shadows=True or False, not 'auto'"),
              (dict(albedo=tex, init=dp.Material(0.1, 0.5)), "init and starts are not taken"),
              (dict(albedo=tex, shading="auto"), "known shading"),
              (dict(albedo=tex, free=("lights.position",)), "free and priors are not taken"),
@@ -500,7 +527,7 @@ def test_the_albedo_ladder_climbs_only_as_far_as_the_target_needs():
     with pytest.raises(dp.DiffPhongError, match="known shading"):
         fitting.fit(clean, scene, shading="auto", specular="phong", albedo=ladder)
     for keywords, message in ((dict(loss="huber"), "not loss='huber'"), (dict(starts=3), "init and starts are not taken"),
-                              (dict(shadows=True), "cast shadows")):  # refused before the uniform rung runs
+                              (dict(shadows="auto"), "known shadows")):  # refused before the uniform rung runs
         with pytest.raises(dp.DiffPhongError, match=message):
             fitting.fit(clean, scene, shading="phong", specular="phong", albedo=ladder, **keywords)
 
