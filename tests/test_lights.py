@@ -167,6 +167,31 @@ def test_the_joint_residual_is_the_fits_model_image_with_the_derivatives_of_fini
         assert int(rows[5]) > 1, int(rows[5])
 
 
+def test_the_rows_a_visibility_change_reaches_are_found_per_shading():
+    """`_lights._flipped`, by hand on two views: Phong rows at their pixel, flat rows at their face,
+    Gouraud rows at any corner of their face (front or back)."""
+    faces = [np.array([[0, 1, 2], [2, 3, 0], [3, 4, 5]])] * 2
+    # rows: (scenes, sizes, face, local, view_of, tiles); 5 rows, the last padding
+    face, local, view_of = np.array([0, 1, 2, 2, 0]), np.array([7, 8, 9, 4, 7]), np.array([0, 0, 0, 1, -1])
+    rows = (None, None, face, local, view_of, None)
+    canvas = np.zeros((2, 12), bool)
+    moved = canvas.copy()
+    moved[1, 8] = True  # view 0's pixel 8 (row 1) for light 1
+    assert _lights._flipped([moved, canvas], [canvas, canvas], rows, "phong", faces).tolist() == [0, 1, 0, 0, 0]
+    per_face = np.zeros((2, 3), bool)
+    changed = per_face.copy()
+    changed[0, 2] = True  # face 2 for light 0: rows 2 (view 0) and 3 (view 1), when both views change
+    assert _lights._flipped([changed, changed], [per_face, per_face], rows, "flat", faces).tolist() == [0, 0, 1, 1, 0]
+    front = np.zeros((2, 6), bool)
+    vertex = front.copy()
+    vertex[1, 2] = True  # vertex 2: a corner of faces 0 and 1, not of face 2
+    got = _lights._flipped([(vertex, None), (front, None)], [(front, None), (front, None)], rows, "gouraud", faces)
+    assert got.tolist() == [1, 1, 0, 0, 0]
+    back = (front, vertex)  # two-sided: the back's visibility counts too
+    got = _lights._flipped([back, back], [(front, front), (front, front)], rows, "gouraud", faces)
+    assert got.tolist() == [1, 1, 0, 0, 0]
+
+
 def test_a_joint_fit_builds_its_problem_once_and_a_later_fit_reads_its_target_again(monkeypatch):
     """The fit with the scene's lights and the joint fit share one problem (`_problem.one_call`), and
     only within one call: a target changed in place before the next fit is read again."""
